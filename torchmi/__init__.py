@@ -1,0 +1,16 @@
+"""torchmi: robot motor-skill learning with mental training, in PyTorch.
+
+``import torchmi as tm`` gives the whole public API (see DESIGN.md); each subpackage can also be
+imported on its own (``torchmi.dmp`` never loads Lightning).
+"""
+
+from . import errors
+from .dmp import *
+from .history import FitHistory
+from .moe import *
+from .momp import *
+from .robot import *
+from .tasks import *
+from .world import *
+
+__version__ = "0.1.0"

@@ -1,0 +1,3 @@
+"""torchmi.dmp (placeholder until the module lands)."""
+
+__all__: list[str] = []

@@ -1,0 +1,36 @@
+"""Exception types raised by torchmi.
+
+Every error names the argument that was wrong, what was received and what was expected.
+They subclass the built-in exception a user would catch anyway (``ValueError``), so
+``except ValueError`` keeps working.
+"""
+
+from __future__ import annotations
+
+
+class TorchmiError(Exception):
+    """Base class of all torchmi errors."""
+
+
+class ShapeError(TorchmiError, ValueError):
+    """A tensor argument has the wrong shape (names the argument, the shape received and expected)."""
+
+
+class NonFiniteError(TorchmiError, ValueError):
+    """A tensor argument holds NaN or Inf."""
+
+
+class UnreachableError(TorchmiError, ValueError):
+    """A task-space target lies outside the arm's reachable workspace."""
+
+
+class FitError(TorchmiError, RuntimeError):
+    """A fit degenerated beyond what regularisation can repair."""
+
+
+class CheckpointError(TorchmiError, ValueError):
+    """A checkpoint file is missing, truncated, foreign or unsafe to load."""
+
+
+class DataFormatError(TorchmiError, ValueError):
+    """A data file is malformed (names the file and the line)."""

@@ -1,0 +1,3 @@
+"""torchmi.robot (placeholder until the module lands)."""
+
+__all__: list[str] = []
