@@ -7,6 +7,7 @@ imported on its own (``torchmi.dmp`` never loads Lightning).
 from . import errors
 from .dmp import *
 from .history import FitHistory
+from .io import load, save
 from .moe import *
 from .momp import *
 from .robot import *

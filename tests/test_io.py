@@ -1,0 +1,200 @@
+"""tm.save / tm.load: round trip, atomic writes, and refusal of bad or unsafe files."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+import torchmi
+import torchmi as tm
+from torchmi.errors import CheckpointError
+from torchmi.io import atomic_save, model_record, shipped_checkpoints
+
+
+class Affine(nn.Module):
+    """A saveable module standing in for a torchmi class (config + fitted buffer)."""
+
+    def __init__(self, in_dim: int, out_dim: int, scale: float = 1.0) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim, self.scale = in_dim, out_dim, scale
+        self.lin = nn.Linear(in_dim, out_dim, dtype=torch.float64)
+        self.register_buffer("offset", torch.zeros(out_dim, dtype=torch.float64))
+
+    def config(self) -> dict:
+        return {"in_dim": self.in_dim, "out_dim": self.out_dim, "scale": self.scale}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.scale * self.lin(x) + self.offset
+
+
+Affine.__module__ = "torchmi.testing"
+
+
+@pytest.fixture
+def affine(monkeypatch) -> Affine:
+    monkeypatch.setattr(torchmi, "Affine", Affine, raising=False)
+    torch.manual_seed(0)
+    m = Affine(3, 2, scale=0.5)
+    m.offset.copy_(torch.tensor([1.0, -2.0], dtype=torch.float64))
+    return m
+
+
+class Boom:
+    """A pickle payload that would run a shell command when unpickled."""
+
+    def __reduce__(self):
+        return (os.system, ("touch pwned_by_pickle",))
+
+
+def test_save_load_round_trip_bit_for_bit(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "sub" / "m.ckpt")
+    assert path.is_file()
+    loaded = tm.load(path)
+    assert type(loaded) is Affine and loaded.config() == affine.config()
+    x = torch.randn(5, 3, dtype=torch.float64)
+    assert torch.equal(loaded(x), affine(x))
+    assert not list(path.parent.glob("*.tmp")), "temporary file left behind"
+
+
+def test_file_is_plain_data(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    raw = torch.load(path, weights_only=True)
+    assert raw["torchmi"]["class"] == "Affine"
+    assert raw["torchmi"]["config"] == {"in_dim": 3, "out_dim": 2, "scale": 0.5}
+    assert raw["torchmi"]["format"] == torchmi.io.FORMAT_VERSION
+    assert set(raw["state_dict"]) == {"lin.weight", "lin.bias", "offset"}
+
+
+def test_lightning_style_checkpoint_with_prefix(affine, tmp_path):
+    state = {f"model.{k}": v for k, v in affine.state_dict().items()}
+    state["other.weight"] = torch.ones(1)
+    ckpt = {"torchmi": model_record(affine, prefix="model."), "state_dict": state,
+            "pytorch-lightning_version": "2.6.6", "epoch": 3, "global_step": 7}
+    atomic_save(ckpt, tmp_path / "last.ckpt")
+    loaded = tm.load(tmp_path / "last.ckpt")
+    x = torch.randn(4, 3, dtype=torch.float64)
+    assert torch.equal(loaded(x), affine(x))
+
+
+def test_overwrite_is_atomic_on_failure(affine, tmp_path, monkeypatch):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    before = path.read_bytes()
+
+    def crash(*args, **kwargs):
+        raise OSError("disk died mid-rename")
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(OSError, match="disk died"):
+        tm.save(affine, path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.ckpt"]
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint file"):
+        tm.load(tmp_path / "nope.ckpt")
+
+
+def test_truncated_file(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        tm.load(path)
+
+
+def test_random_file(tmp_path):
+    path = tmp_path / "random.ckpt"
+    path.write_bytes(torch.randint(0, 256, (4096,), generator=torch.Generator().manual_seed(1),
+                                   dtype=torch.uint8).numpy().tobytes())
+    with pytest.raises(CheckpointError, match="not a"):
+        tm.load(path)
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+@pytest.mark.parametrize("writer, message", [
+    ("torch.save", "refusing to load .* posix.system"),
+    ("pickle-2", "refusing to load .* posix.system"),
+    ("pickle-4", "not a torch checkpoint"),  # opcodes the safe unpickler does not even parse
+])
+def test_malicious_pickle_refused_and_not_run(tmp_path, monkeypatch, writer, message):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "evil.ckpt"
+    if writer == "torch.save":
+        torch.save({"torchmi": Boom(), "state_dict": {}}, path)
+    else:
+        path.write_bytes(pickle.dumps({"state_dict": Boom()}, protocol=int(writer[-1])))
+    with pytest.raises(CheckpointError, match=message):
+        tm.load(path)
+    assert not (tmp_path / "pwned_by_pickle").exists()
+
+
+def test_foreign_checkpoints(tmp_path):
+    torch.save({"state_dict": {"w": torch.ones(2)}, "pytorch-lightning_version": "2.6"},
+               tmp_path / "pl.ckpt")
+    with pytest.raises(CheckpointError, match="Lightning checkpoint not written by"):
+        tm.load(tmp_path / "pl.ckpt")
+    torch.save(torch.ones(3), tmp_path / "tensor.pt")
+    with pytest.raises(CheckpointError, match="not a torchmi checkpoint dict"):
+        tm.load(tmp_path / "tensor.pt")
+    torch.save(nn.Linear(2, 2).state_dict(), tmp_path / "sd.pt")
+    with pytest.raises(CheckpointError, match="not a torchmi checkpoint"):
+        tm.load(tmp_path / "sd.pt")
+
+
+def test_class_outside_allow_list_refused(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    raw = torch.load(path, weights_only=True)
+    for name in ("Module", "system", "__class__", "errors"):
+        raw["torchmi"]["class"] = name
+        torch.save(raw, path)
+        with pytest.raises(CheckpointError, match="not a saveable torchmi class"):
+            tm.load(path)
+
+
+def test_newer_format_and_mismatched_state(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    raw = torch.load(path, weights_only=True)
+    raw["torchmi"]["format"] = torchmi.io.FORMAT_VERSION + 1
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match="upgrade torchmi"):
+        tm.load(path)
+    raw["torchmi"]["format"] = torchmi.io.FORMAT_VERSION
+    raw["torchmi"]["config"]["in_dim"] = 4
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match="does not rebuild"):
+        tm.load(path)
+
+
+def test_save_rejects_non_torchmi_and_bad_config(affine, tmp_path, monkeypatch):
+    with pytest.raises(TypeError, match="saveable torchmi class"):
+        tm.save(nn.Linear(2, 2), tmp_path / "lin.ckpt")
+    monkeypatch.setattr(Affine, "config", lambda self: {"in_dim": torch.ones(1)})
+    with pytest.raises(TypeError, match="JSON-serialisable"):
+        tm.save(affine, tmp_path / "bad.ckpt")
+    assert not list(tmp_path.iterdir())
+
+
+def test_shipped_checkpoints_load():
+    shipped = shipped_checkpoints()
+    for name, path in shipped.items():
+        module = tm.load(path)
+        assert isinstance(module, nn.Module), name
+        assert type(tm.load(f"checkpoints/{name}.ckpt")) is type(module)
+
+
+def test_import_torchmi_does_not_import_lightning():
+    code = ("import sys, torchmi, torchmi.io, torchmi.training; "
+            "bad = [m for m in sys.modules "
+            "       if m.split('.')[0] in ('lightning', 'pytorch_lightning')]; "
+            "assert not bad, bad")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr

@@ -1,0 +1,35 @@
+"""torchmi.training: training runs (LightningModules, DataModules) and checkpoints.
+
+Importing this package does not import Lightning: the LightningModules and DataModules are
+loaded on first attribute access (``torchmi.training.MoERun``), so ``import torchmi`` stays
+light. ``__all__`` lists only the Lightning-free names.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__all__: list[str] = []
+
+# name -> submodule that defines it; importing the submodule imports Lightning
+_LAZY = {
+    "MoERun": "lightning",
+    "DMPRun": "lightning",
+    "WorldModelRun": "lightning",
+    "AtomicCheckpointIO": "lightning",
+    "SineData": "data",
+    "DemoData": "data",
+    "SimulatedThrowsData": "data",
+    "RecordedThrowsData": "data",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_LAZY])
