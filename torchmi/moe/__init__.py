@@ -1,3 +1,9 @@
-"""torchmi.moe (placeholder until the module lands)."""
+"""torchmi.moe: gated mixture of linear experts, fitted by EM or gradient descent (seed §2.3, §5.2).
 
-__all__: list[str] = []
+``torchmi.moe.datasets`` holds the synthetic data of the seed's experiment and the benchmark.
+"""
+
+from . import datasets
+from .mixture import MixtureOfExperts
+
+__all__ = ["MixtureOfExperts"]

@@ -1,0 +1,587 @@
+"""Gated mixture of linear experts (Jacobs et al. 1991; Xu, Jordan & Hinton 1994), seed §2.3.
+
+The model is the conditional density (seed eq. 2.21)
+
+    p(t | x) = sum_j g_j(x) N(t | A_j phi(x), Sigma_j),
+
+with features ``phi(x) = [1, x, x^2, ..., x^degree]`` (elementwise powers) and either
+
+- the Gaussian gate (eqs. 2.13/2.33): ``g_j(x) = a_j N(x|mu_j, S_j) / sum_i a_i N(x|mu_i, S_i)``;
+  the model is then also a density on the joint, ``p(x, t) = sum_j a_j N(x|mu_j,S_j) N(t|...)``,
+  which exact EM maximises (Xu, Jordan & Hinton 1994);
+- the softmax gate (eq. 2.20): ``g(x) = softmax(V [1, x])``, fitted by generalised EM.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_int,
+    check_last_dim,
+    check_ndim,
+    check_positive,
+)
+from ..errors import ShapeError
+from ..history import FitHistory
+from . import _gaussian as G
+from .init import INIT_METHODS, kmeans_labels, random_labels, section_labels
+
+GATES = ("gaussian", "softmax")
+
+
+class _Terms(NamedTuple):
+    """Per-component log terms of a batch: everything the E-step and the metrics need."""
+
+    log_gate: torch.Tensor        # (..., K) log g_j(x)
+    log_px: torch.Tensor | None   # (...,) log p(x) of the Gaussian gate, None for softmax
+    log_expert: torch.Tensor      # (..., K) log N(t | A_j phi(x), Sigma_j)
+    means: torch.Tensor           # (..., K, O) expert means A_j phi(x)
+
+    def cond(self) -> torch.Tensor:
+        """log p(t | x) (...,) by log-sum-exp (eq. 2.21)."""
+        return torch.logsumexp(self.log_gate + self.log_expert, -1)
+
+    def joint(self) -> torch.Tensor:
+        """log p(x, t) (...,) for the Gaussian gate."""
+        return self.cond() + self.log_px
+
+    def posterior(self) -> torch.Tensor:
+        """Responsibilities (..., K) (eq. 2.29)."""
+        return torch.softmax(self.log_gate + self.log_expert, -1)
+
+    def mean(self) -> torch.Tensor:
+        """Conditional mean (..., O): gate-weighted expert means (eq. 2.12)."""
+        return torch.einsum("...k,...ko->...o", self.log_gate.exp(), self.means)
+
+
+class MixtureOfExperts(nn.Module):
+    """Mixture of linear experts with a Gaussian or softmax gate.
+
+    Args:
+        in_dim: input dimension D of ``x``.
+        out_dim: output dimension O of ``t``.
+        n_experts: number of experts K.
+        gate: ``"gaussian"`` (Xu–Jordan–Hinton gate, eq. 2.33) or ``"softmax"`` (eq. 2.20).
+        gate_covariance: ``"full"``, ``"diag"`` or ``"spherical"`` covariance of the Gaussian gate.
+        expert_covariance: ``"full"``, ``"diag"`` or ``"spherical"`` noise of each expert.
+        degree: polynomial degree of the expert features (1: linear experts ``[1, x]``).
+        fixed_variance: if given, every expert's noise is ``fixed_variance * I`` and is never
+            fitted (the seed's Fig. 5.6 uses 0.34); stored as a buffer.
+
+    Parameters (unconstrained, see ``_gaussian``): ``gate_logits`` (K,), ``gate_means`` (K, D),
+    ``gate_scale`` (Gaussian gate) or ``gate_weight`` (K, D+1) (softmax gate);
+    ``expert_weight`` (K, O, F) with F = 1 + D * degree and ``expert_scale``.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, n_experts: int, gate: str = "gaussian",
+                 gate_covariance: str = "full", expert_covariance: str = "full",
+                 degree: int = 1, fixed_variance: float | None = None) -> None:
+        super().__init__()
+        self.in_dim = check_int(in_dim, "in_dim")
+        self.out_dim = check_int(out_dim, "out_dim")
+        self.n_experts = check_int(n_experts, "n_experts")
+        self.degree = check_int(degree, "degree")
+        for name, value, allowed in (("gate", gate, GATES),
+                                     ("gate_covariance", gate_covariance, G.COV_TYPES),
+                                     ("expert_covariance", expert_covariance, G.COV_TYPES)):
+            if value not in allowed:
+                raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
+        self.gate_type = gate
+        self.gate_covariance = gate_covariance
+        self.expert_covariance = expert_covariance
+        self.fixed_variance = (None if fixed_variance is None
+                               else check_positive(fixed_variance, "fixed_variance"))
+        k, d, o = self.n_experts, self.in_dim, self.out_dim
+        if gate == "gaussian":
+            self.gate_logits = nn.Parameter(torch.zeros(k))
+            self.gate_means = nn.Parameter(torch.zeros(k, d))
+            self.gate_scale = nn.Parameter(torch.zeros(G.raw_shape(gate_covariance, k, d)))
+        else:
+            self.gate_weight = nn.Parameter(torch.zeros(k, d + 1))
+        self.expert_weight = nn.Parameter(torch.zeros(k, o, self.n_features))
+        scale = torch.zeros(G.raw_shape(expert_covariance, k, o))
+        if self.fixed_variance is None:
+            self.expert_scale = nn.Parameter(scale)
+        else:
+            self.register_buffer("expert_scale", scale)
+            self._set_noise_variance(self.fixed_variance)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def n_features(self) -> int:
+        """Number F of expert features ``[1, x, ..., x^degree]``."""
+        return 1 + self.in_dim * self.degree
+
+    def config(self) -> dict:
+        """JSON-serialisable constructor arguments (``type(m)(**m.config())`` rebuilds ``m``)."""
+        return {"in_dim": self.in_dim, "out_dim": self.out_dim, "n_experts": self.n_experts,
+                "gate": self.gate_type, "gate_covariance": self.gate_covariance,
+                "expert_covariance": self.expert_covariance, "degree": self.degree,
+                "fixed_variance": self.fixed_variance}
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v!r}" for k, v in self.config().items())
+
+    def _set_noise_variance(self, variance: float) -> None:
+        """Write ``variance * I`` into every expert's noise (any covariance type)."""
+        with torch.no_grad():
+            self.expert_scale.zero_()
+            log_std = 0.5 * math.log(variance)
+            if self.expert_covariance == "full":
+                self.expert_scale.diagonal(dim1=-2, dim2=-1).fill_(log_std)
+            else:
+                self.expert_scale.fill_(log_std)
+
+    # ------------------------------------------------------------------ input checks
+    def _ref(self) -> torch.Tensor:
+        return self.expert_weight
+
+    def _check_x(self, x, name: str = "x") -> torch.Tensor:
+        ref = self._ref()
+        x = check_finite(as_tensor(x, name, dtype=ref.dtype, device=ref.device), name)
+        check_ndim(x, name, range(1, 64), "(..., in_dim)")
+        check_last_dim(x, name, self.in_dim, "in_dim")
+        return x
+
+    def _check_xt(self, x, t) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self._check_x(x)
+        ref = self._ref()
+        t = check_finite(as_tensor(t, "t", dtype=ref.dtype, device=ref.device), "t")
+        check_ndim(t, "t", range(1, 64), "(..., out_dim)")
+        check_last_dim(t, "t", self.out_dim, "out_dim")
+        if x.shape[:-1] != t.shape[:-1]:
+            raise ShapeError(f"x and t: leading shapes must match, got x {tuple(x.shape)} "
+                             f"and t {tuple(t.shape)}")
+        return x, t
+
+    def _check_fit_data(self, x, t, t_true) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x, t = self._check_xt(x, t)
+        check_ndim(x, "x", (2,), "(N, in_dim) for fitting")
+        if x.shape[0] < self.n_experts:
+            raise ValueError(f"x: need at least n_experts={self.n_experts} points to fit, "
+                             f"got N={x.shape[0]}")
+        if t_true is None:
+            return x, t, t
+        t_true = check_finite(as_tensor(t_true, "t_true", dtype=t.dtype, device=t.device),
+                              "t_true")
+        if t_true.shape != t.shape:
+            raise ShapeError(f"t_true: expected shape {tuple(t.shape)} (as t), "
+                             f"got {tuple(t_true.shape)}")
+        return x, t, t_true
+
+    # ------------------------------------------------------------------ model pieces
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Expert features ``phi(x) = [1, x, x^2, ..., x^degree]``: (..., D) -> (..., F)."""
+        powers = [x.pow(p) for p in range(1, self.degree + 1)]
+        return torch.cat([torch.ones_like(x[..., :1]), *powers], -1)
+
+    def _log_gate(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """log g_j(x) (..., K) and, for the Gaussian gate, log p(x) (...,)."""
+        if self.gate_type == "softmax":
+            logits = self.gate_weight[:, 0] + x @ self.gate_weight[:, 1:].T
+            return torch.log_softmax(logits, -1), None
+        chol, log_diag = G.scale_tril(self.gate_scale, self.gate_covariance, self.in_dim)
+        w = G.whitener(chol)                                      # (K, D, D)
+        z = torch.einsum("...d,ked->...ke", x, w) - torch.einsum("kd,ked->ke", self.gate_means, w)
+        log_joint = (torch.log_softmax(self.gate_logits, 0) + G.log_normal_const(log_diag)
+                     - 0.5 * z.square().sum(-1))                  # log a_j N(x | mu_j, S_j)
+        log_px = torch.logsumexp(log_joint, -1)
+        return log_joint - log_px[..., None], log_px
+
+    def _terms(self, x: torch.Tensor, t: torch.Tensor) -> _Terms:
+        log_gate, log_px = self._log_gate(x)
+        phi = self.features(x)
+        means = torch.einsum("kof,...f->...ko", self.expert_weight, phi)
+        chol, log_diag = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
+        w = G.whitener(chol)
+        # L^-1 (t - A phi) = L^-1 t - (L^-1 A) phi: two matrix products, no (N, K, O) residual
+        z = (torch.einsum("...o,kpo->...kp", t, w)
+             - torch.einsum("...f,kpf->...kp", phi, w @ self.expert_weight))
+        log_expert = G.log_normal_const(log_diag) - 0.5 * z.square().sum(-1)
+        return _Terms(log_gate, log_px, log_expert, means)
+
+    # ------------------------------------------------------------------ public queries
+    def gate(self, x) -> torch.Tensor:
+        """Gate probabilities ``g_j(x)`` (eq. 2.13/2.33 or 2.20): (..., D) -> (..., K)."""
+        return self._log_gate(self._check_x(x))[0].exp()
+
+    def log_prob(self, x, t) -> torch.Tensor:
+        """Conditional log-density ``log p(t | x)`` (eq. 2.21) by log-sum-exp: (...,)."""
+        return self._terms(*self._check_xt(x, t)).cond()
+
+    def joint_log_prob(self, x, t) -> torch.Tensor:
+        """Joint log-density ``log p(x, t)`` (...,), the objective of EM; Gaussian gate only."""
+        if self.gate_type != "gaussian":
+            raise ValueError("joint_log_prob: needs gate='gaussian' (a softmax gate models "
+                             f"only p(t | x)), got gate={self.gate_type!r}")
+        return self._terms(*self._check_xt(x, t)).joint()
+
+    def responsibilities(self, x, t) -> torch.Tensor:
+        """Posterior ``P(j | x, t)`` (eq. 2.29): (..., K)."""
+        return self._terms(*self._check_xt(x, t)).posterior()
+
+    def predict(self, x, return_var: bool = False
+                ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Conditional mean ``E[t | x] = sum_j g_j(x) A_j phi(x)`` (eq. 2.12): (..., O).
+
+        With ``return_var=True`` also the per-output conditional variance (..., O) by the law
+        of total variance, ``sum_j g_j (diag Sigma_j + m_j^2) - E[t|x]^2``.
+        """
+        x = self._check_x(x)
+        g = self._log_gate(x)[0].exp()
+        means = torch.einsum("kof,...f->...ko", self.expert_weight, self.features(x))
+        mean = torch.einsum("...k,...ko->...o", g, means)
+        if not return_var:
+            return mean
+        chol, _ = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
+        noise_var = chol.square().sum(-1)                         # diag(L L^T), (K, O)
+        second = torch.einsum("...k,...ko->...o", g, noise_var + means.square())
+        return mean, (second - mean.square()).clamp_min(0.0)
+
+    def sample(self, x, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One draw ``t ~ p(t | x)`` per input (ancestral: expert from the gate, then its noise).
+
+        ``x`` (..., D) -> (..., O).
+        """
+        x = self._check_x(x)
+        g = self._log_gate(x)[0].exp()
+        flat = g.reshape(-1, self.n_experts)
+        j = torch.multinomial(flat, 1, generator=generator)[:, 0].reshape(g.shape[:-1])
+        weight = self.expert_weight[j]                            # (..., O, F)
+        mean = (weight @ self.features(x)[..., None])[..., 0]
+        chol, _ = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        return mean + (chol[j] @ eps[..., None])[..., 0]
+
+    # ------------------------------------------------------------------ EM
+    def _m_step(self, x: torch.Tensor, t: torch.Tensor, resp: torch.Tensor, reg_covar: float,
+                hold_noise: bool, newton_steps: int) -> None:
+        """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (N, K)."""
+        n = x.shape[0]
+        nk = resp.sum(0) + 10 * torch.finfo(resp.dtype).eps
+        phi = self.features(x)
+        f, o = phi.shape[1], self.out_dim
+        # experts: weighted least squares A_j = (sum l t phi^T)(sum l phi phi^T)^-1 (eq. 2.46)
+        gram = (resp.T @ (phi[:, :, None] * phi[:, None, :]).reshape(n, f * f)).reshape(-1, f, f)
+        cross = (resp.T @ (phi[:, :, None] * t[:, None, :]).reshape(n, f * o)).reshape(-1, f, o)
+        eye_f = torch.eye(f, dtype=x.dtype, device=x.device)
+        ridge = 1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1) + torch.finfo(x.dtype).eps
+        weight = torch.linalg.solve(gram + ridge[:, None, None] * eye_f, cross).transpose(1, 2)
+        self.expert_weight.copy_(weight)
+        if not hold_noise:  # eq. 2.51: weighted residual covariance
+            resid = t[:, None, :] - torch.einsum("kof,nf->nko", weight, phi)
+            second = G.weighted_moments(resp, resid, nk, self.expert_covariance)
+            self.expert_scale.copy_(G.raw_from_moments(second, self.expert_covariance, reg_covar))
+        if self.gate_type == "gaussian":  # eqs. 2.36–2.38, weighted moments in general
+            self.gate_logits.copy_((nk / nk.sum()).log())
+            mu = resp.T @ x / nk[:, None]
+            self.gate_means.copy_(mu)
+            second = G.weighted_moments(resp, x[:, None, :] - mu, nk, self.gate_covariance)
+            self.gate_scale.copy_(G.raw_from_moments(second, self.gate_covariance, reg_covar))
+        else:
+            self._softmax_gate_newton(x, resp, newton_steps)
+
+    def _softmax_gate_newton(self, x: torch.Tensor, resp: torch.Tensor, n_steps: int) -> None:
+        """Generalised-EM M-step of the softmax gate: damped Newton (IRLS) with backtracking.
+
+        Maximises ``Q(V) = sum_n sum_j resp_nj log softmax(V psi_n)_j`` (the first term of eq.
+        2.30, psi = [1, x]); a step is taken only if Q does not decrease, so EM stays monotone.
+        """
+        n, k = resp.shape
+        psi = torch.cat([torch.ones_like(x[:, :1]), x], 1)
+        fg = psi.shape[1]
+        pp = (psi[:, :, None] * psi[:, None, :]).reshape(n, fg * fg)
+        eye_k = torch.eye(k, dtype=x.dtype, device=x.device)
+        weight = self.gate_weight.detach().clone()
+
+        def q_value(v: torch.Tensor) -> torch.Tensor:
+            return (resp * torch.log_softmax(psi @ v.T, -1)).sum()
+
+        q_old = q_value(weight)
+        for _ in range(n_steps):  # Newton iterations on the gate, not a loop over data
+            g = torch.softmax(psi @ weight.T, -1)
+            grad = (resp - g).T @ psi                                             # (K, Fg)
+            h_diag = (g.T @ pp).reshape(k, fg, fg)
+            h_cross = ((g[:, :, None] * g[:, None, :]).reshape(n, k * k).T @ pp)
+            hess = (eye_k[:, None, :, None] * h_diag[:, :, None, :]
+                    - h_cross.reshape(k, k, fg, fg).permute(0, 2, 1, 3)).reshape(k * fg, k * fg)
+            # softmax logits are shift-invariant: damping makes the Hessian invertible
+            damp = 1e-8 * hess.diagonal().mean() + torch.finfo(x.dtype).eps
+            eye_h = torch.eye(k * fg, dtype=x.dtype, device=x.device)
+            step = torch.linalg.solve(hess + damp * eye_h, grad.reshape(-1)).reshape(k, fg)
+            alpha, accepted = 1.0, False
+            for _ in range(30):
+                q_new = q_value(weight + alpha * step)
+                if bool(q_new >= q_old):
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                break
+            weight = weight + alpha * step
+            gain = float(q_new - q_old)
+            q_old = q_new
+            if gain <= 1e-12 * abs(float(q_old)):
+                break
+        self.gate_weight.copy_(weight)
+
+    def _reinit_collapsed(self, x: torch.Tensor, t: torch.Tensor, resp: torch.Tensor,
+                          point_ll: torch.Tensor, min_count: float, reg_covar: float,
+                          hold_noise: bool) -> list[int]:
+        """Re-initialise components whose responsibility mass fell below ``min_count``.
+
+        A collapsed component is moved onto the worst-explained points (lowest ``point_ll``,
+        (N,)) with the global data covariance and the global least-squares expert, and a
+        prior of 1/K; the others are renormalised. Returns the collapsed indices.
+        """
+        nk = resp.sum(0)
+        bad = torch.nonzero(nk < min_count).flatten()
+        if bad.numel() == 0:
+            return []
+        n = x.shape[0]
+        uniform = torch.full((n, 1), 1.0 / n, dtype=x.dtype, device=x.device)
+        one = torch.ones(1, dtype=x.dtype, device=x.device)
+        phi = self.features(x)
+        weight = torch.linalg.lstsq(phi, t).solution.T                      # (O, F)
+        self.expert_weight[bad] = weight
+        if not hold_noise:
+            resid = (t - phi @ weight.T)[:, None, :]
+            second = G.weighted_moments(uniform, resid, one, self.expert_covariance)
+            self.expert_scale[bad] = G.raw_from_moments(second, self.expert_covariance,
+                                                        reg_covar)[0]
+        worst = torch.topk(point_ll, bad.numel(), largest=False).indices
+        if self.gate_type == "gaussian":
+            second = G.weighted_moments(uniform, (x - x.mean(0))[:, None, :], one,
+                                        self.gate_covariance)
+            self.gate_scale[bad] = G.raw_from_moments(second, self.gate_covariance, reg_covar)[0]
+            self.gate_means[bad] = x[worst]
+            log_prior = torch.log_softmax(self.gate_logits, 0)
+            log_prior[bad] = -math.log(self.n_experts)
+            self.gate_logits.copy_(torch.log_softmax(log_prior, 0))
+        else:
+            keep = torch.ones(self.n_experts, dtype=torch.bool, device=x.device)
+            keep[bad] = False
+            self.gate_weight[bad] = self.gate_weight[keep].mean(0) if bool(keep.any()) else 0.0
+        return bad.tolist()
+
+    @torch.no_grad()
+    def initialize(self, x, t, method: str = "kmeans", generator: torch.Generator | None = None,
+                   reg_covar: float = 1e-6, newton_steps: int = 10) -> list[str]:
+        """Set the parameters from a hard partition of the data, by one M-step.
+
+        Args:
+            x: inputs (N, D); t: targets (N, O).
+            method: ``"sections"`` (seed §5.2.1, along the first principal direction of x),
+                ``"kmeans"`` (k-means++ seeding then Lloyd, on the joint ``[x, t]``, O(N K)
+                memory) or ``"random"`` (nearest of K random data points in ``[x, t]``).
+            generator: source of randomness for ``"kmeans"`` and ``"random"``.
+
+        Returns the events (empty partitions re-initialised), also recorded by ``fit_em``.
+        For the softmax gate the hard labels are smoothed (0.9 one-hot + 0.1 uniform) so the
+        initial gate weights stay finite.
+        """
+        x, t, _ = self._check_fit_data(x, t, None)
+        if method not in INIT_METHODS:
+            raise ValueError(f"init: expected one of {INIT_METHODS} or None, got {method!r}")
+        k = self.n_experts
+        if method == "sections":
+            labels = section_labels(x, k)
+        elif method == "kmeans":
+            labels = kmeans_labels(torch.cat([x, t], 1), k, generator)
+        else:
+            labels = random_labels(torch.cat([x, t], 1), k, generator)
+        resp = torch.nn.functional.one_hot(labels, k).to(x.dtype)
+        if self.gate_type == "softmax":
+            resp = 0.9 * resp + 0.1 / k
+        hold = self.fixed_variance is not None
+        self._m_step(x, t, resp, reg_covar, hold, newton_steps)
+        point_ll = self._terms(x, t).cond()
+        bad = self._reinit_collapsed(x, t, resp, point_ll, self._min_count(), reg_covar, hold)
+        return [f"init: empty component(s) {bad} re-initialised"] if bad else []
+
+    def _min_count(self) -> float:
+        # fewer effective points than expert features leave the least squares underdetermined
+        return float(self.n_features)
+
+    def _objective(self, terms: _Terms, objective: str) -> tuple[torch.Tensor, torch.Tensor]:
+        cond = terms.cond()
+        return (terms.joint() if objective == "joint" else cond), cond
+
+    @staticmethod
+    def _rmse(terms: _Terms, t_true: torch.Tensor) -> float:
+        """Eq. 5.3 over all outputs."""
+        return float((terms.mean() - t_true).square().mean().sqrt())
+
+    @torch.no_grad()
+    def em_step(self, x, t, reg_covar: float = 1e-6, newton_steps: int = 10) -> float:
+        """One EM iteration (E-step eq. 2.29, then the M-step of ``fit_em``).
+
+        ``x`` (N, D), ``t`` (N, O). Returns the mean objective log-likelihood per point at the
+        parameters *before* the update (joint for the Gaussian gate, conditional for softmax).
+        A collapsed component is re-initialised with a ``RuntimeWarning``.
+        """
+        x, t, _ = self._check_fit_data(x, t, None)
+        terms = self._terms(x, t)
+        objective = "joint" if self.gate_type == "gaussian" else "conditional"
+        ll = self._objective(terms, objective)[0]
+        resp = terms.posterior()
+        hold = self.fixed_variance is not None
+        self._m_step(x, t, resp, check_positive(reg_covar, "reg_covar", allow_zero=True), hold,
+                     newton_steps)
+        bad = self._reinit_collapsed(x, t, resp, ll, self._min_count(), reg_covar, hold)
+        if bad:
+            warnings.warn(f"em_step: component(s) {bad} collapsed, re-initialised", RuntimeWarning)
+        return float(ll.mean())
+
+    @torch.no_grad()
+    def fit_em(self, x, t, n_iter: int = 100, tol: float = 1e-6, init: str | None = "kmeans",
+               generator: torch.Generator | None = None, reg_covar: float = 1e-6,
+               fixed_variance: float | None = None, newton_steps: int = 10,
+               t_true=None) -> FitHistory:
+        """Fit by expectation–maximisation (Xu, Jordan & Hinton 1994; seed §2.3).
+
+        E-step: responsibilities (eq. 2.29). M-step: Gaussian gate in closed form (weighted
+        priors, means, covariances; eqs. 2.36–2.38 for the spherical case), experts by weighted
+        least squares (eq. 2.46) and weighted residual covariances (eq. 2.51); the softmax gate
+        by ``newton_steps`` damped Newton/IRLS steps with backtracking (generalised EM). Every
+        iteration is guaranteed not to decrease the objective, except where a collapsed
+        component is re-initialised (recorded in ``events``).
+
+        Args:
+            x: inputs (N, D), N >= n_experts. t: targets (N, O).
+            n_iter: maximum number of iterations.
+            tol: stop when the mean log-likelihood changes by less than ``tol`` (0: run all).
+            init: ``"sections"``, ``"kmeans"``, ``"random"`` (see :meth:`initialize`) or None to
+                start from the current parameters.
+            generator: randomness of the initialiser.
+            reg_covar: added to the diagonal of every fitted covariance.
+            fixed_variance: hold every expert's noise at ``fixed_variance * I`` during this fit
+                (as the seed's Fig. 5.6); the module's own ``fixed_variance`` always holds it.
+            newton_steps: Newton steps per M-step of the softmax gate.
+            t_true: values (N, O) the RMSE (eq. 5.3) is measured against (default ``t``), e.g.
+                the noise-free function.
+
+        Returns:
+            :class:`~torchmi.FitHistory` (``method="em"``): ``loglik`` the mean objective
+            (joint ``log p(x, t)`` for the Gaussian gate, ``log p(t|x)`` for softmax) after each
+            iteration, ``cond_loglik``, ``rmse``, cumulative ``seconds``, ``events``.
+        """
+        start = time.perf_counter()
+        x, t, t_true = self._check_fit_data(x, t, t_true)
+        n_iter = check_int(n_iter, "n_iter")
+        tol = check_positive(tol, "tol", allow_zero=True)
+        reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
+        check_int(newton_steps, "newton_steps", minimum=0)
+        hist = FitHistory(method="em")
+        if init is not None:
+            hist.events += self.initialize(x, t, init, generator, reg_covar, newton_steps)
+        if fixed_variance is not None:  # after init: the experts' least squares ignore the noise
+            self._set_noise_variance(check_positive(fixed_variance, "fixed_variance"))
+        hold = self.fixed_variance is not None or fixed_variance is not None
+        objective = "joint" if self.gate_type == "gaussian" else "conditional"
+        min_count = self._min_count()
+        terms = self._terms(x, t)
+        ll, _ = self._objective(terms, objective)
+        prev = float(ll.mean())
+        for it in range(1, n_iter + 1):
+            resp = terms.posterior()
+            self._m_step(x, t, resp, reg_covar, hold, newton_steps)
+            bad = self._reinit_collapsed(x, t, resp, ll, min_count, reg_covar, hold)
+            if bad:
+                hist.events.append(f"iter {it}: component(s) {bad} collapsed "
+                                   f"(responsibility mass < {min_count:g}), re-initialised")
+            terms = self._terms(x, t)
+            ll, cond = self._objective(terms, objective)
+            cur = float(ll.mean())
+            hist.record(loglik=cur, cond_loglik=float(cond.mean()),
+                        rmse=self._rmse(terms, t_true), seconds=time.perf_counter() - start)
+            if abs(cur - prev) < tol and not bad:
+                hist.converged = True
+                break
+            prev = cur
+        return hist
+
+    # ------------------------------------------------------------------ gradient descent
+    def fit_gradient(self, x, t, n_iter: int = 500, lr: float | None = None,
+                     optimizer: str = "adam", objective: str | None = None,
+                     init: str | None = None, generator: torch.Generator | None = None,
+                     t_true=None) -> FitHistory:
+        """Maximise the log-likelihood with ``torch.optim`` through the unconstrained parameters.
+
+        Priors enter through a log-softmax, covariances through Cholesky factors with
+        log-parameterised diagonals, so every step stays a valid model.
+
+        Args:
+            x: inputs (N, D); t: targets (N, O).
+            n_iter: optimiser steps (for L-BFGS: iterations, each with a strong-Wolfe search).
+            lr: learning rate (default 1e-2 for Adam, 1 for L-BFGS).
+            optimizer: ``"adam"`` or ``"lbfgs"``.
+            objective: ``"joint"`` (mean ``log p(x, t)``, what EM maximises; Gaussian gate only,
+                its default) or ``"conditional"`` (mean ``log p(t | x)``; default for softmax).
+            init: as in :meth:`fit_em`; None (default) starts from the current parameters.
+            generator: randomness of the initialiser.
+            t_true: values the RMSE (eq. 5.3) is measured against (default ``t``).
+
+        Returns:
+            :class:`~torchmi.FitHistory` (``method`` = the optimiser): ``loglik`` the objective,
+            ``cond_loglik``, ``rmse``, ``loss`` (negative objective) after each step, cumulative
+            ``seconds``.
+        """
+        start = time.perf_counter()
+        x, t, t_true = self._check_fit_data(x, t, t_true)
+        n_iter = check_int(n_iter, "n_iter")
+        if optimizer not in ("adam", "lbfgs"):
+            raise ValueError(f"optimizer: expected 'adam' or 'lbfgs', got {optimizer!r}")
+        objective = objective or ("joint" if self.gate_type == "gaussian" else "conditional")
+        if objective not in ("joint", "conditional"):
+            raise ValueError(f"objective: expected 'joint' or 'conditional', got {objective!r}")
+        if objective == "joint" and self.gate_type != "gaussian":
+            raise ValueError("objective: 'joint' needs gate='gaussian'; use 'conditional'")
+        lr = check_positive(lr if lr is not None else (1e-2 if optimizer == "adam" else 1.0),
+                            "lr")
+        hist = FitHistory(method=optimizer)
+        if init is not None:
+            hist.events += self.initialize(x, t, init, generator)
+        params = [p for p in self.parameters() if p.requires_grad]
+        opt = (torch.optim.Adam(params, lr=lr) if optimizer == "adam" else
+               torch.optim.LBFGS(params, lr=lr, max_iter=1, history_size=20,
+                                 line_search_fn="strong_wolfe"))
+        pending: list[float] = []   # metrics of the parameters the next closure call sees
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            terms = self._terms(x, t)
+            ll, cond = self._objective(terms, objective)
+            loss = -ll.mean()
+            loss.backward()
+            if not pending:  # the first evaluation of a step sees the previous step's result
+                pending.extend([-float(loss), float(cond.mean()), self._rmse(terms, t_true)])
+            return loss
+
+        step_seconds: list[float] = []
+        for _ in range(n_iter):
+            pending.clear()
+            opt.step(closure)
+            if step_seconds:
+                self._record_gradient(hist, pending, step_seconds[-1])
+            step_seconds.append(time.perf_counter() - start)
+        with torch.no_grad():
+            terms = self._terms(x, t)
+            ll, cond = self._objective(terms, objective)
+            self._record_gradient(hist, [float(ll.mean()), float(cond.mean()),
+                                         self._rmse(terms, t_true)], step_seconds[-1])
+        return hist
+
+    @staticmethod
+    def _record_gradient(hist: FitHistory, metrics: list[float], seconds: float) -> None:
+        ll, cond, rmse = metrics
+        hist.record(loglik=ll, cond_loglik=cond, rmse=rmse, loss=-ll, seconds=seconds)
