@@ -1,3 +1,9 @@
-"""torchmi.robot (placeholder until the module lands)."""
+"""torchmi.robot: arms, inverse kinematics, obstacles, collision checking and path length."""
 
-__all__: list[str] = []
+from .collision import clearance, collides, collision_penalty, path_length
+from .obstacles import Box, Circle, Obstacle
+from .planar import PlanarArm
+from .serial import SerialArm
+
+__all__ = ["Box", "Circle", "Obstacle", "PlanarArm", "SerialArm", "clearance", "collides",
+           "collision_penalty", "path_length"]
