@@ -1,0 +1,224 @@
+"""LightningDataModules for torchmi's runs: the seed's sine data, demonstrations, throws.
+
+Every dataset here is small and lives in memory; a batch is the whole split (EM, closed-form
+fits and rollouts over all throws are full-batch), as a tuple or dict of tensors that Lightning
+moves to the module's device.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+__all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData"]
+
+
+class _Whole(Dataset):
+    """A dataset of one item: the whole split (so one batch = one full-batch step)."""
+
+    def __init__(self, item) -> None:
+        self.item = item
+
+    def __len__(self) -> int:
+        return 1
+
+    def __getitem__(self, index: int):
+        return self.item
+
+
+def _loader(item) -> DataLoader:
+    return DataLoader(_Whole(item), batch_size=None, shuffle=False)
+
+
+class SineData(L.LightningDataModule):
+    """The seed's MoE experiment (§5.2.2): ``t = sin(x) + noise``, ``x ~ U(0, 2 pi)``.
+
+    Drawn by :func:`torchmi.moe.datasets.sine_data`. Batches are ``(x, t, t_true)``, each
+    (N, 1): inputs, noisy targets and the noise-free ``sin(x)`` (the RMSE of eq. 5.3 is measured
+    against it). The validation/test split is drawn independently with the same size.
+
+    Args:
+        n: points per split. noise: standard deviation of the additive Gaussian noise.
+        seed: seed of the data generator (independent of the run's seed).
+    """
+
+    def __init__(self, n: int = 300, noise: float = 0.05, seed: int = 0) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.n, self.noise, self.seed = n, noise, seed
+
+    def _split(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        from ..moe.datasets import sine_data
+
+        g = torch.Generator().manual_seed(self.seed * 1000 + index)
+        return sine_data(self.n, self.noise, generator=g)
+
+    def train_dataloader(self) -> DataLoader:
+        return _loader(self._split(0))
+
+    def val_dataloader(self) -> DataLoader:
+        return _loader(self._split(1))
+
+    def test_dataloader(self) -> DataLoader:
+        return _loader(self._split(2))
+
+    predict_dataloader = test_dataloader
+
+
+_SHAPES = ("min_jerk_sine", "min_jerk", "parabola")
+
+
+def synthetic_demo(shape: str, n_steps: int, n_dims: int, duration: float) -> torch.Tensor:
+    """A smooth demonstration (n_steps, n_dims) from 0 to 1 (plus 0.5, 1, ... per extra dim).
+
+    ``"min_jerk"``: the minimum-jerk profile ``10 s^3 - 15 s^4 + 6 s^5``; ``"min_jerk_sine"``:
+    that plus ``0.3 sin(2 pi s)`` (a detour, as the seed's sine-like demonstration);
+    ``"parabola"``: ``s`` plus a bump ``s (1 - s)``.
+    """
+    if shape not in _SHAPES:
+        raise ValueError(f"shape: expected one of {_SHAPES}, got {shape!r}")
+    s = torch.linspace(0.0, 1.0, n_steps).unsqueeze(-1)
+    goal = 1.0 + 0.5 * torch.arange(n_dims)
+    mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+    if shape == "min_jerk":
+        path = mj * goal
+    elif shape == "min_jerk_sine":
+        path = mj * goal + 0.3 * torch.sin(2 * math.pi * s)
+    else:
+        path = s * goal + s * (1 - s)
+    return path
+
+
+def read_demo(path: str | Path) -> tuple[torch.Tensor, float]:
+    """Read a demonstration file; returns the trajectory (T, D) or (B, T, D) and its time step.
+
+    ``.csv``: a header, then rows ``t, y_1, ..., y_D`` (uniform time step). ``.pt``: a dict
+    ``{"y": tensor (T, D) or (B, T, D), "dt": float}`` saved with ``torch.save`` (read with
+    ``weights_only=True``).
+    """
+    path = Path(path)
+    if path.suffix == ".csv":
+        rows = [line.split(",") for line in path.read_text().splitlines()[1:] if line.strip()]
+        try:
+            data = torch.tensor([[float(v) for v in row] for row in rows])
+        except ValueError as exc:
+            raise ValueError(f"path: {path} must hold a header then numeric rows t,y1,...") from exc
+        if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] < 2:
+            raise ValueError(f"path: {path} needs >= 2 rows of t,y1,...; got shape "
+                             f"{tuple(data.shape)}")
+        return data[:, 1:], float(data[1, 0] - data[0, 0])
+    if path.suffix == ".pt":
+        obj = torch.load(path, weights_only=True)
+        if not (isinstance(obj, dict) and "y" in obj and "dt" in obj):
+            raise ValueError(f"path: {path} must hold a dict with keys 'y' and 'dt'")
+        return obj["y"], float(obj["dt"])
+    raise ValueError(f"path: expected a .csv or .pt demonstration file, got {path}")
+
+
+class DemoData(L.LightningDataModule):
+    """Demonstrations for DMP imitation, from a file or a built-in smooth shape.
+
+    Batches are dicts ``{"y": (T, D) or (B, T, D), "dt": ()}``; every split is the same demo
+    (imitation is judged by how well it is reproduced).
+
+    Args:
+        path: a ``.csv`` or ``.pt`` file (see :func:`read_demo`); None: the built-in ``shape``.
+        shape: ``"min_jerk_sine"``, ``"min_jerk"`` or ``"parabola"`` (used when path is None).
+        n_steps, n_dims, duration: size and length in seconds of the built-in demo.
+    """
+
+    def __init__(self, path: str | None = None, shape: str = "min_jerk_sine", n_steps: int = 501,
+                 n_dims: int = 2, duration: float = 1.0) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        if path is None:
+            self.y = synthetic_demo(shape, n_steps, n_dims, duration)
+            self.dt = duration / (n_steps - 1)
+        else:
+            self.y, self.dt = read_demo(path)
+        self.y = self.y.to(torch.get_default_dtype())
+
+    def _batch(self) -> dict[str, torch.Tensor]:
+        return {"y": self.y, "dt": torch.tensor(self.dt, dtype=self.y.dtype)}
+
+    def train_dataloader(self) -> DataLoader:
+        return _loader(self._batch())
+
+    def val_dataloader(self) -> DataLoader:
+        return _loader(self._batch())
+
+    test_dataloader = val_dataloader
+    predict_dataloader = val_dataloader
+
+
+def throws_batch(balls) -> dict[str, torch.Tensor]:
+    """A :class:`~torchmi.BallTrajectories` as a dict of tensors ``t, pos, mask`` for batching."""
+    return {"t": balls.t, "pos": balls.pos, "mask": balls.mask}
+
+
+class SimulatedThrowsData(L.LightningDataModule):
+    """Throws from the ground-truth simulator :class:`~torchmi.BallPhysics`.
+
+    Batches are dicts ``{"t": (n, T) or (T,), "pos": (n, T, 3), "mask": (n, T)}``.
+
+    Args:
+        n_train, n_val: throws per split. seed: seed of the throw generator.
+        physics: keyword arguments of :class:`~torchmi.BallPhysics` (gravity, drag, noise_std...).
+    """
+
+    def __init__(self, n_train: int = 32, n_val: int = 16, seed: int = 0,
+                 physics: dict | None = None) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        from ..world import BallPhysics
+
+        self.world = BallPhysics(**(physics or {}))
+        self.n_train, self.n_val, self.seed = n_train, n_val, seed
+
+    def _split(self, n: int, index: int) -> dict[str, torch.Tensor]:
+        g = torch.Generator().manual_seed(self.seed * 1000 + index)
+        return throws_batch(self.world.throw(n, generator=g))
+
+    def train_dataloader(self) -> DataLoader:
+        return _loader(self._split(self.n_train, 0))
+
+    def val_dataloader(self) -> DataLoader:
+        return _loader(self._split(self.n_val, 1))
+
+    def test_dataloader(self) -> DataLoader:
+        return _loader(self._split(self.n_val, 2))
+
+    predict_dataloader = test_dataloader
+
+
+class RecordedThrowsData(L.LightningDataModule):
+    """Recorded throws (:func:`~torchmi.load_throws`), split into train and validation throws.
+
+    Args:
+        path: CSV of throws (``throw,t,x,y,z``); None: the shipped jugglebot recording.
+        val_fraction: fraction of throws held out for validation/test. seed: seed of the split.
+    """
+
+    def __init__(self, path: str | None = None, val_fraction: float = 0.25, seed: int = 0) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        from ..world import load_throws
+
+        source = Path(path) if path is not None else \
+            Path(__file__).resolve().parents[1] / "data" / "jugglebot" / "throws.csv"
+        balls = load_throws(source)
+        g = torch.Generator().manual_seed(seed)
+        self.val, self.train = balls.split(val_fraction, generator=g)
+
+    def train_dataloader(self) -> DataLoader:
+        return _loader(throws_batch(self.train))
+
+    def val_dataloader(self) -> DataLoader:
+        return _loader(throws_batch(self.val))
+
+    test_dataloader = val_dataloader
+    predict_dataloader = val_dataloader
