@@ -1,0 +1,354 @@
+"""Learned ball dynamics (the imagery simulator): gray-box physics or an ensemble of MLPs."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+import torch.autograd.forward_ad as fwAD
+from torch import nn
+
+from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
+from ..history import FitHistory
+from ._integrate import hermite, rk4_rollout
+from .regression import BallRegression, _times_like
+from .trajectories import BallTrajectories
+
+_KINDS = ("graybox", "ensemble", "ballistic")
+
+
+class WorldModel(nn.Module):
+    """Ball dynamics ``p'' = a_theta(p, v)`` learned from observed positions.
+
+    Kinds:
+        ``"graybox"``: ``a = g_theta - k_theta |v| v + r_theta(p, v)`` with a learnable gravity
+        vector, a learnable drag ``k >= 0`` and a small MLP residual ``r`` (zero at init).
+        ``"ensemble"``: ``n_members`` probabilistic MLPs over normalised ``(p, v)``, each giving a
+        mean acceleration and a (process-noise) variance (Chua et al. 2018, PETS); the members'
+        spread is the epistemic uncertainty. ``rollout`` flies the members' mean acceleration.
+        ``"ballistic"``: fixed ``g`` (``gravity``, along -z) and ``drag``; nothing is learned
+        (the drag-free physics baseline).
+
+    Every kind is integrated with RK4 at step ``dt`` and trained by gradient descent (L-BFGS)
+    through differentiable multi-step rollouts of whole flights (single shooting from learnable
+    per-throw initial states).
+
+    Args:
+        kind: ``"graybox"``, ``"ensemble"`` or ``"ballistic"``.
+        dt: integration step in seconds (samples in between are Hermite-interpolated).
+        hidden: width of the MLP layers (residual or ensemble members).
+        n_members: ensemble size (``"ensemble"`` only).
+        gravity: initial (graybox) or fixed (ballistic) gravity magnitude along -z, m/s^2.
+        drag: initial (graybox) or fixed (ballistic) drag coefficient in 1/m.
+        residual_scale: output scale of the graybox residual in m/s^2.
+    """
+
+    def __init__(self, kind: str = "graybox", dt: float = 0.05, hidden: int = 32,
+                 n_members: int = 5, gravity: float = 9.81, drag: float = 0.01,
+                 residual_scale: float = 0.5) -> None:
+        super().__init__()
+        if kind not in _KINDS:
+            raise ValueError(f"kind: expected one of {_KINDS}, got {kind!r}")
+        self.kind = kind
+        self.dt = check_positive(dt, "dt")
+        self.hidden = check_int(hidden, "hidden")
+        self.n_members = check_int(n_members, "n_members") if kind == "ensemble" else 1
+        self.gravity0 = check_positive(gravity, "gravity", allow_zero=True)
+        self.drag0 = check_positive(drag, "drag", allow_zero=True)
+        self.residual_scale = check_positive(residual_scale, "residual_scale", allow_zero=True)
+        g = torch.tensor([0.0, 0.0, -self.gravity0])
+        # input/output normalisation statistics (set by fit, saved in the state dict)
+        self.register_buffer("in_mean", torch.zeros(6))
+        self.register_buffer("in_std", torch.ones(6))
+        self.register_buffer("fitted", torch.tensor(kind == "ballistic"))
+        if kind == "ballistic":
+            self.register_buffer("gravity", g)
+            self.register_buffer("drag", torch.tensor(self.drag0))
+        elif kind == "graybox":
+            self.gravity = nn.Parameter(g)
+            # softplus^-1(drag) keeps k >= 0 during training
+            raw = math.log(math.expm1(self.drag0)) if self.drag0 > 0 else -20.0
+            self.raw_drag = nn.Parameter(torch.tensor(raw))
+            self.residual = nn.Sequential(nn.Linear(6, hidden), nn.Tanh(), nn.Linear(hidden, 3))
+            nn.init.zeros_(self.residual[2].weight)
+            nn.init.zeros_(self.residual[2].bias)
+        else:
+            E, H = self.n_members, hidden
+            gen = torch.Generator().manual_seed(0)
+
+            def init(fan_in: int, *shape: int) -> nn.Parameter:
+                return nn.Parameter(torch.randn(E, *shape, generator=gen) / math.sqrt(fan_in))
+
+            self.w1, self.b1 = init(6, 6, H), nn.Parameter(torch.zeros(E, 1, H))
+            self.w2, self.b2 = init(H, H, H), nn.Parameter(torch.zeros(E, 1, H))
+            self.w3, self.b3 = init(H, H, 6), nn.Parameter(torch.zeros(E, 1, 6))
+            with torch.no_grad():
+                self.w3.mul_(0.1)
+                self.b3[..., 3:] = -4.0  # small initial process noise (normalised units)
+            self.register_buffer("acc_mean", g.clone())
+            self.register_buffer("acc_std", torch.ones(3))
+        self.history = FitHistory(method="lbfgs")
+
+    def config(self) -> dict:
+        """JSON-serialisable constructor kwargs (``WorldModel(**wm.config())`` + state dict)."""
+        return {"kind": self.kind, "dt": self.dt, "hidden": self.hidden,
+                "n_members": self.n_members, "gravity": self.gravity0, "drag": self.drag0,
+                "residual_scale": self.residual_scale}
+
+    # ------------------------------------------------------------------ dynamics
+    def _members(self, p: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ensemble heads: ``p, v (E, ..., 3)`` -> mean and variance of ``a``, ``(E, ..., 3)``."""
+        x = (torch.cat([p, v], -1) - self.in_mean) / self.in_std
+        shape = x.shape
+        x = x.reshape(self.n_members, -1, 6)
+        h = torch.tanh(torch.baddbmm(self.b1, x, self.w1))
+        h = torch.tanh(torch.baddbmm(self.b2, h, self.w2))
+        out = torch.baddbmm(self.b3, h, self.w3).reshape(*shape[:-1], 6)
+        mean = self.acc_mean + self.acc_std * out[..., :3]
+        var = (self.acc_std**2) * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
+        return mean, var
+
+    def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False
+                     ) -> torch.Tensor:
+        """Model acceleration for ``p, v (..., 3)`` -> ``(..., 3)``.
+
+        With ``members=True`` (ensemble) the inputs carry a leading member dim ``(E, ..., 3)``
+        and member ``e`` is applied to slice ``e``; otherwise the ensemble mean is returned.
+        """
+        if self.kind == "ensemble":
+            if members:
+                return self._members(p, v)[0]
+            E = self.n_members
+            return self._members(p.expand(E, *p.shape), v.expand(E, *v.shape))[0].mean(0)
+        drag = self.drag if self.kind == "ballistic" else nn.functional.softplus(self.raw_drag)
+        a = self.gravity - drag * v.norm(dim=-1, keepdim=True) * v
+        if self.kind == "graybox":
+            x = (torch.cat([p, v], -1) - self.in_mean) / self.in_std
+            a = a + self.residual_scale * self.residual(x)
+        return a
+
+    def rollout_states(self, state0, n_steps: int, dt: float | None = None,
+                       members: bool = False) -> torch.Tensor:
+        """RK4 flights ``(..., 6)`` -> ``(..., T, 6)``; ``members=True``: ``(E, ..., T, 6)``."""
+        state0 = check_finite(as_tensor(state0, "state0"), "state0")
+        check_last_dim(state0, "state0", 6, "position, velocity")
+        check_int(n_steps, "n_steps")
+        dt = self.dt if dt is None else check_positive(dt, "dt")
+        if members and self.kind == "ensemble":
+            state0 = state0.expand(self.n_members, *state0.shape)
+            return rk4_rollout(lambda p, v: self.acceleration(p, v, True), state0, n_steps, dt)
+        return rk4_rollout(self.acceleration, state0, n_steps, dt)
+
+    def rollout(self, state0, n_steps: int, dt: float | None = None) -> torch.Tensor:
+        """Positions of flights from ``state0 (..., 6)``: ``(..., T, 3)`` at ``t_k = k dt``."""
+        return self.rollout_states(state0, n_steps, dt)[..., :3]
+
+    def spread(self, state0, n_steps: int, dt: float | None = None) -> torch.Tensor:
+        """Epistemic uncertainty: RMS over axes of the members' position std, ``(..., T)``.
+
+        Zero for the single-model kinds.
+        """
+        if self.kind != "ensemble":
+            state0 = as_tensor(state0, "state0")
+            return state0.new_zeros(*state0.shape[:-1], n_steps)
+        pos = self.rollout_states(state0, n_steps, dt, members=True)[..., :3]
+        return pos.std(0).pow(2).mean(-1).sqrt()
+
+    # ------------------------------------------------------------------ fitting
+    def _steps_for(self, horizon: torch.Tensor) -> int:
+        return int(math.ceil(float(horizon.max()) / self.dt - 1e-9)) + 2
+
+    @staticmethod
+    def _initial_guess(tr: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor,
+                       degrees: tuple[int, int, int]) -> torch.Tensor:
+        reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
+        zero = tr.new_zeros(*tr.shape[:-1], 1)
+        return torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :]
+
+    def fit(self, trajectories: BallTrajectories, n_iter: int = 100, lr: float = 1.0,
+            generator: torch.Generator | None = None) -> WorldModel:
+        """Train on observed flights through differentiable multi-step rollouts.
+
+        The loss is the masked mean squared position error of RK4 rollouts of every whole flight
+        from a learnable initial state (initialised by a quadratic fit); the ensemble minimises
+        the Gaussian negative log-likelihood with the members' propagated process variance
+        plus a learned capture-noise variance, each member on its own bootstrap resample.
+
+        Args:
+            trajectories: observed throws (any clocks, masks for missing/padded samples).
+            n_iter: most L-BFGS iterations. lr: L-BFGS step size (strong-Wolfe line search).
+            generator: randomness of the ensemble's bootstrap resampling.
+
+        Returns:
+            self; the per-iteration record is in ``self.history`` (:class:`FitHistory`: loss,
+            position RMSE, seconds).
+        """
+        if not isinstance(trajectories, BallTrajectories):
+            raise TypeError(f"trajectories: expected tm.BallTrajectories, "
+                            f"got {type(trajectories).__name__}")
+        check_int(n_iter, "n_iter", minimum=0)
+        ref = next(iter(self.buffers()))
+        data = trajectories.to(dtype=ref.dtype, device=ref.device)
+        mask, pos = data.mask, data.pos
+        tr = data.times - data.start_times[:, None]
+        w = mask.to(pos.dtype)
+        self.history = hist = FitHistory(method="lbfgs")
+        start = time.perf_counter()
+        with torch.no_grad():
+            s0 = self._initial_guess(tr, pos, mask, (2, 2, 2))
+            obs = pos[mask]
+            quad = BallRegression((2, 2, 2)).to(pos).fit(tr, pos, mask)
+            vel = quad.velocity(tr)[mask]
+            self.in_mean.copy_(torch.cat([obs.mean(0), vel.mean(0)]))
+            self.in_std.copy_(torch.cat([obs.std(0), vel.std(0)]).clamp_min(1e-3)
+                              if obs.shape[0] > 1 else torch.ones(6))
+            if self.kind == "ensemble":
+                acc = 2 * quad.coef[..., 2] / quad.t_scale[:, None] ** 2
+                self.acc_mean.copy_(acc.mean(0))
+                self.acc_std.copy_((acc.std(0) if acc.shape[0] > 1 else torch.ones(3))
+                                   .clamp_min(0.5))
+        self.fitted.fill_(True)
+        if self.kind == "ballistic" or n_iter == 0:
+            hist.events.append(f"{self.kind}: nothing to learn" if self.kind == "ballistic"
+                               else "n_iter=0: normalisation only")
+            return self
+        E = self.n_members
+        n_steps = self._steps_for(tr.amax(-1))
+        if self.kind == "ensemble":
+            s0 = s0.expand(E, *s0.shape).clone()
+            # bootstrap: each member sees its own resample of the throws (as weights)
+            idx = torch.randint(len(data), (E, len(data)), generator=generator,
+                                device=generator.device if generator is not None else None)
+            boot = torch.zeros(E, len(data), dtype=pos.dtype).scatter_add_(
+                1, idx.cpu(), torch.ones(E, len(data), dtype=pos.dtype)).to(pos.device)
+            log_obs_var = torch.full((E, 1, 1, 1), math.log(1e-4), dtype=pos.dtype,
+                                     device=pos.device, requires_grad=True)
+            extra = [log_obs_var]
+        else:
+            extra = []
+        s0 = s0.clone().requires_grad_(True)
+        opt = torch.optim.LBFGS([*self.parameters(), s0, *extra], lr=lr, max_iter=n_iter,
+                                history_size=20, line_search_fn="strong_wolfe",
+                                tolerance_grad=1e-12, tolerance_change=1e-14)
+        n_obs = w.sum()
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            if self.kind == "ensemble":
+                states = rk4_rollout(lambda p, v: self.acceleration(p, v, True), s0, n_steps,
+                                     self.dt)
+                pred = hermite(states, self.dt, tr.expand(E, *tr.shape))
+                var = self._process_var(states, tr) + log_obs_var.exp()
+                err2 = (pred - pos) ** 2
+                nll = 0.5 * (err2 / var + var.log()).sum(-1)
+                wm = w * boot[..., None]
+                loss = (nll * wm).sum() / wm.sum()
+                rmse = ((err2.sum(-1) * w).sum() / (E * n_obs)).sqrt()
+            else:
+                states = rk4_rollout(self.acceleration, s0, n_steps, self.dt)
+                err2 = ((hermite(states, self.dt, tr) - pos) ** 2).sum(-1)
+                loss = (err2 * w).sum() / n_obs
+                rmse = loss.sqrt()
+            loss.backward()
+            hist.record(loss=float(loss.detach()), rmse=float(rmse.detach()),
+                        seconds=time.perf_counter() - start)
+            return loss
+
+        opt.step(closure)
+        hist.converged = hist.n_iter < n_iter
+        return self
+
+    def _process_var(self, states: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+        """Position variance from independent per-step acceleration noise (members' heads).
+
+        ``Var p_j = dt^4 sum_{i<j} s_i (j - i)^2 = dt^4 (j^2 S0 - 2 j S1 + S2)`` with cumulative
+        sums ``S_m = sum_{i<j} i^m s_i``; read at the step below each query time.
+        """
+        var_a = self._members(states[..., :3], states[..., 3:])[1]  # (E, n, S, 3)
+        S = var_a.shape[-2]
+        i = torch.arange(S, dtype=var_a.dtype, device=var_a.device)[:, None]
+        c = [torch.cumsum(var_a * i**m, -2) - var_a * i**m for m in range(3)]
+        var = self.dt**4 * (i**2 * c[0] - 2 * i * c[1] + c[2]).clamp_min(0)
+        k = (tr / self.dt).floor().long().clamp(0, S - 1)
+        return var.gather(-2, k.expand(var.shape[0], *k.shape)[..., None].expand(
+            var.shape[0], *k.shape, 3))
+
+    # ------------------------------------------------------------------ state estimation
+    def estimate_state(self, t_obs, p_obs, mask=None, n_iter: int = 3
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Initial state of each throw from its observed samples (seed §5.1: observe, then fit).
+
+        A quadratic/linear regression gives the first guess; ``n_iter`` Gauss-Newton steps then
+        solve the nonlinear least squares ``min_s sum_k |rollout(s)(t_k - t_0) - p_k|^2``
+        through the model, with the Jacobian from forward-mode autodiff of the RK4 rollout.
+
+        Args:
+            t_obs: ``(T,)`` or ``(..., T)`` observation times. p_obs: ``(..., T, 3)``.
+            mask: optional ``(..., T)`` valid observations.
+
+        Returns:
+            ``(state (..., 6), t0 (...,))``: position and velocity at the first valid time ``t0``.
+        """
+        p_obs = check_finite(as_tensor(p_obs, "p_obs"), "p_obs")
+        check_last_dim(p_obs, "p_obs", 3, "x, y, z")
+        ref = next(iter(self.buffers()))
+        p_obs = p_obs.to(ref)
+        t_obs = _times_like(as_tensor(t_obs, "t_obs").to(ref), p_obs, "t_obs")
+        batch = p_obs.shape[:-2]
+        T = p_obs.shape[-2]
+        t_obs, p_obs = t_obs.reshape(-1, T), p_obs.reshape(-1, T, 3)
+        m = torch.ones_like(t_obs, dtype=torch.bool) if mask is None else \
+            torch.as_tensor(mask, device=p_obs.device).bool().expand(*batch, T).reshape(-1, T)
+        if bool((m.sum(-1) < 2).any()):
+            raise ValueError("p_obs: every throw needs at least 2 observed samples to estimate "
+                             f"its state, got {int(m.sum(-1).min())}")
+        t0 = torch.where(m, t_obs, torch.full_like(t_obs, float("inf"))).amin(-1)
+        tr = torch.where(m, t_obs - t0[:, None], torch.zeros_like(t_obs))
+        w = m.to(p_obs.dtype)
+        deg = (1, 1, 2) if int(m.sum(-1).min()) >= 3 else (1, 1, 1)
+        with torch.no_grad():
+            s = self._initial_guess(tr, p_obs, m, deg)
+            n_steps = self._steps_for(tr.amax(-1))
+            eye = torch.eye(6, dtype=s.dtype, device=s.device)
+            for _ in range(n_iter):
+                with fwAD.dual_level():
+                    dual = fwAD.make_dual(s.expand(6, *s.shape).clone(),
+                                         eye[:, None, :].expand(6, *s.shape).clone())
+                    states = self.rollout_states(dual, n_steps)
+                    out = fwAD.unpack_dual(hermite(states, self.dt, tr.expand(6, *tr.shape)))
+                r = (p_obs - out.primal[0]) * w[..., None]              # (B, T, 3)
+                J = (out.tangent * w[..., None]).permute(1, 2, 3, 0).reshape(len(s), -1, 6)
+                JtJ = J.transpose(-1, -2) @ J
+                damp = 1e-9 * JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
+                s = s + torch.linalg.solve(JtJ + damp * eye, J.transpose(-1, -2)
+                                           @ r.reshape(len(s), -1, 1))[..., 0]
+        return s.reshape(*batch, 6), t0.reshape(batch)
+
+    def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
+        """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
+
+        Args:
+            t_obs: ``(T,)`` or ``(..., T)``; p_obs: ``(..., T, 3)``; mask: ``(..., T)`` or None.
+            t_query: ``(Tq,)`` or ``(..., Tq)`` on the same clock as ``t_obs`` (times before a
+                throw's first observation are clamped to it).
+            return_std: also return the ensemble's epistemic position spread ``(..., Tq)``.
+
+        Returns:
+            ``(..., Tq, 3)`` predicted positions (and the spread if asked).
+        """
+        state, t0 = self.estimate_state(t_obs, p_obs, mask)
+        tq = as_tensor(t_query, "t_query").to(state)
+        check_finite(tq, "t_query")
+        tq = (tq.expand(*t0.shape, tq.shape[-1]) - t0[..., None]).clamp_min(0)
+        n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
+        with torch.no_grad():
+            states = self.rollout_states(state, n_steps)
+            pred = hermite(states, self.dt, tq)
+            if not return_std:
+                return pred
+            if self.kind != "ensemble":
+                return pred, pred.new_zeros(pred.shape[:-1])
+            mem = self.rollout_states(state, n_steps, members=True)
+            pm = hermite(mem, self.dt, tq.expand(self.n_members, *tq.shape))
+            return pred, pm.std(0).pow(2).mean(-1).sqrt()

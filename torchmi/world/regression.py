@@ -1,0 +1,194 @@
+"""Per-axis polynomial ball regression (seed §5.1.1) and catch-point prediction."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .._validation import as_tensor, check_finite, check_last_dim, check_positive
+from ..errors import ShapeError
+
+
+def _times_like(t: torch.Tensor, pos: torch.Tensor, name: str) -> torch.Tensor:
+    """Broadcast times ``(T,)`` / ``(..., T)`` against positions ``(..., T, 3)``."""
+    if t.shape[-1] != pos.shape[-2]:
+        raise ShapeError(f"{name}: expected last dimension {pos.shape[-2]} (one time per sample "
+                         f"of pos {tuple(pos.shape)}), got {tuple(t.shape)}")
+    return t.expand(pos.shape[:-1])
+
+
+class BallRegression(nn.Module):
+    """Least-squares polynomial in time per axis, batched over throws (seed §5.1.1).
+
+    ``p_d(t) = sum_j c_dj ((t - t_shift) / t_scale)^j`` with degree ``degrees[d]`` per axis; the
+    default ``(1, 1, 2)`` is the drag-free ballistic model (x, y linear, z quadratic). Time is
+    shifted and scaled per throw for conditioning.
+
+    Args:
+        degrees: polynomial degree of x, y, z.
+        batch_shape: batch shape of the fitted coefficients (set by :meth:`fit`; a constructor
+            argument so that ``BallRegression(**reg.config())`` can load ``reg.state_dict()``).
+        ridge: relative Tikhonov regularisation of the normal equations (keeps fits on too few
+            points finite; such fits are reported with a warning).
+
+    Buffers: ``coef (*batch_shape, 3, max_degree + 1)``, ``t_shift``, ``t_scale``
+    ``(*batch_shape,)``, ``fitted`` (bool scalar).
+    """
+
+    def __init__(self, degrees: Sequence[int] = (1, 1, 2), batch_shape: Sequence[int] = (),
+                 ridge: float = 1e-12) -> None:
+        super().__init__()
+        degrees = [int(d) for d in degrees]
+        if len(degrees) != 3 or min(degrees) < 0:
+            raise ValueError(f"degrees: expected 3 non-negative ints (x, y, z), got {degrees!r}")
+        self.degrees = degrees
+        self.ridge = check_positive(ridge, "ridge", allow_zero=True)
+        batch_shape = tuple(int(b) for b in batch_shape)
+        P = max(degrees) + 1
+        self.register_buffer("coef", torch.zeros(*batch_shape, 3, P))
+        self.register_buffer("t_shift", torch.zeros(batch_shape))
+        self.register_buffer("t_scale", torch.ones(batch_shape))
+        self.register_buffer("fitted", torch.tensor(False))
+        self.register_buffer("_colmask", (torch.arange(P)[None] <= torch.tensor(degrees)[:, None])
+                             .to(torch.get_default_dtype()), persistent=False)
+
+    def config(self) -> dict:
+        """JSON-serialisable constructor kwargs (see HELPERS: save/load round trip)."""
+        return {"degrees": list(self.degrees), "batch_shape": list(self.coef.shape[:-2]),
+                "ridge": self.ridge}
+
+    def _vander(self, t: torch.Tensor) -> torch.Tensor:
+        u = (t - self.t_shift[..., None]) / self.t_scale[..., None]
+        P = self.coef.shape[-1]
+        return u[..., None] ** torch.arange(P, device=t.device, dtype=t.dtype)
+
+    @torch.no_grad()
+    def fit(self, t, pos, mask=None) -> BallRegression:
+        """Fit every throw's polynomials by (masked) linear least squares.
+
+        Args:
+            t: times ``(T,)`` or ``(..., T)``.
+            pos: positions ``(..., T, 3)``; the batch dims ``...`` become ``batch_shape``.
+            mask: optional ``(..., T)`` bool, False samples are ignored (padding, missing frames).
+
+        Returns:
+            self. Normal equations ``(V^T W V + lambda I) c = V^T W p`` per throw and axis.
+        """
+        pos = check_finite(as_tensor(pos, "pos"), "pos")
+        check_last_dim(pos, "pos", 3, "x, y, z")
+        t = check_finite(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), "t")
+        t = _times_like(t, pos, "t")
+        w = torch.ones_like(t) if mask is None else \
+            torch.as_tensor(mask, device=pos.device).to(pos.dtype).expand_as(t)
+        n_obs = w.sum(-1)
+        if bool((n_obs < max(self.degrees) + 1).any()):
+            warnings.warn(f"BallRegression.fit: some throws have fewer than {max(self.degrees) + 1}"
+                          f" observed samples (min {int(n_obs.min())}); their fits are "
+                          "regularised towards zero higher-order coefficients")
+        wsum = n_obs.clamp_min(1)
+        shift = (w * t).sum(-1) / wsum
+        spread = ((w * (t - shift[..., None]) ** 2).sum(-1) / wsum).sqrt()
+        batch = pos.shape[:-2]
+        if self.coef.shape[:-2] != batch:
+            self.coef = torch.zeros(*batch, *self.coef.shape[-2:], dtype=pos.dtype,
+                                    device=pos.device)
+        self.t_shift = shift
+        self.t_scale = torch.where(spread > 0, spread, torch.ones_like(spread))
+        V = self._vander(t)[..., None, :, :] * self._colmask.to(pos)[:, None, :]  # (...,3,T,P)
+        Vw = V * w[..., None, :, None]
+        A = Vw.transpose(-1, -2) @ V
+        eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+        scale = A.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None].clamp_min(1e-300)
+        A = A + eye * (1 - self._colmask.to(pos))[:, :, None] + self.ridge * scale * eye
+        b = Vw.transpose(-1, -2) @ pos.transpose(-1, -2)[..., None]
+        self.coef = torch.linalg.solve(A, b)[..., 0]
+        self.fitted = torch.tensor(True, device=pos.device)
+        return self
+
+    def _check_fitted(self) -> None:
+        if not bool(self.fitted):
+            raise RuntimeError("BallRegression: call fit(t, pos) before predicting")
+
+    def predict(self, t_query) -> torch.Tensor:
+        """Positions at ``t_query`` (``(Tq,)`` or ``(*batch_shape, Tq)``) -> ``(*batch, Tq, 3)``."""
+        self._check_fitted()
+        t_query = as_tensor(t_query, "t_query", dtype=self.coef.dtype, device=self.coef.device)
+        check_finite(t_query, "t_query")
+        t_query = t_query.expand(*self.coef.shape[:-2], t_query.shape[-1])
+        return self._vander(t_query) @ self.coef.transpose(-1, -2)
+
+    def velocity(self, t_query) -> torch.Tensor:
+        """Time derivative of :meth:`predict`, ``(*batch, Tq, 3)``."""
+        self._check_fitted()
+        t_query = as_tensor(t_query, "t_query", dtype=self.coef.dtype, device=self.coef.device)
+        t_query = t_query.expand(*self.coef.shape[:-2], t_query.shape[-1])
+        P = self.coef.shape[-1]
+        j = torch.arange(P, device=t_query.device, dtype=t_query.dtype)
+        u = (t_query - self.t_shift[..., None]) / self.t_scale[..., None]
+        dV = j * u[..., None] ** (j - 1).clamp_min(0)
+        return dV @ self.coef.transpose(-1, -2) / self.t_scale[..., None, None]
+
+
+class CatchPoint(NamedTuple):
+    """Where and when flights first cross the catch plane (all ``(n,)`` or ``(n, 3)``)."""
+
+    point: torch.Tensor      # (..., 3) crossing point (NaN-free; zeros where never crossed)
+    time: torch.Tensor       # (...,) crossing time (inf where never crossed)
+    crossed: torch.Tensor    # (...,) bool: the flight reaches the plane within the samples
+    reachable: torch.Tensor  # (...,) bool: crossed and inside the annulus r_min <= r <= r_max
+
+
+def catch_point(t, pos, mask=None, *, base: Sequence[float] = (0.0, 0.0, 0.0),
+                normal: Sequence[float] = (0.0, 1.0, 0.0), r_min: float = 0.2,
+                r_max: float = 1.8) -> CatchPoint:
+    """First crossing of the plane through ``base`` with ``normal``, and whether it is reachable.
+
+    The crossing is located between consecutive samples where the signed distance
+    ``d = (p - base) . n`` changes sign (or hits 0) and linearly interpolated; it is reachable when
+    its distance to ``base`` lies in ``[r_min, r_max]`` (the planar arm's annulus
+    ``|l1 - l2| <= r <= l1 + l2``; defaults: the plane ``y = 0`` and links (1.0, 0.8)).
+
+    Args:
+        t: times ``(T,)`` or ``(..., T)``.
+        pos: predicted or observed flights ``(..., T, 3)``.
+        mask: optional ``(..., T)`` valid samples (a crossing needs two valid neighbours).
+
+    Returns:
+        :class:`CatchPoint` batched over ``...``.
+    """
+    pos = check_finite(as_tensor(pos, "pos"), "pos")
+    check_last_dim(pos, "pos", 3, "x, y, z")
+    t = _times_like(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), pos, "t")
+    base_t = torch.tensor([float(b) for b in base], dtype=pos.dtype, device=pos.device)
+    n = torch.tensor([float(v) for v in normal], dtype=pos.dtype, device=pos.device)
+    if base_t.shape != (3,) or n.shape != (3,) or float(n.norm()) == 0:
+        raise ValueError(f"base/normal: expected 3 numbers each and a non-zero normal, got "
+                         f"{base!r}, {normal!r}")
+    if not 0 <= r_min <= r_max:
+        raise ValueError(f"r_min, r_max: expected 0 <= r_min <= r_max, got {r_min}, {r_max}")
+    n = n / n.norm()
+    d = (pos - base_t) @ n
+    valid = torch.ones_like(d, dtype=torch.bool) if mask is None else \
+        torch.as_tensor(mask, device=pos.device).bool().expand_as(d)
+    d0, d1 = d[..., :-1], d[..., 1:]
+    seg = valid[..., :-1] & valid[..., 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & valid[..., :-1]
+    crossed = seg.any(-1)
+    k = seg.to(torch.int8).argmax(-1, keepdim=True)  # first crossing segment
+    a, b = d0.gather(-1, k), d1.gather(-1, k)
+    denom = a - b
+    u = torch.where(denom != 0, a / torch.where(denom != 0, denom, torch.ones_like(denom)),
+                    torch.zeros_like(a))
+    t0, t1 = t[..., :-1].gather(-1, k), t[..., 1:].gather(-1, k)
+    kk = k[..., None].expand(*k.shape, 3)
+    p0, p1 = pos[..., :-1, :].gather(-2, kk)[..., 0, :], pos[..., 1:, :].gather(-2, kk)[..., 0, :]
+    point = p0 + u * (p1 - p0)
+    time = (t0 + u * (t1 - t0))[..., 0]
+    point = torch.where(crossed[..., None], point, torch.zeros_like(point))
+    time = torch.where(crossed, time, torch.full_like(time, float("inf")))
+    r = (point - base_t).norm(dim=-1)
+    reachable = crossed & (r >= r_min) & (r <= r_max)
+    return CatchPoint(point, time, crossed, reachable)
