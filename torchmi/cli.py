@@ -118,7 +118,8 @@ class TorchmiCLI(LightningCLI):
         if not any(isinstance(c, ModelCheckpoint) for c in callbacks) and \
                 trainer_cfg.get("enable_checkpointing", True) is not False:
             callbacks.append(ModelCheckpoint(dirpath=root / "checkpoints" / name,
-                                             filename="{epoch}-{step}", save_last=True))
+                                             filename="{epoch}-{step}", save_last=True,
+                                             save_on_train_epoch_end=True))
         kwargs["callbacks"] = callbacks
         plugins = trainer_cfg.get("plugins") or []
         plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins]

@@ -1,5 +1,5 @@
 # The seed's mixture-of-experts experiment (§5.2.2): 3 linear experts on 300 noisy sin(x)
-# points, naive "sections" initialisation, 50 EM iterations (one per step).
+# points, naive "sections" initialisation, 50 EM iterations (one per step, 10 per epoch).
 # Run: torchmi fit --config configs/moe_sine_em.yaml   (a few seconds on a CPU)
 name: moe_sine_em
 seed_everything: 0
@@ -8,7 +8,7 @@ trainer:
   devices: 1
   max_steps: 50
   max_epochs: -1
-  check_val_every_n_epoch: 10
+  check_val_every_n_epoch: 1
   deterministic: true
   log_every_n_steps: 1
 model:
@@ -29,3 +29,4 @@ data:
     n: 300
     noise: 0.05
     seed: 0
+    steps_per_epoch: 10

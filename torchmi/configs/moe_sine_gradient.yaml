@@ -8,7 +8,7 @@ trainer:
   devices: 1
   max_steps: 500
   max_epochs: -1
-  check_val_every_n_epoch: 100
+  check_val_every_n_epoch: 1
   deterministic: true
   log_every_n_steps: 1
 model:
@@ -23,7 +23,7 @@ model:
         gate: gaussian
     method: gradient
     optimizer: adam
-    lr: 0.05
+    lr: 0.01
     init: sections
 data:
   class_path: torchmi.training.data.SineData
@@ -31,3 +31,4 @@ data:
     n: 300
     noise: 0.05
     seed: 0
+    steps_per_epoch: 100

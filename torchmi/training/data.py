@@ -18,20 +18,20 @@ __all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData"]
 
 
 class _Whole(Dataset):
-    """A dataset of one item: the whole split (so one batch = one full-batch step)."""
+    """The whole split as one item, served ``repeat`` times (one batch = one full-batch step)."""
 
-    def __init__(self, item) -> None:
-        self.item = item
+    def __init__(self, item, repeat: int = 1) -> None:
+        self.item, self.repeat = item, repeat
 
     def __len__(self) -> int:
-        return 1
+        return self.repeat
 
     def __getitem__(self, index: int):
         return self.item
 
 
-def _loader(item) -> DataLoader:
-    return DataLoader(_Whole(item), batch_size=None, shuffle=False)
+def _loader(item, repeat: int = 1) -> DataLoader:
+    return DataLoader(_Whole(item, repeat), batch_size=None, shuffle=False)
 
 
 class SineData(L.LightningDataModule):
@@ -44,12 +44,17 @@ class SineData(L.LightningDataModule):
     Args:
         n: points per split. noise: standard deviation of the additive Gaussian noise.
         seed: seed of the data generator (independent of the run's seed).
+        steps_per_epoch: full-batch training steps per epoch (an epoch ends in validation and
+            a checkpoint, so fewer, longer epochs keep many-step runs cheap).
     """
 
-    def __init__(self, n: int = 300, noise: float = 0.05, seed: int = 0) -> None:
+    def __init__(self, n: int = 300, noise: float = 0.05, seed: int = 0,
+                 steps_per_epoch: int = 1) -> None:
         super().__init__()
+        if steps_per_epoch < 1:
+            raise ValueError(f"steps_per_epoch: expected a positive int, got {steps_per_epoch}")
         self.save_hyperparameters()
-        self.n, self.noise, self.seed = n, noise, seed
+        self.n, self.noise, self.seed, self.steps_per_epoch = n, noise, seed, steps_per_epoch
 
     def _split(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         from ..moe.datasets import sine_data
@@ -58,7 +63,7 @@ class SineData(L.LightningDataModule):
         return sine_data(self.n, self.noise, generator=g)
 
     def train_dataloader(self) -> DataLoader:
-        return _loader(self._split(0))
+        return _loader(self._split(0), self.steps_per_epoch)
 
     def val_dataloader(self) -> DataLoader:
         return _loader(self._split(1))

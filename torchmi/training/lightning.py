@@ -7,7 +7,7 @@ after each fit step, so that Lightning counts them: ``global_step``, ``max_steps
 in checkpoint names behave as for gradient runs. Gradient variants use Lightning's ordinary
 (automatic) optimiser path. Both variants of a model log the same metric names.
 
-Nothing here calls ``.cpu()`` / ``.cuda()``: batches arrive on the module's device and
+Nothing here moves tensors between devices by hand: batches arrive on the module's device and
 generators are created there, so trainer settings (accelerator, devices, strategy, precision)
 move a run without code changes.
 """
@@ -58,6 +58,13 @@ class _Run(L.LightningModule):
         super().__init__()
         self.model = model
 
+    def _save_model_hparams(self) -> None:
+        """Record the model as a class path and its ``config()`` among the hyper-parameters
+        (the module object itself is not saved as a hyper-parameter: checkpoints are data)."""
+        cls = type(self.model)
+        self.hparams["model"] = {"class_path": f"{cls.__module__}.{cls.__qualname__}",
+                                 "init_args": self.model.config()}
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["torchmi"] = model_record(self.model, prefix="model.")
 
@@ -103,6 +110,7 @@ class MoERun(_Run):
         if method not in ("em", "gradient"):
             raise ValueError(f"method: expected 'em' or 'gradient', got {method!r}")
         self.save_hyperparameters(ignore=["model"])
+        self._save_model_hparams()
         self.method, self.init, self.seed = method, init, seed
         self.optimizer_name, self.lr, self.reg_covar = optimizer, lr, reg_covar
         self.automatic_optimization = method == "gradient"

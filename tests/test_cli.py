@@ -1,0 +1,65 @@
+"""The torchmi command: usage, shipped configs (--print_config), extra subcommands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from torchmi import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / "torchmi" / "configs").glob("*.yaml"))
+
+
+def test_repo_configs_link_to_the_shipped_configs():
+    assert (ROOT / "configs").resolve() == (ROOT / "torchmi" / "configs").resolve()
+    assert {p.stem for p in CONFIGS} >= {"moe_sine_em", "moe_sine_gradient"}
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_every_shipped_config_prints(config, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["fit", "--config", str(config), "--print_config"])
+    assert exit_info.value.code in (0, None)
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["model"]["class_path"].startswith("torchmi.training.")
+    assert printed["name"] == config.stem
+    assert printed["seed_everything"] is not False
+    assert printed["trainer"]["deterministic"] is True
+
+
+def test_usage_lists_lightning_and_extra_subcommands(capsys):
+    assert cli.main([]) == 0
+    out = capsys.readouterr().out
+    for name in ("fit", "validate", "test", "predict", "catch", "moe_sine_em"):
+        assert name in out
+
+
+def test_unknown_subcommand(capsys):
+    assert cli.main(["frobnicate"]) == 2
+    assert "unknown subcommand 'frobnicate'" in capsys.readouterr().err
+
+
+def test_registered_subcommand_receives_its_arguments():
+    seen = []
+
+    @cli.subcommand("echo_test", "test only")
+    def echo(argv: list[str]) -> int:
+        seen.append(argv)
+        return 7
+
+    try:
+        assert cli.main(["echo_test", "--a", "1"]) == 7
+        assert seen == [["--a", "1"]]
+        with pytest.raises(ValueError, match="already registered"):
+            cli.subcommand("echo_test", "again")(echo)
+    finally:
+        del cli._EXTRA["echo_test"]
+
+
+def test_config_path_resolves_shipped_names():
+    assert cli.config_path("moe_sine_em") == cli.CONFIGS / "moe_sine_em.yaml"
+    with pytest.raises(SystemExit, match="no config 'nope'"):
+        cli.config_path("nope")

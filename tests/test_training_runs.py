@@ -1,0 +1,122 @@
+"""Training runs through the torchmi command (in process): checkpoints, tm.load, resume, metrics."""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+import torchmi as tm
+from torchmi.cli import TorchmiCLI
+from torchmi.training.lightning import AtomicCheckpointIO
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def moe_config(tmp_path: Path, name: str, method: str, steps: int,
+               steps_per_epoch: int = 1) -> Path:
+    cfg = yaml.safe_load((ROOT / "configs" / f"moe_sine_{method}.yaml").read_text())
+    cfg["name"] = name
+    cfg["trainer"].update(max_steps=steps, default_root_dir=str(tmp_path), accelerator="cpu",
+                          enable_progress_bar=False, enable_model_summary=False,
+                          check_val_every_n_epoch=2)
+    cfg["data"]["init_args"].update(n=60, steps_per_epoch=steps_per_epoch)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def fit(config: Path, *extra: str) -> TorchmiCLI:
+    return TorchmiCLI(["fit", "--config", str(config), *extra])
+
+
+def metrics(tmp_path: Path, name: str, version: int = 0) -> list[dict[str, str]]:
+    with open(tmp_path / "logs" / name / f"version_{version}" / "metrics.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_fit_writes_checkpoint_named_by_step_and_load_is_bit_for_bit(tmp_path):
+    cli = fit(moe_config(tmp_path, "em", "em", steps=6, steps_per_epoch=3))
+    ckpt_dir = tmp_path / "checkpoints" / "em"
+    names = sorted(p.name for p in ckpt_dir.glob("*.ckpt"))
+    # EM steps are counted: global_step and {step} follow the EM iterations, max_steps stops it
+    assert names == ["epoch=1-step=6.ckpt", "last.ckpt"], names
+    assert cli.trainer.global_step == 6
+    assert not list(ckpt_dir.glob("*.tmp"))
+    model = tm.load(ckpt_dir / "last.ckpt")
+    assert type(model) is tm.MixtureOfExperts
+    x = torch.linspace(0, 6, 50).unsqueeze(-1)
+    trained = cli.model.model
+    assert torch.equal(model.predict(x), trained.predict(x))
+    assert torch.equal(model.log_prob(x, torch.sin(x)), trained.log_prob(x, torch.sin(x)))
+    hp = torch.load(ckpt_dir / "last.ckpt", weights_only=True)["hyper_parameters"]
+    assert hp["method"] == "em" and hp["model"]["init_args"]["n_experts"] == 3
+
+
+def test_resume_continues_from_saved_step_and_matches_uninterrupted_run(tmp_path):
+    full = fit(moe_config(tmp_path, "full", "em", steps=6, steps_per_epoch=3)).model.model
+    fit(moe_config(tmp_path, "part", "em", steps=3, steps_per_epoch=3))
+    ckpt = tmp_path / "checkpoints" / "part" / "last.ckpt"
+    resumed = fit(moe_config(tmp_path, "part", "em", steps=6, steps_per_epoch=3),
+                  "--ckpt_path", str(ckpt))
+    assert resumed.trainer.global_step == 6 and resumed.trainer.current_epoch == 2
+    steps = [int(r["step"]) for r in metrics(tmp_path, "part", version=1) if r["train/loglik"]]
+    assert steps[0] == 3 and steps[-1] == 5  # continued, not restarted
+    x = torch.linspace(0, 6, 50).unsqueeze(-1)
+    assert torch.equal(resumed.model.model.predict(x), full.predict(x))
+
+
+def test_em_and_gradient_runs_log_the_same_metrics(tmp_path):
+    fit(moe_config(tmp_path, "em", "em", steps=4, steps_per_epoch=2))
+    fit(moe_config(tmp_path, "grad", "gradient", steps=4, steps_per_epoch=2))
+    em_rows, grad_rows = metrics(tmp_path, "em"), metrics(tmp_path, "grad")
+    em_cols, grad_cols = set(em_rows[0]), set(grad_rows[0])
+    assert em_cols == grad_cols
+    assert {"train/loss", "train/loglik", "train/cond_loglik", "train/rmse",
+            "val/loglik", "val/cond_loglik", "val/rmse"} <= em_cols
+    em_ll = [float(r["train/loglik"]) for r in em_rows if r["train/loglik"]]
+    assert len(em_ll) == 4 and all(b >= a - 1e-9 * abs(a) for a, b in zip(em_ll, em_ll[1:]))
+    assert tm.load(tmp_path / "checkpoints" / "grad" / "last.ckpt").config() == \
+        tm.load(tmp_path / "checkpoints" / "em" / "last.ckpt").config()
+
+
+def test_gradient_run_improves_its_objective(tmp_path):
+    fit(moe_config(tmp_path, "grad", "gradient", steps=200, steps_per_epoch=100))
+    loss = [float(r["train/loss"]) for r in metrics(tmp_path, "grad") if r["train/loss"]]
+    assert len(loss) == 200 and loss[-1] < loss[0]
+
+
+def test_validate_and_test_subcommands_from_checkpoint(tmp_path):
+    config = moe_config(tmp_path, "em", "em", steps=3)
+    fit(config)
+    ckpt = str(tmp_path / "checkpoints" / "em" / "last.ckpt")
+    for sub in ("validate", "test"):
+        cli = TorchmiCLI([sub, "--config", str(config), "--ckpt_path", ckpt])
+        assert cli.trainer.callback_metrics, sub
+
+
+def test_atomic_checkpoint_io_keeps_old_file_on_failure(tmp_path, monkeypatch):
+    io = AtomicCheckpointIO()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"state_dict": {"w": torch.ones(3)}}, path)
+    before = path.read_bytes()
+
+    def crash(*args, **kwargs):
+        raise OSError("killed while renaming")
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(OSError):
+        io.save_checkpoint({"state_dict": {"w": torch.zeros(3)}}, path)
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+
+
+def test_training_code_is_device_agnostic():
+    sources = [ROOT / "torchmi" / "cli.py", *(ROOT / "torchmi" / "training").glob("*.py")]
+    for src in sources:
+        text = src.read_text()
+        assert not re.search(r"\.(cpu|cuda)\(", text), f"{src.name} moves tensors by hand"
