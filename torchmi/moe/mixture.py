@@ -419,7 +419,7 @@ class MixtureOfExperts(nn.Module):
     @staticmethod
     def _rmse(terms: _Terms, t_true: torch.Tensor) -> float:
         """Eq. 5.3 over all outputs."""
-        return float((terms.mean() - t_true).square().mean().sqrt())
+        return float((terms.mean().detach() - t_true).square().mean().sqrt())
 
     @torch.no_grad()
     def em_step(self, x, t, reg_covar: float = 1e-6, newton_steps: int = 10) -> float:
@@ -553,7 +553,7 @@ class MixtureOfExperts(nn.Module):
             hist.events += self.initialize(x, t, init, generator)
         params = [p for p in self.parameters() if p.requires_grad]
         opt = (torch.optim.Adam(params, lr=lr) if optimizer == "adam" else
-               torch.optim.LBFGS(params, lr=lr, max_iter=1, history_size=20,
+               torch.optim.LBFGS(params, lr=lr, max_iter=1, max_eval=25, history_size=20,
                                  line_search_fn="strong_wolfe"))
         pending: list[float] = []   # metrics of the parameters the next closure call sees
 
@@ -564,7 +564,8 @@ class MixtureOfExperts(nn.Module):
             loss = -ll.mean()
             loss.backward()
             if not pending:  # the first evaluation of a step sees the previous step's result
-                pending.extend([-float(loss), float(cond.mean()), self._rmse(terms, t_true)])
+                pending.extend([-float(loss.detach()), float(cond.detach().mean()),
+                                self._rmse(terms, t_true)])
             return loss
 
         step_seconds: list[float] = []
