@@ -40,7 +40,7 @@ def randomise(model: tm.MixtureOfExperts, seed: int = 1) -> tm.MixtureOfExperts:
 
 
 def reference_terms(model, x, t):
-    """log g_j(x) and log N(t | A_j phi, Sigma_j) with torch.distributions, component by component."""
+    """log g_j(x) and log N(t | A_j phi, Sigma_j) by torch.distributions, one expert at a time."""
     k = model.n_experts
     phi = torch.cat([torch.ones_like(x[:, :1])] + [x ** p for p in range(1, model.degree + 1)], 1)
 
