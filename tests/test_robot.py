@@ -477,3 +477,17 @@ def test_bad_input_is_named():
         tm.collides(arm, torch.zeros(1, 2), tm.Circle((0.0, 0.0), 1.0), link_radius=-1.0)
     with pytest.raises(ShapeError, match="traj"):
         arm.follow(torch.zeros(5, 3))
+
+
+@pytest.mark.parametrize("link_radius", [0.0, 0.05])
+def test_boolean_collides_agrees_with_signed_clearance(link_radius):
+    arm = arm64((1.0, 0.8, 0.4))
+    q = uniform((400, 6, 3), -math.pi, math.pi, seed=17)
+    centres = uniform((3, 2), -1.5, 1.5, seed=18)
+    low = uniform((3, 2), -1.5, 1.5, seed=19)
+    scenes = [tm.Circle(centres, uniform((3,), 0.02, 0.1, seed=20)),
+              tm.Box(low, low + uniform((3, 2), 0.02, 0.2, seed=21))]
+    for scene in scenes:
+        want = (tm.clearance(arm, q, scene, link_radius) <= 0).flatten(-3).any(-1)
+        got = tm.collides(arm, q, scene, link_radius)
+        assert torch.equal(got, want) and 0 < int(got.sum()) < 400

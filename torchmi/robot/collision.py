@@ -14,6 +14,7 @@ from torch import nn
 
 from .._validation import as_tensor, check_finite, check_positive
 from ..errors import ShapeError
+from ._checks import finite
 from .obstacles import Obstacle
 
 
@@ -24,6 +25,19 @@ def _obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
             raise TypeError(f"obstacles[{i}]: expected a tm.Circle or tm.Box, "
                             f"got {type(o).__name__}")
     return items
+
+
+def _links(arm: nn.Module, q_traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start and end points ``(..., T, n, 2)`` of every link at every step."""
+    q_traj = as_tensor(q_traj, "q_traj")
+    if q_traj.ndim < 2:
+        raise ShapeError(f"q_traj: expected shape (..., T, n_joints), got {tuple(q_traj.shape)}")
+    finite(q_traj, "q_traj")
+    pos = arm.joint_positions(q_traj)
+    if pos.shape[-1] != 2:
+        raise ShapeError(f"arm: collision checks work in the arm plane, but its joint positions "
+                         f"have {pos.shape[-1]} coordinates (expected 2)")
+    return pos[..., :-1, :], pos[..., 1:, :]
 
 
 def clearance(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequence[Obstacle],
@@ -41,18 +55,10 @@ def clearance(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequen
         penetrates an obstacle. Differentiable w.r.t. ``q_traj`` (and arm/obstacle tensors).
     """
     radius = check_positive(link_radius, "link_radius", allow_zero=True)
-    q_traj = as_tensor(q_traj, "q_traj")
-    if q_traj.ndim < 2:
-        raise ShapeError(f"q_traj: expected shape (..., T, n_joints), got {tuple(q_traj.shape)}")
-    check_finite(q_traj, "q_traj")
-    pos = arm.joint_positions(q_traj)
-    if pos.shape[-1] != 2:
-        raise ShapeError(f"arm: collision checks work in the arm plane, but its joint positions "
-                         f"have {pos.shape[-1]} coordinates (expected 2)")
-    a, b = pos[..., :-1, :], pos[..., 1:, :]
+    a, b = _links(arm, q_traj)
     items = _obstacle_list(obstacles)
     if not items:
-        return pos.new_zeros((*a.shape[:-1], 0))
+        return a.new_zeros((*a.shape[:-1], 0))
     gaps = [o.segment_distance(a, b) for o in items]
     return torch.cat(gaps, dim=-1) - radius
 
@@ -61,9 +67,17 @@ def collides(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequenc
              link_radius: float = 0.0) -> torch.Tensor:
     """Does any link touch any obstacle at any step? ``(..., T, n)`` -> bool ``(...,)``.
 
-    Touching (zero gap) counts as a collision. See :func:`clearance` for the arguments.
+    Touching (zero gap) counts as a collision; the answer equals ``clearance(...) <= 0``
+    (see :func:`clearance` for the arguments) but uses each obstacle's cheaper boolean test
+    ``segment_hits``.
     """
-    return (clearance(arm, q_traj, obstacles, link_radius) <= 0).flatten(-3).any(-1)
+    radius = check_positive(link_radius, "link_radius", allow_zero=True)
+    a, b = _links(arm, q_traj)
+    items = _obstacle_list(obstacles)
+    if not items:
+        return torch.zeros(a.shape[:-3], dtype=torch.bool, device=a.device)
+    hits = [o.segment_hits(a, b, radius).flatten(-3).any(-1) for o in items]
+    return torch.stack(hits, dim=-1).any(-1)
 
 
 def collision_penalty(arm: nn.Module, q_traj: torch.Tensor,

@@ -14,12 +14,28 @@ from torch import nn
 
 from .._validation import as_tensor, check_finite, check_last_dim
 from ..errors import ShapeError
+from ._checks import finite
 
 
 def _points(p: torch.Tensor, name: str) -> torch.Tensor:
     p = as_tensor(p, name)
     check_last_dim(p, name, 2, "(world x, world z)")
-    return check_finite(p, name)
+    return finite(p, name)
+
+
+def _split(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Coordinates of segment ends as ``(..., 1)`` tensors that broadcast against ``(K,)``."""
+    return a[..., 0:1], a[..., 1:2], b[..., 0:1], b[..., 1:2]
+
+
+def _point_segment_sq(cx, cz, ax, az, bx, bz) -> torch.Tensor:
+    """Squared distance of points ``(cx, cz)`` to segments, on broadcast component tensors."""
+    abx, abz = bx - ax, bz - az
+    acx, acz = cx - ax, cz - az
+    ab2 = (abx * abx + abz * abz).clamp_min(torch.finfo(abx.dtype).tiny)
+    t = ((acx * abx + acz * abz) / ab2).clamp(0.0, 1.0)
+    dx, dz = acx - t * abx, acz - t * abz
+    return dx * dx + dz * dz
 
 
 def _point_segment_distance(c: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -47,6 +63,13 @@ class Obstacle(nn.Module, ABC):
 
         ``min_{t in [0, 1]} sdf(a + t (b - a))``: > 0 is the gap between segment and shape,
         <= 0 means they touch or overlap (then it is minus the deepest penetration).
+        """
+
+    @abstractmethod
+    def segment_hits(self, a: torch.Tensor, b: torch.Tensor, radius: float = 0.0) -> torch.Tensor:
+        """Does the capsule ``[a, b]`` of ``radius`` touch each shape? ``(..., 2)`` x2 ->
+        bool ``(..., K)``; equals ``segment_distance(a, b) <= radius`` at a fraction of the cost
+        (no square roots, no penetration depth; x and z kept apart so every op is elementwise).
         """
 
 
@@ -100,6 +123,13 @@ class Circle(Obstacle):
         a, b = _points(a, "a"), _points(b, "b")
         c, r = self._like(a)
         return _point_segment_distance(c, a[..., None, :], b[..., None, :]) - r
+
+    def segment_hits(self, a: torch.Tensor, b: torch.Tensor, radius: float = 0.0) -> torch.Tensor:
+        """``|centre - segment|^2 <= (r + radius)^2``: ``(..., 2)`` x2 -> bool ``(..., K)``."""
+        a, b = _points(a, "a"), _points(b, "b")
+        c, r = self._like(a)
+        reach = r + radius
+        return _point_segment_sq(c[:, 0], c[:, 1], *_split(a, b)) <= reach * reach
 
 
 # The four face functions of a box, f = (x - hx, z - hz, -x - hx, -z - hz) in box coordinates:
@@ -184,3 +214,25 @@ class Box(Obstacle):
         gap = torch.minimum(gap, _point_segment_distance(
             corners, ua[..., None, :], ub[..., None, :]).amin(-1))
         return torch.where(inner > 0, gap, inner)
+
+    def segment_hits(self, a: torch.Tensor, b: torch.Tensor, radius: float = 0.0) -> torch.Tensor:
+        """Separating-axis test (box normals and the segment normal) for overlap, plus, for a
+        thick link, the vertex distances of :meth:`segment_distance`: bool ``(..., K)``."""
+        a, b = _points(a, "a"), _points(b, "b")
+        centre, half = self._like(a)
+        cx, cz, hx, hz = centre[:, 0], centre[:, 1], half[:, 0], half[:, 1]
+        ax, az, bx, bz = _split(a, b)
+        dx, dz = bx - ax, bz - az
+        mx, mz = (ax + bx) / 2 - cx, (az + bz) / 2 - cz
+        adx, adz = dx.abs(), dz.abs()
+        hit = ((mx.abs() <= hx + adx / 2) & (mz.abs() <= hz + adz / 2)
+               & ((dx * mz - dz * mx).abs() <= adz * hx + adx * hz))
+        if radius == 0:
+            return hit
+        r2 = radius * radius
+        for px, pz in ((ax, az), (bx, bz)):
+            ex, ez = ((px - cx).abs() - hx).clamp_min(0), ((pz - cz).abs() - hz).clamp_min(0)
+            hit = hit | (ex * ex + ez * ez <= r2)
+        for sx, sz in _CORNERS:
+            hit = hit | (_point_segment_sq(cx + sx * hx, cz + sz * hz, ax, az, bx, bz) <= r2)
+        return hit

@@ -15,6 +15,7 @@ from torch import nn
 
 from .._validation import as_tensor, check_finite, check_last_dim
 from ..errors import ShapeError, UnreachableError
+from ._checks import finite
 
 _ELBOWS = ("down", "up")
 
@@ -130,7 +131,7 @@ class PlanarArm(nn.Module):
     def _joints(self, q: torch.Tensor, name: str = "q") -> torch.Tensor:
         q = as_tensor(q, name)
         check_last_dim(q, name, self.n_joints, "one angle per joint")
-        return check_finite(q, name)
+        return finite(q, name)
 
     def _params(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return (self.link_lengths.to(dtype=like.dtype, device=like.device),
@@ -153,9 +154,7 @@ class PlanarArm(nn.Module):
         q = self._joints(q)
         lengths, base = self._params(q)
         phi = torch.cumsum(q, dim=-1)
-        x = (lengths * torch.cos(phi)).sum(-1)
-        z = (lengths * torch.sin(phi)).sum(-1)
-        return base + torch.stack((x, z), dim=-1)
+        return base + torch.stack((torch.cos(phi) @ lengths, torch.sin(phi) @ lengths), dim=-1)
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """``d fk / d q``: ``(..., n)`` -> ``(..., 2, n)``.
