@@ -102,8 +102,8 @@ class WorldModel(nn.Module):
         x = (torch.cat([p, v], -1) - self.in_mean) / self.in_std
         shape = x.shape
         x = x.reshape(self.n_members, -1, 6)
-        h = torch.tanh(torch.baddbmm(self.b1, x, self.w1))
-        h = torch.tanh(torch.baddbmm(self.b2, h, self.w2))
+        h = nn.functional.silu(torch.baddbmm(self.b1, x, self.w1))
+        h = nn.functional.silu(torch.baddbmm(self.b2, h, self.w2))
         out = torch.baddbmm(self.b3, h, self.w3).reshape(*shape[:-1], 6)
         mean = self.acc_mean + self.acc_std * out[..., :3]
         var = (self.acc_std**2) * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
