@@ -175,7 +175,7 @@ def test_gaussian_gate_em_matches_sklearn_gaussian_mixture():
     # the same fixed point iteration: equal after a few iterations from the same start
     gm = sklearn_from(m, 5, 0.0)
     m.fit_em(x, t, n_iter=5, tol=0, init=None, reg_covar=reg)
-    ours = float(m.joint_log_prob(x, t).mean())
+    ours = float(m.joint_log_prob(x, t).detach().mean())
     assert ours == pytest.approx(gm.score(z), abs=1e-6)
     # converged
     m.load_state_dict(start)

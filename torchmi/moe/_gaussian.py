@@ -31,30 +31,39 @@ def scale_tril(raw: torch.Tensor, cov_type: str, d: int) -> tuple[torch.Tensor, 
     return torch.diag_embed(log_diag.exp()), log_diag
 
 
-def raw_from_moments(second: torch.Tensor, cov_type: str, reg: float) -> torch.Tensor:
-    """Unconstrained parameter from weighted second moments, regularised by ``reg`` on the diagonal.
+def raw_from_cov(cov: torch.Tensor, cov_type: str, reg: float) -> torch.Tensor:
+    """Unconstrained parameter from covariances (K, d, d), ``reg`` added to the diagonal.
 
-    ``second`` is (K, d, d) for ``"full"``, (K, d) per-dimension variances for ``"diag"`` and
-    ``"spherical"`` (the latter averages them, as scikit-learn does).
+    ``"diag"`` keeps the diagonal, ``"spherical"`` its mean (the maximum-likelihood restricted
+    covariances, as scikit-learn's).
     """
-    if cov_type == "full":
-        eye = torch.eye(second.shape[-1], dtype=second.dtype, device=second.device)
-        chol, info = torch.linalg.cholesky_ex(second + reg * eye)
-        if bool((info > 0).any()):  # only reachable with reg_covar = 0 and a rank-deficient set
-            scale = second.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1.0)[:, None, None]
-            chol = torch.linalg.cholesky(second + 1e-10 * scale * eye
-                                         + torch.finfo(second.dtype).eps * eye)
-        return torch.tril(chol, -1) + torch.diag_embed(chol.diagonal(dim1=-2, dim2=-1).log())
-    var = second if cov_type == "diag" else second.mean(-1)
-    return 0.5 * (var + reg).clamp_min(torch.finfo(var.dtype).tiny).log()
+    var = cov.diagonal(dim1=-2, dim2=-1)
+    tiny = torch.finfo(cov.dtype).tiny
+    if cov_type == "diag":
+        return 0.5 * (var + reg).clamp_min(tiny).log()
+    if cov_type == "spherical":
+        return 0.5 * (var.mean(-1) + reg).clamp_min(tiny).log()
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    chol, info = torch.linalg.cholesky_ex(cov + reg * eye)
+    if bool((info > 0).any()):  # rank-deficient set with reg_covar = 0, or round-off
+        jitter = 1e-10 * var.abs().mean(-1).clamp_min(1.0) + torch.finfo(cov.dtype).eps
+        chol = torch.linalg.cholesky(cov + (reg + jitter[:, None, None]) * eye)
+    return torch.tril(chol, -1) + torch.diag_embed(chol.diagonal(dim1=-2, dim2=-1).log())
 
 
-def weighted_moments(resp: torch.Tensor, diff: torch.Tensor, nk: torch.Tensor,
-                     cov_type: str) -> torch.Tensor:
-    """Responsibility-weighted second moments of ``diff`` (N, K, d): (K, d, d) or (K, d)."""
-    if cov_type == "full":
-        return torch.einsum("nk,nkd,nke->kde", resp, diff, diff) / nk[:, None, None]
-    return torch.einsum("nk,nkd->kd", resp, diff.square()) / nk[:, None]
+def block_sq_sum(z: torch.Tensor, k: int) -> torch.Tensor:
+    """Squared norms of the ``k`` consecutive blocks of ``z`` (..., k*d) -> (..., k).
+
+    A matrix product with a block indicator: much faster than a reduction over a tiny last dim.
+    """
+    d = z.shape[-1] // k
+    ind = torch.eye(k, dtype=z.dtype, device=z.device).repeat_interleave(d, 0)
+    return z.square() @ ind
+
+
+def stacked(w: torch.Tensor) -> torch.Tensor:
+    """(K, a, b) -> (b, K*a), so that ``v @ stacked(w)`` is ``w_k v`` for all k at once."""
+    return w.permute(2, 0, 1).reshape(w.shape[2], -1)
 
 
 def whitener(chol: torch.Tensor) -> torch.Tensor:

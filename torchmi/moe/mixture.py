@@ -191,23 +191,23 @@ class MixtureOfExperts(nn.Module):
             return torch.log_softmax(logits, -1), None
         chol, log_diag = G.scale_tril(self.gate_scale, self.gate_covariance, self.in_dim)
         w = G.whitener(chol)                                      # (K, D, D)
-        z = torch.einsum("...d,ked->...ke", x, w) - torch.einsum("kd,ked->ke", self.gate_means, w)
+        z = x @ G.stacked(w) - (w @ self.gate_means[..., None]).reshape(-1)   # L^-1 (x - mu)
         log_joint = (torch.log_softmax(self.gate_logits, 0) + G.log_normal_const(log_diag)
-                     - 0.5 * z.square().sum(-1))                  # log a_j N(x | mu_j, S_j)
+                     - 0.5 * G.block_sq_sum(z, self.n_experts))   # log a_j N(x | mu_j, S_j)
         log_px = torch.logsumexp(log_joint, -1)
         return log_joint - log_px[..., None], log_px
 
     def _terms(self, x: torch.Tensor, t: torch.Tensor) -> _Terms:
         log_gate, log_px = self._log_gate(x)
         phi = self.features(x)
-        means = torch.einsum("kof,...f->...ko", self.expert_weight, phi)
-        chol, log_diag = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
+        k, o = self.n_experts, self.out_dim
+        means = phi @ G.stacked(self.expert_weight)               # (..., K*O)
+        chol, log_diag = G.scale_tril(self.expert_scale, self.expert_covariance, o)
         w = G.whitener(chol)
-        # L^-1 (t - A phi) = L^-1 t - (L^-1 A) phi: two matrix products, no (N, K, O) residual
-        z = (torch.einsum("...o,kpo->...kp", t, w)
-             - torch.einsum("...f,kpf->...kp", phi, w @ self.expert_weight))
-        log_expert = G.log_normal_const(log_diag) - 0.5 * z.square().sum(-1)
-        return _Terms(log_gate, log_px, log_expert, means)
+        # L^-1 (t - A phi) = L^-1 t - (L^-1 A) phi: matrix products, no (N, K, O) residual
+        z = t @ G.stacked(w) - phi @ G.stacked(w @ self.expert_weight)
+        log_expert = G.log_normal_const(log_diag) - 0.5 * G.block_sq_sum(z, k)
+        return _Terms(log_gate, log_px, log_expert, means.reshape(*means.shape[:-1], k, o))
 
     # ------------------------------------------------------------------ public queries
     def gate(self, x) -> torch.Tensor:
@@ -263,30 +263,45 @@ class MixtureOfExperts(nn.Module):
         return mean + (chol[j] @ eps[..., None])[..., 0]
 
     # ------------------------------------------------------------------ EM
+    def _sufficient(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Per-point products whose responsibility-weighted sums are the M-step's statistics.
+
+        Columns (N, F*F + F*O + O*O + D*D + D): phi phi^T, phi t^T, t t^T, x x^T, x. They do not
+        change between iterations, so each M-step is one (K, N) x (N, .) product.
+        """
+        n, phi = x.shape[0], self.features(x)
+        outer = [(a[:, :, None] * b[:, None, :]).reshape(n, -1)
+                 for a, b in ((phi, phi), (phi, t), (t, t), (x, x))]
+        return torch.cat([*outer, x], 1)
+
     def _m_step(self, x: torch.Tensor, t: torch.Tensor, resp: torch.Tensor, reg_covar: float,
-                hold_noise: bool, newton_steps: int) -> None:
-        """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (N, K)."""
-        n = x.shape[0]
+                hold_noise: bool, newton_steps: int, suff: torch.Tensor | None = None) -> None:
+        """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (N, K).
+
+        ``suff``: :meth:`_sufficient` of (x, t), computed once per fit.
+        """
+        suff = self._sufficient(x, t) if suff is None else suff
+        k, d, o, f = self.n_experts, self.in_dim, self.out_dim, self.n_features
         nk = resp.sum(0) + 10 * torch.finfo(resp.dtype).eps
-        phi = self.features(x)
-        f, o = phi.shape[1], self.out_dim
+        sums = (resp.T @ suff).split([f * f, f * o, o * o, d * d, d], 1)
+        gram, cross, tt, xx, xs = (v.reshape(k, *shape) for v, shape in
+                                   zip(sums, ((f, f), (f, o), (o, o), (d, d), (d,)), strict=True))
         # experts: weighted least squares A_j = (sum l t phi^T)(sum l phi phi^T)^-1 (eq. 2.46)
-        gram = (resp.T @ (phi[:, :, None] * phi[:, None, :]).reshape(n, f * f)).reshape(-1, f, f)
-        cross = (resp.T @ (phi[:, :, None] * t[:, None, :]).reshape(n, f * o)).reshape(-1, f, o)
         eye_f = torch.eye(f, dtype=x.dtype, device=x.device)
         ridge = 1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1) + torch.finfo(x.dtype).eps
         weight = torch.linalg.solve(gram + ridge[:, None, None] * eye_f, cross).transpose(1, 2)
         self.expert_weight.copy_(weight)
-        if not hold_noise:  # eq. 2.51: weighted residual covariance
-            resid = t[:, None, :] - torch.einsum("kof,nf->nko", weight, phi)
-            second = G.weighted_moments(resp, resid, nk, self.expert_covariance)
-            self.expert_scale.copy_(G.raw_from_moments(second, self.expert_covariance, reg_covar))
+        if not hold_noise:  # eq. 2.51: sum l (t - A phi)(t - A phi)^T / N_j, expanded
+            ab = weight @ cross
+            resid = tt - ab - ab.transpose(1, 2) + weight @ gram @ weight.transpose(1, 2)
+            self.expert_scale.copy_(G.raw_from_cov(resid / nk[:, None, None],
+                                                   self.expert_covariance, reg_covar))
         if self.gate_type == "gaussian":  # eqs. 2.36–2.38, weighted moments in general
             self.gate_logits.copy_((nk / nk.sum()).log())
-            mu = resp.T @ x / nk[:, None]
+            mu = xs / nk[:, None]
             self.gate_means.copy_(mu)
-            second = G.weighted_moments(resp, x[:, None, :] - mu, nk, self.gate_covariance)
-            self.gate_scale.copy_(G.raw_from_moments(second, self.gate_covariance, reg_covar))
+            cov = xx / nk[:, None, None] - mu[:, :, None] * mu[:, None, :]
+            self.gate_scale.copy_(G.raw_from_cov(cov, self.gate_covariance, reg_covar))
         else:
             self._softmax_gate_newton(x, resp, newton_steps)
 
@@ -348,21 +363,18 @@ class MixtureOfExperts(nn.Module):
         if bad.numel() == 0:
             return []
         n = x.shape[0]
-        uniform = torch.full((n, 1), 1.0 / n, dtype=x.dtype, device=x.device)
-        one = torch.ones(1, dtype=x.dtype, device=x.device)
         phi = self.features(x)
         weight = torch.linalg.lstsq(phi, t).solution.T                      # (O, F)
         self.expert_weight[bad] = weight
         if not hold_noise:
-            resid = (t - phi @ weight.T)[:, None, :]
-            second = G.weighted_moments(uniform, resid, one, self.expert_covariance)
-            self.expert_scale[bad] = G.raw_from_moments(second, self.expert_covariance,
-                                                        reg_covar)[0]
+            resid = t - phi @ weight.T
+            self.expert_scale[bad] = G.raw_from_cov((resid.T @ resid / n)[None],
+                                                    self.expert_covariance, reg_covar)[0]
         worst = torch.topk(point_ll, bad.numel(), largest=False).indices
         if self.gate_type == "gaussian":
-            second = G.weighted_moments(uniform, (x - x.mean(0))[:, None, :], one,
-                                        self.gate_covariance)
-            self.gate_scale[bad] = G.raw_from_moments(second, self.gate_covariance, reg_covar)[0]
+            xc = x - x.mean(0)
+            self.gate_scale[bad] = G.raw_from_cov((xc.T @ xc / n)[None], self.gate_covariance,
+                                                  reg_covar)[0]
             self.gate_means[bad] = x[worst]
             log_prior = torch.log_softmax(self.gate_logits, 0)
             log_prior[bad] = -math.log(self.n_experts)
@@ -415,6 +427,22 @@ class MixtureOfExperts(nn.Module):
     def _objective(self, terms: _Terms, objective: str) -> tuple[torch.Tensor, torch.Tensor]:
         cond = terms.cond()
         return (terms.joint() if objective == "joint" else cond), cond
+
+    def _e_step(self, x: torch.Tensor, t: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """E-step (eq. 2.29) with few passes over (N, K).
+
+        Returns the objective per point (N,) (joint for the Gaussian gate), ``log p(t|x)`` (N,),
+        responsibilities (N, K) and the conditional mean (N, O).
+        """
+        terms = self._terms(x, t)
+        log_gate = terms.log_gate
+        s = log_gate + terms.log_expert if terms.log_px is None else (
+            log_gate + terms.log_px[:, None] + terms.log_expert)
+        objective = torch.logsumexp(s, -1)
+        resp = (s - objective[:, None]).exp_()
+        cond = objective if terms.log_px is None else objective - terms.log_px
+        return objective, cond, resp, terms.mean()
 
     @staticmethod
     def _rmse(terms: _Terms, t_true: torch.Tensor) -> float:
@@ -487,23 +515,21 @@ class MixtureOfExperts(nn.Module):
         if fixed_variance is not None:  # after init: the experts' least squares ignore the noise
             self._set_noise_variance(check_positive(fixed_variance, "fixed_variance"))
         hold = self.fixed_variance is not None or fixed_variance is not None
-        objective = "joint" if self.gate_type == "gaussian" else "conditional"
         min_count = self._min_count()
-        terms = self._terms(x, t)
-        ll, _ = self._objective(terms, objective)
+        suff = self._sufficient(x, t)
+        ll, _, resp, _ = self._e_step(x, t)
         prev = float(ll.mean())
         for it in range(1, n_iter + 1):
-            resp = terms.posterior()
-            self._m_step(x, t, resp, reg_covar, hold, newton_steps)
+            self._m_step(x, t, resp, reg_covar, hold, newton_steps, suff)
             bad = self._reinit_collapsed(x, t, resp, ll, min_count, reg_covar, hold)
             if bad:
                 hist.events.append(f"iter {it}: component(s) {bad} collapsed "
                                    f"(responsibility mass < {min_count:g}), re-initialised")
-            terms = self._terms(x, t)
-            ll, cond = self._objective(terms, objective)
+            ll, cond, resp, pred = self._e_step(x, t)
             cur = float(ll.mean())
             hist.record(loglik=cur, cond_loglik=float(cond.mean()),
-                        rmse=self._rmse(terms, t_true), seconds=time.perf_counter() - start)
+                        rmse=float((pred - t_true).square().mean().sqrt()),
+                        seconds=time.perf_counter() - start)
             if abs(cur - prev) < tol and not bad:
                 hist.converged = True
                 break
