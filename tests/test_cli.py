@@ -63,3 +63,11 @@ def test_config_path_resolves_shipped_names():
     assert cli.config_path("moe_sine_em") == cli.CONFIGS / "moe_sine_em.yaml"
     with pytest.raises(SystemExit, match="no config 'nope'"):
         cli.config_path("nope")
+
+
+def test_catch_runs_the_main_job_and_reports(tmp_path, capsys):
+    assert cli.main(["catch", "--trainer.default_root_dir", str(tmp_path),
+                     "--trainer.enable_progress_bar", "false"]) == 0
+    out = capsys.readouterr().out
+    assert "finished after" in out and "train/rmse" in out
+    assert (tmp_path / "checkpoints" / "catch_mental" / "last.ckpt").is_file()

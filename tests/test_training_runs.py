@@ -80,7 +80,8 @@ def test_em_and_gradient_runs_log_the_same_metrics(tmp_path):
     assert {"train/loss", "train/loglik", "train/cond_loglik", "train/rmse",
             "val/loglik", "val/cond_loglik", "val/rmse"} <= em_cols
     em_ll = [float(r["train/loglik"]) for r in em_rows if r["train/loglik"]]
-    assert len(em_ll) == 4 and all(b >= a - 1e-9 * abs(a) for a, b in zip(em_ll, em_ll[1:]))
+    assert len(em_ll) == 4
+    assert all(b >= a - 1e-9 * abs(a) for a, b in zip(em_ll[:-1], em_ll[1:], strict=True))
     assert tm.load(tmp_path / "checkpoints" / "grad" / "last.ckpt").config() == \
         tm.load(tmp_path / "checkpoints" / "em" / "last.ckpt").config()
 
@@ -120,3 +121,29 @@ def test_training_code_is_device_agnostic():
     for src in sources:
         text = src.read_text()
         assert not re.search(r"\.(cpu|cuda)\(", text), f"{src.name} moves tensors by hand"
+
+
+def dmp_config(tmp_path: Path, name: str, method: str, steps: int) -> Path:
+    cfg = yaml.safe_load((ROOT / "configs" / "dmp_imitation.yaml").read_text())
+    cfg["name"] = name
+    cfg["trainer"].update(max_steps=steps, default_root_dir=str(tmp_path), accelerator="cpu",
+                          enable_progress_bar=False, enable_model_summary=False)
+    cfg["model"]["init_args"].update(method=method)
+    cfg["model"]["init_args"]["model"]["init_args"]["n_basis"] = 10
+    cfg["data"]["init_args"]["n_steps"] = 101
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_dmp_runs_closed_form_and_gradient(tmp_path):
+    closed = fit(dmp_config(tmp_path, "lstsq", "lstsq", steps=1))
+    grad = fit(dmp_config(tmp_path, "grad", "gradient", steps=5))
+    assert closed.trainer.global_step == 1 and grad.trainer.global_step == 5
+    assert set(metrics(tmp_path, "lstsq")[0]) == set(metrics(tmp_path, "grad")[0])
+    model = tm.load(tmp_path / "checkpoints" / "lstsq" / "last.ckpt")
+    assert type(model) is tm.DMP
+    assert torch.equal(model.rollout().y, closed.model.model.rollout().y)
+    rmse = float(closed.trainer.callback_metrics["train/rmse"])
+    grad_rmse = [float(r["train/rmse"]) for r in metrics(tmp_path, "grad") if r["train/rmse"]]
+    assert rmse < 0.1 and grad_rmse[-1] < grad_rmse[0]

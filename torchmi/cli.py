@@ -175,8 +175,16 @@ def catch(argv: list[str]) -> int:
     parser.add_argument("--config", default="catch_mental",
                         help="shipped config name or YAML path (default: catch_mental)")
     args, rest = parser.parse_known_args(argv)
-    TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
+    run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
+    print(final_report(run.trainer))
     return 0
+
+
+def final_report(trainer: L.Trainer) -> str:
+    """The run's last logged metrics, one per line (``train/rmse`` of DMP imitation is its
+    reproduction error)."""
+    lines = [f"  {k} = {float(v):.6g}" for k, v in sorted(trainer.callback_metrics.items())]
+    return "\n".join([f"torchmi: finished after {trainer.global_step} steps", *lines])
 
 
 if __name__ == "__main__":

@@ -24,10 +24,11 @@ from lightning.fabric.utilities.cloud_io import get_filesystem
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from torch import nn
 
+from ..dmp import DMP
 from ..io import atomic_save, model_record
 from ..moe import MixtureOfExperts
 
-__all__ = ["AtomicCheckpointIO", "MoERun"]
+__all__ = ["AtomicCheckpointIO", "DMPRun", "MoERun"]
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -180,3 +181,73 @@ class MoERun(_Run):
             return torch.optim.LBFGS(params, lr=self.lr, max_iter=1, history_size=20,
                                      line_search_fn="strong_wolfe")
         return torch.optim.Adam(params, lr=self.lr)
+
+
+class DMPRun(_Run):
+    """A :class:`~torchmi.DMP` imitating a demonstration, in closed form or by gradient descent.
+
+    Batches are ``{"y": demo (T, D) or (B, T, D), "dt": ()}`` (:class:`DemoData`).
+    ``method`` ``"lstsq"``, ``"lwr"`` or ``"ridge"``: one closed-form
+    :meth:`~torchmi.DMP.imitate` per step (manual optimisation); ``"gradient"``: the start,
+    goal and duration are taken from the demo, the weights start at zero and Lightning's
+    optimiser (Adam, ``lr``) minimises the rollout's mean squared error against the demo.
+    Both log ``train/loss`` (that mean squared error) and ``train/rmse`` (its root), and the same
+    under ``val/`` and ``test/``.
+    """
+
+    def __init__(self, model: DMP, method: Literal["lstsq", "lwr", "ridge", "gradient"] = "lstsq",
+                 lr: float = 1.0) -> None:
+        super().__init__(model)
+        self.save_hyperparameters(ignore=["model"])
+        self._save_model_hparams()
+        self.method, self.lr = method, lr
+        self.automatic_optimization = method == "gradient"
+        self._needs_init = method == "gradient"
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self._needs_init = False
+
+    def forward(self) -> torch.Tensor:
+        """The reproduced trajectory (..., T, D) from the demo's start to its goal."""
+        return self.model.rollout().y
+
+    def _mse(self, batch) -> torch.Tensor:
+        y = self.model.rollout(n_steps=batch["y"].shape[-2], dt=float(batch["dt"])).y
+        return (y - batch["y"]).square().mean()
+
+    @torch.no_grad()
+    def _log_metrics(self, stage: str, batch, mse: torch.Tensor | None = None) -> None:
+        mse = self._mse(batch) if mse is None else mse.detach()
+        on_step = stage == "train"
+        self.log_dict({f"{stage}/loss": mse, f"{stage}/rmse": mse.sqrt()}, on_step=on_step,
+                      on_epoch=not on_step, prog_bar=True, batch_size=1)
+
+    def training_step(self, batch, batch_idx: int) -> torch.Tensor | None:
+        dt = float(batch["dt"])
+        if self.method != "gradient":
+            self.model.imitate(batch["y"], dt, self.method)
+            self._count_step()
+            self._log_metrics("train", batch)
+            return None
+        if self._needs_init:  # demo start, goal, duration; weights from zero
+            self.model.imitate(batch["y"], dt, "lstsq")
+            with torch.no_grad():
+                self.model.weights.zero_()
+            self._needs_init = False
+        mse = self._mse(batch)
+        self._log_metrics("train", batch, mse)
+        return mse
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        self._log_metrics("val", batch)
+
+    def test_step(self, batch, batch_idx: int) -> None:
+        self._log_metrics("test", batch)
+
+    def predict_step(self, batch, batch_idx: int) -> torch.Tensor:
+        return self.model.rollout().y
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        if self.method != "gradient":
+            return self._noop_optimizer()
+        return torch.optim.Adam(self.model.parameters(), lr=self.lr)
