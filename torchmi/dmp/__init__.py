@@ -1,3 +1,14 @@
-"""torchmi.dmp (placeholder until the module lands)."""
+"""torchmi.dmp: dynamic movement primitives (discrete and rhythmic), batched and differentiable.
 
-__all__: list[str] = []
+Depends only on torch and torchmi's shared files (never on Lightning).
+"""
+
+from . import examples
+from .basis import GaussianBasis, VonMisesBasis
+from .dmp import DMP, similarity
+from .phase import ExponentialPhase, SchaalPhase
+from .rhythmic import RhythmicDMP
+from .trajectory import Trajectory
+
+__all__ = ["DMP", "RhythmicDMP", "Trajectory", "ExponentialPhase", "SchaalPhase",
+           "GaussianBasis", "VonMisesBasis", "similarity"]

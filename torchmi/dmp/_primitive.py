@@ -1,0 +1,331 @@
+"""Shared machinery of the discrete and rhythmic primitives: state, demo checks, fits, rollouts."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from .._validation import as_tensor, check_finite, check_int, check_positive
+from ..errors import ShapeError
+from ..history import FitHistory
+from ._response import oversampling, responses
+from .trajectory import Trajectory
+
+METHODS = ("lstsq", "lwr", "ridge", "gradient")
+
+
+def _batch_shape(batch_shape: Sequence[int]) -> tuple[int, ...]:
+    try:
+        shape = tuple(batch_shape)
+    except TypeError as exc:
+        raise TypeError(f"batch_shape: expected a sequence of ints, got {batch_shape!r}") from exc
+    for size in shape:
+        check_int(size, "batch_shape entries")
+    return shape
+
+
+class LinearPrimitive(nn.Module):
+    """Base of :class:`DMP` and :class:`RhythmicDMP`: a transformation system (seed eqs. 2.6-2.7)
+
+    ``tau dz = alpha_z (beta_z (g - y) - z) + F``, ``tau dy = z`` whose forcing ``F`` is linear in
+    the weights. Subclasses define the forcing functions (``_forcing``), the coefficients that
+    turn them into ``F`` for a given start/goal (``_coefficients``) and the demo's targets.
+
+    Batch semantics: ``weights`` has shape ``(*batch_shape, D, N)``: one primitive per batch index
+    (e.g. the K primitives of a mixture, ``batch_shape=(K,)``). The demo-derived buffers
+    ``demo_y0`` and ``demo_goal`` have shape ``(*batch_shape, D)``; ``tau``, ``dt`` and
+    ``n_samples`` are shared by the batch (one demonstration clock).
+    """
+
+    def __init__(self, n_dims: int, n_basis: int, alpha_z: float = 25.0,
+                 beta_z: float | None = None, batch_shape: Sequence[int] = (),
+                 overlap: float = 0.5) -> None:
+        super().__init__()
+        self.n_dims = check_int(n_dims, "n_dims")
+        self.n_basis = check_int(n_basis, "n_basis")
+        self.alpha_z = check_positive(alpha_z, "alpha_z")
+        self.beta_z = self.alpha_z / 4.0 if beta_z is None else check_positive(beta_z, "beta_z")
+        self.overlap = float(overlap)
+        self.batch_shape = _batch_shape(batch_shape)
+        self.history: FitHistory | None = None
+        self._allocate(self.batch_shape)
+
+    # ----------------------------------------------------------------------------- state
+    def _allocate(self, batch_shape: tuple[int, ...]) -> None:
+        """(Re-)create the weights and the per-primitive buffers for ``batch_shape``."""
+        dtype = self.weights.dtype if "weights" in self._parameters else None
+        device = self.weights.device if "weights" in self._parameters else None
+        kw = {"dtype": dtype, "device": device}
+        self.batch_shape = batch_shape
+        self.weights = nn.Parameter(torch.zeros(*batch_shape, self.n_dims, self.n_basis, **kw))
+        self.register_buffer("demo_y0", torch.zeros(*batch_shape, self.n_dims, **kw))
+        self.register_buffer("demo_goal", torch.ones(*batch_shape, self.n_dims, **kw))
+        self.register_buffer("tau", torch.ones((), **kw))
+        self.register_buffer("dt", torch.full((), 0.01, **kw))
+        self.register_buffer("n_samples", torch.tensor(101, device=device))
+
+    def config(self) -> dict:
+        """JSON-serialisable constructor arguments: ``type(m)(**m.config())`` rebuilds ``m``."""
+        return {"n_dims": self.n_dims, "n_basis": self.n_basis, "alpha_z": self.alpha_z,
+                "beta_z": self.beta_z, "batch_shape": list(self.batch_shape),
+                "overlap": self.overlap}
+
+    # ------------------------------------------------------------------------ demo input
+    def _check_demo(self, demo, dt: float, method: str, yd, ydd, periodic: bool
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+        """Validated demo (*batch, T, D) with velocities and accelerations (central differences)."""
+        if method not in METHODS:
+            raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+        ref = self.weights
+        y = as_tensor(demo, "demo", dtype=ref.dtype, device=ref.device)
+        if y.ndim < 2:
+            raise ShapeError(f"demo: expected shape (T, D) or (*batch, T, D), got {tuple(y.shape)}")
+        check_finite(y, "demo")
+        if y.shape[-1] != self.n_dims:
+            raise ShapeError(f"demo: expected last dimension n_dims={self.n_dims}, "
+                             f"got shape {tuple(y.shape)}")
+        if y.shape[-2] < 3:
+            raise ShapeError(f"demo: expected at least 3 samples along time (dim -2), "
+                             f"got shape {tuple(y.shape)}")
+        dt = check_positive(dt, "dt")
+        batch = tuple(y.shape[:-2])
+        if batch != self.batch_shape:
+            if self.batch_shape:
+                raise ShapeError(f"demo: batch shape {batch} does not match the primitives' "
+                                 f"batch_shape {self.batch_shape}")
+            self._allocate(batch)
+        yd = (_derivative(y, dt, periodic) if yd is None
+              else self._check_like(yd, "yd", y))
+        ydd = (_derivative(yd, dt, periodic) if ydd is None
+               else self._check_like(ydd, "ydd", y))
+        return y, yd, ydd, dt
+
+    def _check_like(self, value, name: str, like: torch.Tensor) -> torch.Tensor:
+        d = as_tensor(value, name, dtype=like.dtype, device=like.device)
+        check_finite(d, name)
+        if d.shape != like.shape:
+            raise ShapeError(f"{name}: expected the demo's shape {tuple(like.shape)}, "
+                             f"got {tuple(d.shape)}")
+        return d
+
+    def _store_demo(self, y0: torch.Tensor, goal: torch.Tensor, tau: float, dt: float,
+                    n_samples: int) -> None:
+        self.demo_y0.copy_(y0)
+        self.demo_goal.copy_(goal)
+        self.tau.fill_(tau)
+        self.dt.fill_(dt)
+        self.n_samples.fill_(n_samples)
+
+    # ------------------------------------------------------------------------- fitting
+    def _solve(self, design: torch.Tensor, kernels: torch.Tensor, gate: torch.Tensor,
+               target: torch.Tensor, scale: torch.Tensor, method: str,
+               regularization: float | None, row_weight: torch.Tensor | None = None
+               ) -> torch.Tensor:
+        """Closed-form weights (*batch, D, N) with ``target ~ scale * (design @ w)``.
+
+        ``design`` (T, N) is gate x normalised basis, ``kernels`` (T, N) the raw kernels, ``gate``
+        (T,), ``target`` (*batch, T, D) and ``scale`` (*batch, D) (the factor ``a`` in front of
+        the learned term); ``row_weight`` (T,) optionally weights the samples' residuals.
+        ``lwr`` is seed eq. 2.10 with ``s = gate * a``; ``lstsq`` the global least-squares fit;
+        ``ridge`` adds ``regularization * mean(diag(X^T X))`` to ``X^T X``.
+        """
+        n_t = target.shape[-2]
+        rhs = target.movedim(-2, 0).reshape(n_t, -1)  # (T, B*D): all demos/dims at once
+        if row_weight is not None:
+            design, rhs = design * row_weight[:, None], rhs * row_weight[:, None]
+            kernels = kernels * row_weight[:, None]
+        if method == "lstsq":
+            sol = torch.linalg.lstsq(design, rhs).solution
+        elif method == "ridge":
+            lam = 1e-6 if regularization is None else check_positive(
+                regularization, "regularization", allow_zero=True)
+            gram = design.T @ design
+            gram = gram + lam * gram.diagonal().mean() * torch.eye(
+                gram.shape[0], dtype=gram.dtype, device=gram.device)
+            sol = torch.linalg.solve(gram, design.T @ rhs)
+        else:  # "lwr"
+            num = (kernels * gate[:, None]).T @ rhs
+            den = (kernels * gate[:, None] ** 2).sum(0)
+            sol = num / den.clamp_min(torch.finfo(den.dtype).tiny)[:, None]
+        w = sol.reshape(self.n_basis, *target.shape[:-2], self.n_dims).movedim(0, -1)
+        return w / scale[..., None]
+
+    def _fit(self, method: str, design: torch.Tensor, kernels: torch.Tensor,
+             gate: torch.Tensor, target: torch.Tensor, scale: torch.Tensor,
+             regularization: float | None, row_weight: torch.Tensor | None, y: torch.Tensor,
+             yd0: torch.Tensor, n_iter: int, lr: float) -> None:
+        """Set the weights by ``method``: a closed-form solve (:meth:`_solve`), or Adam on the
+        rollout error (:meth:`_fit_gradient`) with its history left in ``self.history``."""
+        with torch.no_grad():
+            solver = "lstsq" if method == "gradient" else method
+            w = self._solve(design, kernels, gate, target, scale, solver, regularization,
+                            row_weight)
+            self.weights.copy_(w)
+        self.history = self._fit_gradient(y, yd0, w, n_iter, lr) if method == "gradient" else None
+
+    def _fit_gradient(self, y: torch.Tensor, yd0: torch.Tensor, closed_form: torch.Tensor,
+                      n_iter: int, lr: float) -> FitHistory:
+        """Adam on the rollout's mean squared error to the demo ``y`` (*batch, T, D), sampled at
+        ``t_k = k * self.dt`` (the demo and, for a DMP, its resting tail).
+
+        Starts from zero weights; each weight is optimised in units of ``|closed_form|``'s RMS per
+        primitive and dimension (the closed-form solution only sets the scale, Adam is
+        scale-sensitive), so that one ``lr`` suits any demo.
+        """
+        n_iter = check_int(n_iter, "n_iter")
+        lr = check_positive(lr, "lr")
+        hist = FitHistory(method="adam")
+        n_t = y.shape[-2]
+        dt = float(self.dt)
+        with torch.no_grad():
+            grid = self._grid(self.tau, n_t, dt)
+            unit = closed_form.pow(2).mean(-1, keepdim=True).sqrt().clamp_min(1e-12)
+            coef = self._coefficients(self.demo_y0, yd0, self.demo_goal, self.tau)
+        theta = torch.zeros_like(self.weights, requires_grad=True)
+        opt = torch.optim.Adam([theta], lr=lr)
+        start = time.perf_counter()
+        with torch.enable_grad():
+            for _ in range(n_iter):
+                opt.zero_grad()
+                pos = self._combine(grid, theta * unit, coef, self.tau)[..., 0, :, :]
+                loss = (pos - y).pow(2).mean()
+                loss.backward()
+                opt.step()
+                hist.record(loss=loss.item(), rmse=math.sqrt(loss.item()),
+                            seconds=time.perf_counter() - start)
+        with torch.no_grad():
+            self.weights.copy_(theta * unit)
+        return hist
+
+    # ------------------------------------------------------------------------- rollout
+    def _forcing(self, s: torch.Tensor) -> torch.Tensor:
+        """Forcing functions at normalised times ``s`` (..., M) -> (..., M, N + 1):
+        the N gated normalised basis functions and the gate alone."""
+        raise NotImplementedError
+
+    def _coefficients(self, y0: torch.Tensor, yd0: torch.Tensor, goal: torch.Tensor,
+                      tau: torch.Tensor) -> torch.Tensor:
+        """Coefficients (..., 4 + D, D) of the response functions for given start/goal/tau."""
+        raise NotImplementedError
+
+    def _stack_coefficients(self, goal: torch.Tensor, y0: torch.Tensor, yd0: torch.Tensor,
+                            tau: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """Stack ``[g, e0, z0, A^T, b]`` into (..., 4 + D, D) for ``F = gate (A (phi w) + b)``.
+
+        ``a`` (..., D, D) is the matrix in front of the learned term, ``b`` (..., D) the
+        weight-free part of the forcing.
+        """
+        e0 = y0 - goal
+        z0 = tau[..., None] * yd0
+        vecs = torch.broadcast_tensors(goal, e0, z0, b, a[..., 0])
+        shape = vecs[0].shape[:-1]
+        a = a.expand(*shape, self.n_dims, self.n_dims)
+        return torch.cat([vecs[0][..., None, :], vecs[1][..., None, :], vecs[2][..., None, :],
+                          a.transpose(-1, -2), vecs[3][..., None, :]], dim=-2)
+
+    def _grid(self, tau: torch.Tensor, n_steps: int, dt: float
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Response functions on the grid ``t_k = k dt`` (see :func:`._response.responses`)."""
+        ds_max = dt / float(tau.detach().min())
+        r = oversampling(ds_max, self.n_basis)
+        n_fine = r * (n_steps - 1) + 1
+        t_fine = torch.arange(n_fine, dtype=tau.dtype, device=tau.device) * (dt / r)
+        s_fine = t_fine / tau[..., None]
+        return responses(self.alpha_z, self.beta_z, s_fine, r, self._forcing)
+
+    def _combine(self, grid: tuple[torch.Tensor, ...], weights: torch.Tensor,
+                 coef: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """Positions, velocities, accelerations (..., 3, T, D) from the grid's responses.
+
+        ``e = Phi_ee e0 + Phi_ez z0 + sum_j (A P_e + b G_e)``, ``z`` likewise, ``y = g + e``,
+        ``yd = z / tau`` and ``ydd = (-alpha_z beta_z e - alpha_z z + F) / tau^2`` (eq. 2.6).
+        """
+        phi, ge, gz, u = grid
+        n = self.n_basis
+        wt = weights.transpose(-1, -2)  # (..., N, D)
+        pe, pz, pu = ge[..., :n] @ wt, gz[..., :n] @ wt, u[..., :n] @ wt
+        zero = torch.zeros_like(phi[..., 0, :1])
+        e_cols = [zero, phi[..., 0, 0:1], phi[..., 0, 1:2], pe, ge[..., n:]]
+        z_cols = [zero, phi[..., 1, 0:1], phi[..., 1, 1:2], pz, gz[..., n:]]
+        f_cols = [zero, zero, zero, pu, u[..., n:]]
+        e_rows, z_rows, f_rows = (torch.cat(_bcat(cols), dim=-1)
+                                  for cols in (e_cols, z_cols, f_cols))
+        goal_col = torch.zeros_like(e_rows[..., :1, :])
+        goal_col[..., 0] = 1.0
+        inv_tau = 1.0 / tau[..., None, None]
+        basis = torch.stack([e_rows + goal_col, z_rows * inv_tau,
+                             (f_rows - self.alpha_z * (self.beta_z * e_rows + z_rows))
+                             * inv_tau ** 2], dim=-3)
+        if basis.ndim == 3:
+            # one grid for the whole batch: a single GEMM writes (..., 3, T, D) contiguously
+            n_c, d = coef.shape[-2:]
+            eye = torch.eye(d, dtype=basis.dtype, device=basis.device)
+            big = torch.einsum("ktc,de->cdkte", basis, eye).reshape(n_c * d, -1)
+            out = coef.reshape(-1, n_c * d) @ big
+            return out.reshape(*coef.shape[:-2], *basis.shape[:2], d)
+        return torch.einsum("...ktc,...cd->...ktd", basis, coef)
+
+    def _as_vec(self, value, name: str, default: torch.Tensor) -> torch.Tensor:
+        """``value`` as a finite (..., D) tensor on the weights' dtype/device, or ``default``."""
+        if value is None:
+            return default
+        ref = self.weights
+        v = as_tensor(value, name, dtype=ref.dtype, device=ref.device)
+        check_finite(v, name)
+        if v.ndim == 0 or v.shape[-1] != self.n_dims:
+            raise ShapeError(f"{name}: expected shape (..., {self.n_dims}) "
+                             f"(n_dims={self.n_dims}), got {tuple(v.shape)}")
+        return v
+
+    def _as_tau(self, tau) -> torch.Tensor:
+        """``tau`` as a tensor of positive durations (...,), or the demo's."""
+        if tau is None:
+            return self.tau
+        tau = as_tensor(tau, "tau", dtype=self.weights.dtype, device=self.weights.device)
+        check_finite(tau, "tau")
+        if not bool((tau > 0).all()):
+            raise ValueError(f"tau: expected durations > 0, got min {float(tau.min())}")
+        return tau
+
+    def _rollout(self, y0, yd0, goal, tau, n_steps, dt, **extra) -> Trajectory:
+        ref = self.weights
+        y0 = self._as_vec(y0, "y0", self.demo_y0)
+        yd0 = self._as_vec(yd0, "yd0", torch.zeros_like(self.demo_y0))
+        goal = self._as_vec(goal, "goal", self.demo_goal)
+        extra = {k: self._as_vec(v, k, None) for k, v in extra.items()}
+        tau = self._as_tau(tau)
+        dt = float(self.dt) if dt is None else check_positive(dt, "dt")
+        if n_steps is None:
+            n_steps = int(round(float(tau.detach().max()) / dt)) + 1
+        n_steps = check_int(n_steps, "n_steps", minimum=2)
+        try:
+            coef = self._coefficients(y0, yd0, goal, tau, **extra)
+        except RuntimeError as exc:
+            raise ShapeError(f"rollout: y0 {tuple(y0.shape)}, yd0 {tuple(yd0.shape)}, goal "
+                             f"{tuple(goal.shape)} and tau {tuple(tau.shape)} do not broadcast "
+                             f"with the primitives' batch_shape {self.batch_shape}") from exc
+        grid = self._grid(tau, n_steps, dt)
+        try:
+            out = self._combine(grid, self.weights, coef, tau)
+        except RuntimeError as exc:
+            raise ShapeError(f"rollout: batch shapes do not broadcast: weights "
+                             f"{tuple(self.weights.shape)}, tau {tuple(tau.shape)}, coefficients "
+                             f"{tuple(coef.shape)}") from exc
+        t = torch.arange(n_steps, dtype=ref.dtype, device=ref.device) * dt
+        return Trajectory(t=t, y=out[..., 0, :, :], yd=out[..., 1, :, :], ydd=out[..., 2, :, :])
+
+
+def _bcat(cols: list[torch.Tensor]) -> list[torch.Tensor]:
+    shape = torch.broadcast_shapes(*(c.shape[:-1] for c in cols))
+    return [c.expand(*shape, c.shape[-1]) for c in cols]
+
+
+def _derivative(y: torch.Tensor, dt: float, periodic: bool) -> torch.Tensor:
+    """Central differences along time (dim -2); second order at the ends, or wrapped if periodic."""
+    if periodic:
+        return (torch.roll(y, -1, dims=-2) - torch.roll(y, 1, dims=-2)) / (2.0 * dt)
+    return torch.gradient(y, spacing=dt, dim=-2, edge_order=2)[0]
