@@ -1,3 +1,6 @@
-"""torchmi.momp (placeholder until the module lands)."""
+"""torchmi.momp: mixture of movement primitives (Muelling et al. 2010) learned with PoWER."""
 
-__all__: list[str] = []
+from .mixture import MoMP, MoMPPlan
+from .power import PoWERMemory
+
+__all__ = ["MoMP", "MoMPPlan", "PoWERMemory"]

@@ -1,3 +1,6 @@
-"""torchmi.tasks (placeholder until the module lands)."""
+"""torchmi.tasks: the ball-catching task and its scenes."""
 
-__all__: list[str] = []
+from .catching import CatchInfo, CatchingTask
+from .scene import catching_momp, default_arm, obstacle_scene
+
+__all__ = ["CatchInfo", "CatchingTask", "catching_momp", "default_arm", "obstacle_scene"]

@@ -1,0 +1,338 @@
+"""Mixture of movement primitives (Muelling, Kober & Peters 2010; seed §2.4).
+
+``K`` DMPs, held as ONE batched :class:`torchmi.DMP` with ``batch_shape=(K,)``, each with the
+stimulus ``x_i`` it was demonstrated for and a responsibility ``gamma_i``. For a new stimulus
+``x`` (e.g. the predicted catch point) the executed movement is the gated combination
+
+    pi(x) = sum_i pi_i gamma_i k(x - x_i) / sum_j gamma_j k(x - x_j)              (seed eq. 2.56)
+
+with a Gaussian kernel ``k(d) = exp(-sum_s d_s^2 / (2 h_s^2))`` (bandwidth ``h``). Every primitive
+is rolled out to the same target (the stimulus' goal plus the primitive's learned goal offset),
+so the combination is a weighted average of K trajectories that all start where the arm is.
+
+Learning is PoWER (:mod:`torchmi.momp.power`) on each primitive's parameters
+``theta_i = [w_i (D*N), delta_i (D)]`` (forcing weights and goal offset), each primitive's update
+weighted by its gate share of each trial, and the responsibility update of eqs. 2.58-2.60.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+from .._validation import as_tensor, check_finite, check_last_dim, check_positive
+from ..dmp import DMP, Trajectory
+from ..errors import ShapeError
+from .power import PoWERMemory
+
+
+@dataclass
+class MoMPPlan:
+    """A batch of planned movements.
+
+    Attributes:
+        movement: the executed (gated) trajectory, ``y`` of shape ``(..., T, D)``.
+        primitives: every primitive's own trajectory, ``y`` of shape ``(..., K, T, D)``.
+        gate: ``(..., K)`` the gate of eq. 2.56 at the stimuli.
+    """
+
+    movement: Trajectory
+    primitives: Trajectory
+    gate: Tensor
+
+
+class _Rollout(nn.Module):
+    def __init__(self, dmp: DMP):
+        super().__init__()
+        self.dmp = dmp
+
+    def forward(self, **kwargs) -> Trajectory:
+        return self.dmp.rollout(**kwargs)
+
+
+class MoMP(nn.Module):
+    """A mixture of K movement primitives with a kernel gate, PoWER and responsibilities.
+
+    Args:
+        primitives: a batched :class:`torchmi.DMP` with ``batch_shape=(K,)`` (one imitated demo per
+            primitive), or its ``config()`` dict (used by ``tm.load``).
+        stimuli: ``(K, S)`` the stimulus each primitive was demonstrated for.
+        bandwidth: kernel width ``h``, a number or ``(S,)`` per stimulus dimension.
+        kappa: responsibility learning rate ``kappa`` (eq. 2.58).
+        xi: exploration/exploitation trade-off ``xi`` (eq. 2.58).
+        weight_std: initial exploration standard deviation of the forcing weights.
+        offset_std: initial exploration standard deviation of the goal offsets (task units, m).
+        learn_offsets: whether PoWER explores and adapts the goal offsets ``delta_i``.
+        adapt_exploration: adapt the exploration scale by PoWER's reward-weighted variance.
+        min_std_fraction: the adapted scale never falls below this fraction of the initial one.
+        memory: rollouts kept by PoWER; n_best: how many of them enter each update.
+    """
+
+    def __init__(self, primitives: DMP | dict, stimuli, bandwidth: float | Sequence[float],
+                 kappa: float = 1.0, xi: float = 1.0, weight_std: float = 20.0,
+                 offset_std: float = 0.03, learn_offsets: bool = True,
+                 adapt_exploration: bool = True, min_std_fraction: float = 0.1,
+                 memory: int = 200, n_best: int = 20):
+        super().__init__()
+        if isinstance(primitives, dict):
+            primitives = DMP(**primitives)
+        if not isinstance(primitives, DMP):
+            raise TypeError(f"primitives: expected a torchmi.DMP (batch_shape=(K,)) or its config "
+                            f"dict, got {type(primitives).__name__}")
+        if len(primitives.batch_shape) != 1:
+            raise ShapeError(f"primitives: expected a DMP with batch_shape=(K,), got batch_shape "
+                             f"{tuple(primitives.batch_shape)}")
+        self.primitives = primitives
+        # functional_call needs a forward(); this wrapper's forward is the DMP's rollout.
+        object.__setattr__(self, "_rollout", _Rollout(primitives))
+        K, D = primitives.batch_shape[0], primitives.n_dims
+        ref = primitives.weights
+        x = as_tensor(stimuli, "stimuli", dtype=ref.dtype, device=ref.device)
+        check_finite(x, "stimuli")
+        if x.ndim != 2 or x.shape[0] != K:
+            raise ShapeError(f"stimuli: expected shape ({K}, S), one stimulus per primitive, got "
+                             f"{tuple(x.shape)}")
+        h = as_tensor(bandwidth, "bandwidth", dtype=ref.dtype, device=ref.device)
+        h = h.expand(x.shape[1]).clone() if h.ndim == 0 else h
+        if h.shape != (x.shape[1],) or not bool((h > 0).all()):
+            raise ValueError(f"bandwidth: expected a positive number or shape ({x.shape[1]},), "
+                             f"got {bandwidth!r}")
+        self.n_primitives, self.n_dims, self.stimulus_dim = K, D, x.shape[1]
+        self.kappa = check_positive(kappa, "kappa")
+        self.xi = check_positive(xi, "xi", allow_zero=True)
+        self.weight_std = check_positive(weight_std, "weight_std", allow_zero=True)
+        self.offset_std = check_positive(offset_std, "offset_std", allow_zero=True)
+        self.learn_offsets = bool(learn_offsets)
+        self.adapt_exploration = bool(adapt_exploration)
+        self.min_std_fraction = check_positive(min_std_fraction, "min_std_fraction",
+                                               allow_zero=True)
+        self.register_buffer("stimuli", x.clone())
+        self.register_buffer("bandwidth", h)
+        self.goal_offset = nn.Parameter(torch.zeros(K, D, dtype=ref.dtype, device=ref.device))
+        # eqs. 2.59/2.60 accumulated over every trial seen; gamma follows from them (eq. 2.58).
+        self.register_buffer("resp_n", torch.zeros(K, dtype=ref.dtype, device=ref.device))
+        self.register_buffer("resp_s", torch.zeros(K, dtype=ref.dtype, device=ref.device))
+        self.register_buffer("gamma", torch.ones(K, dtype=ref.dtype, device=ref.device))
+        self.register_buffer("std", torch.tensor([self.weight_std, self.offset_std],
+                                                 dtype=ref.dtype, device=ref.device).repeat(K, 1))
+        self.power = PoWERMemory(K, self.n_params, memory=memory, n_best=n_best)
+
+    def config(self) -> dict:
+        """JSON-serialisable constructor arguments (``tm.save`` / ``tm.load``)."""
+        return {"primitives": self.primitives.config(), "stimuli": self.stimuli.tolist(),
+                "bandwidth": self.bandwidth.tolist(), "kappa": self.kappa, "xi": self.xi,
+                "weight_std": self.weight_std, "offset_std": self.offset_std,
+                "learn_offsets": self.learn_offsets, "adapt_exploration": self.adapt_exploration,
+                "min_std_fraction": self.min_std_fraction, "memory": self.power.memory,
+                "n_best": self.power.n_best}
+
+    # --------------------------------------------------------------------- parameters
+    @property
+    def n_params(self) -> int:
+        """``P = D*N + D``: forcing weights and goal offset of one primitive."""
+        return self.n_dims * self.primitives.n_basis + self.n_dims
+
+    def theta(self) -> Tensor:
+        """``(K, P)`` every primitive's parameter vector ``[w_i.flatten(), delta_i]``."""
+        K = self.n_primitives
+        return torch.cat([self.primitives.weights.reshape(K, -1), self.goal_offset], dim=-1)
+
+    @torch.no_grad()
+    def set_theta(self, theta: Tensor) -> None:
+        """Write ``(K, P)`` parameter vectors back into the weights and goal offsets."""
+        DN = self.n_dims * self.primitives.n_basis
+        self.primitives.weights.copy_(theta[:, :DN].reshape(self.primitives.weights.shape))
+        self.goal_offset.copy_(theta[:, DN:])
+
+    def _std_vector(self) -> Tensor:
+        """``(K, P)`` exploration standard deviation of every parameter."""
+        DN = self.n_dims * self.primitives.n_basis
+        off = self.std[:, 1:2] if self.learn_offsets else torch.zeros_like(self.std[:, 1:2])
+        return torch.cat([self.std[:, :1].expand(-1, DN), off.expand(-1, self.n_dims)], dim=-1)
+
+    def explore(self, x, generator: torch.Generator | None = None) -> Tensor:
+        """Gaussian exploration of the executed movement for stimuli ``x (J, S)``: ``(J, P)``.
+
+        One ``eps_j ~ N(0, diag(sigma_j^2))`` per trial, added to every primitive (so the gated
+        movement of eq. 2.56 is explored by exactly ``eps_j``, as in Muelling et al. 2010); the
+        scale ``sigma_j = sum_i g_i(x_j) sigma_i`` mixes the primitives' adapted scales.
+        """
+        std = self.gate(x) @ self._std_vector()                       # (J, P)
+        noise = torch.randn(std.shape, generator=generator, dtype=std.dtype, device=std.device)
+        return noise * std
+
+    # --------------------------------------------------------------------------- gate
+    def _check_stimulus(self, x) -> Tensor:
+        ref = self.stimuli
+        x = as_tensor(x, "x", dtype=ref.dtype, device=ref.device)
+        check_finite(x, "x")
+        check_last_dim(x, "x", self.stimulus_dim, "stimulus dimension")
+        return x
+
+    def log_kernel(self, x) -> Tensor:
+        """``log k(x - x_i)``, ``(..., S) -> (..., K)``: ``-sum_s (x_s - x_is)^2 / (2 h_s^2)``."""
+        x = self._check_stimulus(x)
+        d = (x[..., None, :] - self.stimuli) / self.bandwidth
+        return -0.5 * d.square().sum(-1)
+
+    def gate(self, x) -> Tensor:
+        """The gate of eq. 2.56, ``(..., S) -> (..., K)``: ``gamma_i k_i / sum_j gamma_j k_j``.
+
+        Computed in log space, so stimuli far from every ``x_i`` still get a proper gate (the
+        nearest primitive) instead of 0/0.
+        """
+        return torch.softmax(self.log_kernel(x) + self.gamma.log(), dim=-1)
+
+    # ------------------------------------------------------------------------ rollout
+    def rollouts(self, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
+                 eps: Tensor | None = None) -> Trajectory:
+        """Every primitive rolled out from ``y0`` to ``goal + delta_i`` in time ``tau``.
+
+        Args:
+            y0: ``(..., D)`` start (e.g. the arm's current end-effector position).
+            goal: ``(..., D)`` target (e.g. the predicted catch point).
+            tau: ``(...)`` movement durations in seconds.
+            eps: optional ``(..., P)`` exploration (from :meth:`explore`) added to every
+                primitive's parameters.
+
+        Returns:
+            :class:`Trajectory` with ``y``, ``yd``, ``ydd`` of shape ``(..., K, T, D)``.
+        """
+        DN = self.n_dims * self.primitives.n_basis
+        theta = self.theta()
+        if eps is not None:
+            if eps.ndim == 0 or eps.shape[-1] != self.n_params:
+                raise ShapeError(f"eps: expected shape (..., {self.n_params}), got "
+                                 f"{tuple(eps.shape)}")
+            theta = theta + eps[..., None, :]
+        weights = theta[..., :DN].reshape(*theta.shape[:-1], self.n_dims, -1)
+        ref = theta
+        y0 = as_tensor(y0, "y0", dtype=ref.dtype, device=ref.device)
+        goal = as_tensor(goal, "goal", dtype=ref.dtype, device=ref.device)
+        tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
+        goals = goal[..., None, :] + theta[..., DN:]
+        return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt)
+
+    def _rollout_with(self, weights: Tensor, y0: Tensor, goal: Tensor, tau: Tensor,
+                      n_steps: int | None, dt: float | None) -> Trajectory:
+        """``primitives.rollout`` with the weights replaced by ``weights (..., K, D, N)``."""
+        return functional_call(self._rollout, {"dmp.weights": weights},
+                               kwargs={"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps,
+                                       "dt": dt})
+
+    def plan(self, x, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
+             eps: Tensor | None = None) -> MoMPPlan:
+        """Gated movement for stimuli ``x`` (eq. 2.56).
+
+        Args:
+            x: ``(..., S)`` stimuli; y0, goal ``(..., D)``; tau ``(...)``; eps ``(..., P)``.
+
+        Returns:
+            :class:`MoMPPlan` with the executed movement ``(..., T, D)``, the K primitives'
+            trajectories ``(..., K, T, D)`` and the gate ``(..., K)``.
+        """
+        g = self.gate(x)
+        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps)
+        w = g[..., :, None, None]
+
+        def mix(v: Tensor) -> Tensor:
+            return (w * v).sum(-3)
+
+        movement = Trajectory(t=each.t, y=mix(each.y), yd=mix(each.yd), ydd=mix(each.ydd))
+        return MoMPPlan(movement=movement, primitives=each, gate=g)
+
+    # ----------------------------------------------------------------------- learning
+    @torch.no_grad()
+    def update_responsibilities(self, x, rewards, weight=None) -> Tensor:
+        """Responsibility update, eqs. 2.58-2.60, accumulated over all trials seen so far.
+
+        ``n_i += sum_t g_i(x_t)``, ``s_i += sum_t g_i(x_t) r_t`` with the gate ``g`` under the
+        current ``gamma``, then ``gamma_i = exp(kappa (s_i - n_i) / (xi n_i + 1))``.
+
+        Args:
+            x: ``(J, S)`` stimuli of J trials; rewards: ``(J,)`` in [0, 1];
+            weight: optional ``(J,)`` trial weights (e.g. a lower weight for imagined trials).
+
+        Returns:
+            the new ``gamma`` ``(K,)``.
+        """
+        r = self._check_rewards(rewards, "rewards")
+        g = self.gate(x)
+        if g.shape[:-1] != r.shape:
+            raise ShapeError(f"x and rewards: expected x (J, S) with rewards (J,), got x "
+                             f"{tuple(g.shape[:-1])} and rewards {tuple(r.shape)}")
+        if weight is not None:
+            g = g * self._check_weight(weight, r)[..., None]
+        self.resp_n += g.sum(0)
+        self.resp_s += (g * r[..., None]).sum(0)
+        self.gamma.copy_(torch.exp(self.kappa * (self.resp_s - self.resp_n)
+                                   / (self.xi * self.resp_n + 1.0)))
+        return self.gamma.clone()
+
+    @torch.no_grad()
+    def update(self, x, eps: Tensor, rewards, shares: Tensor | None = None,
+               weight=None, responsibilities: bool = True) -> dict:
+        """One learning step from J trials: PoWER on the parameters and the responsibilities.
+
+        Args:
+            x: ``(J, S)`` the trials' stimuli.
+            eps: ``(J, P)`` the exploration each trial used (from :meth:`explore`).
+            rewards: ``(J,)`` in [0, 1].
+            shares: ``(J, K)`` each primitive's share of each trial; default: the gate at ``x``
+                (pass a one-hot when a pre-selection executed a single primitive).
+            weight: optional ``(J,)`` trial weights (real vs imagined trials).
+            responsibilities: also run :meth:`update_responsibilities`.
+
+        Returns:
+            a dict of statistics: mean reward, mean exploration scale of weights and offsets.
+        """
+        r = self._check_rewards(rewards, "rewards")
+        x = self._check_stimulus(x)
+        if shares is None:
+            shares = self.gate(x)
+        w = r if weight is None else r * self._check_weight(weight, r)
+        theta = self.theta()
+        if eps.shape != (r.shape[0], self.n_params):
+            raise ShapeError(f"eps: expected shape ({r.shape[0]}, {self.n_params}), got "
+                             f"{tuple(eps.shape)}")
+        self.power.add(theta + eps[:, None, :], shares, w)
+        new_theta, var, ok = self.power.update(theta)
+        self.set_theta(new_theta)
+        if self.adapt_exploration:
+            DN = self.n_dims * self.primitives.n_basis
+            init = torch.tensor([self.weight_std, self.offset_std], dtype=var.dtype,
+                                device=var.device)
+            # One scale per block: the weight block's variance averaged over its D*N entries.
+            block = torch.stack([var[:, :DN].mean(-1), var[:, DN:].mean(-1)], dim=-1).sqrt()
+            block = torch.maximum(block, self.min_std_fraction * init)
+            block = torch.minimum(block, init)
+            self.std.copy_(torch.where(ok[:, None], block, self.std))
+        if responsibilities:
+            self.update_responsibilities(x, r, weight)
+        return {"reward": float(r.mean()), "weight_std": float(self.std[:, 0].mean()),
+                "offset_std": float(self.std[:, 1].mean())}
+
+    # ------------------------------------------------------------------------ checks
+    def _check_rewards(self, rewards, name: str) -> Tensor:
+        r = as_tensor(rewards, name, dtype=self.stimuli.dtype, device=self.stimuli.device)
+        check_finite(r, name)
+        if r.ndim != 1:
+            raise ShapeError(f"{name}: expected shape (J,), got {tuple(r.shape)}")
+        if bool(((r < 0) | (r > 1)).any()):
+            raise ValueError(f"{name}: expected rewards in [0, 1] (eq. 2.58), got range "
+                             f"[{float(r.min()):.3g}, {float(r.max()):.3g}]")
+        return r
+
+    def _check_weight(self, weight, r: Tensor) -> Tensor:
+        w = as_tensor(weight, "weight", dtype=r.dtype, device=r.device)
+        w = w.expand_as(r) if w.ndim == 0 else w
+        check_finite(w, "weight")
+        if w.shape != r.shape or bool((w < 0).any()):
+            raise ValueError(f"weight: expected non-negative trial weights of shape "
+                             f"{tuple(r.shape)}, got {tuple(w.shape)}")
+        return w
+

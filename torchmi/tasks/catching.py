@@ -1,0 +1,321 @@
+"""The ball-catching task (seed §4.2.2, §5.4): observe a throw, predict, plan, execute, reward.
+
+Geometry (DESIGN.md): balls fly in 3-D (world frame, z up); the planar arm works in the vertical
+plane ``y = 0`` with its base at the origin, and its 2-D coordinates are (world x, world z). A ball
+is caught where its flight crosses that plane, at the crossing time.
+
+One episode, batched over ``n`` throws:
+
+1. ``world.throw(n)`` (physical world, recorded throws or :class:`torchmi.Imagination`);
+2. the robot sees the samples with ``t <= observe_time`` and predicts where and when the flight
+   crosses the plane (:class:`torchmi.BallRegression` by default, or a :class:`torchmi.WorldModel`);
+3. the MoMP plans a movement from the arm's rest position to the predicted catch point, lasting
+   until the predicted catch time (stimulus = predicted catch point);
+4. with ``preselect=True`` every primitive is first rolled out "in the mind" through the arm's
+   kinematics; those that collide or leave the reachable set are discarded and the shortest
+   remaining one is executed (seed §5.4.2, Fig. 5.15);
+5. the movement is converted to joint space with the arm's IK and checked for collisions;
+6. reward ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the end effector and the
+   ball at the true crossing time; 0 on a collision or an unreachable plan. Arriving late is a
+   miss by construction: at the crossing time a late arm is still on its way.
+
+Throws whose true flight never crosses the reachable part of the plane (after the observation
+window) are reported in ``info.catchable`` and get reward 0; they are not the policy's failures,
+so success rates and learning use only the catchable ones.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .._validation import check_int, check_positive
+from ..momp import MoMP
+from ..robot import Obstacle, PlanarArm, collides, path_length
+from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
+
+
+@dataclass
+class CatchInfo:
+    """What happened in a batch of ``n`` catching episodes (all tensors have ``n`` rows).
+
+    Attributes:
+        balls: the thrown balls.
+        catchable: ``(n,)`` the true flight crosses the reachable annulus after the observation.
+        stimulus: ``(n, 2)`` the MoMP's stimulus (the predicted catch point, arm coordinates).
+        predicted_point, predicted_time: ``(n, 2)``, ``(n,)`` the prediction.
+        true_point, true_time: ``(n, 2)``, ``(n,)`` the true crossing (zeros/inf if none).
+        hand: ``(n, 2)`` end-effector position at the true crossing time.
+        distance: ``(n,)`` hand-to-ball distance at the crossing time (inf if not catchable).
+        collided: ``(n,)`` the executed movement hits an obstacle.
+        unreachable: ``(n,)`` the prediction or the movement leaves the reachable set.
+        success: ``(n,)`` catchable and reward above the task's ``success_threshold``.
+        tau: ``(n,)`` the planned movement durations (predicted catch time minus observe time).
+        eps: ``(n, P)`` the exploration used (None without exploration).
+        shares: ``(n, K)`` each primitive's share of the executed movement (the gate, or one-hot
+            of the pre-selected primitive).
+        chosen: ``(n,)`` the pre-selected primitive (-1: none was free, the gated movement ran;
+            None without pre-selection).
+        movement: ``(n, T, 2)`` the executed task-space movement at normalised times
+            ``s_k = k * phase_step`` (world time ``observe_time + s_k * tau``);
+            ``q``: ``(n, T, n_joints)`` the joint trajectory.
+    """
+
+    balls: BallTrajectories
+    catchable: Tensor
+    stimulus: Tensor
+    predicted_point: Tensor
+    predicted_time: Tensor
+    true_point: Tensor
+    true_time: Tensor
+    hand: Tensor
+    distance: Tensor
+    collided: Tensor
+    unreachable: Tensor
+    success: Tensor
+    tau: Tensor
+    eps: Tensor | None
+    shares: Tensor
+    chosen: Tensor | None
+    movement: Tensor
+    q: Tensor
+
+    def success_rate(self) -> float:
+        """Share of the catchable throws that were caught (NaN if none was catchable)."""
+        n = int(self.catchable.sum())
+        return float(self.success[self.catchable].float().mean()) if n else float("nan")
+
+
+class CatchingTask:
+    """Catch balls thrown by ``world`` with a planar arm and a MoMP.
+
+    Args:
+        arm: the planar arm (base at the origin of the plane ``y = 0``).
+        world: anything with ``throw(n, generator=) -> BallTrajectories``.
+        obstacles: obstacles in the arm's plane (a scene is a few tensors).
+        observe_time: seconds of flight the robot sees before it moves.
+        predictor: ``"regression"`` (a fresh :class:`BallRegression` per batch, seed §5.1.1) or a
+            fitted :class:`WorldModel`.
+        rest: ``(2,)`` the end effector's start position, arm coordinates.
+        reward_sigma: distance scale of the reward, metres (roughly the hand's radius).
+        success_threshold: a catch counts as a success when the reward exceeds it
+            (0.5 means ``d < 1.18 sigma``).
+        control_dt: time step of the catch-point prediction grid, seconds.
+        phase_step: sampling step of planned movements in normalised time (1 = the duration).
+        plan_span: how far (in durations) movements are sampled; the hand holds its last
+            sample after that.
+        min_duration: shortest movement the arm can make, seconds (earlier predicted catches
+            are planned with this duration, and so arrive late).
+        preselect: imagined pre-selection of a free, short primitive before execution.
+        link_radius: thickness of the links for the collision check.
+        elbow: IK branch used to execute the movement.
+    """
+
+    def __init__(self, arm: PlanarArm, world, obstacles: Obstacle | Sequence[Obstacle] = (),
+                 observe_time: float = 0.25, predictor: str | WorldModel = "regression",
+                 rest: Sequence[float] = (1.2, 0.3), reward_sigma: float = 0.05,
+                 success_threshold: float = 0.5, control_dt: float = 0.01,
+                 phase_step: float = 0.02, plan_span: float = 2.0,
+                 min_duration: float = 0.1, preselect: bool = False, link_radius: float = 0.0,
+                 elbow: str = "down"):
+        if not hasattr(world, "throw"):
+            raise TypeError(f"world: expected an object with throw(n, generator=), got "
+                            f"{type(world).__name__}")
+        if not (predictor == "regression" or isinstance(predictor, WorldModel)):
+            raise ValueError(f"predictor: expected 'regression' or a WorldModel, got {predictor!r}")
+        self.arm = arm
+        self.world = world
+        self.obstacles = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
+        self.observe_time = check_positive(observe_time, "observe_time")
+        self.predictor = predictor
+        self.rest = torch.as_tensor(rest, dtype=torch.get_default_dtype())
+        if self.rest.shape != (2,) or not bool(arm.reachable(self.rest)):
+            raise ValueError(f"rest: expected a reachable 2-D point, got {list(rest)!r}")
+        self.reward_sigma = check_positive(reward_sigma, "reward_sigma")
+        self.success_threshold = float(success_threshold)
+        self.control_dt = check_positive(control_dt, "control_dt")
+        self.phase_step = check_positive(phase_step, "phase_step")
+        self.plan_span = check_positive(plan_span, "plan_span")
+        self.min_duration = check_positive(min_duration, "min_duration")
+        self.preselect = bool(preselect)
+        self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
+        self.elbow = elbow
+
+    # ----------------------------------------------------------------------- perception
+    def predict_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
+        """Predicted crossing of the arm's plane from the observed part of each flight.
+
+        Returns:
+            ``point (n, 2)`` in arm coordinates, ``time (n,)`` and ``ok (n,)`` (the predicted
+            crossing exists, lies in the reachable annulus and after the observation).
+        """
+        times = balls.times                                             # (n, T)
+        seen = balls.mask & (times <= self.observe_time + 1e-9)
+        T_obs = int(seen.any(0).nonzero().max()) + 1 if bool(seen.any()) else 1
+        t_obs, p_obs, m_obs = times[:, :T_obs], balls.pos[:, :T_obs], seen[:, :T_obs]
+        horizon = float(balls.end_times.max()) + 0.5
+        t_q = torch.arange(self.observe_time, horizon, self.control_dt / 2,
+                           dtype=balls.pos.dtype, device=balls.pos.device)
+        if self.predictor == "regression":
+            pred = BallRegression().to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q)
+        else:
+            pred = self.predictor.predict(t_obs, p_obs, t_q, mask=m_obs)
+        cp = catch_point(t_q, pred, **self._plane())
+        return cp.point[..., [0, 2]], cp.time, cp.reachable
+
+    def true_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
+        """True crossing of every flight: ``point (n, 2)``, ``time (n,)``, ``catchable (n,)``."""
+        after = balls.mask & (balls.times >= self.observe_time)
+        cp = catch_point(balls.times, balls.pos, after, **self._plane())
+        catchable = cp.reachable & (cp.time >= self.observe_time + self.min_duration)
+        return cp.point[..., [0, 2]], cp.time, catchable
+
+    def _plane(self) -> dict:
+        """The arm's plane ``y = 0`` through its base, and its reachable annulus."""
+        bx, bz = (float(v) for v in self.arm.base)
+        r_min, r_max = self.arm.reach
+        return {"base": (bx, 0.0, bz), "r_min": r_min, "r_max": r_max}
+
+    # ------------------------------------------------------------------------- episodes
+    def run(self, policy: MoMP, n: int, generator: torch.Generator | None = None,
+            explore: bool = False, balls: BallTrajectories | None = None
+            ) -> tuple[Tensor, CatchInfo]:
+        """Run ``n`` catching episodes at once.
+
+        Args:
+            policy: the mixture of movement primitives.
+            n: number of throws.
+            generator: randomness of the throws and of the exploration.
+            explore: add the policy's Gaussian exploration (for PoWER).
+            balls: optional throws to use instead of ``world.throw(n)`` (e.g. a fixed
+                evaluation set); ``n`` must then equal ``len(balls)``.
+
+        Returns:
+            ``rewards (n,)`` in [0, 1] and a :class:`CatchInfo`.
+        """
+        check_int(n, "n")
+        if balls is None:
+            balls = self.world.throw(n, generator=generator)
+        elif len(balls) != n:
+            raise ValueError(f"balls: expected {n} throws (n), got {len(balls)}")
+        ref = policy.stimuli
+        balls = balls.to(dtype=ref.dtype, device=ref.device)
+        with torch.no_grad():
+            return self._episodes(policy, balls, generator, explore)
+
+    def _episodes(self, policy: MoMP, balls: BallTrajectories, generator, explore: bool
+                  ) -> tuple[Tensor, CatchInfo]:
+        n = len(balls)
+        ref = policy.stimuli
+        p_pred, t_pred, pred_ok = self.predict_catch(balls)
+        p_true, t_true, catchable = self.true_catch(balls)
+        t0 = self.observe_time
+        # Where no crossing is predicted, aim at the rest position (the plan is then unreachable
+        # by definition and scores 0); durations are at least min_duration.
+        rest = self.rest.to(ref)
+        goal = torch.where(pred_ok[:, None], p_pred, rest.expand(n, 2))
+        tau = torch.where(pred_ok, t_pred - t0, torch.full_like(t_pred, self.min_duration))
+        tau = tau.clamp_min(self.min_duration)
+        t_end = torch.where(catchable, t_true, torch.zeros_like(t_true))
+        eps = policy.explore(goal, generator=generator) if explore else None
+        # Plan in the movement's normalised time s = (t - t0) / tau on one shared grid: a DMP
+        # started at rest satisfies y(t; tau) = y(t / tau; 1) exactly, so all n durations share
+        # one set of basis responses. Past s = plan_span the primitive has converged.
+        n_steps = int(round(self.plan_span / self.phase_step)) + 1
+        plan = policy.plan(goal, rest, goal, torch.ones((), dtype=tau.dtype, device=tau.device),
+                           n_steps=n_steps,
+                           dt=self.phase_step, eps=eps)
+        movement, shares, chosen = plan.movement.y, plan.gate, None
+        if self.preselect:
+            movement, shares, chosen = self._preselect(plan.primitives.y, movement, shares)
+        unreachable = ~pred_ok | ~self.arm.reachable(movement).all(-1)
+        q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
+        collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
+            if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)
+        s_catch = ((t_end - t0) / tau).clamp(0, self.plan_span)
+        hand = _sample_at(movement, s_catch / self.phase_step)
+        distance = torch.where(catchable, (hand - p_true).norm(dim=-1),
+                               torch.full_like(t_true, float("inf")))
+        reward = torch.exp(-0.5 * (distance / self.reward_sigma).square())
+        reward = torch.where(catchable & ~collided & ~unreachable, reward,
+                             torch.zeros_like(reward))
+        info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=p_pred,
+                         predicted_time=t_pred, true_point=p_true, true_time=t_true, hand=hand,
+                         distance=distance, collided=collided, unreachable=unreachable,
+                         success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
+                         shares=shares, chosen=chosen, movement=movement, q=q)
+        return reward, info
+
+    def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
+                 generator: torch.Generator | None = None, weight: float = 1.0) -> list[dict]:
+        """Learn by trial and error: ``n_trials`` explored episodes, a PoWER update per batch.
+
+        Each batch of ``batch_size`` throws is run with exploration, and the catchable ones update
+        the policy (:meth:`MoMP.update`, credit by the executed shares). ``weight`` scales the
+        trials' returns in PoWER and the responsibility update (e.g. for imagined trials).
+
+        Returns:
+            one dict per batch: ``trials`` (run), ``catchable``, ``reward`` (mean over the
+            catchable ones) and ``success`` (their success rate).
+        """
+        check_int(n_trials, "n_trials")
+        check_int(batch_size, "batch_size")
+        check_positive(weight, "weight", allow_zero=True)
+        stats = []
+        for start in range(0, n_trials, batch_size):  # sequential by nature: learn, then act
+            n = min(batch_size, n_trials - start)
+            reward, info = self.run(policy, n, generator=generator, explore=True)
+            c = info.catchable
+            if bool(c.any()) and weight > 0:
+                policy.update(info.stimulus[c], info.eps[c], reward[c], shares=info.shares[c],
+                              weight=torch.full_like(reward[c], weight))
+            stats.append({"trials": n, "catchable": int(c.sum()),
+                          "reward": float(reward[c].mean()) if bool(c.any()) else float("nan"),
+                          "success": info.success_rate()})
+        return stats
+
+    def _into_reach(self, y: Tensor) -> Tensor:
+        """Points projected radially into the reachable annulus (so IK of a bad plan is defined)."""
+        base = self.arm.base.to(y)
+        d = y - base
+        r = d.norm(dim=-1, keepdim=True)
+        r_min, r_max = self.arm.reach
+        margin = 1e-6 * max(r_max, 1.0)
+        r_new = r.clamp(r_min + margin, r_max - margin)
+        unit = torch.where(r > 0, d / r.clamp_min(1e-12), torch.ones_like(d) / 2 ** 0.5)
+        return base + unit * r_new
+
+    def _preselect(self, candidates: Tensor, gated: Tensor, gate: Tensor
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+        """Shortest free primitive per throw (seed §5.4.2); the gated movement if none is free.
+
+        ``candidates (n, K, T, 2)`` are the primitives' own movements rolled out in the mind.
+        """
+        n, K = candidates.shape[:2]
+        reach = self.arm.reachable(candidates).all(-1)
+        q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
+        hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
+            if self.obstacles else torch.zeros_like(reach)
+        free = reach & ~hit
+        length = torch.where(free, path_length(candidates), torch.full_like(gate, float("inf")))
+        best = length.argmin(-1)
+        any_free = free.any(-1)
+        chosen = torch.where(any_free, best, torch.full_like(best, -1))
+        pick = candidates[torch.arange(n, device=best.device), best]
+        movement = torch.where(any_free[:, None, None], pick, gated)
+        onehot = torch.nn.functional.one_hot(best, K).to(gate)
+        shares = torch.where(any_free[:, None], onehot, gate)
+        return movement, shares, chosen
+
+
+def _sample_at(y: Tensor, index: Tensor) -> Tensor:
+    """Linear interpolation of ``y (n, T, D)`` at fractional step ``index (n,)`` (clamped)."""
+    T = y.shape[-2]
+    index = index.clamp(0, T - 1)
+    lo = index.floor().long().clamp(max=T - 2)
+    frac = (index - lo.to(index))[:, None]
+    rows = torch.arange(y.shape[0], device=y.device)
+    return y[rows, lo] * (1 - frac) + y[rows, lo + 1] * frac

@@ -1,0 +1,78 @@
+"""Ready-made pieces of the catching experiment: the arm, its primitives and an obstacle scene."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+from ..dmp import DMP
+from ..dmp.examples import REACHING_NAMES, reaching_demos
+from ..momp import MoMP
+from ..robot import Circle, PlanarArm
+
+#: End-effector rest position of the default scene (arm coordinates: world x, world z).
+REST = (1.2, 0.3)
+
+
+def default_arm() -> PlanarArm:
+    """The seed's planar 2-link arm (§5.4.3) with links 1.0 m and 0.8 m (reach 0.2-1.8 m)."""
+    return PlanarArm((1.0, 0.8))
+
+
+def obstacle_scene() -> list[Circle]:
+    """One round obstacle (centre (0.6, 0.9), radius 0.1 m) between the rest pose and the upper
+    part of the workspace: it blocks the straight path to many catch points, and often the links,
+    so choosing among the primitives matters (seed §5.4.1)."""
+    return [Circle(torch.tensor([[0.6, 0.9]]), torch.tensor([0.1]))]
+
+
+def catch_stimuli(radius: float = 1.05, angles_deg: Sequence[float] = (40.0, 90.0, 140.0)
+                  ) -> torch.Tensor:
+    """Catch points ``(G, 2)`` on an arc around the arm base, where primitives are demonstrated."""
+    a = torch.deg2rad(torch.tensor([float(v) for v in angles_deg]))
+    return torch.stack([radius * torch.cos(a), radius * torch.sin(a)], dim=-1)
+
+
+def catching_momp(rest: Sequence[float] = REST, stimuli: torch.Tensor | None = None,
+                  n_basis: int = 20, bandwidth: float = 0.4, bump: float = 0.3,
+                  wave_amplitude: float = 0.1, n_waves: int = 2, weight_std: float = 5.0,
+                  offset_std: float = 0.03, **momp_kwargs) -> MoMP:
+    """A MoMP of the three demonstration shapes (sine, parabolic, linear; seed Fig. 5.14) imitated
+    towards each of ``G`` catch points: ``K = 3 G`` primitives in one batched DMP.
+
+    The DMPs use the seed's feature scaling (shape-preserving generalisation, §5.3.1), so each
+    shape rotates and scales towards whatever catch point it is sent to. The stimulus of each
+    primitive is the catch point it was demonstrated for.
+
+    Args:
+        rest: start of every demonstration (the arm's rest position).
+        stimuli: ``(G, 2)`` demonstration goals; default :func:`catch_stimuli`.
+        n_basis: basis functions per DMP.
+        bandwidth: the gate's kernel width (m).
+        bump, wave_amplitude, n_waves: shape of the parabolic and sine demonstrations.
+        weight_std, offset_std: initial PoWER exploration of weights and goal offsets.
+        **momp_kwargs: passed on to :class:`MoMP` (``kappa``, ``xi``, ``memory`` ...).
+    """
+    goals = catch_stimuli() if stimuli is None else torch.as_tensor(stimuli)
+    # With feature scaling a primitive rolled out to any goal is its demonstration rotated and
+    # scaled, so one demonstration per shape serves every stimulus: imitate it once per copy.
+    t, demo = reaching_demos(start=tuple(rest), goal=tuple(goals.mean(0).tolist()), T=201,
+                             duration=1.0, bump=bump, wave_amplitude=wave_amplitude,
+                             n_waves=n_waves)
+    y = demo.repeat(len(goals), 1, 1)                                   # (G * 3, T, 2)
+    dmp = DMP(2, n_basis, feature_scaling=True, batch_shape=(y.shape[0],))
+    dmp.imitate(y, dt=float(t[1] - t[0]))
+    stim = goals.repeat_interleave(len(REACHING_NAMES), dim=0).to(y)
+    return MoMP(dmp, stim, bandwidth, weight_std=weight_std, offset_std=offset_std,
+                **momp_kwargs)
+
+
+def primitive_names(momp: MoMP) -> list[str]:
+    """Human-readable names (shape @ stimulus angle) of a :func:`catching_momp`'s primitives."""
+    out = []
+    for k, s in enumerate(momp.stimuli.tolist()):
+        angle = math.degrees(math.atan2(s[1], s[0]))
+        out.append(f"{REACHING_NAMES[k % len(REACHING_NAMES)]}@{angle:.0f}deg")
+    return out
