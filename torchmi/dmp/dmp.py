@@ -142,12 +142,15 @@ class DMP(LinearPrimitive):
                 ``self.history``).
             yd, ydd: optional velocities/accelerations of the demo (same shape); central
                 differences otherwise.
-            rest: every method also fits the goal held at rest for ``rest * tau`` after the
-                demo's end (forcing target 0 there, residuals weighted by ``REST_WEIGHT``). The
-                last kernels are barely excited by the decayed gate and their weights are
-                otherwise ill-determined; pinning the extrapolated forcing lets the primitive
-                settle on its goal (rest-to-rest demo, 50 kernels: goal error at ``1.5 tau``
-                3e-5 per unit of ``g - y0`` instead of 7e-3; reproduction unchanged).
+            rest: the closed-form fits also see a tail of ``rest * tau`` after the demo's end
+                where the learned term ``phi . w`` is held at its final value (in a dimension
+                that ends at rest, ``tau |yd(T)|`` below 1 % of its range: forcing 0, the goal
+                held at rest), residuals weighted by
+                ``REST_WEIGHT``. The last kernels are barely excited by the decayed gate and
+                their weights are otherwise ill-determined; pinning the extrapolated forcing
+                lets the primitive settle on its goal (rest-to-rest demo, 50 kernels: goal
+                error at ``1.5 tau`` 3e-5 per unit of ``g - y0`` instead of 7e-3; reproduction
+                unchanged).
                 ``rest=0`` fits the demo alone.
 
         Returns ``self``. All demos are fitted in one batched solve (no loop over demos or
@@ -162,19 +165,22 @@ class DMP(LinearPrimitive):
         with torch.no_grad():
             self._store_demo(y0, goal, tau, dt, n_t)
             n_rest = int(round(rest * (n_t - 1)))
-            held = goal[..., None, :].expand(*goal.shape[:-1], n_rest, self.n_dims)
-            y = torch.cat([y, held], dim=-2)
-            yd = torch.cat([yd, torch.zeros_like(held)], dim=-2)
-            ydd = torch.cat([ydd, torch.zeros_like(held)], dim=-2)
             s = torch.arange(n_t + n_rest, dtype=y.dtype, device=y.device) / (n_t - 1)
             x, gate = self.phase.value(s), self.phase.gate(s)
             # forcing target, eq. 2.8 (z = tau * yd)
             f_target = tau ** 2 * ydd - self.alpha_z * (self.beta_z * (goal[..., None, :] - y)
                                                         - tau * yd)
+            # tail: the learned term held at its final value (F ~ gate there), or F = 0 (the
+            # goal held at rest) where the demo ends at rest, whose numerically differentiated
+            # end value is noise amplified by 1 / gate
+            span = y.amax(-2, keepdim=True) - y.amin(-2, keepdim=True)
+            moving = (tau * yd[..., -1:, :]).abs() > 1e-2 * span
+            ratio = (gate[n_t:] / gate[n_t - 1])[:, None]
+            f_target = torch.cat([f_target, torch.where(moving, f_target[..., -1:, :], 0.0)
+                                  * ratio], dim=-2)
             amp = goal - y0
             if self.formulation == "ijspeert":
-                spread = (y.amax(-2) - y.amin(-2)).clamp_min(1.0)
-                eps = 1e-6 * spread
+                eps = 1e-6 * span[..., 0, :].clamp_min(1.0)
                 if bool((amp.abs() < eps).any()):
                     warnings.warn("imitate: goal == start in some dimension; the 'ijspeert' "
                                   "forcing term scales with (g - y0), so its amplitude was "
