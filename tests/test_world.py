@@ -14,6 +14,15 @@ def gen(seed=0):
     return torch.Generator().manual_seed(seed)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: intra-op threads only add overhead (and contention on a shared machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # ---------------------------------------------------------------- physics
 def test_dragfree_matches_parabola():
     ph = tm.BallPhysics(drag=0.0, noise_std=0.0, dtype=torch.float64)
@@ -149,6 +158,49 @@ def test_bad_inputs():
         tm.BallTrajectories(torch.zeros(3), torch.full((1, 3, 3), math.nan))
 
 
+def test_regression_curves_settings_on_simulated_throws():
+    kw = dict(noise_std=0.0, dtype=torch.float64)
+    free = tm.BallPhysics(drag=0.0, **kw).throw(12, generator=gen(4))
+    out = tm.regression_curves(free, ks=[3, 10, 40], generator=gen(0))
+    assert out["last_error"].shape == (3, 3) and out["rmse_per_throw"].shape == (3, 12, 3)
+    assert out["count"].tolist() == [12, 12, 12]
+    # a noise-free parabola: A is exact from 3 points, and so is C (gravity is shared)
+    assert out["last_error"][[0, 2]].max() < 1e-6 and out["rmse"][[0, 2]].max() < 1e-6
+    assert (out["last_error"][1] > 1e-3).all()
+    drag = tm.BallPhysics(drag=0.1, **kw).throw(12, generator=gen(4))
+    out = tm.regression_curves(drag, ks=[5, 15, 40, 80], generator=gen(0))
+    a, b = out["last_error"][0], out["last_error"][1]
+    assert (a.diff() < 0).all() and (out["rmse"][0].diff() < 0).all()
+    assert (b > a).all() and (out["rmse"][1] > out["rmse"][0]).all()
+    per_axis = out["last_error_axis"][0]
+    assert (per_axis.norm(dim=-1) <= a + 1e-12).all()   # mean |e_d| per axis vs mean |e|
+
+
+def test_regression_curves_on_real_arcs():
+    real = tm.jugglebot_throws(dtype=torch.float64)
+    out = tm.regression_curves(real, ks=[3, 5, 20, 100], generator=gen(0))
+    short = real.lengths <= 100
+    assert int(out["count"][-1]) == int((~short).sum()) and bool(short.any())
+    assert out["last_error_per_throw"][:, short, -1].isnan().all()
+    a, b, c = out["last_error"]
+    assert a[0] > a[-1] and (b > a).all()
+    assert (c[:2] < 0.5 * a[:2]).all()    # learned gravity helps most when few points are seen
+    with pytest.raises(ValueError, match="ks"):
+        tm.regression_curves(real, ks=[2])
+
+
+def test_estimate_state_recovers_release_state():
+    ph = tm.BallPhysics(drag=0.1, noise_std=0.0, dtype=torch.float64)
+    b = ph.throw(20, generator=gen(4))
+    wm = tm.WorldModel(kind="ballistic", drag=0.1, dt=0.01).double()
+    obs = b.head(0.3)
+    true = torch.cat([b.pos[:, 0], b.vel[:, 0]], -1)
+    s0, _ = wm.estimate_state(obs.times, obs.pos, obs.mask, n_iter=0)
+    s3, t0 = wm.estimate_state(obs.times, obs.pos, obs.mask)
+    assert (s0 - true).abs().max() > 1e-2 and (s3 - true).abs().max() < 1e-5
+    assert torch.equal(t0, torch.zeros(20, dtype=torch.float64))
+
+
 # ---------------------------------------------------------------- world models
 @pytest.fixture(scope="module")
 def sim():
@@ -174,7 +226,6 @@ def test_graybox_beats_dragfree_ballistic(sim):
     assert torch.equal(wm.rollout(s0, 20), wm2.rollout(s0, 20))
 
 
-@pytest.mark.slow
 def test_ensemble_beats_dragfree_and_spread_grows_far_away(sim):
     train, test = sim
     train, test = train.to(torch.float32), test.to(torch.float32)

@@ -5,6 +5,7 @@ The physical world (:class:`BallPhysics`), recorded throws (:class:`BallTrajecto
 ``throw(n, generator=None) -> BallTrajectories`` (DESIGN.md, thesis Fig. 4.5 vs 4.6).
 """
 
+from .experiments import regression_curves
 from .imagination import Imagination
 from .io import jugglebot_throws, load_throws
 from .model import WorldModel
@@ -13,4 +14,5 @@ from .regression import BallRegression, CatchPoint, catch_point
 from .trajectories import BallTrajectories
 
 __all__ = ["AimedRelease", "BallPhysics", "BallRegression", "BallTrajectories", "CatchPoint",
-           "Imagination", "WorldModel", "catch_point", "jugglebot_throws", "load_throws"]
+           "Imagination", "WorldModel", "catch_point", "jugglebot_throws", "load_throws",
+           "regression_curves"]

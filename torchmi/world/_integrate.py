@@ -7,11 +7,40 @@ from collections.abc import Callable
 import torch
 
 Accel = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+Deriv = Callable[[torch.Tensor], torch.Tensor]
+
+
+def rk4(deriv: Deriv, state0: torch.Tensor, n_steps: int, dt: float,
+        substeps: int = 1) -> torch.Tensor:
+    """Classical RK4 for ``x' = deriv(x)`` returning every sample, ``(..., T, D)``.
+
+    ``state0 (..., D)`` is the state at ``t = 0``; samples at ``t_k = k * dt`` for
+    ``k = 0..n_steps-1``, each interval split into ``substeps`` steps. Written with fused
+    ``add(..., alpha=)`` on the whole state so that a backward pass through it stays short.
+    """
+    h = dt / substeps
+    x = state0
+    out = [state0]
+    for i in range((n_steps - 1) * substeps):
+        k1 = deriv(x)
+        k2 = deriv(torch.add(x, k1, alpha=0.5 * h))
+        k3 = deriv(torch.add(x, k2, alpha=0.5 * h))
+        k4 = deriv(torch.add(x, k3, alpha=h))
+        x = torch.add(x, torch.add(torch.add(k1, torch.add(k2, k3), alpha=2.0), k4),
+                      alpha=h / 6.0)
+        if (i + 1) % substeps == 0:
+            out.append(x)
+    return torch.stack(out, -2)
+
+
+def second_order(accel: Accel) -> Deriv:
+    """``x = (p, v)`` -> ``x' = (v, a(p, v))`` for ``p, v (..., 3)``."""
+    return lambda x: torch.cat([x[..., 3:], accel(x[..., :3], x[..., 3:])], -1)
 
 
 def rk4_rollout(accel: Accel, state0: torch.Tensor, n_steps: int, dt: float,
                 substeps: int = 1) -> torch.Tensor:
-    """Integrate ``state = (p, v)`` with classical RK4 and return every sample.
+    """Integrate ``state = (p, v)`` of ``p'' = accel(p, v)`` with RK4 and return every sample.
 
     Args:
         accel: ``a(p, v) -> (..., 3)`` for ``p, v`` of shape ``(..., 3)``.
@@ -23,18 +52,7 @@ def rk4_rollout(accel: Accel, state0: torch.Tensor, n_steps: int, dt: float,
         ``(..., T, 6)`` states. RK4 is exact for polynomial flights up to degree 4, so the
         drag-free parabola is reproduced to rounding error.
     """
-    h = dt / substeps
-    p, v = state0[..., :3], state0[..., 3:]
-    out = [state0]
-    for _ in range((n_steps - 1) * substeps):
-        k1p, k1v = v, accel(p, v)
-        k2p, k2v = v + 0.5 * h * k1v, accel(p + 0.5 * h * k1p, v + 0.5 * h * k1v)
-        k3p, k3v = v + 0.5 * h * k2v, accel(p + 0.5 * h * k2p, v + 0.5 * h * k2v)
-        k4p, k4v = v + h * k3v, accel(p + h * k3p, v + h * k3v)
-        p = p + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p)
-        v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        out.append(torch.cat([p, v], -1))
-    return torch.stack(out[::substeps] if substeps > 1 else out, -2)
+    return rk4(second_order(accel), state0, n_steps, dt, substeps)
 
 
 def hermite(states: torch.Tensor, dt: float, t_query: torch.Tensor) -> torch.Tensor:

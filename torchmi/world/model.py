@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 
 import torch
-import torch.autograd.forward_ad as fwAD
 from torch import nn
 
 from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
 from ..history import FitHistory
-from ._integrate import hermite, rk4_rollout
+from ._integrate import hermite, rk4
 from .regression import BallRegression, _times_like
 from .trajectories import BallTrajectories
 
@@ -97,17 +97,64 @@ class WorldModel(nn.Module):
                 "residual_scale": self.residual_scale}
 
     # ------------------------------------------------------------------ dynamics
-    def _members(self, p: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Ensemble heads: ``p, v (E, ..., 3)`` -> mean and variance of ``a``, ``(E, ..., 3)``."""
-        x = (torch.cat([p, v], -1) - self.in_mean) / self.in_std
+    def _heads(self) -> tuple[torch.Tensor, ...]:
+        """Ensemble weights with the input/output normalisation folded in (once per rollout)."""
+        w1 = self.w1 / self.in_std[:, None]
+        b1 = self.b1 - ((self.in_mean / self.in_std) @ self.w1)[:, None]
+        scale = torch.cat([self.acc_std, torch.ones_like(self.acc_std)])
+        shift = torch.cat([self.acc_mean, torch.zeros_like(self.acc_mean)])
+        return w1, b1, self.w2, self.b2, self.w3 * scale, self.b3 * scale + shift
+
+    def _members(self, x: torch.Tensor, heads: tuple | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ensemble heads: states ``x (E, ..., 6)`` -> mean and variance of ``a``, ``(E, ..., 3)``.
+
+        ``mean = acc_mean + acc_std * o_mu``, ``var = acc_std^2 exp(o_var)`` of the MLP outputs
+        ``o`` on normalised ``(p, v)``; ``heads`` (from :meth:`_heads`) skips the folding.
+        """
+        w1, b1, w2, b2, w3, b3 = self._heads() if heads is None else heads
         shape = x.shape
         x = x.reshape(self.n_members, -1, 6)
-        h = nn.functional.silu(torch.baddbmm(self.b1, x, self.w1))
-        h = nn.functional.silu(torch.baddbmm(self.b2, h, self.w2))
-        out = torch.baddbmm(self.b3, h, self.w3).reshape(*shape[:-1], 6)
-        mean = self.acc_mean + self.acc_std * out[..., :3]
-        var = (self.acc_std**2) * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
-        return mean, var
+        h = nn.functional.silu(torch.baddbmm(b1, x, w1))
+        h = nn.functional.silu(torch.baddbmm(b2, h, w2))
+        out = torch.baddbmm(b3, h, w3).reshape(*shape[:-1], 6)
+        return out[..., :3], self.acc_std**2 * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
+
+    def _deriv_fn(self, members: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
+        """State derivative ``x = (p, v) (..., 6) -> (v, a(p, v))`` with the parameter transforms
+        computed once (the RK4 loop calls it 4 times per step).
+
+        Graybox (the ``"graybox"`` equation of the class docstring): the input normalisation is
+        folded into the residual's first layer and ``residual_scale`` into its last.
+        """
+        if self.kind == "ensemble":
+            heads = self._heads()
+            E = self.n_members
+
+            def accel(x: torch.Tensor) -> torch.Tensor:
+                if members:
+                    return self._members(x, heads)[0]
+                return self._members(x.expand(E, *x.shape), heads)[0].mean(0)
+        elif self.kind == "ballistic":
+            g, drag = self.gravity, self.drag
+
+            def accel(x: torch.Tensor) -> torch.Tensor:
+                v = x[..., 3:]
+                return g - drag * v.norm(dim=-1, keepdim=True) * v
+        else:
+            drag = nn.functional.softplus(self.raw_drag)
+            lin1, lin2 = self.residual[0], self.residual[2]
+            w1 = lin1.weight / self.in_std
+            b1 = lin1.bias - w1 @ self.in_mean
+            w2 = self.residual_scale * lin2.weight
+            b2 = self.residual_scale * lin2.bias + self.gravity
+
+            def accel(x: torch.Tensor) -> torch.Tensor:
+                v = x[..., 3:]
+                h = torch.tanh(nn.functional.linear(x, w1, b1))
+                return nn.functional.linear(h, w2, b2) - drag * v.norm(dim=-1, keepdim=True) * v
+
+        return lambda x: torch.cat([x[..., 3:], accel(x)], -1)
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False
                      ) -> torch.Tensor:
@@ -116,17 +163,7 @@ class WorldModel(nn.Module):
         With ``members=True`` (ensemble) the inputs carry a leading member dim ``(E, ..., 3)``
         and member ``e`` is applied to slice ``e``; otherwise the ensemble mean is returned.
         """
-        if self.kind == "ensemble":
-            if members:
-                return self._members(p, v)[0]
-            E = self.n_members
-            return self._members(p.expand(E, *p.shape), v.expand(E, *v.shape))[0].mean(0)
-        drag = self.drag if self.kind == "ballistic" else nn.functional.softplus(self.raw_drag)
-        a = self.gravity - drag * v.norm(dim=-1, keepdim=True) * v
-        if self.kind == "graybox":
-            x = (torch.cat([p, v], -1) - self.in_mean) / self.in_std
-            a = a + self.residual_scale * self.residual(x)
-        return a
+        return self._deriv_fn(members)(torch.cat([p, v], -1))[..., 3:]
 
     def rollout_states(self, state0, n_steps: int, dt: float | None = None,
                        members: bool = False) -> torch.Tensor:
@@ -135,10 +172,10 @@ class WorldModel(nn.Module):
         check_last_dim(state0, "state0", 6, "position, velocity")
         check_int(n_steps, "n_steps")
         dt = self.dt if dt is None else check_positive(dt, "dt")
-        if members and self.kind == "ensemble":
+        members = members and self.kind == "ensemble"
+        if members:
             state0 = state0.expand(self.n_members, *state0.shape)
-            return rk4_rollout(lambda p, v: self.acceleration(p, v, True), state0, n_steps, dt)
-        return rk4_rollout(self.acceleration, state0, n_steps, dt)
+        return rk4(self._deriv_fn(members), state0, n_steps, dt)
 
     def rollout(self, state0, n_steps: int, dt: float | None = None) -> torch.Tensor:
         """Positions of flights from ``state0 (..., 6)``: ``(..., T, 3)`` at ``t_k = k dt``."""
@@ -236,8 +273,7 @@ class WorldModel(nn.Module):
         def closure() -> torch.Tensor:
             opt.zero_grad()
             if self.kind == "ensemble":
-                states = rk4_rollout(lambda p, v: self.acceleration(p, v, True), s0, n_steps,
-                                     self.dt)
+                states = rk4(self._deriv_fn(True), s0, n_steps, self.dt)
                 pred = hermite(states, self.dt, tr.expand(E, *tr.shape))
                 var = self._process_var(states, tr) + log_obs_var.exp()
                 err2 = (pred - pos) ** 2
@@ -246,7 +282,7 @@ class WorldModel(nn.Module):
                 loss = (nll * wm).sum() / wm.sum()
                 rmse = ((err2.sum(-1) * w).sum() / (E * n_obs)).sqrt()
             else:
-                states = rk4_rollout(self.acceleration, s0, n_steps, self.dt)
+                states = rk4(self._deriv_fn(), s0, n_steps, self.dt)
                 err2 = ((hermite(states, self.dt, tr) - pos) ** 2).sum(-1)
                 loss = (err2 * w).sum() / n_obs
                 rmse = loss.sqrt()
@@ -265,7 +301,7 @@ class WorldModel(nn.Module):
         ``Var p_j = dt^4 sum_{i<j} s_i (j - i)^2 = dt^4 (j^2 S0 - 2 j S1 + S2)`` with cumulative
         sums ``S_m = sum_{i<j} i^m s_i``; read at the step below each query time.
         """
-        var_a = self._members(states[..., :3], states[..., 3:])[1]  # (E, n, S, 3)
+        var_a = self._members(states)[1]  # (E, n, S, 3)
         S = var_a.shape[-2]
         i = torch.arange(S, dtype=var_a.dtype, device=var_a.device)[:, None]
         c = [torch.cumsum(var_a * i**m, -2) - var_a * i**m for m in range(3)]
@@ -281,7 +317,8 @@ class WorldModel(nn.Module):
 
         A quadratic/linear regression gives the first guess; ``n_iter`` Gauss-Newton steps then
         solve the nonlinear least squares ``min_s sum_k |rollout(s)(t_k - t_0) - p_k|^2``
-        through the model, with the Jacobian from forward-mode autodiff of the RK4 rollout.
+        through the model, with the Jacobian from central differences of one batched RK4 rollout
+        of the 13 perturbed states (the residual itself is exact, so the fixed point is too).
 
         Args:
             t_obs: ``(T,)`` or ``(..., T)`` observation times. p_obs: ``(..., T, 3)``.
@@ -310,15 +347,18 @@ class WorldModel(nn.Module):
         with torch.no_grad():
             s = self._initial_guess(tr, p_obs, m, deg)
             n_steps = self._steps_for(tr.amax(-1))
+            deriv = self._deriv_fn()
             eye = torch.eye(6, dtype=s.dtype, device=s.device)
+            # central differences: step ~ eps^(1/3) balances truncation and rounding error
+            step = torch.finfo(s.dtype).eps ** (1 / 3) * (1 + s.abs())           # (B, 6)
+            delta = torch.cat([eye, -eye])[:, None] * step                      # (12, B, 6)
+            tr13 = tr.expand(13, *tr.shape)
             for _ in range(n_iter):
-                with fwAD.dual_level():
-                    dual = fwAD.make_dual(s.expand(6, *s.shape).clone(),
-                                         eye[:, None, :].expand(6, *s.shape).clone())
-                    states = self.rollout_states(dual, n_steps)
-                    out = fwAD.unpack_dual(hermite(states, self.dt, tr.expand(6, *tr.shape)))
-                r = (p_obs - out.primal[0]) * w[..., None]              # (B, T, 3)
-                J = (out.tangent * w[..., None]).permute(1, 2, 3, 0).reshape(len(s), -1, 6)
+                states = rk4(deriv, torch.cat([s[None], s + delta]), n_steps, self.dt)
+                out = hermite(states, self.dt, tr13)                            # (13, B, T, 3)
+                r = (p_obs - out[0]) * w[..., None]                             # (B, T, 3)
+                jac = (out[1:7] - out[7:]) / (2 * step.T[:, :, None, None])     # (6, B, T, 3)
+                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(len(s), -1, 6)
                 JtJ = J.transpose(-1, -2) @ J
                 damp = 1e-9 * JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
                 s = s + torch.linalg.solve(JtJ + damp * eye, J.transpose(-1, -2)
