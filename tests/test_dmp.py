@@ -175,6 +175,14 @@ def test_converges_to_any_goal(formulation, feature_scaling):
         assert (excursion > 0.3 * demo_range).all() and (excursion < 3 * demo_range).all()
 
 
+def test_module_stays_differentiable_after_imitation():
+    dmp = fitted(T=200)
+    goal = torch.tensor([2.0, 0.5], dtype=F64, requires_grad=True)
+    dmp(goal=goal).y[-1].sum().backward()
+    assert dmp.weights.grad is not None and dmp.weights.grad.abs().sum() > 0
+    assert torch.allclose(goal.grad, torch.ones(2, dtype=F64), atol=1e-3)  # y(T) ~ goal
+
+
 def test_tau_stretches_time():
     dmp = fitted()
     y1 = dmp.rollout(tau=1.0, n_steps=501, dt=2e-3).y
@@ -308,8 +316,6 @@ def test_gradcheck_weights_goal_tau_start_velocity():
                                                n_steps=8, dt=0.1))
         return traj.y, traj.yd, traj.ydd
 
-    # rollout is not forward(); call it through a bound method on the functional module
-    dmp.forward = dmp.rollout
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
 
 

@@ -291,6 +291,10 @@ class LinearPrimitive(nn.Module):
             raise ValueError(f"tau: expected durations > 0, got min {float(tau.min())}")
         return tau
 
+    def forward(self, *args, **kwargs) -> Trajectory:
+        """Calling the module runs ``rollout`` (for ``torch.func.functional_call``, hooks)."""
+        return self.rollout(*args, **kwargs)
+
     def _rollout(self, y0, yd0, goal, tau, n_steps, dt, **extra) -> Trajectory:
         ref = self.weights
         y0 = self._as_vec(y0, "y0", self.demo_y0)
