@@ -139,7 +139,10 @@ class LinearPrimitive(nn.Module):
             design, rhs = design * row_weight[:, None], rhs * row_weight[:, None]
             kernels = kernels * row_weight[:, None]
         if method == "lstsq":
-            sol = torch.linalg.lstsq(design, rhs).solution
+            # LAPACK's default gelsy gives run-to-run different last bits on CPU; gelsd (SVD)
+            # is reproducible. CUDA has only gels.
+            driver = "gelsd" if design.device.type == "cpu" else None
+            sol = torch.linalg.lstsq(design, rhs, driver=driver).solution
         elif method == "ridge":
             lam = 1e-6 if regularization is None else check_positive(
                 regularization, "regularization", allow_zero=True)
