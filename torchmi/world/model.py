@@ -203,8 +203,8 @@ class WorldModel(nn.Module):
         zero = tr.new_zeros(*tr.shape[:-1], 1)
         return torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :]
 
-    def fit(self, trajectories: BallTrajectories, n_iter: int = 100, lr: float = 1.0,
-            generator: torch.Generator | None = None) -> WorldModel:
+    def fit(self, trajectories: BallTrajectories, n_iter: int = 30, lr: float = 1.0,
+            generator: torch.Generator | None = None, n_physics: int = 20) -> WorldModel:
         """Train on observed flights through differentiable multi-step rollouts.
 
         The loss is the masked mean squared position error of RK4 rollouts of every whole flight
@@ -216,6 +216,8 @@ class WorldModel(nn.Module):
             trajectories: observed throws (any clocks, masks for missing/padded samples).
             n_iter: most L-BFGS iterations. lr: L-BFGS step size (strong-Wolfe line search).
             generator: randomness of the ensemble's bootstrap resampling.
+            n_physics: graybox only: L-BFGS iterations on gravity and drag alone before the
+                ``n_iter`` iterations on all parameters (0: all from the start).
 
         Returns:
             self; the per-iteration record is in ``self.history`` (:class:`FitHistory`: loss,
@@ -225,6 +227,7 @@ class WorldModel(nn.Module):
             raise TypeError(f"trajectories: expected tm.BallTrajectories, "
                             f"got {type(trajectories).__name__}")
         check_int(n_iter, "n_iter", minimum=0)
+        check_int(n_physics, "n_physics", minimum=0)
         ref = next(iter(self.buffers()))
         data = trajectories.to(dtype=ref.dtype, device=ref.device)
         mask, pos = data.mask, data.pos
@@ -264,13 +267,18 @@ class WorldModel(nn.Module):
             extra = [log_obs_var]
         else:
             extra = []
-        s0 = s0.clone().requires_grad_(True)
-        opt = torch.optim.LBFGS([*self.parameters(), s0, *extra], lr=lr, max_iter=n_iter,
-                                history_size=20, line_search_fn="strong_wolfe",
-                                tolerance_grad=1e-12, tolerance_change=1e-14)
+        if self.kind == "ensemble":
+            s0 = s0.clone().requires_grad_(True)
+            extra.append(s0)
+        else:
+            # variable projection: the initial states are eliminated by Gauss-Newton inside the
+            # objective, f(theta) = min_s L(theta, s), whose gradient is dL/dtheta at s*(theta)
+            # (envelope theorem); L-BFGS then sees only the few, well-scaled physics parameters
+            s0 = self._gauss_newton(s0, tr, pos, w, 3)
         n_obs = w.sum()
 
         def closure() -> torch.Tensor:
+            nonlocal s0
             opt.zero_grad()
             if self.kind == "ensemble":
                 states = rk4(self._deriv_fn(True), s0, n_steps, self.dt)
@@ -282,6 +290,7 @@ class WorldModel(nn.Module):
                 loss = (nll * wm).sum() / wm.sum()
                 rmse = ((err2.sum(-1) * w).sum() / (E * n_obs)).sqrt()
             else:
+                s0 = self._gauss_newton(s0, tr, pos, w, 1)
                 states = rk4(self._deriv_fn(), s0, n_steps, self.dt)
                 err2 = ((hermite(states, self.dt, tr) - pos) ** 2).sum(-1)
                 loss = (err2 * w).sum() / n_obs
@@ -291,8 +300,16 @@ class WorldModel(nn.Module):
                         seconds=time.perf_counter() - start)
             return loss
 
-        opt.step(closure)
-        hist.converged = hist.n_iter < n_iter
+        # graybox: physics first (gravity, drag: a few well-determined parameters), then the
+        # residual joins; trained jointly from the start it absorbs gravity and drag badly
+        stages = [[self.gravity, self.raw_drag], list(self.parameters())] \
+            if self.kind == "graybox" and n_physics > 0 else [list(self.parameters())]
+        for params, its in zip(stages, [n_physics, n_iter][-len(stages):], strict=True):
+            opt = torch.optim.LBFGS([*params, *extra], lr=lr, max_iter=its, history_size=20,
+                                    line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                                    tolerance_change=1e-14)
+            opt.step(closure)
+        hist.converged = hist.n_iter < n_iter + (n_physics if len(stages) == 2 else 0)
         return self
 
     def _process_var(self, states: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
@@ -311,14 +328,42 @@ class WorldModel(nn.Module):
             var.shape[0], *k.shape, 3))
 
     # ------------------------------------------------------------------ state estimation
+    @torch.no_grad()
+    def _gauss_newton(self, s: torch.Tensor, tr: torch.Tensor, pos: torch.Tensor,
+                      w: torch.Tensor, n_iter: int) -> torch.Tensor:
+        """``n_iter`` Gauss-Newton steps on ``min_s sum_k w_k |rollout(s)(tr_k) - p_k|^2``.
+
+        ``s (B, 6)``, ``tr, w (B, T)``, ``pos (B, T, 3)``. The Jacobian comes from central
+        differences of one batched RK4 rollout of the 13 perturbed states (the residual itself
+        is exact, so the fixed point is too); steps ~ eps^(1/3) balance truncation and rounding.
+        """
+        if n_iter == 0:
+            return s
+        n_steps = self._steps_for(tr.amax(-1))
+        deriv = self._deriv_fn()
+        eye = torch.eye(6, dtype=s.dtype, device=s.device)
+        tr13 = tr.expand(13, *tr.shape)
+        for _ in range(n_iter):
+            step = torch.finfo(s.dtype).eps ** (1 / 3) * (1 + s.abs())           # (B, 6)
+            delta = torch.cat([eye, -eye])[:, None] * step                      # (12, B, 6)
+            states = rk4(deriv, torch.cat([s[None], s + delta]), n_steps, self.dt)
+            out = hermite(states, self.dt, tr13)                                # (13, B, T, 3)
+            r = (pos - out[0]) * w[..., None]                                   # (B, T, 3)
+            jac = (out[1:7] - out[7:]) / (2 * step.T[:, :, None, None])         # (6, B, T, 3)
+            J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(len(s), -1, 6)
+            JtJ = J.transpose(-1, -2) @ J
+            damp = 1e-9 * JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
+            s = s + torch.linalg.solve(JtJ + damp * eye, J.transpose(-1, -2)
+                                       @ r.reshape(len(s), -1, 1))[..., 0]
+        return s
+
     def estimate_state(self, t_obs, p_obs, mask=None, n_iter: int = 3
                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Initial state of each throw from its observed samples (seed §5.1: observe, then fit).
 
         A quadratic/linear regression gives the first guess; ``n_iter`` Gauss-Newton steps then
         solve the nonlinear least squares ``min_s sum_k |rollout(s)(t_k - t_0) - p_k|^2``
-        through the model, with the Jacobian from central differences of one batched RK4 rollout
-        of the 13 perturbed states (the residual itself is exact, so the fixed point is too).
+        through the model (:meth:`_gauss_newton`: finite-difference Jacobian, exact residual).
 
         Args:
             t_obs: ``(T,)`` or ``(..., T)`` observation times. p_obs: ``(..., T, 3)``.
@@ -346,23 +391,7 @@ class WorldModel(nn.Module):
         deg = (1, 1, 2) if int(m.sum(-1).min()) >= 3 else (1, 1, 1)
         with torch.no_grad():
             s = self._initial_guess(tr, p_obs, m, deg)
-            n_steps = self._steps_for(tr.amax(-1))
-            deriv = self._deriv_fn()
-            eye = torch.eye(6, dtype=s.dtype, device=s.device)
-            # central differences: step ~ eps^(1/3) balances truncation and rounding error
-            step = torch.finfo(s.dtype).eps ** (1 / 3) * (1 + s.abs())           # (B, 6)
-            delta = torch.cat([eye, -eye])[:, None] * step                      # (12, B, 6)
-            tr13 = tr.expand(13, *tr.shape)
-            for _ in range(n_iter):
-                states = rk4(deriv, torch.cat([s[None], s + delta]), n_steps, self.dt)
-                out = hermite(states, self.dt, tr13)                            # (13, B, T, 3)
-                r = (p_obs - out[0]) * w[..., None]                             # (B, T, 3)
-                jac = (out[1:7] - out[7:]) / (2 * step.T[:, :, None, None])     # (6, B, T, 3)
-                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(len(s), -1, 6)
-                JtJ = J.transpose(-1, -2) @ J
-                damp = 1e-9 * JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
-                s = s + torch.linalg.solve(JtJ + damp * eye, J.transpose(-1, -2)
-                                           @ r.reshape(len(s), -1, 1))[..., 0]
+            s = self._gauss_newton(s, tr, p_obs, w, n_iter)
         return s.reshape(*batch, 6), t0.reshape(batch)
 
     def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
