@@ -64,7 +64,7 @@ def test_reward_is_one_at_zero_distance_and_decreases(momp, arm):
         momp2.goal_offset.data[:] = torch.tensor([shift, 0.0], dtype=torch.float64)
         r, info = task.run(momp2, 30, balls=balls)
         rewards.append(r[c])
-    for a, b in zip(rewards, rewards[1:]):
+    for a, b in zip(rewards, rewards[1:], strict=False):
         assert bool((b < a).all())
 
 

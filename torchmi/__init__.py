@@ -12,6 +12,7 @@ from .moe import *
 from .momp import *
 from .robot import *
 from .tasks import *
+from .training import *
 from .world import *
 
 __version__ = "0.1.0"

@@ -50,7 +50,8 @@ def check_last_dim(t: torch.Tensor, name: str, size: int, meaning: str = "") -> 
     """Raise :class:`ShapeError` unless the last dimension of ``t`` is ``size``."""
     if t.ndim == 0 or t.shape[-1] != size:
         extra = f" ({meaning})" if meaning else ""
-        raise ShapeError(f"{name}: expected last dimension {size}{extra}, got shape {tuple(t.shape)}")
+        raise ShapeError(f"{name}: expected last dimension {size}{extra}, "
+                         f"got shape {tuple(t.shape)}")
 
 
 def check_positive(value: float, name: str, *, allow_zero: bool = False) -> float:

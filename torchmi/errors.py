@@ -13,7 +13,7 @@ class TorchmiError(Exception):
 
 
 class ShapeError(TorchmiError, ValueError):
-    """A tensor argument has the wrong shape (names the argument, the shape received and expected)."""
+    """A tensor argument has the wrong shape (names the argument, the shape got and expected)."""
 
 
 class NonFiniteError(TorchmiError, ValueError):

@@ -10,7 +10,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__: list[str] = []
+from .mental import CycleRecord, MentalHistory, MentalTraining, concat_throws
+
+__all__ = ["CycleRecord", "MentalHistory", "MentalTraining", "concat_throws"]
 
 # name -> submodule that defines it; importing the submodule imports Lightning
 _LAZY = {

@@ -1,0 +1,152 @@
+"""The experiment that answers the thesis' question: what does imagery buy in physical trials?
+
+``ratio_experiment`` sweeps the share of imagined trials (0 = physical practice only) and records
+catch success on held-out physical throws after every cycle, so one run per (share, seed) gives
+the whole curve of success against the number of physical throws. ``misspecified_experiment``
+shows the failure mode the seed names as future work: a wrong world model (no drag, gravity 10%
+off) makes heavy imagery hurt, and the validation step notices.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+
+from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
+from ..world import BallPhysics, WorldModel
+from .mental import MentalTraining
+
+RATIO_COLUMNS = ("imagery_share", "physical_budget", "seed", "success", "imagined_throws",
+                 "diverged")
+
+
+def chi_for_share(eta: int, share: float) -> int:
+    """Imagined throws per cycle so that ``chi / (eta + chi) = share``."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"share: expected a fraction in [0, 1), got {share!r}")
+    return int(round(eta * share / (1.0 - share)))
+
+
+def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
+                     max_budget: int = 40, eta: int = 10, seeds: Sequence[int] = (0, 1, 2),
+                     world_model: str = "graybox", obstacles: bool = False,
+                     n_eval: int = 300, fit_iter: int = 30, imagined_reward_weight: float = 1.0,
+                     progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Catch success on held-out physical throws against physical throws, per imagery share.
+
+    For every share ``s`` and seed, one :class:`MentalTraining` run of ``max_budget // eta``
+    cycles with ``eta`` physical and ``chi = eta s / (1 - s)`` imagined throws per cycle; the
+    held-out success after cycle ``c`` is the point at ``physical_budget = eta (c + 1)``. The
+    world model is learned from the physical flights (``world_model`` kind); the physical world
+    is :class:`BallPhysics` with its defaults (drag, capture noise).
+
+    Returns:
+        rows with the keys of :data:`RATIO_COLUMNS`.
+    """
+    rows = []
+    for share in shares:
+        for seed in seeds:
+            mt = _mental_run(share, max_budget, eta, lambda: WorldModel(kind=world_model),
+                             obstacles, n_eval, fit_iter, imagined_reward_weight, seed)
+            hist = mt.run(seed=seed)
+            for rec in hist.cycles:
+                rows.append({"imagery_share": share, "physical_budget": rec.physical_throws,
+                             "seed": seed, "success": rec.eval_success,
+                             "imagined_throws": rec.imagined_throws, "diverged": rec.diverged})
+            if progress is not None:
+                progress(f"share {share:.2f} seed {seed}: success {hist.final_success:.3f} "
+                         f"after {max_budget} physical throws")
+    return rows
+
+
+def _mental_run(share, max_budget, eta, make_world_model, obstacles, n_eval, fit_iter,
+                imagined_reward_weight, seed, adapt_ratio=True) -> MentalTraining:
+    task = CatchingTask(default_arm(), BallPhysics(),
+                        obstacles=obstacle_scene() if obstacles else ())
+    # The world model's MLP initialisation draws from torch's global generator: seed it on a
+    # forked RNG state so that runs are reproducible without touching the caller's RNG.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        wm = make_world_model()
+    return MentalTraining(task, catching_momp(), world_model=wm, eta=eta,
+                          chi=chi_for_share(eta, share), cycles=max(1, max_budget // eta),
+                          imagined_reward_weight=imagined_reward_weight, n_eval=n_eval,
+                          fit_iter=fit_iter, adapt_ratio=adapt_ratio)
+
+
+def summarise(rows: Sequence[dict]) -> list[dict]:
+    """Mean and standard deviation of success over seeds, per (share, budget)."""
+    groups: dict[tuple[float, int], list[float]] = {}
+    for r in rows:
+        groups.setdefault((float(r["imagery_share"]), int(r["physical_budget"])),
+                          []).append(float(r["success"]))
+    out = []
+    for (share, budget), vals in sorted(groups.items()):
+        mean = sum(vals) / len(vals)
+        std = math.sqrt(sum((v - mean) ** 2 for v in vals) / max(len(vals) - 1, 1))
+        out.append({"imagery_share": share, "physical_budget": budget, "mean": mean,
+                    "std": std, "n": len(vals)})
+    return out
+
+
+def budget_to_match(summary: Sequence[dict], share: float, target: float) -> int | None:
+    """Fewest physical throws at which ``share`` reaches mean success ``target`` (None: never)."""
+    hits = [s["physical_budget"] for s in summary
+            if s["imagery_share"] == share and s["mean"] >= target]
+    return min(hits) if hits else None
+
+
+def format_table(summary: Sequence[dict]) -> str:
+    """Markdown table: one row per imagery share, one column per physical budget."""
+    shares = sorted({s["imagery_share"] for s in summary})
+    budgets = sorted({s["physical_budget"] for s in summary})
+    cell = {(s["imagery_share"], s["physical_budget"]): s for s in summary}
+    lines = ["| imagined share | " + " | ".join(f"{b} physical" for b in budgets) + " |",
+             "|---|" + "---|" * len(budgets)]
+    for sh in shares:
+        vals = [cell.get((sh, b)) for b in budgets]
+        lines.append(f"| {sh:.0%} | " + " | ".join(
+            f"{v['mean']:.3f} ± {v['std']:.3f}" if v else "" for v in vals) + " |")
+    return "\n".join(lines)
+
+
+def write_csv(rows: Sequence[dict], path: str | Path, columns: Sequence[str] = RATIO_COLUMNS
+              ) -> None:
+    """Write experiment rows as CSV."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(columns))
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: r[k] for k in columns})
+
+
+def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int = 10,
+                            seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300) -> list[dict]:
+    """Heavy imagery in a wrong world model: learned vs mis-specified, validation on and off.
+
+    The mis-specified model is the drag-free ballistic model with gravity 10% too strong
+    (``WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0)``): nothing in it can learn.
+
+    Returns:
+        one row per (model, adapt_ratio, seed): final held-out success, the cycles whose
+        validation detected a divergence, and the imagined throws actually practised.
+    """
+    rows = []
+    for label, make in (("learned graybox", lambda: WorldModel(kind="graybox")),
+                        ("wrong: g +10%, no drag",
+                         lambda: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0))):
+        for adapt in (False, True):
+            for seed in seeds:
+                mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,
+                                 adapt_ratio=adapt)
+                hist = mt.run(seed=seed)
+                rows.append({"model": label, "adapt_ratio": adapt, "seed": seed,
+                             "success": hist.final_success,
+                             "detected": [c.cycle for c in hist.cycles if c.diverged],
+                             "imagined_throws": hist.cycles[-1].imagined_throws})
+    return rows

@@ -1,0 +1,272 @@
+"""Mental training: physical and imagined practice in cycles (seed §4.2.1-4.2.2, Fig. 4.4-4.6).
+
+One cycle::
+
+    eta physical throws ──► capture: fit the world model and the throw distribution to every
+      (task in the            flight observed so far (tm.WorldModel.fit, tm.Imagination)
+       physical world)                          │
+            ▲                                   ▼
+            └── validate ◄── chi imagined throws (the same task, world = tm.Imagination; only
+                              the MoMP learns, the world model is frozen and checked unchanged)
+
+Physical and imagined trials update the MoMP with PoWER in the same way; an imagined trial's
+return is weighted by ``imagined_reward_weight``. Validation compares the mean reward of the
+previous cycle's imagined trials with this cycle's physical trials (which show what the mental
+practice did in the real world): a gap above ``divergence_threshold`` is logged and, with
+``adapt_ratio``, the number of imagined throws per cycle is halved (back toward physical
+practice). Catch success on a fixed held-out set of physical throws is measured after every cycle
+(evaluation does not train).
+
+This module is plain torch: no Lightning (the Lightning run wraps it in ``training.lightning``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from .._validation import check_int, check_positive
+from ..momp import MoMP
+from ..tasks import CatchingTask
+from ..world import BallTrajectories, Imagination, WorldModel
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CycleRecord:
+    """What one cycle did (counts are cumulative over the run)."""
+
+    cycle: int
+    physical_throws: int
+    imagined_throws: int
+    chi: int
+    world_model_error: float
+    physical_reward: float
+    imagined_reward: float
+    eval_success: float
+    gap: float
+    diverged: bool
+
+
+@dataclass
+class MentalHistory:
+    """Per-cycle records of a :class:`MentalTraining` run."""
+
+    cycles: list[CycleRecord] = field(default_factory=list)
+
+    def column(self, name: str) -> list:
+        """One field over the cycles, e.g. ``hist.column("eval_success")``."""
+        return [getattr(c, name) for c in self.cycles]
+
+    def rows(self) -> list[dict]:
+        """The records as dicts (for CSV/JSON)."""
+        return [asdict(c) for c in self.cycles]
+
+    @property
+    def final_success(self) -> float:
+        """Held-out catch success after the last cycle."""
+        return self.cycles[-1].eval_success if self.cycles else float("nan")
+
+
+def concat_throws(batches: Sequence[BallTrajectories]) -> BallTrajectories:
+    """Stack batches of throws into one, padding shorter clocks with masked samples."""
+    if len(batches) == 1:
+        return batches[0]
+    T = max(b.pos.shape[1] for b in batches)
+
+    def pad(x: torch.Tensor, value) -> torch.Tensor:
+        extra = T - x.shape[1]
+        if extra == 0:
+            return x
+        fill = x.new_full((x.shape[0], extra, *x.shape[2:]), value)
+        return torch.cat([x, fill], dim=1)
+
+    same_clock = all(b.t.ndim == 1 and b.t.shape[0] == T for b in batches) and all(
+        torch.equal(b.t, batches[0].t) for b in batches)
+    if same_clock:
+        t = batches[0].t
+    else:
+        t = torch.cat([pad(b.times, 0.0) for b in batches])
+    pos = torch.cat([pad(b.pos, 0.0) for b in batches])
+    mask = torch.cat([pad(b.mask, False) for b in batches])
+    vel = None
+    if all(b.vel is not None for b in batches):
+        vel = torch.cat([pad(b.vel, 0.0) for b in batches])
+    return BallTrajectories(t, pos, mask=mask, vel=vel)
+
+
+def _state_fingerprint(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+class MentalTraining:
+    """Cycles of physical practice, capture and imagined practice (seed Fig. 4.4).
+
+    Args:
+        task: the catching task in the physical world (its ``world`` is the physical world).
+        momp: the mixture of movement primitives to train (updated in place).
+        world_model: the learned world model (a :class:`WorldModel`, fitted anew to all flights
+            at every capture), a kind name for a fresh ``WorldModel(kind)``, or None with
+            ``imagined_world`` given.
+        eta: physical throws per cycle.
+        chi: imagined throws per cycle (0: physical practice only).
+        cycles: number of cycles.
+        imagined_reward_weight: weight of an imagined trial's return in PoWER and in the
+            responsibility update (1: imagined trials count like physical ones).
+        batch_size: trials per PoWER update (physical and imagined).
+        n_eval: size of the fixed held-out set of physical throws.
+        eval_seed: seed of the held-out set (independent of the training randomness).
+        divergence_threshold: largest tolerated gap between imagined and physical mean reward.
+        adapt_ratio: halve ``chi`` after a detected divergence.
+        imagined_world: optional world to imagine in instead of ``Imagination(world_model)``,
+            e.g. the physics itself (a perfect world model) for experiments.
+        fit_iter: L-BFGS iterations of each world-model fit.
+        widen: std multiplier of the captured release distribution for imagined throws.
+    """
+
+    def __init__(self, task: CatchingTask, momp: MoMP,
+                 world_model: WorldModel | str | None = "graybox", eta: int = 10,
+                 chi: int = 30, cycles: int = 5, imagined_reward_weight: float = 1.0,
+                 batch_size: int = 10, n_eval: int = 300, eval_seed: int = 12345,
+                 divergence_threshold: float = 0.25, adapt_ratio: bool = True,
+                 imagined_world=None, fit_iter: int = 30, widen: float = 1.0):
+        if not isinstance(task, CatchingTask):
+            raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
+        if not isinstance(momp, MoMP):
+            raise TypeError(f"momp: expected a tm.MoMP, got {type(momp).__name__}")
+        if isinstance(world_model, str):
+            world_model = WorldModel(kind=world_model)
+        if world_model is None and imagined_world is None and chi > 0:
+            raise ValueError("world_model: needed for imagined practice (chi > 0) unless "
+                             "imagined_world is given")
+        if imagined_world is not None and not hasattr(imagined_world, "throw"):
+            raise TypeError("imagined_world: expected an object with throw(n, generator=)")
+        self.task, self.momp, self.world_model = task, momp, world_model
+        self.eta = check_int(eta, "eta", minimum=0)
+        self.chi = check_int(chi, "chi", minimum=0)
+        self.cycles = check_int(cycles, "cycles")
+        self.imagined_reward_weight = check_positive(imagined_reward_weight,
+                                                     "imagined_reward_weight", allow_zero=True)
+        self.batch_size = check_int(batch_size, "batch_size")
+        self.n_eval = check_int(n_eval, "n_eval")
+        self.eval_seed = int(eval_seed)
+        self.divergence_threshold = check_positive(divergence_threshold, "divergence_threshold")
+        self.adapt_ratio = bool(adapt_ratio)
+        self.imagined_world = imagined_world
+        self.fit_iter = check_int(fit_iter, "fit_iter", minimum=0)
+        self.widen = check_positive(widen, "widen", allow_zero=True)
+        ref = momp.stimuli
+        g = torch.Generator(device=ref.device).manual_seed(self.eval_seed)
+        self.eval_balls = task.world.throw(self.n_eval, generator=g)
+        self.flights: list[BallTrajectories] = []
+
+    # ------------------------------------------------------------------------ phases
+    def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
+                  weight: float, store: bool) -> float:
+        """``n`` explored trials in batches, a PoWER update after each; mean catchable reward."""
+        total, count = 0.0, 0
+        for start in range(0, n, self.batch_size):  # learning is sequential: act, then update
+            k = min(self.batch_size, n - start)
+            reward, info = task.run(self.momp, k, generator=generator, explore=True)
+            if store:
+                self.flights.append(info.balls)
+            c = info.catchable
+            if bool(c.any()):
+                if weight > 0:
+                    self.momp.update(info.stimulus[c], info.eps[c], reward[c],
+                                     shares=info.shares[c], weight=torch.full_like(reward[c],
+                                                                                 weight))
+                total += float(reward[c].sum())
+                count += int(c.sum())
+        return total / count if count else float("nan")
+
+    def capture(self, generator: torch.Generator) -> tuple[object, float]:
+        """Fit the world model and the throw distribution to all flights so far.
+
+        Returns:
+            the imagined world and the world model's fit error (position RMSE in metres of its
+            rollouts over the stored flights; NaN when imagining in a given world).
+        """
+        if self.imagined_world is not None:
+            return self.imagined_world, float("nan")
+        flights = concat_throws(self.flights)
+        wm = self.world_model
+        for p in wm.parameters():
+            p.requires_grad_(True)
+        wm.fit(flights, n_iter=self.fit_iter, generator=generator)
+        rmse = wm.history.final("rmse")
+        physics = self.task.world
+        dt = getattr(physics, "dt", None)
+        duration = float(flights.end_times.max() - flights.start_times.min())
+        mind = Imagination(wm, flights, widen=self.widen, duration=duration, dt=dt)
+        return mind, float(rmse)
+
+    def evaluate(self) -> float:
+        """Catch success on the fixed held-out physical throws (no exploration, no learning)."""
+        _, info = self.task.run(self.momp, self.n_eval, balls=self.eval_balls)
+        return info.success_rate()
+
+    # -------------------------------------------------------------------------- run
+    def run(self, generator: torch.Generator | None = None, seed: int = 0) -> MentalHistory:
+        """Run all cycles; randomness from ``generator`` (default: seeded with ``seed``).
+
+        Returns:
+            :class:`MentalHistory`, one :class:`CycleRecord` per cycle.
+        """
+        if generator is None:
+            generator = torch.Generator(device=self.momp.stimuli.device).manual_seed(seed)
+        hist = MentalHistory()
+        n_phys = n_imag = 0
+        chi = self.chi
+        last_imagined = float("nan")
+        for cycle in range(self.cycles):
+            r_phys = self._practice(self.task, self.eta, generator, 1.0, store=True) \
+                if self.eta else float("nan")
+            n_phys += self.eta
+            gap = abs(last_imagined - r_phys) if not math.isnan(last_imagined) else float("nan")
+            diverged = not math.isnan(gap) and gap > self.divergence_threshold
+            if diverged:
+                log.warning("cycle %d: imagined reward %.3f vs physical %.3f (gap %.3f > %.3f)%s",
+                            cycle, last_imagined, r_phys, gap, self.divergence_threshold,
+                            "; halving imagined practice" if self.adapt_ratio else "")
+                if self.adapt_ratio:
+                    chi //= 2
+            r_imag, wm_err = float("nan"), float("nan")
+            if chi > 0:
+                if not self.flights and self.imagined_world is None:
+                    raise ValueError("eta: imagined practice needs physical flights to capture; "
+                                     "got eta=0 and no imagined_world")
+                mind, wm_err = self.capture(generator)
+                r_imag = self._imagine(mind, chi, generator)
+                n_imag += chi
+                last_imagined = r_imag
+            hist.cycles.append(CycleRecord(
+                cycle=cycle, physical_throws=n_phys, imagined_throws=n_imag, chi=chi,
+                world_model_error=wm_err, physical_reward=r_phys, imagined_reward=r_imag,
+                eval_success=self.evaluate(), gap=gap, diverged=diverged))
+            log.info("cycle %d: %s", cycle, hist.cycles[-1])
+        return hist
+
+    def _imagine(self, mind, chi: int, generator: torch.Generator) -> float:
+        """``chi`` imagined trials with the world model frozen (checked bit-identical)."""
+        wm = mind.world_model if isinstance(mind, Imagination) else None
+        before = None
+        if wm is not None:
+            for p in wm.parameters():
+                p.requires_grad_(False)
+            before = _state_fingerprint(mind)
+        task = copy.copy(self.task)
+        task.world = mind
+        reward = self._practice(task, chi, generator, self.imagined_reward_weight, store=False)
+        if before is not None:
+            after = mind.state_dict()
+            changed = [k for k, v in before.items() if not torch.equal(v, after[k])]
+            if changed:
+                raise RuntimeError(f"mental training changed the world model: {changed}")
+        return reward
