@@ -1,0 +1,76 @@
+"""``torchmi experiment``: the measured results of the catching and mental-training issues.
+
+* ``torchmi experiment catching``: catch success of the MoMP, untrained and after 100 physical
+  PoWER trials, with imagined pre-selection off and on, in the open and in the obstacle scene.
+* ``torchmi experiment ratio``: held-out catch success against physical throws for imagined
+  shares 0-95% (writes ``ratio.csv``; ``torchmi plot ratio --csv ratio.csv`` draws it).
+* ``torchmi experiment misspecified``: heavy imagery in a wrong world model, validation off/on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from .cli import subcommand
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("which", choices=("catching", "ratio", "misspecified"))
+    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
+    p.add_argument("--n-eval", type=int, default=None, help="held-out physical throws")
+    p.add_argument("--shares", type=float, nargs="+", default=[0.0, 0.5, 0.75, 0.9, 0.95],
+                   help="imagined shares for 'ratio'")
+    p.add_argument("--max-budget", type=int, default=40, help="physical throws for 'ratio'")
+    p.add_argument("--eta", type=int, default=10, help="physical throws per cycle")
+    p.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
+    return p
+
+
+@subcommand("experiment", "measured results: catching | ratio | misspecified")
+def experiment(argv: list[str]) -> int:
+    """Run one experiment, print its table and write its CSV under ``--out``."""
+    from .training import experiments as ex
+
+    args = _parser().parse_args(argv)
+    seeds = tuple(range(args.seeds))
+    start = time.perf_counter()
+    if args.which == "catching":
+        rows = ex.catching_table(n_eval=args.n_eval or 1000, seeds=seeds)
+        print("| scene | pre-selection | policy | catch success |\n|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['scene']} | {'on' if r['preselect'] else 'off'} | {r['policy']} | "
+                  f"{r['success']:.3f} ± {r['std']:.3f} |")
+        ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "policy",
+                                                       "success", "std"))
+    elif args.which == "ratio":
+        rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
+                                   seeds=seeds, n_eval=args.n_eval or 300, progress=print)
+        summary = ex.summarise(rows)
+        print(ex.format_table(summary))
+        base = [s for s in summary if s["imagery_share"] == 0.0]
+        if base:
+            top = max(base, key=lambda s: s["physical_budget"])
+            for share in sorted({s["imagery_share"] for s in summary} - {0.0}):
+                need = ex.budget_to_match(summary, share, top["mean"])
+                print(f"share {share:.0%}: reaches physical-only success at "
+                      f"{top['physical_budget']} throws ({top['mean']:.3f}) with "
+                      f"{need if need is not None else 'more than ' + str(args.max_budget)} "
+                      "physical throws")
+        ex.write_csv(rows, args.out / "ratio.csv")
+    else:
+        rows = ex.misspecified_experiment(seeds=seeds, n_eval=args.n_eval or 300,
+                                          max_budget=args.max_budget, eta=args.eta)
+        print("| world model | validation adapts ratio | seed | success | divergence "
+              "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['model']} | {r['adapt_ratio']} | {r['seed']} | {r['success']:.3f} | "
+                  f"{r['detected']} | {r['imagined_throws']} |")
+        ex.write_csv(rows, args.out / "misspecified.csv", ("model", "adapt_ratio", "seed",
+                                                           "success", "detected",
+                                                           "imagined_throws"))
+    print(f"({time.perf_counter() - start:.0f} s; CSV in {args.out}/)")
+    return 0
