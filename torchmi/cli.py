@@ -187,5 +187,7 @@ def final_report(trainer: L.Trainer) -> str:
     return "\n".join([f"torchmi: finished after {trainer.global_step} steps", *lines])
 
 
+from . import commands_analysis  # noqa: E402, F401 - registers compare and plot
+
 if __name__ == "__main__":
     raise SystemExit(main())
