@@ -1,4 +1,5 @@
-"""Benchmark torchmi.world: imagined throws/s per world model; end-point error vs observed fraction.
+"""Benchmark torchmi.world: imagined throws/s per world model; end-point error vs observed fraction;
+CPU time of fit / predict / capture; the seed's regression curves (Settings A, B, C, §5.1.1).
 
 Run: ``python benchmarks/bench_world.py`` (one thread, CPU time beside wall time, best of 3).
 """
@@ -21,6 +22,40 @@ def best_of(fn, repeats=3):
         fn()
         best = min(best, (time.process_time() - c, time.perf_counter() - w))
     return best
+
+
+def regression_table(real: tm.BallTrajectories) -> None:
+    """The seed's Figs. 5.2-5.4 as a table: errors against the number of visible points."""
+    out = tm.regression_curves(real.to(torch.float64), generator=torch.Generator().manual_seed(0))
+    print("\n| visible points k | throws | A last | A RMSE | B last | B RMSE | C last | C RMSE |")
+    print("|---|---|---|---|---|---|---|---|")
+    for j, k in enumerate(out["k"].tolist()):
+        cells = [f"{out[key][s, j] * 100:.3g} cm" for s in range(3)
+                 for key in ("last_error", "rmse")]
+        print(f"| {k} | {int(out['count'][j])} | " + " | ".join(cells) + " |")
+
+
+def speed_table(train: tm.BallTrajectories) -> None:
+    """CPU seconds of the calls the mental-training loop makes every cycle (best of 3)."""
+    g = torch.Generator().manual_seed(1)
+    sim = tm.BallPhysics(drag=0.05, noise_std=0.002)
+    sim_train, sim_test = sim.throw(50, generator=g), sim.throw(100, generator=g)
+    wm = tm.WorldModel(kind="graybox").fit(train)
+    obs = sim_test.head(0.3)
+    mind = tm.Imagination(wm, train, dt=0.01)
+    rows = [
+        (f"WorldModel('graybox').fit({len(train)} real arcs)", lambda: tm.WorldModel().fit(train)),
+        ("WorldModel('graybox').fit(50 simulated throws)", lambda: tm.WorldModel().fit(sim_train)),
+        ("wm.predict(100 throws, first 30 %)",
+         lambda: wm.predict(obs.times, obs.pos, sim_test.end_times[:, None], mask=obs.mask)),
+        (f"Imagination(wm, {len(train)} arcs) (capture)", lambda: tm.Imagination(wm, train)),
+        ("mind.throw(500), 1-s flights at 100 Hz", lambda: mind.throw(500, generator=g)),
+    ]
+    print("\n| call | CPU s | wall s |")
+    print("|---|---|---|")
+    for name, fn in rows:
+        cpu, wall = best_of(fn)
+        print(f"| {name} | {cpu:.3f} | {wall:.3f} |")
 
 
 def main() -> None:
@@ -46,6 +81,8 @@ def main() -> None:
             errs.append(float((pred - test.end_points).norm(dim=-1).mean()))
         print(f"| {name} | {1000 / cpu:,.0f} | {wall:.3f} | "
               + " | ".join(f"{e * 100:.1f} cm" for e in errs) + " |")
+    speed_table(train)
+    regression_table(real)
 
 
 if __name__ == "__main__":
