@@ -165,6 +165,7 @@ class MentalTraining:
         g = torch.Generator(device=ref.device).manual_seed(self.eval_seed)
         self.eval_balls = task.world.throw(self.n_eval, generator=g)
         self.flights: list[BallTrajectories] = []
+        self.reset()
 
     # ------------------------------------------------------------------------ phases
     def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
@@ -213,45 +214,63 @@ class MentalTraining:
         return info.success_rate()
 
     # -------------------------------------------------------------------------- run
+    def reset(self) -> None:
+        """Restart the cycle counters (``cycle``, ``physical_throws``, ``imagined_throws``,
+        ``current_chi``, ``last_imagined``); the stored flights are kept."""
+        self.cycle = 0
+        self.physical_throws = self.imagined_throws = 0
+        self.current_chi = self.chi
+        self.last_imagined = float("nan")
+
+    def step_cycle(self, generator: torch.Generator) -> CycleRecord:
+        """One cycle: ``eta`` physical trials, validation against the previous cycle's imagined
+        reward, capture and ``current_chi`` imagined trials, then held-out evaluation.
+
+        Advances the counters set by :meth:`reset`; randomness only from ``generator``.
+        """
+        cycle = self.cycle
+        r_phys = self._practice(self.task, self.eta, generator, 1.0, store=True) \
+            if self.eta else float("nan")
+        self.physical_throws += self.eta
+        last_imagined = self.last_imagined
+        gap = abs(last_imagined - r_phys) if not math.isnan(last_imagined) else float("nan")
+        diverged = not math.isnan(gap) and gap > self.divergence_threshold
+        if diverged:
+            log.warning("cycle %d: imagined reward %.3f vs physical %.3f (gap %.3f > %.3f)%s",
+                        cycle, last_imagined, r_phys, gap, self.divergence_threshold,
+                        "; halving imagined practice" if self.adapt_ratio else "")
+            if self.adapt_ratio:
+                self.current_chi //= 2
+        chi = self.current_chi
+        r_imag, wm_err = float("nan"), float("nan")
+        if chi > 0:
+            if not self.flights and self.imagined_world is None:
+                raise ValueError("eta: imagined practice needs physical flights to capture; "
+                                 "got eta=0 and no imagined_world")
+            mind, wm_err = self.capture(generator)
+            r_imag = self._imagine(mind, chi, generator)
+            self.imagined_throws += chi
+            self.last_imagined = r_imag
+        record = CycleRecord(
+            cycle=cycle, physical_throws=self.physical_throws,
+            imagined_throws=self.imagined_throws, chi=chi, world_model_error=wm_err,
+            physical_reward=r_phys, imagined_reward=r_imag, eval_success=self.evaluate(),
+            gap=gap, diverged=diverged)
+        self.cycle += 1
+        log.info("cycle %d: %s", cycle, record)
+        return record
+
     def run(self, generator: torch.Generator | None = None, seed: int = 0) -> MentalHistory:
-        """Run all cycles; randomness from ``generator`` (default: seeded with ``seed``).
+        """Run all cycles (:meth:`reset`, then :meth:`step_cycle` ``cycles`` times); randomness
+        from ``generator`` (default: seeded with ``seed``).
 
         Returns:
             :class:`MentalHistory`, one :class:`CycleRecord` per cycle.
         """
         if generator is None:
             generator = torch.Generator(device=self.momp.stimuli.device).manual_seed(seed)
-        hist = MentalHistory()
-        n_phys = n_imag = 0
-        chi = self.chi
-        last_imagined = float("nan")
-        for cycle in range(self.cycles):
-            r_phys = self._practice(self.task, self.eta, generator, 1.0, store=True) \
-                if self.eta else float("nan")
-            n_phys += self.eta
-            gap = abs(last_imagined - r_phys) if not math.isnan(last_imagined) else float("nan")
-            diverged = not math.isnan(gap) and gap > self.divergence_threshold
-            if diverged:
-                log.warning("cycle %d: imagined reward %.3f vs physical %.3f (gap %.3f > %.3f)%s",
-                            cycle, last_imagined, r_phys, gap, self.divergence_threshold,
-                            "; halving imagined practice" if self.adapt_ratio else "")
-                if self.adapt_ratio:
-                    chi //= 2
-            r_imag, wm_err = float("nan"), float("nan")
-            if chi > 0:
-                if not self.flights and self.imagined_world is None:
-                    raise ValueError("eta: imagined practice needs physical flights to capture; "
-                                     "got eta=0 and no imagined_world")
-                mind, wm_err = self.capture(generator)
-                r_imag = self._imagine(mind, chi, generator)
-                n_imag += chi
-                last_imagined = r_imag
-            hist.cycles.append(CycleRecord(
-                cycle=cycle, physical_throws=n_phys, imagined_throws=n_imag, chi=chi,
-                world_model_error=wm_err, physical_reward=r_phys, imagined_reward=r_imag,
-                eval_success=self.evaluate(), gap=gap, diverged=diverged))
-            log.info("cycle %d: %s", cycle, hist.cycles[-1])
-        return hist
+        self.reset()
+        return MentalHistory([self.step_cycle(generator) for _ in range(self.cycles)])
 
     def _imagine(self, mind, chi: int, generator: torch.Generator) -> float:
         """``chi`` imagined trials with the world model frozen (checked bit-identical)."""
