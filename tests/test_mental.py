@@ -31,11 +31,6 @@ def test_counts_add_up():
     hist = _pipeline(chi=15, cycles=3, eta=5, adapt_ratio=False).run(seed=0)
     assert hist.column("physical_throws") == [5, 10, 15]
     assert hist.column("imagined_throws") == [15, 30, 45]
-    # with validation on, the imagined count follows the (possibly halved) chi of each cycle
-    adapted = _pipeline(chi=15, cycles=3, eta=5, divergence_threshold=0.01).run(seed=0)
-    chis = adapted.column("chi")
-    assert adapted.column("imagined_throws") == [sum(chis[:i + 1]) for i in range(3)]
-    assert chis[-1] < 15
     for rec in hist.cycles:
         assert 0.0 <= rec.eval_success <= 1.0
         assert rec.world_model_error == rec.world_model_error        # fitted: not NaN
@@ -91,6 +86,8 @@ def test_validation_detects_a_misspecified_world_model():
     assert any(hist.column("diverged"))
     first = hist.column("diverged").index(True)
     assert hist.cycles[first].chi == 45                 # shifted back toward physical practice
+    chis = hist.column("chi")                           # the counts follow the adapted chi
+    assert hist.column("imagined_throws") == [sum(chis[:i + 1]) for i in range(len(chis))]
 
 
 def test_experiment_helpers():

@@ -129,8 +129,10 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
                             seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300) -> list[dict]:
     """Heavy imagery in a wrong world model: learned vs mis-specified, validation on and off.
 
-    The mis-specified model is the drag-free ballistic model with gravity 10% too strong
-    (``WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0)``): nothing in it can learn.
+    Two mis-specified models, fixed ballistic physics in which nothing can learn: no drag and
+    gravity 10% too strong (``WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0)``: the
+    parabola then predicts imagined balls perfectly, so imagery teaches nothing about the real
+    drag), and three times the real drag (``drag=0.06``: imagery teaches a wrong correction).
 
     Returns:
         one row per (model, adapt_ratio, seed): final held-out success, the cycles whose
@@ -139,7 +141,9 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
     rows = []
     for label, make in (("learned graybox", lambda: WorldModel(kind="graybox")),
                         ("wrong: g +10%, no drag",
-                         lambda: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0))):
+                         lambda: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0)),
+                        ("wrong: drag x3",
+                         lambda: WorldModel(kind="ballistic", gravity=9.81, drag=0.06))):
         for adapt in (False, True):
             for seed in seeds:
                 mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,

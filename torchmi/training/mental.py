@@ -169,9 +169,13 @@ class MentalTraining:
 
     # ------------------------------------------------------------------------ phases
     def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
-                  weight: float, store: bool) -> float:
-        """``n`` explored trials in batches, a PoWER update after each; mean catchable reward."""
-        total, count = 0.0, 0
+                  weight: float, store: bool) -> tuple[float, float]:
+        """``n`` explored trials in batches, a PoWER update after each.
+
+        Returns:
+            the mean reward of the catchable trials and its standard error (NaN if none).
+        """
+        rewards = []
         for start in range(0, n, self.batch_size):  # learning is sequential: act, then update
             k = min(self.batch_size, n - start)
             reward, info = task.run(self.momp, k, generator=generator, explore=True)
@@ -183,9 +187,12 @@ class MentalTraining:
                     self.momp.update(info.stimulus[c], info.eps[c], reward[c],
                                      shares=info.shares[c], weight=torch.full_like(reward[c],
                                                                                  weight))
-                total += float(reward[c].sum())
-                count += int(c.sum())
-        return total / count if count else float("nan")
+                rewards.append(reward[c])
+        if not rewards:
+            return float("nan"), float("nan")
+        r = torch.cat(rewards)
+        se = float(r.std() / math.sqrt(r.numel())) if r.numel() > 1 else float("inf")
+        return float(r.mean()), se
 
     def capture(self, generator: torch.Generator) -> tuple[object, float]:
         """Fit the world model and the throw distribution to all flights so far.
@@ -221,6 +228,7 @@ class MentalTraining:
         self.physical_throws = self.imagined_throws = 0
         self.current_chi = self.chi
         self.last_imagined = float("nan")
+        self.last_imagined_se = float("nan")
 
     def step_cycle(self, generator: torch.Generator) -> CycleRecord:
         """One cycle: ``eta`` physical trials, validation against the previous cycle's imagined
@@ -229,12 +237,16 @@ class MentalTraining:
         Advances the counters set by :meth:`reset`; randomness only from ``generator``.
         """
         cycle = self.cycle
-        r_phys = self._practice(self.task, self.eta, generator, 1.0, store=True) \
-            if self.eta else float("nan")
+        r_phys, se_phys = self._practice(self.task, self.eta, generator, 1.0, store=True) \
+            if self.eta else (float("nan"), float("nan"))
         self.physical_throws += self.eta
         last_imagined = self.last_imagined
         gap = abs(last_imagined - r_phys) if not math.isnan(last_imagined) else float("nan")
-        diverged = not math.isnan(gap) and gap > self.divergence_threshold
+        # A divergence must exceed the threshold and the two means' sampling noise (2 SE):
+        # ten physical trials alone give a mean reward with an SE of about 0.1.
+        noise = 2.0 * math.hypot(se_phys, self.last_imagined_se) if not math.isnan(gap) \
+            else float("nan")
+        diverged = not math.isnan(gap) and gap > max(self.divergence_threshold, noise)
         if diverged:
             log.warning("cycle %d: imagined reward %.3f vs physical %.3f (gap %.3f > %.3f)%s",
                         cycle, last_imagined, r_phys, gap, self.divergence_threshold,
@@ -248,7 +260,7 @@ class MentalTraining:
                 raise ValueError("eta: imagined practice needs physical flights to capture; "
                                  "got eta=0 and no imagined_world")
             mind, wm_err = self.capture(generator)
-            r_imag = self._imagine(mind, chi, generator)
+            r_imag, self.last_imagined_se = self._imagine(mind, chi, generator)
             self.imagined_throws += chi
             self.last_imagined = r_imag
         record = CycleRecord(
@@ -272,8 +284,10 @@ class MentalTraining:
         self.reset()
         return MentalHistory([self.step_cycle(generator) for _ in range(self.cycles)])
 
-    def _imagine(self, mind, chi: int, generator: torch.Generator) -> float:
-        """``chi`` imagined trials with the world model frozen (checked bit-identical)."""
+    def _imagine(self, mind, chi: int, generator: torch.Generator) -> tuple[float, float]:
+        """``chi`` imagined trials with the world model frozen (checked bit-identical).
+
+        Returns the imagined trials' mean reward and its standard error."""
         wm = mind.world_model if isinstance(mind, Imagination) else None
         before = None
         if wm is not None:
