@@ -19,6 +19,7 @@ _LAZY = {
     "MoERun": "lightning",
     "DMPRun": "lightning",
     "WorldModelRun": "lightning",
+    "MentalTrainingRun": "lightning",
     "AtomicCheckpointIO": "lightning",
     "SineData": "data",
     "DemoData": "data",

@@ -14,7 +14,8 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-__all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData"]
+__all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData",
+           "batch_throws", "throws_batch"]
 
 
 class _Whole(Dataset):
@@ -165,6 +166,13 @@ def throws_batch(balls) -> dict[str, torch.Tensor]:
     return {"t": balls.t, "pos": balls.pos, "mask": balls.mask}
 
 
+def batch_throws(batch: dict[str, torch.Tensor]):
+    """The inverse of :func:`throws_batch`: a batch dict back to ``BallTrajectories``."""
+    from ..world import BallTrajectories
+
+    return BallTrajectories(batch["t"], batch["pos"], mask=batch["mask"])
+
+
 class SimulatedThrowsData(L.LightningDataModule):
     """Throws from the ground-truth simulator :class:`~torchmi.BallPhysics`.
 
@@ -203,19 +211,20 @@ class SimulatedThrowsData(L.LightningDataModule):
 class RecordedThrowsData(L.LightningDataModule):
     """Recorded throws (:func:`~torchmi.load_throws`), split into train and validation throws.
 
+    Batches are dicts like :class:`SimulatedThrowsData`'s, with per-throw clocks ``t (n, T)``.
+
     Args:
-        path: CSV of throws (``throw,t,x,y,z``); None: the shipped jugglebot recording.
+        path: CSV (``throw,t,x,y,z``) or Qualisys TSV of throws; None: the 56 shipped Jugglebot
+            arcs (:func:`~torchmi.jugglebot_throws`).
         val_fraction: fraction of throws held out for validation/test. seed: seed of the split.
     """
 
     def __init__(self, path: str | None = None, val_fraction: float = 0.25, seed: int = 0) -> None:
         super().__init__()
         self.save_hyperparameters()
-        from ..world import load_throws
+        from ..world import jugglebot_throws, load_throws
 
-        source = Path(path) if path is not None else \
-            Path(__file__).resolve().parents[1] / "data" / "jugglebot" / "throws.csv"
-        balls = load_throws(source)
+        balls = jugglebot_throws() if path is None else load_throws(Path(path))
         g = torch.Generator().manual_seed(seed)
         self.val, self.train = balls.split(val_fraction, generator=g)
 

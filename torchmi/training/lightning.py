@@ -14,6 +14,7 @@ move a run without code changes.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any, Literal
@@ -27,8 +28,13 @@ from torch import nn
 from ..dmp import DMP
 from ..io import atomic_save, model_record
 from ..moe import MixtureOfExperts
+from ..momp import MoMP
+from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
+from ..world import BallPhysics, BallTrajectories, WorldModel
+from .data import _loader, batch_throws
+from .mental import CycleRecord, MentalTraining, concat_throws
 
-__all__ = ["AtomicCheckpointIO", "DMPRun", "MoERun"]
+__all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "WorldModelRun"]
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -75,7 +81,9 @@ class _Run(L.LightningModule):
 
     def _noop_optimizer(self) -> torch.optim.Optimizer:
         # lr=0 and no gradients: step() changes nothing, but Lightning counts it in global_step
-        return torch.optim.SGD(self.model.parameters(), lr=0.0)
+        # (a model without parameters, e.g. the ballistic world model, gets a stand-in one)
+        params = list(self.model.parameters()) or [nn.Parameter(torch.zeros(0))]
+        return torch.optim.SGD(params, lr=0.0)
 
     def _generator(self, seed: int, device: torch.device) -> torch.Generator:
         return torch.Generator(device=device).manual_seed(seed)
@@ -251,3 +259,241 @@ class DMPRun(_Run):
         if self.method != "gradient":
             return self._noop_optimizer()
         return torch.optim.Adam(self.model.parameters(), lr=self.lr)
+
+
+class WorldModelRun(_Run):
+    """A :class:`~torchmi.WorldModel` fitted to observed throws.
+
+    Batches are throws as dicts ``{"t", "pos", "mask"}`` (:class:`SimulatedThrowsData`,
+    :class:`RecordedThrowsData`). Each training step is one :meth:`~torchmi.WorldModel.fit` call
+    of ``n_iter`` L-BFGS iterations (manual optimisation; the per-throw initial states are
+    internal to the fit), warm-started from the previous step's parameters. Logged per step:
+    ``train/loss`` and ``train/fit_rmse`` (the fit's last mean squared / root-mean-square
+    position error of rollouts of whole flights, m^2 / m); for every stage (``train``, ``val``,
+    ``test``) the prediction quality on that split: the model sees the first ``observed``
+    fraction of each flight (:meth:`~torchmi.BallTrajectories.head`), estimates its state and
+    flies it (:meth:`~torchmi.WorldModel.predict`); ``{stage}/endpoint_error`` is the mean
+    distance (m) between the predicted and the observed last point, ``{stage}/rmse`` the
+    position RMSE (m) over the unseen samples.
+
+    Args:
+        model: the world model to train.
+        n_iter: L-BFGS iterations per step. lr: L-BFGS step size.
+        n_physics: graybox only: iterations on gravity and drag alone before each step's fit.
+        observed: observed fraction of each flight for the prediction metrics, in (0, 1).
+        seed: seed of the ensemble's bootstrap resampling (step ``k`` uses ``seed + k``).
+    """
+
+    def __init__(self, model: WorldModel, n_iter: int = 30, lr: float = 1.0, n_physics: int = 20,
+                 observed: float = 0.4, seed: int = 0) -> None:
+        super().__init__(model)
+        if not 0.0 < observed < 1.0:
+            raise ValueError(f"observed: expected a fraction in (0, 1), got {observed!r}")
+        self.save_hyperparameters(ignore=["model"])
+        self._save_model_hparams()
+        self.n_iter, self.lr, self.n_physics = n_iter, lr, n_physics
+        self.observed, self.seed = observed, seed
+        self.automatic_optimization = False
+
+    def forward(self, t_obs: torch.Tensor, p_obs: torch.Tensor, t_query: torch.Tensor
+                ) -> torch.Tensor:
+        """Predicted positions ``(..., Tq, 3)`` (:meth:`~torchmi.WorldModel.predict`)."""
+        return self.model.predict(t_obs, p_obs, t_query)
+
+    def predict_flights(self, balls: BallTrajectories) -> torch.Tensor:
+        """Positions ``(n, T, 3)`` at every sample time of ``balls``, predicted from the first
+        ``observed`` fraction of each flight."""
+        seen = balls.head(self.observed)
+        return self.model.predict(seen.times, seen.pos, balls.times, mask=seen.mask)
+
+    @torch.no_grad()
+    def prediction_errors(self, balls: BallTrajectories) -> dict[str, torch.Tensor]:
+        """``endpoint_error`` and ``rmse`` (m) of :meth:`predict_flights` against ``balls``."""
+        pred = self.predict_flights(balls)
+        last = balls.mask.cumsum(-1).argmax(-1)          # index of each throw's last sample
+        end = pred.gather(1, last[:, None, None].expand(-1, 1, 3))[:, 0]
+        cut = balls.start_times + self.observed * (balls.end_times - balls.start_times)
+        unseen = balls.mask & (balls.times > cut[:, None])
+        err2 = (pred - balls.pos).square().sum(-1)
+        return {"endpoint_error": (end - balls.end_points).norm(dim=-1).mean(),
+                "rmse": (err2[unseen].mean()).sqrt()}
+
+    def _log_metrics(self, stage: str, balls: BallTrajectories, extra: dict | None = None
+                     ) -> None:
+        metrics = {**(extra or {}), **self.prediction_errors(balls)}
+        on_step = stage == "train"
+        self.log_dict({f"{stage}/{k}": v for k, v in metrics.items()}, on_step=on_step,
+                      on_epoch=not on_step, prog_bar=True, batch_size=len(balls))
+
+    def training_step(self, batch, batch_idx: int) -> None:
+        balls = batch_throws(batch)
+        generator = self._generator(self.seed + self.global_step, balls.pos.device)
+        self.model.fit(balls, n_iter=self.n_iter, lr=self.lr, generator=generator,
+                       n_physics=self.n_physics)
+        self._count_step()
+        hist = self.model.history
+        extra = {k: torch.tensor(hist.final(c)) for k, c in (("loss", "loss"),
+                                                             ("fit_rmse", "rmse"))
+                 if hist.final(c) == hist.final(c)}  # the ballistic kind records nothing
+        self._log_metrics("train", balls, extra)
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        self._log_metrics("val", batch_throws(batch))
+
+    def test_step(self, batch, batch_idx: int) -> None:
+        self._log_metrics("test", batch_throws(batch))
+
+    def predict_step(self, batch, batch_idx: int) -> torch.Tensor:
+        return self.predict_flights(batch_throws(batch))
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return self._noop_optimizer()
+
+
+_CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "physical_reward",
+                  "imagined_reward", "world_model_error", "gap", "diverged")
+# MentalTraining's progress between cycles (set by its reset()), saved for resuming
+_COUNTERS = ("cycle", "physical_throws", "imagined_throws", "current_chi", "last_imagined",
+             "last_imagined_se")
+
+
+class MentalTrainingRun(_Run):
+    """The catching task trained by :class:`~torchmi.MentalTraining`: one cycle per epoch.
+
+    Each epoch is one :meth:`~torchmi.MentalTraining.step_cycle` (``eta`` physical throws,
+    capture, ``chi`` imagined throws, held-out evaluation), counted as one step (manual
+    optimisation). Training stops after ``cycles`` cycles (or the trainer's own limits).
+    ``self.model`` is the :class:`~torchmi.MoMP`, so ``tm.load(ckpt)`` returns the trained MoMP;
+    the world model is ``self.world_model`` (in the checkpoint's ``state_dict`` under
+    ``world_model.``). Checkpoints also hold what resuming needs: the stored flights, the cycle
+    counters, the run's generator state and the records so far.
+
+    Logged per cycle (``train/``): the :class:`~torchmi.CycleRecord` fields ``physical_throws``,
+    ``imagined_throws`` (cumulative), ``chi``, ``eval_success`` (catch success on the fixed
+    held-out physical throws), ``physical_reward``, ``imagined_reward``, ``world_model_error``,
+    ``gap``, ``diverged`` (NaN where a cycle has no value). ``val/eval_success`` is the same
+    held-out success; ``test/eval_success`` is measured on a second held-out set.
+
+    Args:
+        eta, chi, cycles, imagined_reward_weight, batch_size, n_eval, eval_seed,
+        divergence_threshold, adapt_ratio, fit_iter, widen: as in
+            :class:`~torchmi.MentalTraining`.
+        world_model: kind of the learned :class:`~torchmi.WorldModel` (``"graybox"``,
+            ``"ensemble"``, ``"ballistic"``).
+        obstacles: put :func:`~torchmi.obstacle_scene` in the arm's way.
+        preselect: imagined pre-selection of a free, short primitive (:class:`CatchingTask`).
+        physics: keyword arguments of the physical world :class:`~torchmi.BallPhysics`.
+        momp: keyword arguments of :func:`~torchmi.catching_momp` (``n_basis``,
+            ``bandwidth``, ``weight_std``...).
+        seed: seed of the run's generator (throws, exploration) and of the world model's
+            initialisation.
+    """
+
+    def __init__(self, eta: int = 10, chi: int = 30, cycles: int = 4,
+                 imagined_reward_weight: float = 1.0, batch_size: int = 10, n_eval: int = 300,
+                 eval_seed: int = 12345, divergence_threshold: float = 0.25,
+                 adapt_ratio: bool = True, world_model: str = "graybox", fit_iter: int = 30,
+                 widen: float = 1.0, obstacles: bool = False, preselect: bool = False,
+                 physics: dict | None = None, momp: dict | None = None, seed: int = 0) -> None:
+        momp_module: MoMP = catching_momp(**(momp or {}))
+        super().__init__(momp_module)
+        self.save_hyperparameters()
+        with torch.random.fork_rng(devices=[]):  # the MLP initialisation uses torch's global RNG
+            torch.manual_seed(seed)
+            self.world_model = WorldModel(kind=world_model)
+        task = CatchingTask(default_arm(), BallPhysics(**(physics or {})),
+                            obstacles=obstacle_scene() if obstacles else (), preselect=preselect)
+        self.mental = MentalTraining(
+            task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
+            imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
+            eval_seed=eval_seed, divergence_threshold=divergence_threshold,
+            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen)
+        self.cycles, self.seed = cycles, seed
+        self.records: list[CycleRecord] = []
+        self.automatic_optimization = False
+        self._run_generator: torch.Generator | None = None
+        self._generator_state: torch.Tensor | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The MoMP's gate ``(..., K)`` for stimuli (catch points) ``x (..., 2)``."""
+        return self.model.gate(x)
+
+    def _run_gen(self) -> torch.Generator:
+        if self._run_generator is None:
+            self._run_generator = self._generator(self.seed, self.model.stimuli.device)
+            if self._generator_state is not None:
+                self._run_generator.set_state(self._generator_state)
+        return self._run_generator
+
+    def train_dataloader(self):
+        return _loader(torch.zeros(()))  # one step per epoch: the cycle draws its own throws
+
+    def val_dataloader(self):
+        return _loader(torch.zeros(()))
+
+    test_dataloader = val_dataloader
+
+    def training_step(self, batch, batch_idx: int) -> None:
+        record = self.mental.step_cycle(self._run_gen())
+        self.records.append(record)
+        self._count_step()
+        values = {k: float(getattr(record, k)) for k in _CYCLE_METRICS}
+        self.log_dict({f"train/{k}": v for k, v in values.items()}, on_step=True, on_epoch=False,
+                      batch_size=1)
+        self.log("train/success", values["eval_success"], prog_bar=True, on_step=True,
+                 on_epoch=False, batch_size=1)
+        if self.mental.cycle >= self.cycles:
+            self.trainer.should_stop = True
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        self.log("val/eval_success", self.mental.evaluate(), prog_bar=True, batch_size=1)
+
+    def test_step(self, batch, batch_idx: int) -> None:
+        task, n = self.mental.task, self.mental.n_eval
+        g = torch.Generator(device=self.model.stimuli.device).manual_seed(
+            self.mental.eval_seed + 1)
+        _, info = task.run(self.model, n, balls=task.world.throw(n, generator=g))
+        self.log("test/eval_success", info.success_rate(), batch_size=1)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return self._noop_optimizer()
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_save_checkpoint(checkpoint)
+        mt = self.mental
+        state: dict[str, Any] = {k: getattr(mt, k) for k in _COUNTERS}
+        state["records"] = [vars(r).copy() for r in self.records]
+        state["generator"] = self._run_gen().get_state()
+        if mt.flights:
+            flights = concat_throws(mt.flights)
+            state["flights"] = {"t": flights.t, "pos": flights.pos, "mask": flights.mask,
+                                "vel": flights.vel}
+        checkpoint["torchmi_mental"] = state
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        state = checkpoint.get("torchmi_mental")
+        if state is None:
+            return
+        mt = self.mental
+        for k in _COUNTERS:
+            setattr(mt, k, state[k])
+        self.records = [CycleRecord(**r) for r in state["records"]]
+        self._run_generator, self._generator_state = None, state["generator"]
+        f = state.get("flights")
+        mt.flights = [] if f is None else [BallTrajectories(f["t"], f["pos"], mask=f["mask"],
+                                                            vel=f["vel"])]
+
+    def summary(self) -> str:
+        """The run's cycles as a table: physical and imagined throws, held-out catch success."""
+        lines = ["cycle | physical throws | imagined throws | held-out success | "
+                 "physical reward | imagined reward | world-model error (m)"]
+        for r in self.records:
+            cells = [f"{r.cycle:5d}", f"{r.physical_throws:15d}", f"{r.imagined_throws:15d}",
+                     f"{r.eval_success:16.3f}", _fmt(r.physical_reward, 15),
+                     _fmt(r.imagined_reward, 15), _fmt(r.world_model_error, 21)]
+            lines.append(" | ".join(cells))
+        return "\n".join(lines)
+
+
+def _fmt(value: float, width: int) -> str:
+    return f"{'-':>{width}}" if math.isnan(value) else f"{value:{width}.4f}"
