@@ -272,3 +272,14 @@ def test_imagination_matches_captured_distribution_and_round_trips(sim):
     wide = tm.Imagination(wm, test, n_components=2, widen=2.0)
     xw = wide.sample_release(5000, generator=gen(2))
     assert (xw.std(0) > 1.5 * sd).all()
+
+
+def test_diverging_fit_restores_the_best_iterate_and_reports_it():
+    balls = tm.BallPhysics(drag=0.05).throw(10, generator=torch.Generator().manual_seed(0))
+    wm = tm.WorldModel("graybox")
+    wm.fit(balls, n_iter=20, lr=1e8)                   # absurd step size: L-BFGS blows up
+    assert any("diverged" in e for e in wm.history.events)
+    assert all(bool(torch.isfinite(p).all()) for p in wm.parameters())
+    assert math.isfinite(wm.history.final("rmse"))
+    pred = wm.predict(balls.t[:30], balls.pos[:, :30], balls.t)
+    assert bool(torch.isfinite(pred).all())

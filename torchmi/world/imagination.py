@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from .._validation import check_int, check_positive
+from ..errors import FitError
 from .model import WorldModel
 from .trajectories import BallTrajectories
 
@@ -68,6 +69,10 @@ class Imagination(nn.Module):
     def capture(self, captured: BallTrajectories, n_iter: int = 50) -> Imagination:
         """Fit the release-state mixture to ``captured`` throws by EM (Gaussian if K = 1)."""
         x = self.release_states(captured).to(self.means)
+        if not bool(torch.isfinite(x).all()):
+            raise FitError("captured: the world model gives non-finite release states for "
+                           f"{int((~torch.isfinite(x)).any(-1).sum())} of {len(x)} throws "
+                           "(is it fitted, and did its fit converge?)")
         n, K = x.shape[0], len(self.weights)
         if n < K:
             raise ValueError(f"captured: need at least n_components={K} throws, got {n}")

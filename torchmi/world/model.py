@@ -296,9 +296,21 @@ class WorldModel(nn.Module):
                 loss = (err2 * w).sum() / n_obs
                 rmse = loss.sqrt()
             loss.backward()
-            hist.record(loss=float(loss.detach()), rmse=float(rmse.detach()),
+            value = float(loss.detach())
+            hist.record(loss=value, rmse=float(rmse.detach()),
                         seconds=time.perf_counter() - start)
+            if math.isfinite(value) and value < best["loss"]:
+                best.update(loss=value, rmse=float(rmse.detach()), state=_snapshot(),
+                            s0=s0.detach().clone())
             return loss
+
+        def _snapshot() -> list[torch.Tensor]:
+            return [p.detach().clone() for p in [*self.parameters(), *extra]]
+
+        # L-BFGS can step into a region where the rollout overflows; then the best iterate so
+        # far is restored (and reported) instead of leaving NaN parameters behind.
+        best = {"loss": math.inf, "rmse": math.nan, "state": _snapshot(),
+                "s0": s0.detach().clone()}
 
         # graybox: physics first (gravity, drag: a few well-determined parameters), then the
         # residual joins; trained jointly from the start it absorbs gravity and drag badly
@@ -309,6 +321,18 @@ class WorldModel(nn.Module):
                                     line_search_fn="strong_wolfe", tolerance_grad=1e-12,
                                     tolerance_change=1e-14)
             opt.step(closure)
+            params_ok = all(bool(torch.isfinite(p).all()) for p in [*self.parameters(), *extra])
+            if not (params_ok and math.isfinite(hist.final("loss"))):
+                with torch.no_grad():
+                    for p, v in zip([*self.parameters(), *extra], best["state"], strict=True):
+                        p.copy_(v)
+                if self.kind != "ensemble":  # the ensemble's s0 is restored with `extra`
+                    s0 = best["s0"].clone()
+                hist.events.append(f"iteration {hist.n_iter}: the fit diverged (non-finite "
+                                   f"loss); restored the best iterate, loss {best['loss']:.4g}")
+                hist.record(loss=best["loss"], rmse=best["rmse"],
+                            seconds=time.perf_counter() - start)
+                break
         hist.converged = hist.n_iter < n_iter + (n_physics if len(stages) == 2 else 0)
         return self
 
