@@ -15,7 +15,9 @@ CONFIGS = sorted((ROOT / "torchmi" / "configs").glob("*.yaml"))
 
 def test_repo_configs_link_to_the_shipped_configs():
     assert (ROOT / "configs").resolve() == (ROOT / "torchmi" / "configs").resolve()
-    assert {p.stem for p in CONFIGS} >= {"moe_sine_em", "moe_sine_gradient"}
+    assert {p.stem for p in CONFIGS} >= {"moe_sine_em", "moe_sine_gradient", "dmp_imitation",
+                                         "world_sim", "world_recorded", "catch_physical",
+                                         "catch_mental"}
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[p.stem for p in CONFIGS])
@@ -67,7 +69,13 @@ def test_config_path_resolves_shipped_names():
 
 def test_catch_runs_the_main_job_and_reports(tmp_path, capsys):
     assert cli.main(["catch", "--trainer.default_root_dir", str(tmp_path),
-                     "--trainer.enable_progress_bar", "false"]) == 0
+                     "--trainer.enable_progress_bar", "false", "--model.init_args.cycles", "2",
+                     "--model.init_args.eta", "5", "--model.init_args.chi", "10",
+                     "--model.init_args.n_eval", "40", "--model.init_args.fit_iter", "3"]) == 0
     out = capsys.readouterr().out
-    assert "finished after" in out and "train/rmse" in out
-    assert (tmp_path / "checkpoints" / "catch_mental" / "last.ckpt").is_file()
+    last = tmp_path / "checkpoints" / "catch_mental" / "last.ckpt"
+    assert last.is_file() and f"checkpoint: {last}" in out
+    assert "held-out success" in out and "imagined throws" in out
+    table = out[out.index("cycle |"):].splitlines()[1:3]
+    assert [int(row.split("|")[1]) for row in table] == [5, 10]       # physical throws
+    assert [int(row.split("|")[2]) for row in table] == [10, 20]      # imagined throws

@@ -147,3 +147,146 @@ def test_dmp_runs_closed_form_and_gradient(tmp_path):
     rmse = float(closed.trainer.callback_metrics["train/rmse"])
     grad_rmse = [float(r["train/rmse"]) for r in metrics(tmp_path, "grad") if r["train/rmse"]]
     assert rmse < 0.1 and grad_rmse[-1] < grad_rmse[0]
+
+
+def world_config(tmp_path: Path, name: str, steps: int, kind: str = "graybox") -> Path:
+    cfg = yaml.safe_load((ROOT / "configs" / "world_sim.yaml").read_text())
+    cfg["name"] = name
+    cfg["trainer"].update(max_steps=steps, default_root_dir=str(tmp_path), accelerator="cpu",
+                          enable_progress_bar=False, enable_model_summary=False)
+    cfg["model"]["init_args"].update(n_iter=3, n_physics=2)
+    cfg["model"]["init_args"]["model"]["init_args"].update(kind=kind, hidden=8)
+    cfg["data"]["init_args"].update(n_train=8, n_val=4)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def _flights(n: int = 4, seed: int = 7):
+    balls = tm.BallPhysics().throw(n, generator=torch.Generator().manual_seed(seed))
+    seen = balls.head(0.4)
+    return seen, balls.times
+
+
+def test_world_model_run_checkpoint_load_and_resume(tmp_path):
+    full = fit(world_config(tmp_path, "full", steps=2))
+    ckpt_dir = tmp_path / "checkpoints" / "full"
+    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == ["epoch=1-step=2.ckpt", "last.ckpt"]
+    model = tm.load(ckpt_dir / "last.ckpt")
+    assert type(model) is tm.WorldModel and bool(model.fitted)
+    seen, t_query = _flights()
+    pred = model.predict(seen.times, seen.pos, t_query, mask=seen.mask)
+    assert torch.equal(pred, full.model.model.predict(seen.times, seen.pos, t_query,
+                                                      mask=seen.mask))
+    rows = metrics(tmp_path, "full")
+    assert {"train/loss", "train/fit_rmse", "train/endpoint_error", "train/rmse",
+            "val/endpoint_error", "val/rmse"} <= set(rows[0])
+    # the logged validation error is the loaded model's error on the held-out throws
+    from torchmi.training.data import SimulatedThrowsData, batch_throws
+    from torchmi.training.lightning import WorldModelRun
+
+    val = batch_throws(next(iter(SimulatedThrowsData(n_train=8, n_val=4).val_dataloader())))
+    err = WorldModelRun(model).prediction_errors(val)
+    val_err = [float(r["val/endpoint_error"]) for r in rows if r["val/endpoint_error"]]
+    assert val_err[-1] == pytest.approx(float(err["endpoint_error"]), rel=1e-6)
+    fit(world_config(tmp_path, "part", steps=1))
+    resumed = fit(world_config(tmp_path, "part", steps=2), "--ckpt_path",
+                  str(tmp_path / "checkpoints" / "part" / "last.ckpt"))
+    assert resumed.trainer.global_step == 2 and resumed.trainer.current_epoch == 2
+    for a, b in zip(resumed.model.model.state_dict().values(),
+                    full.model.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_world_model_run_without_parameters_counts_steps(tmp_path):
+    cli = fit(world_config(tmp_path, "ballistic", steps=2, kind="ballistic"))
+    assert cli.trainer.global_step == 2
+    assert type(tm.load(tmp_path / "checkpoints" / "ballistic" / "last.ckpt")) is tm.WorldModel
+
+
+MENTAL = {"eta": 5, "chi": 10, "n_eval": 40, "fit_iter": 3, "batch_size": 5}
+
+
+def mental_config(tmp_path: Path, name: str, cycles: int, **overrides) -> Path:
+    cfg = yaml.safe_load((ROOT / "configs" / "catch_mental.yaml").read_text())
+    cfg["name"] = name
+    cfg["trainer"].update(default_root_dir=str(tmp_path), accelerator="cpu",
+                          enable_progress_bar=False, enable_model_summary=False)
+    cfg["model"]["init_args"].update(MENTAL, cycles=cycles, **overrides)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def plain_mental_training(cycles: int) -> tm.MentalTraining:
+    """The same run as mental_config, built by hand without Lightning."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        wm = tm.WorldModel(kind="graybox")
+    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
+    return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles, **MENTAL)
+
+
+def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
+    cli = fit(mental_config(tmp_path, "mental", cycles=2))
+    ckpt_dir = tmp_path / "checkpoints" / "mental"
+    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == ["epoch=1-step=2.ckpt", "last.ckpt"]
+    assert cli.trainer.global_step == 2 and cli.trainer.current_epoch == 2
+    plain = plain_mental_training(cycles=2)
+    hist = plain.run(seed=0)
+    assert repr(hist.rows()) == repr([vars(r) for r in cli.model.records])  # bit for bit
+    rows = [r for r in metrics(tmp_path, "mental") if r["train/eval_success"]]
+    assert [float(r["train/eval_success"]) for r in rows] == \
+        pytest.approx(hist.column("eval_success"))
+    assert [float(r["train/imagined_throws"]) for r in rows] == [10, 20]
+    momp = tm.load(ckpt_dir / "last.ckpt")
+    assert type(momp) is tm.MoMP
+    for a, b in zip(momp.state_dict().values(), plain.momp.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    x = torch.tensor([[0.3, 1.0], [-0.5, 0.9]])
+    assert torch.equal(momp.gate(x), cli.model.model.gate(x))
+    raw = torch.load(ckpt_dir / "last.ckpt", weights_only=True)
+    assert any(k.startswith("world_model.") for k in raw["state_dict"])
+    assert raw["hyper_parameters"]["chi"] == 10
+
+
+def test_mental_run_resumes_where_it_stopped(tmp_path):
+    fit(mental_config(tmp_path, "part", cycles=1))
+    resumed = fit(mental_config(tmp_path, "part", cycles=2), "--ckpt_path",
+                  str(tmp_path / "checkpoints" / "part" / "last.ckpt"))
+    assert resumed.trainer.global_step == 2 and [r.cycle for r in resumed.model.records] == [0, 1]
+    plain = plain_mental_training(cycles=2)
+    assert repr(plain.run(seed=0).rows()) == repr([vars(r) for r in resumed.model.records])
+    for a, b in zip(resumed.model.model.state_dict().values(), plain.momp.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+
+
+def test_physical_only_run_logs_no_imagery(tmp_path):
+    cfg = yaml.safe_load((ROOT / "configs" / "catch_physical.yaml").read_text())
+    assert cfg["model"]["init_args"]["chi"] == 0
+    cli = fit(mental_config(tmp_path, "physical", cycles=1, chi=0))
+    rec = cli.model.records[-1]
+    assert rec.imagined_throws == 0 and rec.physical_throws == 5
+    assert rec.world_model_error != rec.world_model_error      # never fitted: NaN
+
+
+def test_shipped_world_model_beats_the_ballistic_fit_on_held_out_arcs():
+    from torchmi.training.data import RecordedThrowsData
+    from torchmi.training.lightning import WorldModelRun
+
+    data = RecordedThrowsData()                   # the split of configs/world_recorded.yaml
+    shipped = WorldModelRun(tm.load("world_recorded")).prediction_errors(data.val)
+    ballistic = tm.WorldModel(kind="ballistic", gravity=9.81, drag=0.0).fit(data.train)
+    base = WorldModelRun(ballistic).prediction_errors(data.val)
+    assert shipped["endpoint_error"] < 0.8 * base["endpoint_error"], (shipped, base)
+    assert shipped["rmse"] < base["rmse"]
+
+
+def test_shipped_momp_catches_better_than_an_untrained_one():
+    physics = tm.BallPhysics()
+    task = tm.CatchingTask(tm.default_arm(), physics)
+    balls = physics.throw(200, generator=torch.Generator().manual_seed(2024))
+    trained = task.run(tm.load("catch_mental"), 200, balls=balls)[1].success_rate()
+    untrained = task.run(tm.catching_momp(), 200, balls=balls)[1].success_rate()
+    assert trained > untrained + 0.03, (trained, untrained)

@@ -168,26 +168,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-@subcommand("catch", "the main job: the catching run of configs/catch_mental.yaml")
+@subcommand("catch", "the main job: mental training of a catching arm (configs/catch_mental)")
 def catch(argv: list[str]) -> int:
-    """``torchmi catch [--config NAME]``: fit the catching run of a shipped (or given) config."""
+    """``torchmi catch [--config NAME] [fit options]``: fit the catching run of a shipped (or
+    given) config and print its cycles and where the checkpoint went."""
     parser = argparse.ArgumentParser(prog="torchmi catch", description=catch.__doc__)
     parser.add_argument("--config", default="catch_mental",
                         help="shipped config name or YAML path (default: catch_mental)")
     args, rest = parser.parse_known_args(argv)
     run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
-    print(final_report(run.trainer))
+    print(final_report(run.trainer, run.model))
     return 0
 
 
-def final_report(trainer: L.Trainer) -> str:
-    """The run's last logged metrics, one per line (``train/rmse`` of DMP imitation is its
-    reproduction error)."""
-    lines = [f"  {k} = {float(v):.6g}" for k, v in sorted(trainer.callback_metrics.items())]
-    return "\n".join([f"torchmi: finished after {trainer.global_step} steps", *lines])
+def final_report(trainer: L.Trainer, model: L.LightningModule | None = None) -> str:
+    """What a run did: its own summary when it has one (the mental-training cycles), else its
+    last logged metrics; then where the last checkpoint went."""
+    lines = [f"torchmi: finished after {trainer.current_epoch} epochs, "
+             f"{trainer.global_step} steps"]
+    summary = getattr(model, "summary", None)
+    if callable(summary):
+        lines.append(summary())
+    else:
+        lines += [f"  {k} = {float(v):.6g}" for k, v in sorted(trainer.callback_metrics.items())]
+    ckpt = getattr(trainer.checkpoint_callback, "last_model_path", "") or \
+        getattr(trainer.checkpoint_callback, "best_model_path", "")
+    if ckpt:
+        lines.append(f"checkpoint: {ckpt}  (tm.load({str(ckpt)!r}) returns the trained model)")
+    return "\n".join(lines)
 
 
-from . import commands_analysis  # noqa: E402, F401 - registers compare and plot
+# registers compare, plot and experiment
+from . import commands_analysis, commands_experiment  # noqa: E402, F401
 
 if __name__ == "__main__":
     raise SystemExit(main())
