@@ -61,6 +61,18 @@ def test_registered_subcommand_receives_its_arguments():
         del cli._EXTRA["echo_test"]
 
 
+def test_shipped_config_names_work_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    shipped = str(cli.CONFIGS / "world_sim.yaml")
+    assert cli.shipped_config_args(["fit", "--config", "world_sim", "--x", "1"]) == \
+        ["fit", "--config", shipped, "--x", "1"]
+    assert cli.shipped_config_args(["fit", "--config=configs/world_sim.yaml"]) == \
+        ["fit", f"--config={shipped}"]
+    (tmp_path / "world_sim.yaml").write_text("name: mine\n")
+    assert cli.shipped_config_args(["fit", "--config", "world_sim.yaml"]) == \
+        ["fit", "--config", "world_sim.yaml"]                       # a local file wins
+
+
 def test_config_path_resolves_shipped_names():
     assert cli.config_path("moe_sine_em") == cli.CONFIGS / "moe_sine_em.yaml"
     with pytest.raises(SystemExit, match="no config 'nope'"):

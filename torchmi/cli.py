@@ -164,8 +164,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[0] not in LIGHTNING_SUBCOMMANDS and not argv[0].startswith("-"):
         print(f"torchmi: unknown subcommand {argv[0]!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    TorchmiCLI(argv)
+    TorchmiCLI(shipped_config_args(argv))
     return 0
+
+
+def shipped_config_args(argv: list[str]) -> list[str]:
+    """``--config NAME`` of a shipped config (``--config catch_mental``) as its path, so that
+    shipped configs run from any directory; existing files are left alone."""
+    out = list(argv)
+    for i, arg in enumerate(out):
+        if arg.startswith("--config="):
+            value, prefix = arg.split("=", 1)[1], "--config="
+        elif arg == "--config" and i + 1 < len(out):
+            continue
+        elif i > 0 and out[i - 1] == "--config":
+            value, prefix = arg, ""
+        else:
+            continue
+        if not Path(value).exists() and (CONFIGS / f"{Path(value).stem}.yaml").exists() \
+                and Path(value).suffix in ("", ".yaml", ".yml"):
+            out[i] = prefix + str(CONFIGS / f"{Path(value).stem}.yaml")
+    return out
 
 
 @subcommand("catch", "the main job: mental training of a catching arm (configs/catch_mental)")
