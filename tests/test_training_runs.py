@@ -228,7 +228,8 @@ def plain_mental_training(cycles: int) -> tm.MentalTraining:
 
 
 def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
-    cli = fit(mental_config(tmp_path, "mental", cycles=2))
+    config = mental_config(tmp_path, "mental", cycles=2)
+    cli = fit(config)
     ckpt_dir = tmp_path / "checkpoints" / "mental"
     assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == ["epoch=1-step=2.ckpt", "last.ckpt"]
     assert cli.trainer.global_step == 2 and cli.trainer.current_epoch == 2
@@ -248,6 +249,13 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
     raw = torch.load(ckpt_dir / "last.ckpt", weights_only=True)
     assert any(k.startswith("world_model.") for k in raw["state_dict"])
     assert raw["hyper_parameters"]["chi"] == 10
+    # validate from the checkpoint: the restored MoMP on the same held-out throws
+    val = TorchmiCLI(["validate", "--config", str(config), "--ckpt_path",
+                      str(ckpt_dir / "last.ckpt")]).trainer.callback_metrics["val/eval_success"]
+    assert float(val) == pytest.approx(hist.final_success)
+    test = TorchmiCLI(["test", "--config", str(config), "--ckpt_path",
+                       str(ckpt_dir / "last.ckpt")]).trainer.callback_metrics["test/eval_success"]
+    assert 0.0 < float(test) <= 1.0
 
 
 def test_mental_run_resumes_where_it_stopped(tmp_path):
