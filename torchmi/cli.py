@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.loggers import CSVLogger, Logger
@@ -194,7 +195,11 @@ def catch(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="torchmi catch", description=catch.__doc__)
     parser.add_argument("--config", default="catch_mental",
                         help="shipped config name or YAML path (default: catch_mental)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1: the catching run's tensors are "
+                             "small, and extra threads only contend)")
     args, rest = parser.parse_known_args(argv)
+    torch.set_num_threads(args.threads)
     run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
     print(final_report(run.trainer, run.model))
     return 0

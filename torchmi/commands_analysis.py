@@ -127,7 +127,11 @@ def plot(argv: list[str]) -> int:
         folder = Path(args.out or "figures")
         jobs = [(name, folder / f"{name}.png") for name in TARGETS if name != "ratio"]
     else:
-        jobs = [(args.target, Path(args.out or Path("figures") / f"{args.target}.png"))]
+        out = Path(args.out or "figures")
+        # an existing folder (or a path without a suffix) gets TARGET.png inside it
+        if out.is_dir() or not out.suffix:
+            out = out / f"{args.target}.png"
+        jobs = [(args.target, out)]
     with _threads(args.threads):
         for name, out in jobs:
             fn = TARGETS[name][0]

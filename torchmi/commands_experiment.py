@@ -13,6 +13,8 @@ import argparse
 import time
 from pathlib import Path
 
+import torch
+
 from .cli import subcommand
 
 
@@ -27,6 +29,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-budget", type=int, default=40, help="physical throws for 'ratio'")
     p.add_argument("--eta", type=int, default=10, help="physical throws per cycle")
     p.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     return p
 
 
@@ -36,6 +39,7 @@ def experiment(argv: list[str]) -> int:
     from .training import experiments as ex
 
     args = _parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
     seeds = tuple(range(args.seeds))
     start = time.perf_counter()
     if args.which == "catching":
