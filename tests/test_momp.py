@@ -167,3 +167,29 @@ def test_bad_input_is_named():
         tm.MoMP(m.primitives, torch.zeros(2, 1), bandwidth=-1.0)
     with pytest.raises(TypeError, match="primitives"):
         tm.MoMP("not a dmp", torch.zeros(2, 1), bandwidth=1.0)
+
+
+def test_gate_fitted_as_a_mixture_of_experts_finds_the_region_boundary():
+    m = _line_momp(K=2, bandwidth=0.5)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(400, 1, generator=g, dtype=torch.float64) * 1.6 - 0.3
+    # two regions with different linear outcomes; their boundary (0.7) is not the kernels' (0.5)
+    t = torch.where(x < 0.7, 2 * x + 1, 3 - x)
+    t = t + 0.01 * torch.randn(400, 1, generator=g, dtype=torch.float64)
+    grid = torch.linspace(-0.3, 1.3, 161, dtype=torch.float64)[:, None]
+    kernel_boundary = grid[(m.gate(grid)[:, 0] < 0.5).nonzero()[0]].item()
+    hist = m.fit_gate(x, t)
+    boundary = grid[(m.gate(grid)[:, 0] < 0.5).nonzero()[0]].item()
+    assert abs(kernel_boundary - 0.5) < 0.02
+    assert abs(boundary - 0.7) < 0.05                     # 5 % of the input range
+    ll = torch.tensor(hist.loglik)
+    assert bool((ll[1:] >= ll[:-1] - 1e-9 * ll[:-1].abs()).all())   # EM never decreases
+    # component i stays primitive i's: each primitive keeps its own stimulus
+    assert m.gate(m.stimuli)[0, 0] > 0.5 and m.gate(m.stimuli)[1, 1] > 0.5
+    # the fitted gate is part of the model: config + state_dict round trip
+    cfg = json.loads(json.dumps(m.config()))
+    m2 = tm.MoMP(**cfg).double()
+    m2.load_state_dict(m.state_dict())
+    assert torch.equal(m.gate(grid), m2.gate(grid))
+    with pytest.raises(ValueError, match="gate_model"):
+        tm.MoMP(m.primitives, m.stimuli, 0.5, gate_model=tm.MixtureOfExperts(1, 1, 3))

@@ -27,6 +27,9 @@ from torch.func import functional_call
 from .._validation import as_tensor, check_finite, check_last_dim, check_positive
 from ..dmp import DMP, Trajectory
 from ..errors import ShapeError
+from ..history import FitHistory
+from ..moe import MixtureOfExperts
+from ..moe._gaussian import raw_from_cov
 from .power import PoWERMemory
 
 
@@ -76,7 +79,8 @@ class MoMP(nn.Module):
                  kappa: float = 1.0, xi: float = 1.0, weight_std: float = 20.0,
                  offset_std: float = 0.03, learn_offsets: bool = True,
                  adapt_exploration: bool = True, min_std_fraction: float = 0.1,
-                 memory: int = 200, n_best: int = 20):
+                 memory: int = 200, n_best: int = 20,
+                 gate_model: MixtureOfExperts | dict | None = None):
         super().__init__()
         if isinstance(primitives, dict):
             primitives = DMP(**primitives)
@@ -120,6 +124,12 @@ class MoMP(nn.Module):
         self.register_buffer("std", torch.tensor([self.weight_std, self.offset_std],
                                                  dtype=ref.dtype, device=ref.device).repeat(K, 1))
         self.power = PoWERMemory(K, self.n_params, memory=memory, n_best=n_best)
+        if isinstance(gate_model, dict):
+            gate_model = MixtureOfExperts(**gate_model)
+        if gate_model is not None:
+            self._check_gate_model(gate_model)
+            gate_model = gate_model.to(ref)
+        self.gate_model = gate_model
 
     def config(self) -> dict:
         """JSON-serialisable constructor arguments (``tm.save`` / ``tm.load``)."""
@@ -128,7 +138,8 @@ class MoMP(nn.Module):
                 "weight_std": self.weight_std, "offset_std": self.offset_std,
                 "learn_offsets": self.learn_offsets, "adapt_exploration": self.adapt_exploration,
                 "min_std_fraction": self.min_std_fraction, "memory": self.power.memory,
-                "n_best": self.power.n_best}
+                "n_best": self.power.n_best,
+                "gate_model": None if self.gate_model is None else self.gate_model.config()}
 
     # --------------------------------------------------------------------- parameters
     @property
@@ -185,7 +196,58 @@ class MoMP(nn.Module):
         Computed in log space, so stimuli far from every ``x_i`` still get a proper gate (the
         nearest primitive) instead of 0/0.
         """
-        return torch.softmax(self.log_kernel(x) + self.gamma.log(), dim=-1)
+        if self.gate_model is not None:
+            g = self.gate_model.gate(self._check_stimulus(x))
+            log_k = g.clamp_min(torch.finfo(g.dtype).tiny).log()
+        else:
+            log_k = self.log_kernel(x)
+        return torch.softmax(log_k + self.gamma.log(), dim=-1)
+
+    def _check_gate_model(self, moe: MixtureOfExperts) -> None:
+        if not isinstance(moe, MixtureOfExperts) or moe.gate_type != "gaussian" or \
+                moe.n_experts != self.n_primitives or moe.in_dim != self.stimulus_dim:
+            raise ValueError(f"gate_model: expected a tm.MixtureOfExperts with gate='gaussian', "
+                             f"n_experts={self.n_primitives} and in_dim={self.stimulus_dim}, got "
+                             f"{moe!r}")
+
+    def fit_gate(self, x, t, n_iter: int = 50, gate_covariance: str = "full",
+                 reg_covar: float = 1e-4, tol: float = 1e-8) -> FitHistory:
+        """Fit the gate as the Gaussian gate of a :class:`torchmi.MixtureOfExperts` by EM.
+
+        The kernel gate of eq. 2.56 is a Gaussian gate (Xu, Jordan & Hinton 1994; seed eq. 2.33)
+        with priors ``a_i ~ 1``, means ``x_i`` and covariances ``h^2 I``. This fits such a gate,
+        with learned priors, means and (full/diag/spherical) covariances, together with linear
+        experts ``t ~ A_i [1, x]``, by EM on trial data, starting from the kernel gate, so that
+        component ``i`` stays primitive ``i``'s. ``t`` is any outcome that differs between the
+        primitives' regions, e.g. the catch correction that worked (true minus predicted catch
+        point). Afterwards :meth:`gate` is ``gamma_i g_i(x) / sum_j gamma_j g_j(x)`` with the
+        fitted gate ``g`` (``self.gate_model``; the experts are kept there too).
+
+        Args:
+            x: ``(J, S)`` stimuli; t: ``(J, T)`` outcomes.
+            n_iter, tol, reg_covar: passed to :meth:`MixtureOfExperts.fit_em`.
+            gate_covariance: ``"full"``, ``"diag"`` or ``"spherical"``.
+
+        Returns:
+            the EM :class:`torchmi.FitHistory` (joint log-likelihood never decreases).
+        """
+        x = self._check_stimulus(x)
+        ref = self.stimuli
+        t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device)
+        check_finite(t, "t")
+        if t.ndim != 2 or t.shape[0] != x.shape[0]:
+            raise ShapeError(f"t: expected shape ({x.shape[0]}, T), one outcome per stimulus, "
+                             f"got {tuple(t.shape)}")
+        K, S = self.n_primitives, self.stimulus_dim
+        moe = MixtureOfExperts(S, t.shape[1], K, gate="gaussian",
+                               gate_covariance=gate_covariance).to(ref)
+        with torch.no_grad():  # start from the kernel gate: a_i = 1/K, mu_i = x_i, S_i = h^2 I
+            moe.gate_means.copy_(self.stimuli)
+            cov = torch.diag_embed(self.bandwidth.square()).expand(K, S, S)
+            moe.gate_scale.copy_(raw_from_cov(cov, gate_covariance, 0.0))
+        hist = moe.fit_em(x, t, n_iter=n_iter, tol=tol, init=None, reg_covar=reg_covar)
+        self.gate_model = moe
+        return hist
 
     # ------------------------------------------------------------------------ rollout
     def rollouts(self, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
