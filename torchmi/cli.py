@@ -130,16 +130,16 @@ class TorchmiCLI(LightningCLI):
         return super().instantiate_trainer(**kwargs)
 
 
-def config_path(name: str) -> Path:
-    """A shipped config by name (``"catch_mental"``) or a path to any YAML file."""
+def config_path(name: str, folder: Path = CONFIGS, command: str = "torchmi") -> Path:
+    """A shipped config of ``folder`` by name (``"catch_mental"``) or a path to any YAML file."""
     path = Path(name)
     if path.suffix in (".yaml", ".yml") and path.exists():
         return path
-    shipped = CONFIGS / f"{path.stem}.yaml"
+    shipped = folder / f"{path.stem}.yaml"
     if shipped.exists():
         return shipped
-    names = ", ".join(sorted(p.stem for p in CONFIGS.glob("*.yaml")))
-    raise SystemExit(f"torchmi: no config {name!r} (shipped configs: {names})")
+    names = ", ".join(sorted(p.stem for p in folder.glob("*.yaml")))
+    raise SystemExit(f"{command}: no config {name!r} (shipped configs: {names})")
 
 
 def _usage() -> str:

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 import yaml
 
-from .cli import CONFIGS, subcommand
+from .cli import CONFIGS, config_path, subcommand
 
 #: the comparison configs (a folder of their own: ``configs/*.yaml`` are Lightning runs)
 COMPARE_CONFIGS = CONFIGS / "compare"
@@ -33,14 +33,7 @@ def _threads(n: int) -> Iterator[None]:
 
 def compare_config(name: str) -> Path:
     """A shipped comparison config by name (``"compare_moe"``) or a path to any YAML file."""
-    path = Path(name)
-    if path.suffix in (".yaml", ".yml") and path.exists():
-        return path
-    shipped = COMPARE_CONFIGS / f"{path.stem}.yaml"
-    if shipped.exists():
-        return shipped
-    names = ", ".join(sorted(p.stem for p in COMPARE_CONFIGS.glob("*.yaml")))
-    raise SystemExit(f"torchmi compare: no config {name!r} (shipped: {names})")
+    return config_path(name, COMPARE_CONFIGS, "torchmi compare")
 
 
 def _show(path: Path) -> None:
