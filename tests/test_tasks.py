@@ -136,3 +136,24 @@ def test_physical_practice_improves_success():
     after = task.run(momp, 300, balls=held_out)[1].success_rate()
     assert sum(s["trials"] for s in stats) == 100
     assert after > before + 0.05, (before, after)
+
+
+def test_goal_variations_are_used_only_when_the_exact_goal_is_blocked(momp, arm):
+    world = tm.BallPhysics(dtype=torch.float64)
+    balls = world.throw(150, generator=torch.Generator().manual_seed(6))
+    exact = tm.CatchingTask(arm, world, obstacles=tm.obstacle_scene(), preselect=True)
+    varied = tm.CatchingTask(arm, world, obstacles=tm.obstacle_scene(), preselect=True,
+                             goal_variations=8, variation_radius=0.03)
+    _, i0 = exact.run(momp, 150, balls=balls)
+    r1, i1 = varied.run(momp, 150, balls=balls)
+    had_free = i0.chosen >= 0
+    # wherever a primitive reached the exact goal freely, the same choice is made
+    assert torch.equal(i1.chosen[had_free], i0.chosen[had_free])
+    assert bool((i1.variation[had_free] == 0).all())
+    # some blocked throws are rescued by a goal 3 cm off, and never by a colliding movement
+    rescued = ~had_free & (i1.chosen >= 0)
+    assert bool(rescued.any())
+    assert bool((i1.variation[rescued] > 0).all())
+    assert not bool(i1.collided[i1.chosen >= 0].any())
+    off = (i1.movement[rescued, -1] - i1.predicted_point[rescued]).norm(dim=-1)
+    torch.testing.assert_close(off, torch.full_like(off, 0.03), atol=2e-3, rtol=0)

@@ -44,12 +44,14 @@ def experiment(argv: list[str]) -> int:
     start = time.perf_counter()
     if args.which == "catching":
         rows = ex.catching_table(n_eval=args.n_eval or 1000, seeds=seeds)
-        print("| scene | pre-selection | policy | catch success |\n|---|---|---|---|")
+        print("| scene | pre-selection | goal variations | policy | catch success |\n"
+              "|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['scene']} | {'on' if r['preselect'] else 'off'} | {r['policy']} | "
+            print(f"| {r['scene']} | {'on' if r['preselect'] else 'off'} | "
+                  f"{r['goal_variations']} | {r['policy']} | "
                   f"{r['success']:.3f} ± {r['std']:.3f} |")
-        ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "policy",
-                                                       "success", "std"))
+        ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "goal_variations",
+                                                       "policy", "success", "std"))
     elif args.which == "ratio":
         rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
                                    seeds=seeds, n_eval=args.n_eval or 300, progress=print)

@@ -26,6 +26,7 @@ so success rates and learning use only the catchable ones.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -59,6 +60,8 @@ class CatchInfo:
             of the pre-selected primitive).
         chosen: ``(n,)`` the pre-selected primitive (-1: none was free, the gated movement ran;
             None without pre-selection).
+        variation: ``(n,)`` which goal the pre-selected movement aims at (0: the predicted catch
+            point; ``v > 0``: goal variation ``v``), None without pre-selection.
         movement: ``(n, T, 2)`` the executed task-space movement at normalised times
             ``s_k = k * phase_step`` (world time ``observe_time + s_k * tau``);
             ``q``: ``(n, T, n_joints)`` the joint trajectory.
@@ -80,6 +83,7 @@ class CatchInfo:
     eps: Tensor | None
     shares: Tensor
     chosen: Tensor | None
+    variation: Tensor | None
     movement: Tensor
     q: Tensor
 
@@ -110,6 +114,9 @@ class CatchingTask:
         min_duration: shortest movement the arm can make, seconds (earlier predicted catches
             are planned with this duration, and so arrive late).
         preselect: imagined pre-selection of a free, short primitive before execution.
+        goal_variations: with ``preselect``, this many alternative goals on a circle of radius
+            ``variation_radius`` (m) around the predicted catch point are imagined too (seed Fig.
+            5.15); one is used only when no primitive reaches the exact goal freely.
         link_radius: thickness of the links for the collision check.
         elbow: IK branch used to execute the movement.
     """
@@ -119,7 +126,8 @@ class CatchingTask:
                  rest: Sequence[float] = (1.2, 0.3), reward_sigma: float = 0.05,
                  success_threshold: float = 0.5, control_dt: float = 0.01,
                  phase_step: float = 0.02, plan_span: float = 2.0,
-                 min_duration: float = 0.1, preselect: bool = False, link_radius: float = 0.0,
+                 min_duration: float = 0.1, preselect: bool = False, goal_variations: int = 0,
+                 variation_radius: float = 0.03, link_radius: float = 0.0,
                  elbow: str = "down"):
         if not hasattr(world, "throw"):
             raise TypeError(f"world: expected an object with throw(n, generator=), got "
@@ -141,6 +149,8 @@ class CatchingTask:
         self.plan_span = check_positive(plan_span, "plan_span")
         self.min_duration = check_positive(min_duration, "min_duration")
         self.preselect = bool(preselect)
+        self.goal_variations = check_int(goal_variations, "goal_variations", minimum=0)
+        self.variation_radius = check_positive(variation_radius, "variation_radius")
         self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
         self.elbow = elbow
 
@@ -225,12 +235,17 @@ class CatchingTask:
         # started at rest satisfies y(t; tau) = y(t / tau; 1) exactly, so all n durations share
         # one set of basis responses. Past s = plan_span the primitive has converged.
         n_steps = int(round(self.plan_span / self.phase_step)) + 1
-        plan = policy.plan(goal, rest, goal, torch.ones((), dtype=tau.dtype, device=tau.device),
-                           n_steps=n_steps,
-                           dt=self.phase_step, eps=eps)
-        movement, shares, chosen = plan.movement.y, plan.gate, None
+        one = torch.ones((), dtype=tau.dtype, device=tau.device)
+        offsets = self._goal_offsets().to(ref)                           # (V, 2), V = 1 + var.
+        V = offsets.shape[0]
+        goals = goal[:, None, :] + offsets                               # (n, V, 2)
+        plan = policy.plan(goal[:, None, :].expand(n, V, 2), rest, goals, one, n_steps=n_steps,
+                           dt=self.phase_step, eps=None if eps is None else eps[:, None, :])
+        movement, shares = plan.movement.y[:, 0], plan.gate[:, 0]       # the exact goal
+        chosen = variation = None
         if self.preselect:
-            movement, shares, chosen = self._preselect(plan.primitives.y, movement, shares)
+            cand = plan.primitives.y.flatten(1, 2)                       # (n, V*K, T, 2)
+            movement, shares, chosen, variation = self._preselect(cand, movement, shares, V)
         unreachable = ~pred_ok | ~self.arm.reachable(movement).all(-1)
         q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
         collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
@@ -246,7 +261,8 @@ class CatchingTask:
                          predicted_time=t_pred, true_point=p_true, true_time=t_true, hand=hand,
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
-                         shares=shares, chosen=chosen, movement=movement, q=q)
+                         shares=shares, chosen=chosen, variation=variation, movement=movement,
+                         q=q)
         return reward, info
 
     def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
@@ -288,27 +304,44 @@ class CatchingTask:
         unit = torch.where(r > 0, d / r.clamp_min(1e-12), torch.ones_like(d) / 2 ** 0.5)
         return base + unit * r_new
 
-    def _preselect(self, candidates: Tensor, gated: Tensor, gate: Tensor
-                   ) -> tuple[Tensor, Tensor, Tensor]:
-        """Shortest free primitive per throw (seed §5.4.2); the gated movement if none is free.
+    def _goal_offsets(self) -> Tensor:
+        """``(1 + goal_variations, 2)``: 0, then points on a circle of ``variation_radius``."""
+        v = self.goal_variations if self.preselect else 0
+        angle = torch.arange(v, dtype=self.rest.dtype) * (2 * math.pi / max(v, 1))
+        ring = self.variation_radius * torch.stack([angle.cos(), angle.sin()], -1)
+        return torch.cat([torch.zeros(1, 2, dtype=self.rest.dtype), ring])
 
-        ``candidates (n, K, T, 2)`` are the primitives' own movements rolled out in the mind.
+    def _preselect(self, candidates: Tensor, gated: Tensor, gate: Tensor, n_goals: int
+                   ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Shortest free candidate per throw (seed §5.4.2); the gated movement if none is free.
+
+        ``candidates (n, V*K, T, 2)`` are the primitives' own movements to each of the ``V``
+        goals (the predicted point first), rolled out in the mind. A goal variation is chosen
+        only when no primitive reaches the exact goal freely.
+
+        Returns:
+            movement ``(n, T, 2)``, shares ``(n, K)``, chosen primitive and goal ``(n,)``
+            (-1 and 0 where nothing was free).
         """
-        n, K = candidates.shape[:2]
+        n, C = candidates.shape[:2]
+        K = C // n_goals
         reach = self.arm.reachable(candidates).all(-1)
         q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
         hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
             if self.obstacles else torch.zeros_like(reach)
         free = reach & ~hit
-        length = torch.where(free, path_length(candidates), torch.full_like(gate, float("inf")))
-        best = length.argmin(-1)
+        goal_index = torch.arange(C, device=free.device) // K
+        # lexicographic: the exact goal before any variation, then the shortest path
+        cost = path_length(candidates) + goal_index.to(candidates) * 1e6
+        best = torch.where(free, cost, torch.full_like(cost, float("inf"))).argmin(-1)
         any_free = free.any(-1)
-        chosen = torch.where(any_free, best, torch.full_like(best, -1))
         pick = candidates[torch.arange(n, device=best.device), best]
         movement = torch.where(any_free[:, None, None], pick, gated)
-        onehot = torch.nn.functional.one_hot(best, K).to(gate)
+        onehot = torch.nn.functional.one_hot(best % K, K).to(gate)
         shares = torch.where(any_free[:, None], onehot, gate)
-        return movement, shares, chosen
+        chosen = torch.where(any_free, best % K, torch.full_like(best, -1))
+        variation = torch.where(any_free, best // K, torch.zeros_like(best))
+        return movement, shares, chosen, variation
 
 
 def _sample_at(y: Tensor, index: Tensor) -> Tensor:

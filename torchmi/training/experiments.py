@@ -160,32 +160,34 @@ def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int]
                    eval_seed: int = 2024) -> list[dict]:
     """Catch success on ``n_eval`` held-out simulated throws (issue: MoMP and catching).
 
-    For the open workspace and the obstacle scene, with imagined pre-selection off and on: an
+    For the open workspace and the obstacle scene, with imagined pre-selection off and on (and,
+    in the obstacle scene, pre-selection with 8 goal variations 3 cm around the catch point): an
     untrained :func:`catching_momp`, and the same MoMP after ``n_trials`` physical PoWER trials
     (mean over ``seeds``). Success: reward above the task's threshold 0.5, i.e. the hand within
     ``1.18 * reward_sigma`` = 5.9 cm of the ball at the crossing time.
 
     Returns:
-        rows ``{"scene", "preselect", "policy", "success", "std"}``.
+        rows ``{"scene", "preselect", "goal_variations", "policy", "success", "std"}``.
     """
     world = BallPhysics()
     held_out = world.throw(n_eval, generator=torch.Generator().manual_seed(eval_seed))
     rows = []
-    for scene in ("open", "obstacle"):
-        for pre in (False, True):
-            task = CatchingTask(default_arm(), world, preselect=pre,
-                                obstacles=obstacle_scene() if scene == "obstacle" else ())
-            untrained = task.run(catching_momp(), n_eval, balls=held_out)[1].success_rate()
-            rows.append({"scene": scene, "preselect": pre, "policy": "untrained",
-                         "success": untrained, "std": 0.0})
-            trained = []
-            for seed in seeds:
-                momp = catching_momp()
-                task.practice(momp, n_trials, generator=torch.Generator().manual_seed(seed))
-                trained.append(task.run(momp, n_eval, balls=held_out)[1].success_rate())
-            mean = sum(trained) / len(trained)
-            std = math.sqrt(sum((v - mean) ** 2 for v in trained) / max(len(trained) - 1, 1))
-            rows.append({"scene": scene, "preselect": pre,
-                         "policy": f"after {n_trials} physical trials", "success": mean,
-                         "std": std})
+    settings = [("open", False, 0), ("open", True, 0), ("obstacle", False, 0),
+                ("obstacle", True, 0), ("obstacle", True, 8)]
+    for scene, pre, variations in settings:
+        task = CatchingTask(default_arm(), world, preselect=pre, goal_variations=variations,
+                            obstacles=obstacle_scene() if scene == "obstacle" else ())
+        untrained = task.run(catching_momp(), n_eval, balls=held_out)[1].success_rate()
+        rows.append({"scene": scene, "preselect": pre, "goal_variations": variations,
+                     "policy": "untrained", "success": untrained, "std": 0.0})
+        trained = []
+        for seed in seeds:
+            momp = catching_momp()
+            task.practice(momp, n_trials, generator=torch.Generator().manual_seed(seed))
+            trained.append(task.run(momp, n_eval, balls=held_out)[1].success_rate())
+        mean = sum(trained) / len(trained)
+        std = math.sqrt(sum((v - mean) ** 2 for v in trained) / max(len(trained) - 1, 1))
+        rows.append({"scene": scene, "preselect": pre, "goal_variations": variations,
+                     "policy": f"after {n_trials} physical trials", "success": mean,
+                     "std": std})
     return rows
