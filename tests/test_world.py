@@ -283,3 +283,16 @@ def test_diverging_fit_restores_the_best_iterate_and_reports_it():
     assert math.isfinite(wm.history.final("rmse"))
     pred = wm.predict(balls.t[:30], balls.pos[:, :30], balls.t)
     assert bool(torch.isfinite(pred).all())
+
+
+def test_imagined_capture_noise():
+    balls = tm.BallPhysics(noise_std=0.0).throw(30, generator=torch.Generator().manual_seed(0))
+    wm = tm.WorldModel("ballistic", drag=0.02)
+    wm.fit(balls)
+    clean = tm.Imagination(wm, balls, dt=0.01).throw(
+        200, generator=torch.Generator().manual_seed(1))
+    noisy = tm.Imagination(wm, balls, dt=0.01, noise_std=0.004).throw(
+        200, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(clean.vel, noisy.vel)            # the same flights, only observed noisily
+    err = noisy.pos - clean.pos
+    assert abs(float(err.std()) - 0.004) < 2e-4 and abs(float(err.mean())) < 2e-4

@@ -128,6 +128,8 @@ class MentalTraining:
             e.g. the physics itself (a perfect world model) for experiments.
         fit_iter: L-BFGS iterations of each world-model fit.
         widen: std multiplier of the captured release distribution for imagined throws.
+        imagined_noise: capture noise (m per axis) of imagined observations; None estimates it
+            from the world model's fit residual (``rmse / sqrt(3)``), 0 imagines noise-free.
     """
 
     def __init__(self, task: CatchingTask, momp: MoMP,
@@ -135,7 +137,8 @@ class MentalTraining:
                  chi: int = 30, cycles: int = 5, imagined_reward_weight: float = 1.0,
                  batch_size: int = 10, n_eval: int = 300, eval_seed: int = 12345,
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
-                 imagined_world=None, fit_iter: int = 30, widen: float = 1.0):
+                 imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
+                 imagined_noise: float | None = None):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
         if not isinstance(momp, MoMP):
@@ -161,6 +164,8 @@ class MentalTraining:
         self.imagined_world = imagined_world
         self.fit_iter = check_int(fit_iter, "fit_iter", minimum=0)
         self.widen = check_positive(widen, "widen", allow_zero=True)
+        self.imagined_noise = None if imagined_noise is None else check_positive(
+            imagined_noise, "imagined_noise", allow_zero=True)
         ref = momp.stimuli
         g = torch.Generator(device=ref.device).manual_seed(self.eval_seed)
         self.eval_balls = task.world.throw(self.n_eval, generator=g)
@@ -212,7 +217,10 @@ class MentalTraining:
         physics = self.task.world
         dt = getattr(physics, "dt", None)
         duration = float(flights.end_times.max() - flights.start_times.min())
-        mind = Imagination(wm, flights, widen=self.widen, duration=duration, dt=dt)
+        noise = rmse / math.sqrt(3) if self.imagined_noise is None else self.imagined_noise
+        noise = noise if math.isfinite(noise) else 0.0
+        mind = Imagination(wm, flights, widen=self.widen, duration=duration, dt=dt,
+                           noise_std=noise)
         return mind, float(rmse)
 
     def evaluate(self) -> float:

@@ -30,13 +30,15 @@ class Imagination(nn.Module):
         widen: std multiplier of the sampled release states (1 = the captured distribution).
         duration: imagined flight duration in seconds; dt: sample spacing (default: the model's).
         reg: covariance regularisation added to the diagonal (m^2, (m/s)^2).
+        noise_std: capture noise (m, per axis) added to imagined observed positions, so that
+            imagined perception is as noisy as the real one (0: noise-free).
 
     Buffers: ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)``.
     """
 
     def __init__(self, world_model: WorldModel | dict, captured: BallTrajectories | None = None,
                  n_components: int | None = None, widen: float = 1.0, duration: float = 1.0,
-                 dt: float | None = None, reg: float = 1e-8) -> None:
+                 dt: float | None = None, reg: float = 1e-8, noise_std: float = 0.0) -> None:
         super().__init__()
         self.world_model = world_model if isinstance(world_model, WorldModel) else \
             WorldModel(**world_model)
@@ -48,6 +50,7 @@ class Imagination(nn.Module):
         self.duration = check_positive(duration, "duration")
         self.dt = self.world_model.dt if dt is None else check_positive(dt, "dt")
         self.reg = check_positive(reg, "reg", allow_zero=True)
+        self.noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
         ref = self.world_model.in_mean
         self.register_buffer("weights", torch.full((K,), 1.0 / K, dtype=ref.dtype))
         self.register_buffer("means", torch.zeros(K, 6, dtype=ref.dtype))
@@ -58,7 +61,8 @@ class Imagination(nn.Module):
     def config(self) -> dict:
         """JSON-serialisable constructor kwargs (the world model as its own config dict)."""
         return {"world_model": self.world_model.config(), "n_components": len(self.weights),
-                "widen": self.widen, "duration": self.duration, "dt": self.dt, "reg": self.reg}
+                "widen": self.widen, "duration": self.duration, "dt": self.dt, "reg": self.reg,
+                "noise_std": self.noise_std}
 
     @torch.no_grad()
     def release_states(self, throws: BallTrajectories) -> torch.Tensor:
@@ -116,4 +120,9 @@ class Imagination(nn.Module):
         states = self.world_model.rollout_states(self.sample_release(n, generator), n_steps,
                                                  self.dt)
         t = torch.arange(n_steps, dtype=states.dtype, device=states.device) * self.dt
-        return BallTrajectories(t, states[..., :3], vel=states[..., 3:])
+        pos = states[..., :3]
+        if self.noise_std > 0:  # imagined perception as noisy as the real capture
+            gdev = generator.device if generator is not None else pos.device
+            noise = torch.randn(pos.shape, generator=generator, dtype=pos.dtype, device=gdev)
+            pos = pos + self.noise_std * noise.to(pos.device)
+        return BallTrajectories(t, pos, vel=states[..., 3:])
