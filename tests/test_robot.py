@@ -103,6 +103,42 @@ def test_learned_link_lengths_gradient_matches_finite_differences():
     assert tm.PlanarArm((1.0, 0.8)).link_lengths.requires_grad is False
 
 
+class _FK(torch.nn.Module):
+    """``arm.fk`` as a module forward, so functional_call can feed lengths/base as inputs."""
+
+    def __init__(self, arm: tm.PlanarArm) -> None:
+        super().__init__()
+        self.arm = arm
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        return self.arm.fk(q)
+
+
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_fk_gradcheck_and_double_backward_in_q_lengths_and_base(n):
+    wrapper = _FK(arm64(tuple(0.3 + 0.2 * i for i in range(n)), base=(0.3, -0.2),
+                        learn_lengths=True))
+    # (3, 2, n) from a permuted tensor: batched and non-contiguous
+    q = uniform((n, 3, 2), -math.pi, math.pi, seed=6).permute(1, 2, 0).requires_grad_(True)
+    lengths = wrapper.arm.link_lengths.detach().clone().requires_grad_(True)
+    base = wrapper.arm.base.clone().requires_grad_(True)
+
+    def fk(q, lengths, base):
+        return torch.func.functional_call(wrapper, {"arm.link_lengths": lengths,
+                                                    "arm.base": base}, (q,))
+
+    assert torch.autograd.gradcheck(fk, (q, lengths, base))
+    assert torch.autograd.gradgradcheck(fk, (q, lengths, base))
+    # the double-backward Hessian w.r.t. q matches the closed form's: d2 x / dq_j dq_k =
+    # -sum_{i >= max(j, k)} l_i cos(phi_i)
+    q1 = q.detach()[0, 0]
+    hess = torch.autograd.functional.hessian(lambda x: wrapper.arm.fk(x)[0], q1)
+    phi = torch.cumsum(q1, 0)
+    tail = torch.flip(torch.cumsum(torch.flip(lengths.detach() * torch.cos(phi), [0]), 0), [0])
+    idx = torch.arange(n)
+    torch.testing.assert_close(hess, -tail[torch.maximum(idx[:, None], idx[None, :])])
+
+
 # ------------------------------------------------------------------------------ inverse kinematics
 @pytest.mark.parametrize("lengths", [(1.0, 0.8), (0.5, 1.2)])
 @pytest.mark.parametrize("elbow", ["down", "up"])

@@ -57,6 +57,48 @@ def planar_urdf(link_lengths: Sequence[float], joint_limits: Sequence[Sequence[f
     return "\n".join(parts)
 
 
+def _features(q: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """Rows ``cos phi_i``, ``sin phi_i`` and ones: ``(N, n)`` -> ``(2n + 1, N)``.
+
+    ``phi = tri @ q^T`` with the lower-triangular ones ``tri`` (``phi_i = q_1 + ... + q_i``).
+    Component-major rows keep every elementwise op contiguous; the GEMMs absorb the transposes.
+    """
+    phi = torch.mm(tri, q.t())
+    return torch.cat((torch.cos(phi), torch.sin(phi), torch.ones_like(phi[:1])))
+
+
+class _PlanarFK(torch.autograd.Function):
+    """End effector ``features^T @ weights`` (eqs. 5.9-5.10) with a hand-written backward.
+
+    ``weights`` ``(2n + 1, 2)`` stacks ``[l, 0]`` (cos rows), ``[0, l]`` (sin rows) and the base,
+    so FK is one GEMM and the gradient w.r.t. lengths and base is the weight gradient
+    ``features @ g``. The backward is built from differentiable ops on the saved inputs (the
+    features are recomputed from ``q`` when a graph is being built), so double backward works.
+    """
+
+    @staticmethod
+    def forward(ctx, q: torch.Tensor, tri: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        features = _features(q, tri)
+        ctx.save_for_backward(q, tri, weights, features)
+        return torch.mm(features.t(), weights)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, None, torch.Tensor | None]:
+        q, tri, weights, features = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            features = _features(q, tri)
+        n = q.shape[-1]
+        grad_q = grad_weights = None
+        if ctx.needs_input_grad[0]:
+            # d/dphi_i of l_i (cos, sin) is l_i (-sin, cos); phi = tri @ q^T
+            grad_cs = torch.mm(weights[:2 * n], grad.t())
+            grad_phi = features[:n] * grad_cs[n:] - features[n:2 * n] * grad_cs[:n]
+            grad_q = torch.mm(grad_phi.t(), tri)
+        if ctx.needs_input_grad[2]:
+            grad_weights = torch.mm(features, grad)
+        return grad_q, None, grad_weights
+
+
 class PlanarArm(nn.Module):
     """Planar arm with ``n`` revolute joints and closed-form kinematics (seed eqs. 5.9-5.15).
 
@@ -150,11 +192,19 @@ class PlanarArm(nn.Module):
         return base + torch.cumsum(torch.cat((zero, steps), dim=-2), dim=-2)
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
-        """End-effector position (seed eqs. 5.9-5.10): ``(..., n)`` -> ``(..., 2)``."""
+        """End-effector position (seed eqs. 5.9-5.10): ``(..., n)`` -> ``(..., 2)``.
+
+        Differentiable (twice) w.r.t. ``q`` and the link lengths, through :class:`_PlanarFK`.
+        """
         q = self._joints(q)
         lengths, base = self._params(q)
-        phi = torch.cumsum(q, dim=-1)
-        return base + torch.stack((torch.cos(phi) @ lengths, torch.sin(phi) @ lengths), dim=-1)
+        n = self.n_joints
+        zero = torch.zeros_like(lengths)
+        weights = torch.cat((torch.stack((lengths, zero), -1), torch.stack((zero, lengths), -1),
+                             base[None]))
+        flat = q.reshape(-1, n)
+        tri = torch.tril(flat.new_ones(n, n))
+        return _PlanarFK.apply(flat, tri, weights).reshape(*q.shape[:-1], 2)
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """``d fk / d q``: ``(..., n)`` -> ``(..., 2, n)``.
