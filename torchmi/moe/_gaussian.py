@@ -51,19 +51,32 @@ def raw_from_cov(cov: torch.Tensor, cov_type: str, reg: float) -> torch.Tensor:
     return torch.tril(chol, -1) + torch.diag_embed(chol.diagonal(dim1=-2, dim2=-1).log())
 
 
-def block_sq_sum(z: torch.Tensor, k: int) -> torch.Tensor:
-    """Squared norms of the ``k`` consecutive blocks of ``z`` (..., k*d) -> (..., k).
+def rows(w: torch.Tensor) -> torch.Tensor:
+    """(K, a, b) -> (a*K, b) with row ``r*K + j`` = ``w[j, r]``: ``rows(w) @ v`` stacks ``w_j v``
+    for all j, component-minor, so that ``view(a, K, ...)`` sums over r with contiguous rows."""
+    return w.transpose(0, 1).reshape(-1, w.shape[2])
 
-    A matrix product with a block indicator: much faster than a reduction over a tiny last dim.
+
+def block_sq_sum(z: torch.Tensor, a: int) -> torch.Tensor:
+    """``sum_r z[..., r*K + j]^2`` (..., K) from ``z`` (..., a*K) laid out as by :func:`rows`."""
+    return z.square().unflatten(-1, (a, -1)).sum(-2)
+
+
+# exp(x) for x < -708 goes through subnormal numbers, 15-250x slower than for normal ones
+LOG_FLOOR = -700.0
+
+
+def softmax0_(s: torch.Tensor) -> torch.Tensor:
+    """In place: ``s`` (K, N) becomes ``softmax(s, 0)``; returns ``logsumexp(s, 0)`` (N,).
+
+    Log-ratios to the column maximum are floored at ``LOG_FLOOR`` (exp = 1e-304), which keeps
+    ``exp`` off subnormals: any sum of probabilities that holds a normal-sized term ignores it.
     """
-    d = z.shape[-1] // k
-    ind = torch.eye(k, dtype=z.dtype, device=z.device).repeat_interleave(d, 0)
-    return z.square() @ ind
-
-
-def stacked(w: torch.Tensor) -> torch.Tensor:
-    """(K, a, b) -> (b, K*a), so that ``v @ stacked(w)`` is ``w_k v`` for all k at once."""
-    return w.permute(2, 0, 1).reshape(w.shape[2], -1)
+    top = s.amax(0)
+    s.sub_(top).clamp_min_(LOG_FLOOR).exp_()
+    total = s.sum(0)
+    s.div_(total)
+    return total.log_().add_(top)
 
 
 def whitener(chol: torch.Tensor) -> torch.Tensor:

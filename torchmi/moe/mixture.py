@@ -44,7 +44,8 @@ class _Terms(NamedTuple):
     log_gate: torch.Tensor        # (..., K) log g_j(x)
     log_px: torch.Tensor | None   # (...,) log p(x) of the Gaussian gate, None for softmax
     log_expert: torch.Tensor      # (..., K) log N(t | A_j phi(x), Sigma_j)
-    means: torch.Tensor           # (..., K, O) expert means A_j phi(x)
+    phi: torch.Tensor             # (..., F) expert features
+    weight: torch.Tensor          # (K, O, F) expert weights A_j
 
     def cond(self) -> torch.Tensor:
         """log p(t | x) (...,) by log-sum-exp (eq. 2.21)."""
@@ -60,7 +61,43 @@ class _Terms(NamedTuple):
 
     def mean(self) -> torch.Tensor:
         """Conditional mean (..., O): gate-weighted expert means (eq. 2.12)."""
-        return torch.einsum("...k,...ko->...o", self.log_gate.exp(), self.means)
+        return mixture_mean(self.log_gate.exp(), self.weight, self.phi)
+
+
+def mixture_mean(gate: torch.Tensor, weight: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+    """``sum_j g_j A_j phi`` (..., O) from gate (..., K), weights (K, O, F), features (..., F).
+
+    As ``(sum_j g_j A_j) phi``: one (K, O*F) product instead of K expert means per point.
+    """
+    k, o, f = weight.shape
+    return ((gate @ weight.reshape(k, o * f)).unflatten(-1, (o, f)) @ phi[..., None])[..., 0]
+
+
+class _EMData:
+    """What every E-step of one fit reuses, component-major (K on dim 0, N contiguous).
+
+    ``ut`` (P, N): the joint features ``u = [phi(x), t]``, P = F + O, transposed; ``outer``
+    (N, P*P): ``u u^T`` per point, whose responsibility-weighted sums hold every statistic of
+    the M-step; preallocated buffers for the whitened gate (R*K, N), whitened residuals
+    (O*K, N) and the two log-density tables (K, N) (refilling them costs no page faults).
+    """
+
+    def __init__(self, model: MixtureOfExperts, x: torch.Tensor, t: torch.Tensor) -> None:
+        u = torch.cat([model.features(x), t], 1)
+        n, k = x.shape[0], model.n_experts
+        self.ut = u.T.contiguous()
+        self.phit = self.ut[:model.n_features]                   # (F, N)
+        self.outer = joint_outer(u)
+        rows_gate = model.in_dim if model.gate_type == "gaussian" else 1
+        self.gate = u.new_empty(rows_gate * k, n)
+        self.expert = u.new_empty(model.out_dim * k, n)
+        self.log_gate = u.new_empty(k, n)
+        self.log_joint = u.new_empty(k, n)
+
+
+def joint_outer(u: torch.Tensor) -> torch.Tensor:
+    """Per-point outer products ``u u^T`` (N, P*P) of the joint features ``u`` (N, P)."""
+    return (u[:, :, None] * u[:, None, :]).reshape(u.shape[0], -1)
 
 
 class MixtureOfExperts(nn.Module):
@@ -184,35 +221,59 @@ class MixtureOfExperts(nn.Module):
         powers = [x.pow(p) for p in range(1, self.degree + 1)]
         return torch.cat([torch.ones_like(x[..., :1]), *powers], -1)
 
-    def _log_gate(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """log g_j(x) (..., K) and, for the Gaussian gate, log p(x) (...,)."""
+    def _gate_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gate as a matrix on the features: ``w`` (R*K, F) and ``const`` (K,).
+
+        Gaussian gate (R = D): row ``r*K + j`` of ``w @ phi(x)`` is component r of the whitened
+        input ``L_j^-1 (x - mu_j)`` (``phi = [1, x, ...]``, ``S_j = L_j L_j^T``), and
+        ``log a_j N(x | mu_j, S_j) = const_j - |L_j^-1 (x - mu_j)|^2 / 2`` (eq. 2.33).
+        Softmax gate (R = 1): ``w @ phi(x)`` are the logits ``V [1, x]`` (eq. 2.20), const 0.
+        """
+        k, d, f = self.n_experts, self.in_dim, self.n_features
         if self.gate_type == "softmax":
-            logits = self.gate_weight[:, 0] + x @ self.gate_weight[:, 1:].T
-            return torch.log_softmax(logits, -1), None
-        chol, log_diag = G.scale_tril(self.gate_scale, self.gate_covariance, self.in_dim)
-        w = G.whitener(chol)                                      # (K, D, D)
-        z = x @ G.stacked(w) - (w @ self.gate_means[..., None]).reshape(-1)   # L^-1 (x - mu)
-        log_joint = (torch.log_softmax(self.gate_logits, 0) + G.log_normal_const(log_diag)
-                     - 0.5 * G.block_sq_sum(z, self.n_experts))   # log a_j N(x | mu_j, S_j)
+            w = torch.cat([self.gate_weight, self.gate_weight.new_zeros(k, f - 1 - d)], 1)
+            return w, w.new_zeros(k)
+        chol, log_diag = G.scale_tril(self.gate_scale, self.gate_covariance, d)
+        inv = G.whitener(chol)                                    # (K, D, D)
+        w = torch.cat([-(inv @ self.gate_means[..., None]), inv, inv.new_zeros(k, d, f - 1 - d)],
+                      2)
+        return G.rows(w), torch.log_softmax(self.gate_logits, 0) + G.log_normal_const(log_diag)
+
+    def _expert_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The experts as a matrix on ``u = [phi(x), t]``: ``w`` (O*K, F+O), ``const`` (K,).
+
+        Row ``r*K + j`` of ``w @ u`` is component r of ``L_j^-1 (t - A_j phi(x))``
+        (``Sigma_j = L_j L_j^T``): no (N, K, O) residual is formed, and
+        ``log N(t | A_j phi(x), Sigma_j) = const_j - |L_j^-1 (t - A_j phi(x))|^2 / 2``.
+        """
+        chol, log_diag = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
+        inv = G.whitener(chol)                                    # (K, O, O)
+        return G.rows(torch.cat([-(inv @ self.expert_weight), inv], 2)), G.log_normal_const(
+            log_diag)
+
+    def _log_gate(self, phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """log g_j(x) (..., K) and, for the Gaussian gate, log p(x) (...,), from phi(x) (..., F)."""
+        w, const = self._gate_rows()
+        z = phi @ w.T
+        if self.gate_type == "softmax":
+            return torch.log_softmax(z, -1), None
+        log_joint = const - 0.5 * G.block_sq_sum(z, self.in_dim)   # log a_j N(x | mu_j, S_j)
         log_px = torch.logsumexp(log_joint, -1)
         return log_joint - log_px[..., None], log_px
 
     def _terms(self, x: torch.Tensor, t: torch.Tensor) -> _Terms:
-        log_gate, log_px = self._log_gate(x)
+        """All log terms of a batch (differentiable; the EM loop uses :meth:`_e_step`)."""
         phi = self.features(x)
-        k, o = self.n_experts, self.out_dim
-        means = phi @ G.stacked(self.expert_weight)               # (..., K*O)
-        chol, log_diag = G.scale_tril(self.expert_scale, self.expert_covariance, o)
-        w = G.whitener(chol)
-        # L^-1 (t - A phi) = L^-1 t - (L^-1 A) phi: matrix products, no (N, K, O) residual
-        z = t @ G.stacked(w) - phi @ G.stacked(w @ self.expert_weight)
-        log_expert = G.log_normal_const(log_diag) - 0.5 * G.block_sq_sum(z, k)
-        return _Terms(log_gate, log_px, log_expert, means.reshape(*means.shape[:-1], k, o))
+        log_gate, log_px = self._log_gate(phi)
+        w, const = self._expert_rows()
+        z = torch.cat([phi, t], -1) @ w.T
+        log_expert = const - 0.5 * G.block_sq_sum(z, self.out_dim)
+        return _Terms(log_gate, log_px, log_expert, phi, self.expert_weight)
 
     # ------------------------------------------------------------------ public queries
     def gate(self, x) -> torch.Tensor:
         """Gate probabilities ``g_j(x)`` (eq. 2.13/2.33 or 2.20): (..., D) -> (..., K)."""
-        return self._log_gate(self._check_x(x))[0].exp()
+        return self._log_gate(self.features(self._check_x(x)))[0].exp()
 
     def log_prob(self, x, t) -> torch.Tensor:
         """Conditional log-density ``log p(t | x)`` (eq. 2.21) by log-sum-exp: (...,)."""
@@ -236,9 +297,9 @@ class MixtureOfExperts(nn.Module):
         With ``return_var=True`` also the per-output conditional variance (..., O) by the law
         of total variance, ``sum_j g_j (diag Sigma_j + m_j^2) - E[t|x]^2``.
         """
-        x = self._check_x(x)
-        g = self._log_gate(x)[0].exp()
-        means = torch.einsum("kof,...f->...ko", self.expert_weight, self.features(x))
+        phi = self.features(self._check_x(x))
+        g = self._log_gate(phi)[0].exp()
+        means = torch.einsum("kof,...f->...ko", self.expert_weight, phi)
         mean = torch.einsum("...k,...ko->...o", g, means)
         if not return_var:
             return mean
@@ -252,40 +313,33 @@ class MixtureOfExperts(nn.Module):
 
         ``x`` (..., D) -> (..., O).
         """
-        x = self._check_x(x)
-        g = self._log_gate(x)[0].exp()
+        phi = self.features(self._check_x(x))
+        g = self._log_gate(phi)[0].exp()
         flat = g.reshape(-1, self.n_experts)
         j = torch.multinomial(flat, 1, generator=generator)[:, 0].reshape(g.shape[:-1])
         weight = self.expert_weight[j]                            # (..., O, F)
-        mean = (weight @ self.features(x)[..., None])[..., 0]
+        mean = (weight @ phi[..., None])[..., 0]
         chol, _ = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
         eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         return mean + (chol[j] @ eps[..., None])[..., 0]
 
     # ------------------------------------------------------------------ EM
-    def _sufficient(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """Per-point products whose responsibility-weighted sums are the M-step's statistics.
+    def _m_step(self, x: torch.Tensor, resp: torch.Tensor, outer: torch.Tensor,
+                reg_covar: float, hold_noise: bool, newton_steps: int) -> torch.Tensor:
+        """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (K, N).
 
-        Columns (N, F*F + F*O + O*O + D*D + D): phi phi^T, phi t^T, t t^T, x x^T, x. They do not
-        change between iterations, so each M-step is one (K, N) x (N, .) product.
+        ``outer`` (N, P*P): :func:`joint_outer` of ``u = [phi(x), t]``, fixed during a fit, so
+        that every statistic comes from one product ``M_j = sum_n resp_jn u_n u_n^T`` (K, P, P):
+        ``N_j = M_j[0, 0]``, ``sum l phi phi^T``, ``sum l phi t^T``, ``sum l t t^T`` and, as
+        ``phi = [1, x, ...]``, ``sum l x`` and ``sum l x x^T``. Returns ``N_j`` (K,).
         """
-        n, phi = x.shape[0], self.features(x)
-        outer = [(a[:, :, None] * b[:, None, :]).reshape(n, -1)
-                 for a, b in ((phi, phi), (phi, t), (t, t), (x, x))]
-        return torch.cat([*outer, x], 1)
-
-    def _m_step(self, x: torch.Tensor, t: torch.Tensor, resp: torch.Tensor, reg_covar: float,
-                hold_noise: bool, newton_steps: int, suff: torch.Tensor | None = None) -> None:
-        """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (N, K).
-
-        ``suff``: :meth:`_sufficient` of (x, t), computed once per fit.
-        """
-        suff = self._sufficient(x, t) if suff is None else suff
-        k, d, o, f = self.n_experts, self.in_dim, self.out_dim, self.n_features
-        nk = resp.sum(0) + 10 * torch.finfo(resp.dtype).eps
-        sums = (resp.T @ suff).split([f * f, f * o, o * o, d * d, d], 1)
-        gram, cross, tt, xx, xs = (v.reshape(k, *shape) for v, shape in
-                                   zip(sums, ((f, f), (f, o), (o, o), (d, d), (d,)), strict=True))
+        d, f = self.in_dim, self.n_features
+        p = f + self.out_dim
+        moments = (resp @ outer).reshape(-1, p, p)
+        count = moments[:, 0, 0]
+        nk = count + 10 * torch.finfo(resp.dtype).eps
+        gram, cross, tt = moments[:, :f, :f], moments[:, :f, f:], moments[:, f:, f:]
+        xs, xx = moments[:, 0, 1:1 + d], moments[:, 1:1 + d, 1:1 + d]
         # experts: weighted least squares A_j = (sum l t phi^T)(sum l phi phi^T)^-1 (eq. 2.46)
         eye_f = torch.eye(f, dtype=x.dtype, device=x.device)
         ridge = 1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1) + torch.finfo(x.dtype).eps
@@ -303,7 +357,8 @@ class MixtureOfExperts(nn.Module):
             cov = xx / nk[:, None, None] - mu[:, :, None] * mu[:, None, :]
             self.gate_scale.copy_(G.raw_from_cov(cov, self.gate_covariance, reg_covar))
         else:
-            self._softmax_gate_newton(x, resp, newton_steps)
+            self._softmax_gate_newton(x, resp.T, newton_steps)
+        return count
 
     def _softmax_gate_newton(self, x: torch.Tensor, resp: torch.Tensor, n_steps: int) -> None:
         """Generalised-EM M-step of the softmax gate: damped Newton (IRLS) with backtracking.
@@ -349,16 +404,15 @@ class MixtureOfExperts(nn.Module):
                 break
         self.gate_weight.copy_(weight)
 
-    def _reinit_collapsed(self, x: torch.Tensor, t: torch.Tensor, resp: torch.Tensor,
+    def _reinit_collapsed(self, x: torch.Tensor, t: torch.Tensor, nk: torch.Tensor,
                           point_ll: torch.Tensor, min_count: float, reg_covar: float,
                           hold_noise: bool) -> list[int]:
-        """Re-initialise components whose responsibility mass fell below ``min_count``.
+        """Re-initialise components whose responsibility mass ``nk`` (K,) fell below ``min_count``.
 
         A collapsed component is moved onto the worst-explained points (lowest ``point_ll``,
         (N,)) with the global data covariance and the global least-squares expert, and a
         prior of 1/K; the others are renormalised. Returns the collapsed indices.
         """
-        nk = resp.sum(0)
         bad = torch.nonzero(nk < min_count).flatten()
         if bad.numel() == 0:
             return []
@@ -415,9 +469,10 @@ class MixtureOfExperts(nn.Module):
         if self.gate_type == "softmax":
             resp = 0.9 * resp + 0.1 / k
         hold = self.fixed_variance is not None
-        self._m_step(x, t, resp, reg_covar, hold, newton_steps)
+        u = torch.cat([self.features(x), t], 1)
+        nk = self._m_step(x, resp.T, joint_outer(u), reg_covar, hold, newton_steps)
         point_ll = self._terms(x, t).cond()
-        bad = self._reinit_collapsed(x, t, resp, point_ll, self._min_count(), reg_covar, hold)
+        bad = self._reinit_collapsed(x, t, nk, point_ll, self._min_count(), reg_covar, hold)
         return [f"init: empty component(s) {bad} re-initialised"] if bad else []
 
     def _min_count(self) -> float:
@@ -428,21 +483,36 @@ class MixtureOfExperts(nn.Module):
         cond = terms.cond()
         return (terms.joint() if objective == "joint" else cond), cond
 
-    def _e_step(self, x: torch.Tensor, t: torch.Tensor
+    def _e_step(self, data: _EMData
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """E-step (eq. 2.29) with few passes over (N, K).
+        """E-step (eq. 2.29) in place in ``data``'s buffers, components on dim 0.
 
-        Returns the objective per point (N,) (joint for the Gaussian gate), ``log p(t|x)`` (N,),
-        responsibilities (N, K) and the conditional mean (N, O).
+        With ``s_j = log g~_j(x) + log N(t | A_j phi(x), Sigma_j)``, ``g~_j`` the unnormalised gate
+        (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), one pass gives
+        ``log sum_j s_j`` and the responsibilities ``softmax_j(s)``, another ``log sum_j g~_j``
+        and the gate ``g``. Returns the objective per point (N,) (``log p(x, t)`` for the
+        Gaussian gate, ``log p(t|x)`` for softmax), ``log p(t|x)`` (N,), the responsibilities
+        (K, N) (a view of ``data.log_joint``, valid until the next E-step) and the conditional
+        mean (N, O).
         """
-        terms = self._terms(x, t)
-        log_gate = terms.log_gate
-        s = log_gate + terms.log_expert if terms.log_px is None else (
-            log_gate + terms.log_px[:, None] + terms.log_expert)
-        objective = torch.logsumexp(s, -1)
-        resp = (s - objective[:, None]).exp_()
-        cond = objective if terms.log_px is None else objective - terms.log_px
-        return objective, cond, resp, terms.mean()
+        k, n = self.n_experts, data.ut.shape[1]
+        w_gate, c_gate = self._gate_rows()
+        w_expert, c_expert = self._expert_rows()
+        log_gate, s = data.log_gate, data.log_joint
+        z = torch.mm(w_gate, data.phit, out=data.gate)            # (R*K, N)
+        if self.gate_type == "gaussian":
+            torch.sum(z.square_().view(-1, k, n), 0, out=log_gate)
+            torch.add(c_gate[:, None], log_gate, alpha=-0.5, out=log_gate)
+        else:
+            log_gate.copy_(z)
+        z = torch.mm(w_expert, data.ut, out=data.expert).square_()   # (O*K, N)
+        torch.sum(z.view(-1, k, n), 0, out=s)
+        torch.add(c_expert[:, None], s, alpha=-0.5, out=s).add_(log_gate)
+        log_norm = G.softmax0_(log_gate)                          # log_gate: now g (K, N)
+        log_sum = G.softmax0_(s)                                  # s: now the responsibilities
+        cond = log_sum - log_norm
+        mean = mixture_mean(log_gate.T, self.expert_weight, data.phit.T)
+        return (log_sum if self.gate_type == "gaussian" else cond), cond, s, mean
 
     @staticmethod
     def _rmse(terms: _Terms, t_true: torch.Tensor) -> float:
@@ -458,14 +528,13 @@ class MixtureOfExperts(nn.Module):
         A collapsed component is re-initialised with a ``RuntimeWarning``.
         """
         x, t, _ = self._check_fit_data(x, t, None)
-        terms = self._terms(x, t)
-        objective = "joint" if self.gate_type == "gaussian" else "conditional"
-        ll = self._objective(terms, objective)[0]
-        resp = terms.posterior()
+        data = _EMData(self, x, t)
+        ll, _, resp, _ = self._e_step(data)
         hold = self.fixed_variance is not None
-        self._m_step(x, t, resp, check_positive(reg_covar, "reg_covar", allow_zero=True), hold,
-                     newton_steps)
-        bad = self._reinit_collapsed(x, t, resp, ll, self._min_count(), reg_covar, hold)
+        nk = self._m_step(x, resp, data.outer,
+                          check_positive(reg_covar, "reg_covar", allow_zero=True), hold,
+                          newton_steps)
+        bad = self._reinit_collapsed(x, t, nk, ll, self._min_count(), reg_covar, hold)
         if bad:
             warnings.warn(f"em_step: component(s) {bad} collapsed, re-initialised", RuntimeWarning)
         return float(ll.mean())
@@ -516,16 +585,16 @@ class MixtureOfExperts(nn.Module):
             self._set_noise_variance(check_positive(fixed_variance, "fixed_variance"))
         hold = self.fixed_variance is not None or fixed_variance is not None
         min_count = self._min_count()
-        suff = self._sufficient(x, t)
-        ll, _, resp, _ = self._e_step(x, t)
+        data = _EMData(self, x, t)
+        ll, _, resp, _ = self._e_step(data)
         prev = float(ll.mean())
         for it in range(1, n_iter + 1):
-            self._m_step(x, t, resp, reg_covar, hold, newton_steps, suff)
-            bad = self._reinit_collapsed(x, t, resp, ll, min_count, reg_covar, hold)
+            nk = self._m_step(x, resp, data.outer, reg_covar, hold, newton_steps)
+            bad = self._reinit_collapsed(x, t, nk, ll, min_count, reg_covar, hold)
             if bad:
                 hist.events.append(f"iter {it}: component(s) {bad} collapsed "
                                    f"(responsibility mass < {min_count:g}), re-initialised")
-            ll, cond, resp, pred = self._e_step(x, t)
+            ll, cond, resp, pred = self._e_step(data)
             cur = float(ll.mean())
             hist.record(loglik=cur, cond_loglik=float(cond.mean()),
                         rmse=float((pred - t_true).square().mean().sqrt()),
