@@ -102,6 +102,32 @@ def test_qualisys_tsv_cut_into_arcs_contains_shipped_arcs():
     assert float(res.max()) < 0.05
 
 
+def test_tsv_arcs_match_shipped_arcs_and_are_parabolic():
+    """The cut arcs are the shipped free flights 0-5 (hand push trimmed) and fit one parabola."""
+    arcs = tm.load_throws(jugglebot_path("6_throws_minimal_tracking_loss.tsv"),
+                          dtype=torch.float64)
+    ref = tm.jugglebot_throws(dtype=torch.float64)
+    dev, covered = [], []
+    for i in range(6):
+        p_ref = ref.pos[i][ref.mask[i]]
+        # each shipped sample's distance to the nearest sample of every cut arc: (arcs, L_ref)
+        d = (arcs.pos[:, :, None] - p_ref).norm(dim=-1).masked_fill(~arcs.mask[..., None], 1.0)
+        hit = d.min(1).values < 1e-5
+        k = int(hit.sum(1).argmax())  # the cut arc holding this shipped arc
+        covered.append(float(hit[k].float().mean()))
+        j = d[k].argmin(0)  # sample index in the cut arc of each shipped sample
+        dev += [int(j[0]), int(arcs.mask[k].sum()) - 1 - int(j[-1])]  # extra before / after
+    dev_t = torch.tensor(dev)
+    assert min(covered) >= 0.95
+    assert (dev_t.abs() <= 30).all() and float(dev_t.abs().float().median()) <= 10, dev
+    # before the fix the arcs started 49-113 frames early (the hand's push passed the test)
+    reg = tm.BallRegression(degrees=(2, 2, 2)).fit(arcs.times, arcs.pos, arcs.mask)
+    res = (reg.predict(arcs.times) - arcs.pos).norm(dim=-1)
+    rms = (res.square() * arcs.mask).sum(1).div(arcs.mask.sum(1)).sqrt()
+    assert float(rms.max()) < 0.003
+    assert float(res[arcs.mask].max()) < 0.0046  # the cutting tolerance fit_tol, 4.5 mm
+
+
 def test_head_and_split():
     b = tm.BallPhysics().throw(10, generator=gen())
     h = b.head(0.3)

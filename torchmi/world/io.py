@@ -111,12 +111,77 @@ def _sg_second_derivative(h: int, dt: float) -> np.ndarray:
     return 2.0 * np.linalg.pinv(np.stack([np.ones_like(k), k, k**2], 1))[2] / dt**2
 
 
-def _cut_arcs(t: np.ndarray, pos: np.ndarray, max_gap: int, min_duration: float,
-              gravity: float, accel_tol: float, window: float) -> list[np.ndarray]:
-    """Frame indices of free-flight arcs: runs where the smoothed acceleration is ``(0, 0, -g)``.
+def _parabola_max_residual(t: np.ndarray, pos: np.ndarray, seen: np.ndarray,
+                           starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares parabola ``p(t) = c0 + c1 t + c2 t^2`` (per axis) on each window.
 
-    Gaps up to ``max_gap`` frames are bridged (interpolated only to estimate the acceleration);
-    longer gaps, bounces and catches (acceleration far from free fall) end an arc.
+    ``t (L,)``, ``pos (L, 3)``, ``seen (L,)``; ``starts, ends (W,)`` index windows ``[s, e)``.
+    The normal equations come from prefix sums of the moments, so all W windows are fitted at
+    once. Returns the residual distance of every frame to each window's parabola ``(W, L)``
+    (inf where unseen) and each window's largest residual over its own seen frames ``(W,)``.
+    """
+    tc = t - t.mean()  # centred: keeps the t^4 moments well conditioned
+    w = seen.astype(t.dtype)
+    p = np.where(seen[:, None], pos, 0.0)
+    powers = tc[:, None] ** np.arange(5)  # (L, 5)
+    m = np.concatenate([np.zeros((1, 5)), np.cumsum(w[:, None] * powers, 0)])  # (L+1, 5)
+    b = np.concatenate([np.zeros((1, 3, 3)),
+                        np.cumsum(powers[:, :3, None] * p[:, None, :], 0)])  # (L+1, 3, 3)
+    mw = m[ends] - m[starts]
+    k = np.arange(3)
+    coef = np.linalg.solve(mw[:, k[:, None] + k[None, :]], b[ends] - b[starts])  # (W, 3, 3)
+    res = np.linalg.norm(np.einsum("lk,wkd->wld", powers[:, :3], coef) - pos, axis=-1)
+    res = np.where(seen, res, np.inf)
+    inside = (np.arange(len(t)) >= starts[:, None]) & (np.arange(len(t)) < ends[:, None])
+    worst = np.where(inside & seen, res, 0.0).max(-1)
+    return res, worst
+
+
+def _ballistic_window(t: np.ndarray, pos: np.ndarray, seen: np.ndarray, seed: tuple[int, int],
+                      fit_tol: float, search: int) -> tuple[int, int]:
+    """The longest window ``[s, e)`` around ``seed`` that one parabola fits within ``fit_tol``.
+
+    Frames of one bridged run ``t (L,)``, ``pos (L, 3)``, ``seen (L,)``. First a fixed-point
+    iteration: fit the window, keep the contiguous frames around the seed closer than
+    ``fit_tol`` to the fit (this trims the hand's push before release and grows the arc to its
+    contact ends); then every start and end within ``search`` frames of that window is tried at
+    once and the longest window whose own fit stays within ``fit_tol`` wins.
+    """
+    s, e = seed
+    centre = (s + e) // 2
+    idx = np.arange(len(t))
+    for _ in range(20):  # converges in a few steps; the cap guards against a 2-cycle
+        res, _ = _parabola_max_residual(t, pos, seen, np.array([s]), np.array([e]))
+        bad = (res[0] > fit_tol) & seen
+        ns = int(idx[:centre][bad[:centre]].max(initial=-1)) + 1
+        ne = int(idx[centre:][bad[centre:]].min(initial=len(t)))
+        if (ns, ne) == (s, e):
+            break
+        s, e = ns, ne
+    lo, hi = max(s - search, 0), min(e + search, len(t))
+    starts, ends = np.meshgrid(np.arange(lo, min(s + search, centre) + 1),
+                               np.arange(max(e - search, centre + 1), hi + 1), indexing="ij")
+    starts, ends = starts.ravel(), ends.ravel()
+    _, worst = _parabola_max_residual(t[lo:hi], pos[lo:hi], seen[lo:hi], starts - lo, ends - lo)
+    n_seen = np.concatenate([[0], np.cumsum(seen)])
+    # longest fitting window (most seen frames), ties to the tighter fit; the iterate always fits
+    score = np.where(worst <= fit_tol, n_seen[ends] - n_seen[starts], -1e9) - worst / (4 * fit_tol)
+    best = int(np.argmax(score))
+    if worst[best] > fit_tol:
+        return s, e
+    return int(starts[best]), int(ends[best])
+
+
+def _cut_arcs(t: np.ndarray, pos: np.ndarray, max_gap: int, min_duration: float,
+              gravity: float, accel_tol: float, window: float, fit_tol: float
+              ) -> list[np.ndarray]:
+    """Frame indices of free-flight arcs.
+
+    Seeds are runs where the Savitzky-Golay acceleration (quadratic over ``window`` s) is within
+    ``accel_tol`` of ``(0, 0, -g)``; this test alone passes the hand's push before release (it
+    decelerates at nearly g) and misses the ends by the smoothing window, so each seed's middle
+    half is grown/trimmed to the longest window that a single parabola fits within ``fit_tol``
+    (:func:`_ballistic_window`). Gaps up to ``max_gap`` frames are bridged; longer gaps end an arc.
     """
     seen = np.isfinite(pos).all(-1)
     if seen.sum() < 3:
@@ -132,21 +197,29 @@ def _cut_arcs(t: np.ndarray, pos: np.ndarray, max_gap: int, min_duration: float,
     inside = seen | (gap_len <= max_gap)
     inside[: np.argmax(seen)] = False
     inside[len(t) - np.argmax(seen[::-1]):] = False
+    run_id = np.cumsum(np.diff(np.concatenate([[0], inside.astype(int)])) == 1)
     h = max(int(round(window / dt / 2)), 2)
     kern = _sg_second_derivative(h, dt)[::-1]
     acc = np.stack([np.convolve(filled[:, d], kern, mode="same") for d in range(3)], -1)
     run_ok = np.convolve(inside.astype(int), np.ones(2 * h + 1, dtype=int), "same") == 2 * h + 1
     free = run_ok & (np.linalg.norm(acc - np.array([0.0, 0.0, -gravity]), axis=-1) < accel_tol)
     edges = np.diff(np.concatenate([[0], free.astype(int), [0]]))
-    arcs = []
-    for s, e in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
-        # the smoothing window blurs contact over h frames: extend back to the arc's real ends
-        s, e = max(s - h // 2, 0), min(e + h // 2, len(t))
+    seeds = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
+    arcs: list[np.ndarray] = []
+    for k, (s, e) in enumerate(seeds):  # one small fit per seed, i.e. per flight
+        # the arc may reach up to its neighbours' seeds, never past a long gap
+        lo = max(seeds[k - 1][1] if k else 0, int(np.argmax(run_id == run_id[s])))
+        hi = min(seeds[k + 1][0] if k + 1 < len(seeds) else len(t),
+                 len(t) - int(np.argmax(run_id[::-1] == run_id[s])))
+        q = (e - s) // 4
+        s, e = _ballistic_window(t[lo:hi], pos[lo:hi], seen[lo:hi],
+                                 (s + q - lo, e - q - lo), fit_tol, 2 * h)
+        s, e = s + lo, e + lo
         while s < e and not seen[s]:
             s += 1
         while e > s and not seen[e - 1]:
             e -= 1
-        if e > s and t[e - 1] - t[s] >= min_duration:
+        if e > s and t[e - 1] - t[s] >= min_duration and (not arcs or s >= arcs[-1][-1] + 1):
             arcs.append(np.arange(s, e))
     return arcs
 
@@ -174,7 +247,7 @@ def _pad(groups: list[tuple[np.ndarray, np.ndarray]], dtype: torch.dtype | None
 def load_throws(path: str | Path, *, units: str | None = None, split_arcs: bool | None = None,
                 marker: str | None = None, max_gap: int = 3, min_duration: float = 0.15,
                 gravity: float = 9.81, accel_tol: float = 3.0, window: float = 0.1,
-                dtype: torch.dtype | None = None) -> BallTrajectories:
+                fit_tol: float = 0.0045, dtype: torch.dtype | None = None) -> BallTrajectories:
     """Load recorded ball flights as a padded :class:`BallTrajectories`.
 
     Formats (detected from the first line):
@@ -192,8 +265,14 @@ def load_throws(path: str | Path, *, units: str | None = None, split_arcs: bool 
             ``max_gap`` frames (default: True for TSV, False for CSV); each arc's clock starts at 0.
         max_gap: longest run of missing frames kept inside an arc (as masked samples).
         min_duration: shortest arc kept, seconds.
-        gravity, accel_tol, window: free flight means the Savitzky-Golay acceleration (quadratic
-            fit over ``window`` seconds) lies within ``accel_tol`` m/s^2 of ``(0, 0, -gravity)``.
+        gravity, accel_tol, window: a flight is seeded where the Savitzky-Golay acceleration
+            (quadratic fit over ``window`` seconds) lies within ``accel_tol`` m/s^2 of
+            ``(0, 0, -gravity)``.
+        fit_tol: metres; each seed becomes the longest window around it that one least-squares
+            parabola per axis fits to within ``fit_tol`` at every frame. This trims the hand's
+            push before release (it decelerates at nearly g, so the acceleration test passes it)
+            and reaches the contact ends that the smoothing window blurs. The residual it bounds
+            is systematic (drag, capture jitter: 3-4 mm on the shipped arcs), not white noise.
         dtype: of the returned tensors.
 
     Raises:
@@ -222,7 +301,8 @@ def load_throws(path: str | Path, *, units: str | None = None, split_arcs: bool 
     if split_arcs:
         arcs = []
         for tt, pp in segments:
-            for a in _cut_arcs(tt, pp, max_gap, min_duration, gravity, accel_tol, window):
+            for a in _cut_arcs(tt, pp, max_gap, min_duration, gravity, accel_tol,
+                                    window, fit_tol):
                 arcs.append((tt[a] - tt[a[0]], pp[a]))
         segments = arcs
         if not segments:
