@@ -62,6 +62,18 @@ def block_sq_sum(z: torch.Tensor, a: int) -> torch.Tensor:
     return z.square().unflatten(-1, (a, -1)).sum(-2)
 
 
+def block_sq_sum_out(z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out[j] = sum_r z[r*K + j]^2``: (a*K, N) -> ``out`` (K, N), component-major (:func:`rows`).
+
+    Block by block (a loop over the a dimensions), without a separate squaring pass over ``z``.
+    """
+    blocks = z.view(-1, *out.shape)
+    torch.mul(blocks[0], blocks[0], out=out)
+    for block in blocks[1:]:
+        out.addcmul_(block, block)
+    return out
+
+
 # exp(x) for x < -708 goes through subnormal numbers, 15-250x slower than for normal ones
 LOG_FLOOR = -700.0
 

@@ -495,23 +495,24 @@ class MixtureOfExperts(nn.Module):
         (K, N) (a view of ``data.log_joint``, valid until the next E-step) and the conditional
         mean (N, O).
         """
-        k, n = self.n_experts, data.ut.shape[1]
+        k, o, f = self.expert_weight.shape
         w_gate, c_gate = self._gate_rows()
         w_expert, c_expert = self._expert_rows()
         log_gate, s = data.log_gate, data.log_joint
         z = torch.mm(w_gate, data.phit, out=data.gate)            # (R*K, N)
         if self.gate_type == "gaussian":
-            torch.sum(z.square_().view(-1, k, n), 0, out=log_gate)
+            G.block_sq_sum_out(z, log_gate)
             torch.add(c_gate[:, None], log_gate, alpha=-0.5, out=log_gate)
         else:
             log_gate.copy_(z)
-        z = torch.mm(w_expert, data.ut, out=data.expert).square_()   # (O*K, N)
-        torch.sum(z.view(-1, k, n), 0, out=s)
+        G.block_sq_sum_out(torch.mm(w_expert, data.ut, out=data.expert), s)
         torch.add(c_expert[:, None], s, alpha=-0.5, out=s).add_(log_gate)
         log_norm = G.softmax0_(log_gate)                          # log_gate: now g (K, N)
         log_sum = G.softmax0_(s)                                  # s: now the responsibilities
         cond = log_sum - log_norm
-        mean = mixture_mean(log_gate.T, self.expert_weight, data.phit.T)
+        # eq. 2.12 as (sum_j g_j A_j) phi: (O*F, K) x (K, N), then O dot products of length F
+        mixed = (self.expert_weight.reshape(k, o * f).T @ log_gate).view(o, f, -1)
+        mean = mixed.mul_(data.phit).sum(1).T
         return (log_sum if self.gate_type == "gaussian" else cond), cond, s, mean
 
     @staticmethod
