@@ -288,6 +288,49 @@ def test_em_step_matches_fit_em():
     assert float(m.joint_log_prob(x, t).mean()) == pytest.approx(hist.loglik[0], rel=1e-12)
 
 
+@pytest.mark.parametrize("expert_cov", ["full", "diag"])
+def test_em_step_equals_weighted_moments_of_responsibilities(expert_cov):
+    """One EM step against the M-step written out from ``responsibilities`` (torch.softmax).
+
+    Narrow gate components make most log-ratios far below -708, where the fast E-step floors
+    them: the update must still be the exact weighted-moment one.
+    """
+    x, t = random_data(n=300)
+    m = randomise(tm.MixtureOfExperts(2, 2, 3, expert_covariance=expert_cov).double())
+    with torch.no_grad():
+        m.gate_means.copy_(x[:3])
+        m.gate_scale.copy_(torch.diag_embed(torch.full((3, 2), math.log(0.02), dtype=F64)))
+    r = m.responsibilities(x, t).detach()                         # (N, K)
+    assert float((torch.log(r) < -708).float().mean()) > 0.3     # the floor is exercised
+    reg = 1e-6
+    nk = r.sum(0)
+    mu = r.T @ x / nk[:, None]
+    xc = x[None] - mu[:, None]                                    # (K, N, D)
+    s = torch.einsum("nk,kni,knj->kij", r, xc, xc) / nk[:, None, None] + reg * torch.eye(2)
+    phi = torch.cat([torch.ones(300, 1, dtype=F64), x], 1)
+    w = torch.stack([torch.linalg.lstsq(phi * r[:, j, None].sqrt(), t * r[:, j, None].sqrt())
+                     .solution.T for j in range(3)])              # (K, O, F)
+    res = t[None] - torch.einsum("kof,nf->kno", w, phi)
+    sig = torch.einsum("nk,kni,knj->kij", r, res, res) / nk[:, None, None]
+    if expert_cov == "diag":
+        sig = torch.diag_embed(sig.diagonal(dim1=-2, dim2=-1))
+    sig = sig + reg * torch.eye(2)
+    m.em_step(x, t, reg_covar=reg)
+
+    def cov(raw):
+        if raw.dim() == 2:                                        # diag: log standard deviations
+            return torch.diag_embed((2 * raw).exp())
+        low = torch.tril(raw, -1) + torch.diag_embed(raw.diagonal(dim1=-2, dim2=-1).exp())
+        return low @ low.transpose(-1, -2)
+
+    with torch.no_grad():
+        assert torch.allclose(torch.softmax(m.gate_logits, 0), nk / 300, rtol=1e-10)
+        assert torch.allclose(m.gate_means, mu, rtol=1e-9, atol=1e-12)
+        assert torch.allclose(cov(m.gate_scale), s, rtol=1e-7, atol=1e-12)
+        assert torch.allclose(m.expert_weight, w, rtol=1e-7, atol=1e-9)
+        assert torch.allclose(cov(m.expert_scale), sig, rtol=1e-7, atol=1e-12)
+
+
 # ---------------------------------------------------------------- initialisers, collapse
 def test_initialisers_are_seeded_and_kmeans_finds_clusters():
     g = gen(0)

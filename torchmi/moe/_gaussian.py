@@ -52,8 +52,11 @@ def raw_from_cov(cov: torch.Tensor, cov_type: str, reg: float) -> torch.Tensor:
 
 
 def rows(w: torch.Tensor) -> torch.Tensor:
-    """(K, a, b) -> (a*K, b) with row ``r*K + j`` = ``w[j, r]``: ``rows(w) @ v`` stacks ``w_j v``
-    for all j, component-minor, so that ``view(a, K, ...)`` sums over r with contiguous rows."""
+    """(K, a, b) -> (a*K, b) with row ``r*K + j`` = ``w[j, r]``.
+
+    ``rows(w) @ v`` stacks ``w_j v`` for all j, row r of every component in one contiguous
+    block of K rows, so that sums over r are sums of whole blocks.
+    """
     return w.transpose(0, 1).reshape(-1, w.shape[2])
 
 
@@ -74,18 +77,16 @@ def block_sq_sum_out(z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     return out
 
 
-# exp(x) for x < -708 goes through subnormal numbers, 15-250x slower than for normal ones
-LOG_FLOOR = -700.0
-
-
 def softmax0_(s: torch.Tensor) -> torch.Tensor:
     """In place: ``s`` (K, N) becomes ``softmax(s, 0)``; returns ``logsumexp(s, 0)`` (N,).
 
-    Log-ratios to the column maximum are floored at ``LOG_FLOOR`` (exp = 1e-304), which keeps
-    ``exp`` off subnormals: any sum of probabilities that holds a normal-sized term ignores it.
+    Log-ratios to the column maximum are floored 8 above the log of the smallest normal number
+    (-700.4 in float64: exp = 3e-305): near and below it ``exp`` goes through subnormals, 15-250x
+    slower, and any sum that also holds the column maximum (1) ignores such terms anyway.
     """
+    floor = math.log(torch.finfo(s.dtype).tiny) + 8.0
     top = s.amax(0)
-    s.sub_(top).clamp_min_(LOG_FLOOR).exp_()
+    s.sub_(top).clamp_min_(floor).exp_()
     total = s.sum(0)
     s.div_(total)
     return total.log_().add_(top)

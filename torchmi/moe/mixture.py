@@ -488,10 +488,12 @@ class MixtureOfExperts(nn.Module):
         """E-step (eq. 2.29) in place in ``data``'s buffers, components on dim 0.
 
         With ``s_j = log g~_j(x) + log N(t | A_j phi(x), Sigma_j)``, ``g~_j`` the unnormalised gate
-        (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), one pass gives
-        ``log sum_j s_j`` and the responsibilities ``softmax_j(s)``, another ``log sum_j g~_j``
-        and the gate ``g``. Returns the objective per point (N,) (``log p(x, t)`` for the
-        Gaussian gate, ``log p(t|x)`` for softmax), ``log p(t|x)`` (N,), the responsibilities
+        (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), one in-place softmax over
+        j gives ``log sum_j exp s_j`` and the responsibilities, another ``log sum_j g~_j`` and
+        the gate ``g``; ``log p(t|x)`` is their difference.
+
+        Returns the objective per point (N,) (``log p(x, t)`` for the Gaussian gate,
+        ``log p(t|x)`` for softmax), ``log p(t|x)`` (N,), the responsibilities
         (K, N) (a view of ``data.log_joint``, valid until the next E-step) and the conditional
         mean (N, O).
         """
