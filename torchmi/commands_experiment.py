@@ -30,6 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=int, default=10, help="physical throws per cycle")
     p.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--imagined-noise", default="0",
+                   help="'ratio': capture noise of imagined observations in metres, or "
+                        "'estimate' (from the world model's fit residual); default 0")
     return p
 
 
@@ -53,8 +56,10 @@ def experiment(argv: list[str]) -> int:
         ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "goal_variations",
                                                        "policy", "success", "std"))
     elif args.which == "ratio":
+        noise = None if args.imagined_noise == "estimate" else float(args.imagined_noise)
         rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
-                                   seeds=seeds, n_eval=args.n_eval or 300, progress=print)
+                                   seeds=seeds, n_eval=args.n_eval or 300,
+                                   imagined_noise=noise, progress=print)
         summary = ex.summarise(rows)
         print(ex.format_table(summary))
         base = [s for s in summary if s["imagery_share"] == 0.0]

@@ -35,6 +35,7 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
                      max_budget: int = 40, eta: int = 10, seeds: Sequence[int] = (0, 1, 2),
                      world_model: str = "graybox", obstacles: bool = False,
                      n_eval: int = 300, fit_iter: int = 30, imagined_reward_weight: float = 1.0,
+                     imagined_noise: float | None = 0.0,
                      progress: Callable[[str], None] | None = None) -> list[dict]:
     """Catch success on held-out physical throws against physical throws, per imagery share.
 
@@ -51,7 +52,8 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
     for share in shares:
         for seed in seeds:
             mt = _mental_run(share, max_budget, eta, lambda: WorldModel(kind=world_model),
-                             obstacles, n_eval, fit_iter, imagined_reward_weight, seed)
+                             obstacles, n_eval, fit_iter, imagined_reward_weight, seed,
+                             imagined_noise=imagined_noise)
             hist = mt.run(seed=seed)
             for rec in hist.cycles:
                 rows.append({"imagery_share": share, "physical_budget": rec.physical_throws,
@@ -64,7 +66,8 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
 
 
 def _mental_run(share, max_budget, eta, make_world_model, obstacles, n_eval, fit_iter,
-                imagined_reward_weight, seed, adapt_ratio=True) -> MentalTraining:
+                imagined_reward_weight, seed, adapt_ratio=True,
+                imagined_noise: float | None = 0.0) -> MentalTraining:
     task = CatchingTask(default_arm(), BallPhysics(),
                         obstacles=obstacle_scene() if obstacles else ())
     # The world model's MLP initialisation draws from torch's global generator: seed it on a
@@ -75,7 +78,8 @@ def _mental_run(share, max_budget, eta, make_world_model, obstacles, n_eval, fit
     return MentalTraining(task, catching_momp(), world_model=wm, eta=eta,
                           chi=chi_for_share(eta, share), cycles=max(1, max_budget // eta),
                           imagined_reward_weight=imagined_reward_weight, n_eval=n_eval,
-                          fit_iter=fit_iter, adapt_ratio=adapt_ratio)
+                          fit_iter=fit_iter, adapt_ratio=adapt_ratio,
+                          imagined_noise=imagined_noise)
 
 
 def summarise(rows: Sequence[dict]) -> list[dict]:

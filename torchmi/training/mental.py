@@ -128,8 +128,10 @@ class MentalTraining:
             e.g. the physics itself (a perfect world model) for experiments.
         fit_iter: L-BFGS iterations of each world-model fit.
         widen: std multiplier of the captured release distribution for imagined throws.
-        imagined_noise: capture noise (m per axis) of imagined observations; None estimates it
-            from the world model's fit residual (``rmse / sqrt(3)``), 0 imagines noise-free.
+        imagined_noise: capture noise (m per axis) of imagined observations: 0 (the default)
+            imagines noise-free observations; None estimates the real capture noise from the world
+            model's fit residual (``rmse / sqrt(3)``). Measured: noise-free imagination learns
+            faster (``torchmi experiment ratio --imagined-noise estimate``).
     """
 
     def __init__(self, task: CatchingTask, momp: MoMP,
@@ -138,7 +140,7 @@ class MentalTraining:
                  batch_size: int = 10, n_eval: int = 300, eval_seed: int = 12345,
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
-                 imagined_noise: float | None = None):
+                 imagined_noise: float | None = 0.0):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
         if not isinstance(momp, MoMP):
