@@ -17,6 +17,8 @@ import time
 import warnings
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")   # numpy's BLAS (scikit-learn, gmr) on one thread too
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -202,7 +204,7 @@ def main() -> None:
         em.load_state_dict(m.state_dict())
         hist = em.fit_em(x, t, n_iter=args.iters, tol=0, init=None)
         print(f"EM joint ll {hist.loglik[-1]:.4f}, held-out log p(t|x) "
-              f"{float(em.log_prob(x_test, t_test).mean()):.4f}")
+              f"{float(em.log_prob(x_test, t_test).detach().mean()):.4f}")
         gradient_race(x, t, x_test, t_test, m, hist.seconds[-1])
 
 

@@ -65,20 +65,22 @@ def block_sq_sum(z: torch.Tensor, a: int) -> torch.Tensor:
     return z.square().unflatten(-1, (a, -1)).sum(-2)
 
 
-def block_sq_sum_out(z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """``out[j] = sum_r z[r*K + j]^2``: (a*K, N) -> ``out`` (K, N), component-major (:func:`rows`).
+def minus_block_sq(base: torch.Tensor, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out[j] = base[j] - sum_r z[r*K + j]^2``: ``out`` (K, N), ``base`` broadcast to it, ``z``
+    (a*K, N) laid out as by :func:`rows`.
 
-    Block by block (a loop over the a dimensions), without a separate squaring pass over ``z``.
+    One fused multiply-add per block (a loop over the a dimensions), no squaring pass over z.
     """
     blocks = z.view(-1, *out.shape)
-    torch.mul(blocks[0], blocks[0], out=out)
+    torch.addcmul(base, blocks[0], blocks[0], value=-1.0, out=out)
     for block in blocks[1:]:
-        out.addcmul_(block, block)
+        out.addcmul_(block, block, value=-1.0)
     return out
 
 
-def softmax0_(s: torch.Tensor) -> torch.Tensor:
-    """In place: ``s`` (K, N) becomes ``softmax(s, 0)``; returns ``logsumexp(s, 0)`` (N,).
+def shifted_exp_(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """In place: ``s`` (K, N) becomes ``exp(s - max_j s)``; returns its column sums (N,) and
+    ``logsumexp(s, 0)`` (N,). Dividing by the sums gives ``softmax(s, 0)``.
 
     Log-ratios to the column maximum are floored 8 above the log of the smallest normal number
     (-700.4 in float64: exp = 3e-305): near and below it ``exp`` goes through subnormals, 15-250x
@@ -88,8 +90,7 @@ def softmax0_(s: torch.Tensor) -> torch.Tensor:
     top = s.amax(0)
     s.sub_(top).clamp_min_(floor).exp_()
     total = s.sum(0)
-    s.div_(total)
-    return total.log_().add_(top)
+    return total, total.log().add_(top)
 
 
 def whitener(chol: torch.Tensor) -> torch.Tensor:

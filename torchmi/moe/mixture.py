@@ -77,9 +77,10 @@ class _EMData:
     """What every E-step of one fit reuses, component-major (K on dim 0, N contiguous).
 
     ``ut`` (P, N): the joint features ``u = [phi(x), t]``, P = F + O, transposed; ``outer``
-    (N, P*P): ``u u^T`` per point, whose responsibility-weighted sums hold every statistic of
-    the M-step; preallocated buffers for the whitened gate (R*K, N), whitened residuals
-    (O*K, N) and the two log-density tables (K, N) (refilling them costs no page faults).
+    (N, P(P+1)/2): ``u u^T`` per point (:func:`joint_outer`), whose responsibility-weighted
+    sums hold every statistic of the M-step; preallocated buffers for the whitened gate
+    (R*K, N), whitened residuals (O*K, N) and the two log-density tables (K, N) (refilling
+    them costs no page faults).
     """
 
     def __init__(self, model: MixtureOfExperts, x: torch.Tensor, t: torch.Tensor) -> None:
@@ -96,8 +97,9 @@ class _EMData:
 
 
 def joint_outer(u: torch.Tensor) -> torch.Tensor:
-    """Per-point outer products ``u u^T`` (N, P*P) of the joint features ``u`` (N, P)."""
-    return (u[:, :, None] * u[:, None, :]).reshape(u.shape[0], -1)
+    """Upper triangle ``u_a u_b, a <= b`` (N, P(P+1)/2) of the joint features ``u`` (N, P)."""
+    a, b = torch.triu_indices(u.shape[1], u.shape[1], device=u.device)
+    return u[:, a] * u[:, b]
 
 
 class MixtureOfExperts(nn.Module):
@@ -225,8 +227,8 @@ class MixtureOfExperts(nn.Module):
         """The gate as a matrix on the features: ``w`` (R*K, F) and ``const`` (K,).
 
         Gaussian gate (R = D): row ``r*K + j`` of ``w @ phi(x)`` is component r of the whitened
-        input ``L_j^-1 (x - mu_j)`` (``phi = [1, x, ...]``, ``S_j = L_j L_j^T``), and
-        ``log a_j N(x | mu_j, S_j) = const_j - |L_j^-1 (x - mu_j)|^2 / 2`` (eq. 2.33).
+        input ``z_j = L_j^-1 (x - mu_j) / sqrt(2)`` (``phi = [1, x, ...]``, ``S_j = L_j L_j^T``),
+        so that ``log a_j N(x | mu_j, S_j) = const_j - |z_j|^2`` (eq. 2.33).
         Softmax gate (R = 1): ``w @ phi(x)`` are the logits ``V [1, x]`` (eq. 2.20), const 0.
         """
         k, d, f = self.n_experts, self.in_dim, self.n_features
@@ -234,7 +236,7 @@ class MixtureOfExperts(nn.Module):
             w = torch.cat([self.gate_weight, self.gate_weight.new_zeros(k, f - 1 - d)], 1)
             return w, w.new_zeros(k)
         chol, log_diag = G.scale_tril(self.gate_scale, self.gate_covariance, d)
-        inv = G.whitener(chol)                                    # (K, D, D)
+        inv = math.sqrt(0.5) * G.whitener(chol)                   # (K, D, D)
         w = torch.cat([-(inv @ self.gate_means[..., None]), inv, inv.new_zeros(k, d, f - 1 - d)],
                       2)
         return G.rows(w), torch.log_softmax(self.gate_logits, 0) + G.log_normal_const(log_diag)
@@ -242,12 +244,12 @@ class MixtureOfExperts(nn.Module):
     def _expert_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The experts as a matrix on ``u = [phi(x), t]``: ``w`` (O*K, F+O), ``const`` (K,).
 
-        Row ``r*K + j`` of ``w @ u`` is component r of ``L_j^-1 (t - A_j phi(x))``
+        Row ``r*K + j`` of ``w @ u`` is component r of ``z_j = L_j^-1 (t - A_j phi(x)) / sqrt(2)``
         (``Sigma_j = L_j L_j^T``): no (N, K, O) residual is formed, and
-        ``log N(t | A_j phi(x), Sigma_j) = const_j - |L_j^-1 (t - A_j phi(x))|^2 / 2``.
+        ``log N(t | A_j phi(x), Sigma_j) = const_j - |z_j|^2``.
         """
         chol, log_diag = G.scale_tril(self.expert_scale, self.expert_covariance, self.out_dim)
-        inv = G.whitener(chol)                                    # (K, O, O)
+        inv = math.sqrt(0.5) * G.whitener(chol)                   # (K, O, O)
         return G.rows(torch.cat([-(inv @ self.expert_weight), inv], 2)), G.log_normal_const(
             log_diag)
 
@@ -257,7 +259,7 @@ class MixtureOfExperts(nn.Module):
         z = phi @ w.T
         if self.gate_type == "softmax":
             return torch.log_softmax(z, -1), None
-        log_joint = const - 0.5 * G.block_sq_sum(z, self.in_dim)   # log a_j N(x | mu_j, S_j)
+        log_joint = const - G.block_sq_sum(z, self.in_dim)   # log a_j N(x | mu_j, S_j)
         log_px = torch.logsumexp(log_joint, -1)
         return log_joint - log_px[..., None], log_px
 
@@ -267,7 +269,7 @@ class MixtureOfExperts(nn.Module):
         log_gate, log_px = self._log_gate(phi)
         w, const = self._expert_rows()
         z = torch.cat([phi, t], -1) @ w.T
-        log_expert = const - 0.5 * G.block_sq_sum(z, self.out_dim)
+        log_expert = const - G.block_sq_sum(z, self.out_dim)
         return _Terms(log_gate, log_px, log_expert, phi, self.expert_weight)
 
     # ------------------------------------------------------------------ public queries
@@ -328,14 +330,18 @@ class MixtureOfExperts(nn.Module):
                 reg_covar: float, hold_noise: bool, newton_steps: int) -> torch.Tensor:
         """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (K, N).
 
-        ``outer`` (N, P*P): :func:`joint_outer` of ``u = [phi(x), t]``, fixed during a fit, so
-        that every statistic comes from one product ``M_j = sum_n resp_jn u_n u_n^T`` (K, P, P):
+        ``outer`` (N, P(P+1)/2): :func:`joint_outer` of ``u = [phi(x), t]``, fixed during a fit,
+        so every statistic comes from one product ``M_j = sum_n resp_jn u_n u_n^T`` (K, P, P):
         ``N_j = M_j[0, 0]``, ``sum l phi phi^T``, ``sum l phi t^T``, ``sum l t t^T`` and, as
         ``phi = [1, x, ...]``, ``sum l x`` and ``sum l x x^T``. Returns ``N_j`` (K,).
         """
         d, f = self.in_dim, self.n_features
         p = f + self.out_dim
-        moments = (resp @ outer).reshape(-1, p, p)
+        a, b = torch.triu_indices(p, p, device=x.device)
+        packed = resp @ outer                                     # (K, P(P+1)/2)
+        moments = packed.new_empty(packed.shape[0], p, p)
+        moments[:, a, b] = packed
+        moments[:, b, a] = packed
         count = moments[:, 0, 0]
         nk = count + 10 * torch.finfo(resp.dtype).eps
         gram, cross, tt = moments[:, :f, :f], moments[:, :f, f:], moments[:, f:, f:]
@@ -489,8 +495,9 @@ class MixtureOfExperts(nn.Module):
 
         With ``s_j = log g~_j(x) + log N(t | A_j phi(x), Sigma_j)``, ``g~_j`` the unnormalised gate
         (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), one in-place softmax over
-        j gives ``log sum_j exp s_j`` and the responsibilities, another ``log sum_j g~_j`` and
-        the gate ``g``; ``log p(t|x)`` is their difference.
+        j gives ``log sum_j exp s_j`` and the responsibilities; a shifted exp of the gate gives
+        ``log sum_j g~_j`` and the gate up to its column sum, which is divided out of the
+        conditional mean (O values per point) only. ``log p(t|x)`` is the difference.
 
         Returns the objective per point (N,) (``log p(x, t)`` for the Gaussian gate,
         ``log p(t|x)`` for softmax), ``log p(t|x)`` (N,), the responsibilities
@@ -500,22 +507,22 @@ class MixtureOfExperts(nn.Module):
         k, o, f = self.expert_weight.shape
         w_gate, c_gate = self._gate_rows()
         w_expert, c_expert = self._expert_rows()
-        log_gate, s = data.log_gate, data.log_joint
+        log_gate, s = data.log_gate, data.log_joint               # (K, N) each
         z = torch.mm(w_gate, data.phit, out=data.gate)            # (R*K, N)
         if self.gate_type == "gaussian":
-            G.block_sq_sum_out(z, log_gate)
-            torch.add(c_gate[:, None], log_gate, alpha=-0.5, out=log_gate)
+            G.minus_block_sq(c_gate[:, None], z, log_gate)        # log a_j N(x | mu_j, S_j)
         else:
             log_gate.copy_(z)
-        G.block_sq_sum_out(torch.mm(w_expert, data.ut, out=data.expert), s)
-        torch.add(c_expert[:, None], s, alpha=-0.5, out=s).add_(log_gate)
-        log_norm = G.softmax0_(log_gate)                          # log_gate: now g (K, N)
-        log_sum = G.softmax0_(s)                                  # s: now the responsibilities
+        z = torch.mm(w_expert, data.ut, out=data.expert)          # (O*K, N)
+        G.minus_block_sq(log_gate, z, s).add_(c_expert[:, None])
+        gate_sum, log_norm = G.shifted_exp_(log_gate)             # log_gate: now g * gate_sum
+        resp_sum, log_sum = G.shifted_exp_(s)
+        resp = s.div_(resp_sum)
         cond = log_sum - log_norm
         # eq. 2.12 as (sum_j g_j A_j) phi: (O*F, K) x (K, N), then O dot products of length F
         mixed = (self.expert_weight.reshape(k, o * f).T @ log_gate).view(o, f, -1)
-        mean = mixed.mul_(data.phit).sum(1).T
-        return (log_sum if self.gate_type == "gaussian" else cond), cond, s, mean
+        mean = mixed.mul_(data.phit).sum(1).div_(gate_sum).T
+        return (log_sum if self.gate_type == "gaussian" else cond), cond, resp, mean
 
     @staticmethod
     def _rmse(terms: _Terms, t_true: torch.Tensor) -> float:
