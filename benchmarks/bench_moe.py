@@ -22,6 +22,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from gmr import GMM  # noqa: E402
+from pomegranate.distributions import Normal  # noqa: E402
+from pomegranate.gmm import GeneralMixtureModel  # noqa: E402
+from sklearn.mixture import GaussianMixture  # noqa: E402
 from torch.distributions import MultivariateNormal  # noqa: E402
 
 import torchmi as tm  # noqa: E402
@@ -74,11 +78,6 @@ def conditioned(weights, means, covs, x, t):
 
 def run_peers(x, t, x_test, t_test, k, iters, init_model, repeats, clean=None):
     """Each peer runs ``iters`` EM iterations from ``init_model``'s parameters."""
-    from gmr import GMM
-    from pomegranate.distributions import Normal
-    from pomegranate.gmm import GeneralMixtureModel
-    from sklearn.mixture import GaussianMixture
-
     w0, mean0, cov0 = joint_params(init_model)
     z = torch.cat([x, t], 1)
     zn = z.numpy()
@@ -175,8 +174,9 @@ def gradient_race(x, t, x_test, t_test, init_model, em_seconds):
         steps = max(1, int(em_seconds / (probe.seconds[-1] / 3)))
         hist = m.fit_gradient(x, t, n_iter=steps, lr=lr, optimizer=opt, objective=objective)
         print(f"{opt + ' on ' + objective:<28} {steps:>6} "
-              f"{float(m.joint_log_prob(x, t).mean()):>15.4f} "
-              f"{float(m.log_prob(x_test, t_test).mean()):>20.4f}   ({hist.seconds[-1]:.1f} s)")
+              f"{float(m.joint_log_prob(x, t).detach().mean()):>15.4f} "
+              f"{float(m.log_prob(x_test, t_test).detach().mean()):>20.4f}   "
+              f"({hist.seconds[-1]:.1f} s)")
 
 
 def main() -> None:
@@ -187,6 +187,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--skip-gradient", action="store_true")
     args = parser.parse_args()
+    # after the peers' imports: importing pomegranate (numba) lets torch's matmuls use a second
+    # OpenMP thread again (CPU time then exceeds wall time)
     torch.set_num_threads(1)
     seed_experiment(args.repeats)
     x, t, _ = wave2d_data(args.n, generator=torch.Generator().manual_seed(0), dtype=F64)
