@@ -1,6 +1,6 @@
 """The code passes the project's linter (ruff, configured in pyproject.toml)."""
 
-import shutil
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_ruff_clean():
-    if shutil.which("ruff") is None:
+    if importlib.util.find_spec("ruff") is None:
         pytest.skip("ruff not installed (install the 'test' extra)")
     proc = subprocess.run([sys.executable, "-m", "ruff", "check", "torchmi", "tests", "benchmarks"],
                           cwd=ROOT, capture_output=True, text=True)

@@ -11,9 +11,7 @@ def _pipeline(chi=20, cycles=2, world_model="graybox", imagined_world=None, eta=
     physics = tm.BallPhysics()
     task = tm.CatchingTask(tm.default_arm(), physics)
     if isinstance(world_model, str):
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
-            world_model = tm.WorldModel(kind=world_model)
+        world_model = tm.WorldModel(kind=world_model, seed=0)
     return tm.MentalTraining(task, tm.catching_momp(), world_model=world_model, eta=eta,
                              chi=chi, cycles=cycles, n_eval=150, fit_iter=5,
                              imagined_world=imagined_world, **kw)

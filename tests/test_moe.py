@@ -433,3 +433,10 @@ def test_bad_input_is_rejected_with_named_argument():
         m.fit_gradient(x, t, optimizer="sgd")
     with pytest.raises(TypeError, match="x"):
         m.gate("abc")
+
+
+def test_singular_expert_design_names_x():
+    x = torch.ones(30, 1)                                   # a constant input column (float32)
+    t = torch.randn(30, 1, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(tm.errors.FitError, match="x: "):
+        tm.MixtureOfExperts(1, 1, 2).fit_em(x, t, n_iter=5)

@@ -220,9 +220,7 @@ def mental_config(tmp_path: Path, name: str, cycles: int, **overrides) -> Path:
 
 def plain_mental_training(cycles: int) -> tm.MentalTraining:
     """The same run as mental_config, built by hand without Lightning."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        wm = tm.WorldModel(kind="graybox")
+    wm = tm.WorldModel(kind="graybox", seed=0)
     task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
     return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles, **MENTAL)
 

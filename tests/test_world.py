@@ -322,3 +322,12 @@ def test_imagined_capture_noise():
     assert torch.equal(clean.vel, noisy.vel)            # the same flights, only observed noisily
     err = noisy.pos - clean.pos
     assert abs(float(err.std()) - 0.004) < 2e-4 and abs(float(err.mean())) < 2e-4
+
+
+def test_world_model_initialisation_is_seeded_locally():
+    state = torch.random.get_rng_state()
+    a, b = tm.WorldModel("graybox", seed=3), tm.WorldModel("graybox", seed=3)
+    c = tm.WorldModel("graybox", seed=4)
+    assert torch.equal(torch.random.get_rng_state(), state)     # the caller's RNG is untouched
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
+    assert not torch.equal(a.residual[0].weight, c.residual[0].weight)

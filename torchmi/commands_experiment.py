@@ -18,6 +18,19 @@ import torch
 from .cli import subcommand
 
 
+def _noise(text: str) -> float | None:
+    """``--imagined-noise``: metres, or ``estimate`` (None)."""
+    if text == "estimate":
+        return None
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected metres or 'estimate', got {text!r}") from exc
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a noise >= 0, got {text!r}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -30,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=int, default=10, help="physical throws per cycle")
     p.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
-    p.add_argument("--imagined-noise", default="0",
+    p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
     return p
@@ -46,7 +59,7 @@ def experiment(argv: list[str]) -> int:
     seeds = tuple(range(args.seeds))
     start = time.perf_counter()
     if args.which == "catching":
-        rows = ex.catching_table(n_eval=args.n_eval or 1000, seeds=seeds)
+        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds)
         print("| scene | pre-selection | goal variations | policy | catch success |\n"
               "|---|---|---|---|---|")
         for r in rows:
@@ -56,9 +69,9 @@ def experiment(argv: list[str]) -> int:
         ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "goal_variations",
                                                        "policy", "success", "std"))
     elif args.which == "ratio":
-        noise = None if args.imagined_noise == "estimate" else float(args.imagined_noise)
+        noise = args.imagined_noise
         rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
-                                   seeds=seeds, n_eval=args.n_eval or 300,
+                                   seeds=seeds, n_eval=300 if args.n_eval is None else args.n_eval,
                                    imagined_noise=noise, progress=print)
         summary = ex.summarise(rows)
         print(ex.format_table(summary))
@@ -73,7 +86,8 @@ def experiment(argv: list[str]) -> int:
                       "physical throws")
         ex.write_csv(rows, args.out / "ratio.csv")
     else:
-        rows = ex.misspecified_experiment(seeds=seeds, n_eval=args.n_eval or 300,
+        n_eval = 300 if args.n_eval is None else args.n_eval
+        rows = ex.misspecified_experiment(seeds=seeds, n_eval=n_eval,
                                           max_budget=args.max_budget, eta=args.eta)
         print("| world model | validation adapts ratio | seed | success | divergence "
               "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")

@@ -196,6 +196,9 @@ def load(path: str | os.PathLike, map_location: Any = "cpu") -> nn.Module:
             torchmi record), written by a newer format, names a class outside torchmi's saveable
             classes, holds pickled code, or does not match the class's parameters.
     """
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"path: expected a file path (str or os.PathLike), got "
+                        f"{type(path).__name__} {path!r}")
     path = _resolve_path(path)
     ckpt = _read(path, map_location)
     record = _record(ckpt, path)

@@ -30,7 +30,7 @@ from .._validation import (
     check_ndim,
     check_positive,
 )
-from ..errors import ShapeError
+from ..errors import FitError, ShapeError
 from ..history import FitHistory
 from . import _gaussian as G
 from .init import INIT_METHODS, kmeans_labels, random_labels, section_labels
@@ -349,7 +349,11 @@ class MixtureOfExperts(nn.Module):
         # experts: weighted least squares A_j = (sum l t phi^T)(sum l phi phi^T)^-1 (eq. 2.46)
         eye_f = torch.eye(f, dtype=x.dtype, device=x.device)
         ridge = 1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1) + torch.finfo(x.dtype).eps
-        weight = torch.linalg.solve(gram + ridge[:, None, None] * eye_f, cross).transpose(1, 2)
+        weight, info = torch.linalg.solve_ex(gram + ridge[:, None, None] * eye_f, cross)
+        if bool((info != 0).any()):
+            raise FitError("x: the experts' weighted least squares is singular (constant or "
+                           "collinear input columns?); drop redundant columns of x")
+        weight = weight.transpose(1, 2)
         self.expert_weight.copy_(weight)
         if not hold_noise:  # eq. 2.51: sum l (t - A phi)(t - A phi)^T / N_j, expanded
             ab = weight @ cross

@@ -90,7 +90,7 @@ class CatchInfo:
     def success_rate(self) -> float:
         """Share of the catchable throws that were caught (NaN if none was catchable)."""
         n = int(self.catchable.sum())
-        return float(self.success[self.catchable].float().mean()) if n else float("nan")
+        return int(self.success[self.catchable].sum()) / n if n else float("nan")
 
 
 class CatchingTask:

@@ -216,7 +216,8 @@ class RecordedThrowsData(L.LightningDataModule):
     Args:
         path: CSV (``throw,t,x,y,z``) or Qualisys TSV of throws; None: the 56 shipped Jugglebot
             arcs (:func:`~torchmi.jugglebot_throws`).
-        val_fraction: fraction of throws held out for validation/test. seed: seed of the split.
+        val_fraction: fraction of throws held out; ``validate`` and ``test`` both use this one
+            held-out set (56 arcs are too few for a third split). seed: seed of the split.
     """
 
     def __init__(self, path: str | None = None, val_fraction: float = 0.25, seed: int = 0) -> None:

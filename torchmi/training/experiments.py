@@ -51,7 +51,8 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
     rows = []
     for share in shares:
         for seed in seeds:
-            mt = _mental_run(share, max_budget, eta, lambda: WorldModel(kind=world_model),
+            mt = _mental_run(share, max_budget, eta,
+                             lambda seed: WorldModel(kind=world_model, seed=seed),
                              obstacles, n_eval, fit_iter, imagined_reward_weight, seed,
                              imagined_noise=imagined_noise)
             hist = mt.run(seed=seed)
@@ -70,11 +71,7 @@ def _mental_run(share, max_budget, eta, make_world_model, obstacles, n_eval, fit
                 imagined_noise: float | None = 0.0) -> MentalTraining:
     task = CatchingTask(default_arm(), BallPhysics(),
                         obstacles=obstacle_scene() if obstacles else ())
-    # The world model's MLP initialisation draws from torch's global generator: seed it on a
-    # forked RNG state so that runs are reproducible without touching the caller's RNG.
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        wm = make_world_model()
+    wm = make_world_model(seed)
     return MentalTraining(task, catching_momp(), world_model=wm, eta=eta,
                           chi=chi_for_share(eta, share), cycles=max(1, max_budget // eta),
                           imagined_reward_weight=imagined_reward_weight, n_eval=n_eval,
@@ -143,11 +140,11 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
         validation detected a divergence, and the imagined throws actually practised.
     """
     rows = []
-    for label, make in (("learned graybox", lambda: WorldModel(kind="graybox")),
+    for label, make in (("learned graybox", lambda seed: WorldModel(kind="graybox", seed=seed)),
                         ("wrong: g +10%, no drag",
-                         lambda: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0)),
+                         lambda seed: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0)),
                         ("wrong: drag x3",
-                         lambda: WorldModel(kind="ballistic", gravity=9.81, drag=0.06))):
+                         lambda seed: WorldModel(kind="ballistic", gravity=9.81, drag=0.06))):
         for adapt in (False, True):
             for seed in seeds:
                 mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,

@@ -398,9 +398,7 @@ class MentalTrainingRun(_Run):
         momp_module: MoMP = catching_momp(**(momp or {}))
         super().__init__(momp_module)
         self.save_hyperparameters()
-        with torch.random.fork_rng(devices=[]):  # the MLP initialisation uses torch's global RNG
-            torch.manual_seed(seed)
-            self.world_model = WorldModel(kind=world_model)
+        self.world_model = WorldModel(kind=world_model, seed=seed)
         task = CatchingTask(default_arm(), BallPhysics(**(physics or {})),
                             obstacles=obstacle_scene() if obstacles else (), preselect=preselect)
         self.mental = MentalTraining(

@@ -286,6 +286,10 @@ class MentalTraining:
         """Run all cycles (:meth:`reset`, then :meth:`step_cycle` ``cycles`` times); randomness
         from ``generator`` (default: seeded with ``seed``).
 
+        The MoMP, the world model and the stored flights are trained in place and are not reset:
+        a second ``run`` continues from where the first ended. For a repeatable experiment build
+        a fresh ``MentalTraining`` (with a fresh MoMP and world model) per run.
+
         Returns:
             :class:`MentalHistory`, one :class:`CycleRecord` per cycle.
         """

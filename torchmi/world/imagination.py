@@ -33,7 +33,7 @@ class Imagination(nn.Module):
         noise_std: capture noise (m, per axis) added to imagined observed positions, so that
             imagined perception is as noisy as the real one (0: noise-free).
 
-    Buffers: ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)``.
+    Buffers: ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)``, ``captured`` (bool).
     """
 
     def __init__(self, world_model: WorldModel | dict, captured: BallTrajectories | None = None,
@@ -55,6 +55,7 @@ class Imagination(nn.Module):
         self.register_buffer("weights", torch.full((K,), 1.0 / K, dtype=ref.dtype))
         self.register_buffer("means", torch.zeros(K, 6, dtype=ref.dtype))
         self.register_buffer("covs", torch.eye(6, dtype=ref.dtype).repeat(K, 1, 1))
+        self.register_buffer("captured", torch.tensor(False))
         if captured is not None:
             self.capture(captured)
 
@@ -101,11 +102,15 @@ class Imagination(nn.Module):
         self.weights.copy_(weights)
         self.means.copy_(means)
         self.covs.copy_(covs)
+        self.captured.fill_(True)
         return self
 
     def sample_release(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` release states ``(n, 6)`` from the widened mixture."""
         check_int(n, "n")
+        if not bool(self.captured):
+            raise RuntimeError("Imagination: nothing captured yet; pass captured throws to the "
+                               "constructor or call capture(throws) first")
         gdev = generator.device if generator is not None else self.means.device
         k = torch.multinomial(self.weights.to(gdev), n, replacement=True, generator=generator)
         z = torch.randn(n, 6, generator=generator, dtype=self.means.dtype, device=gdev)

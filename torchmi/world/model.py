@@ -42,12 +42,14 @@ class WorldModel(nn.Module):
         gravity: initial (graybox) or fixed (ballistic) gravity magnitude along -z, m/s^2.
         drag: initial (graybox) or fixed (ballistic) drag coefficient in 1/m.
         residual_scale: output scale of the graybox residual in m/s^2.
+        seed: seed of the MLPs' initial weights (graybox residual, ensemble members).
     """
 
     def __init__(self, kind: str = "graybox", dt: float = 0.05, hidden: int = 32,
                  n_members: int = 5, gravity: float = 9.81, drag: float = 0.01,
-                 residual_scale: float = 0.5) -> None:
+                 residual_scale: float = 0.5, seed: int = 0) -> None:
         super().__init__()
+        self.seed = check_int(seed, "seed", minimum=0)
         if kind not in _KINDS:
             raise ValueError(f"kind: expected one of {_KINDS}, got {kind!r}")
         self.kind = kind
@@ -70,12 +72,17 @@ class WorldModel(nn.Module):
             # softplus^-1(drag) keeps k >= 0 during training
             raw = math.log(math.expm1(self.drag0)) if self.drag0 > 0 else -20.0
             self.raw_drag = nn.Parameter(torch.tensor(raw))
-            self.residual = nn.Sequential(nn.Linear(6, hidden), nn.Tanh(), nn.Linear(hidden, 3))
+            # nn.Linear initialises from torch's global generator: draw it from `seed` on a forked
+            # RNG state, so that a model is reproducible and the caller's RNG is left untouched
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed)
+                self.residual = nn.Sequential(nn.Linear(6, hidden), nn.Tanh(),
+                                              nn.Linear(hidden, 3))
             nn.init.zeros_(self.residual[2].weight)
             nn.init.zeros_(self.residual[2].bias)
         else:
             E, H = self.n_members, hidden
-            gen = torch.Generator().manual_seed(0)
+            gen = torch.Generator().manual_seed(self.seed)
 
             def init(fan_in: int, *shape: int) -> nn.Parameter:
                 return nn.Parameter(torch.randn(E, *shape, generator=gen) / math.sqrt(fan_in))
@@ -94,7 +101,7 @@ class WorldModel(nn.Module):
         """JSON-serialisable constructor kwargs (``WorldModel(**wm.config())`` + state dict)."""
         return {"kind": self.kind, "dt": self.dt, "hidden": self.hidden,
                 "n_members": self.n_members, "gravity": self.gravity0, "drag": self.drag0,
-                "residual_scale": self.residual_scale}
+                "residual_scale": self.residual_scale, "seed": self.seed}
 
     # ------------------------------------------------------------------ dynamics
     def _heads(self) -> tuple[torch.Tensor, ...]:

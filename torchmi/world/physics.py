@@ -17,6 +17,8 @@ def _vec3(value: float | Sequence[float], name: str, scalar_axis: int | None) ->
     if isinstance(value, (int, float)):
         if scalar_axis is None:
             raise TypeError(f"{name}: expected 3 numbers, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
         out = [0.0, 0.0, 0.0]
         out[scalar_axis] = float(value)
         return out
@@ -96,8 +98,8 @@ class BallPhysics:
                  floor: float | None = None, substeps: int = 4,
                  dtype: torch.dtype | None = None, device: torch.device | str | None = None
                  ) -> None:
-        g = [0.0, 0.0, -float(gravity)] if isinstance(gravity, (int, float)) else \
-            _vec3(gravity, "gravity", None)
+        g = [0.0, 0.0, -check_positive(gravity, "gravity", allow_zero=True)] \
+            if isinstance(gravity, (int, float)) else _vec3(gravity, "gravity", None)
         self.gravity = torch.tensor(g, dtype=dtype, device=device)
         self.drag = check_positive(drag, "drag", allow_zero=True)
         self.spin = torch.tensor(_vec3(spin, "spin", 0), dtype=dtype, device=device)
@@ -105,6 +107,8 @@ class BallPhysics:
         self.dt = check_positive(dt, "dt")
         self.duration = check_positive(duration, "duration")
         self.release = AimedRelease() if release is None else release
+        if floor is not None and not math.isfinite(float(floor)):
+            raise ValueError(f"floor: expected a finite height or None, got {floor!r}")
         self.floor = None if floor is None else float(floor)
         self.substeps = check_int(substeps, "substeps")
 

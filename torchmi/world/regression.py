@@ -116,16 +116,23 @@ class BallRegression(nn.Module):
     def predict(self, t_query) -> torch.Tensor:
         """Positions at ``t_query`` (``(Tq,)`` or ``(*batch_shape, Tq)``) -> ``(*batch, Tq, 3)``."""
         self._check_fitted()
+        t_query = self._query_times(t_query)
+        return self._vander(t_query) @ self.coef.transpose(-1, -2)
+
+    def _query_times(self, t_query) -> torch.Tensor:
+        """``t_query`` as ``(*batch_shape, Tq)``, checked (finite; ``(Tq,)`` or batched)."""
         t_query = as_tensor(t_query, "t_query", dtype=self.coef.dtype, device=self.coef.device)
         check_finite(t_query, "t_query")
-        t_query = t_query.expand(*self.coef.shape[:-2], t_query.shape[-1])
-        return self._vander(t_query) @ self.coef.transpose(-1, -2)
+        batch = tuple(self.coef.shape[:-2])
+        if t_query.ndim == 0 or (t_query.ndim > 1 and tuple(t_query.shape[:-1]) != batch):
+            raise ShapeError(f"t_query: expected (Tq,) or (*batch_shape, Tq) with batch_shape "
+                             f"{batch}, got {tuple(t_query.shape)}")
+        return t_query.expand(*batch, t_query.shape[-1])
 
     def velocity(self, t_query) -> torch.Tensor:
         """Time derivative of :meth:`predict`, ``(*batch, Tq, 3)``."""
         self._check_fitted()
-        t_query = as_tensor(t_query, "t_query", dtype=self.coef.dtype, device=self.coef.device)
-        t_query = t_query.expand(*self.coef.shape[:-2], t_query.shape[-1])
+        t_query = self._query_times(t_query)
         P = self.coef.shape[-1]
         j = torch.arange(P, device=t_query.device, dtype=t_query.dtype)
         u = (t_query - self.t_shift[..., None]) / self.t_scale[..., None]
