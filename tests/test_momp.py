@@ -161,6 +161,8 @@ def test_bad_input_is_named():
         m.update(x, eps[:, :3], torch.tensor([1.0, 0.0], dtype=torch.float64))
     with pytest.raises(ValueError, match="x"):
         m.gate(torch.zeros(3, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="goal"):
+        m.plan(x, torch.zeros(1, dtype=torch.float64), torch.zeros(2, 3, dtype=torch.float64), 1.0)
     with pytest.raises(ValueError, match="stimuli"):
         tm.MoMP(m.primitives, torch.zeros(3, 1), bandwidth=1.0)
     with pytest.raises(ValueError, match="bandwidth"):

@@ -273,8 +273,10 @@ class MoMP(nn.Module):
             theta = theta + eps[..., None, :]
         weights = theta[..., :DN].reshape(*theta.shape[:-1], self.n_dims, -1)
         ref = theta
-        y0 = as_tensor(y0, "y0", dtype=ref.dtype, device=ref.device)
-        goal = as_tensor(goal, "goal", dtype=ref.dtype, device=ref.device)
+        y0 = check_finite(as_tensor(y0, "y0", dtype=ref.dtype, device=ref.device), "y0")
+        goal = check_finite(as_tensor(goal, "goal", dtype=ref.dtype, device=ref.device), "goal")
+        check_last_dim(y0, "y0", self.n_dims, "the primitives' n_dims")
+        check_last_dim(goal, "goal", self.n_dims, "the primitives' n_dims")
         tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
         goals = goal[..., None, :] + theta[..., DN:]
         return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt)
