@@ -275,7 +275,8 @@ class CatchingTask:
 
         Returns:
             one dict per batch: ``trials`` (run), ``catchable``, ``reward`` (mean over the
-            catchable ones) and ``success`` (their success rate).
+            catchable ones), ``success`` (their success rate), ``rewards`` (the catchable trials'
+            rewards, a tensor) and ``balls`` (the batch's throws).
         """
         check_int(n_trials, "n_trials")
         check_int(batch_size, "batch_size")
@@ -290,7 +291,8 @@ class CatchingTask:
                               weight=torch.full_like(reward[c], weight))
             stats.append({"trials": n, "catchable": int(c.sum()),
                           "reward": float(reward[c].mean()) if bool(c.any()) else float("nan"),
-                          "success": info.success_rate()})
+                          "success": info.success_rate(), "rewards": reward[c],
+                          "balls": info.balls})
         return stats
 
     def _into_reach(self, y: Tensor) -> Tensor:

@@ -177,24 +177,16 @@ class MentalTraining:
     # ------------------------------------------------------------------------ phases
     def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
                   weight: float, store: bool) -> tuple[float, float]:
-        """``n`` explored trials in batches, a PoWER update after each.
+        """``n`` explored trials in batches, a PoWER update after each (via
+        :meth:`CatchingTask.practice`).
 
         Returns:
             the mean reward of the catchable trials and its standard error (NaN if none).
         """
-        rewards = []
-        for start in range(0, n, self.batch_size):  # learning is sequential: act, then update
-            k = min(self.batch_size, n - start)
-            reward, info = task.run(self.momp, k, generator=generator, explore=True)
-            if store:
-                self.flights.append(info.balls)
-            c = info.catchable
-            if bool(c.any()):
-                if weight > 0:
-                    self.momp.update(info.stimulus[c], info.eps[c], reward[c],
-                                     shares=info.shares[c], weight=torch.full_like(reward[c],
-                                                                                 weight))
-                rewards.append(reward[c])
+        batches = task.practice(self.momp, n, self.batch_size, generator, weight)
+        if store:
+            self.flights.extend(b["balls"] for b in batches)
+        rewards = [b["rewards"] for b in batches if b["catchable"]]
         if not rewards:
             return float("nan"), float("nan")
         r = torch.cat(rewards)
