@@ -222,7 +222,8 @@ def plain_mental_training(cycles: int) -> tm.MentalTraining:
     """The same run as mental_config, built by hand without Lightning."""
     wm = tm.WorldModel(kind="graybox", seed=0)
     task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
-    return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles, **MENTAL)
+    return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles,
+                             perception="regression", **MENTAL)   # as in catch_mental.yaml
 
 
 def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
@@ -237,7 +238,7 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
     rows = [r for r in metrics(tmp_path, "mental") if r["train/eval_success"]]
     assert [float(r["train/eval_success"]) for r in rows] == \
         pytest.approx(hist.column("eval_success"))
-    assert [float(r["train/imagined_throws"]) for r in rows] == [10, 20]
+    assert [float(r["train/imagined_throws"]) for r in rows] == hist.column("imagined_throws")
     momp = tm.load(ckpt_dir / "last.ckpt")
     assert type(momp) is tm.MoMP
     for a, b in zip(momp.state_dict().values(), plain.momp.state_dict().values(), strict=True):

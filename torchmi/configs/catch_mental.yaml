@@ -26,3 +26,6 @@ model:
     obstacles: false
     preselect: false
     seed: 0
+    # the shipped checkpoint was made with the seed's per-flight regression as perception;
+    # drop this line to perceive through the learned world model (MentalTraining's default)
+    perception: regression

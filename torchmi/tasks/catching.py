@@ -8,7 +8,10 @@ One episode, batched over ``n`` throws:
 
 1. ``world.throw(n)`` (physical world, recorded throws or :class:`torchmi.Imagination`);
 2. the robot sees the samples with ``t <= observe_time`` and predicts where and when the flight
-   crosses the plane (:class:`torchmi.BallRegression` by default, or a :class:`torchmi.WorldModel`);
+   crosses the plane: with what it learned, a fitted :class:`torchmi.WorldModel` (the documented
+   way; :class:`torchmi.MentalTraining` perceives through its world model), or a
+   :class:`torchmi.BallRegression` fitted afresh to each flight (the seed's free quadratic by
+   default, or ``BallRegression(gravity=...)`` with a known acceleration);
 3. the MoMP plans a movement from the arm's rest position to the predicted catch point, lasting
    until the predicted catch time (stimulus = predicted catch point);
 4. with ``preselect=True`` every primitive is first rolled out "in the mind" through the arm's
@@ -101,8 +104,13 @@ class CatchingTask:
         world: anything with ``throw(n, generator=) -> BallTrajectories``.
         obstacles: obstacles in the arm's plane (a scene is a few tensors).
         observe_time: seconds of flight the robot sees before it moves.
-        predictor: ``"regression"`` (a fresh :class:`BallRegression` per batch, seed §5.1.1) or a
-            fitted :class:`WorldModel`.
+        predictor: how the robot perceives the throw: a fitted :class:`WorldModel` (its
+            release state, and spin, estimated from the observed samples, then flown through
+            the learned dynamics; 1,000 predictions from 0.25 s of flight cost about 0.05 CPU s,
+            ``benchmarks/bench_world.py``), a :class:`BallRegression` (a template: a fresh
+            ``BallRegression(**predictor.config())`` is fitted to each batch, e.g.
+            ``BallRegression(gravity=9.81)``, only the release state under known gravity), or
+            ``"regression"`` (the seed's free per-axis quadratic, §5.1.1; the default).
         rest: ``(2,)`` the end effector's start position, arm coordinates.
         reward_sigma: distance scale of the reward, metres (roughly the hand's radius).
         success_threshold: a catch counts as a success when the reward exceeds it
@@ -122,7 +130,8 @@ class CatchingTask:
     """
 
     def __init__(self, arm: PlanarArm, world, obstacles: Obstacle | Sequence[Obstacle] = (),
-                 observe_time: float = 0.25, predictor: str | WorldModel = "regression",
+                 observe_time: float = 0.25,
+                 predictor: str | WorldModel | BallRegression = "regression",
                  rest: Sequence[float] = (1.2, 0.3), reward_sigma: float = 0.05,
                  success_threshold: float = 0.5, control_dt: float = 0.01,
                  phase_step: float = 0.02, plan_span: float = 2.0,
@@ -132,8 +141,9 @@ class CatchingTask:
         if not hasattr(world, "throw"):
             raise TypeError(f"world: expected an object with throw(n, generator=), got "
                             f"{type(world).__name__}")
-        if not (predictor == "regression" or isinstance(predictor, WorldModel)):
-            raise ValueError(f"predictor: expected 'regression' or a WorldModel, got {predictor!r}")
+        if not (isinstance(predictor, (WorldModel, BallRegression)) or predictor == "regression"):
+            raise ValueError(f"predictor: expected 'regression', a tm.BallRegression or a "
+                             f"tm.WorldModel, got {predictor!r}")
         self.arm = arm
         self.world = world
         self.obstacles = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
@@ -169,10 +179,12 @@ class CatchingTask:
         horizon = float(balls.end_times.max()) + 0.5
         t_q = torch.arange(self.observe_time, horizon, self.control_dt / 2,
                            dtype=balls.pos.dtype, device=balls.pos.device)
-        if self.predictor == "regression":
-            pred = BallRegression().to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q)
-        else:
+        if isinstance(self.predictor, WorldModel):
             pred = self.predictor.predict(t_obs, p_obs, t_q, mask=m_obs)
+        else:
+            reg = BallRegression() if isinstance(self.predictor, str) else \
+                BallRegression(**{**self.predictor.config(), "batch_shape": ()})
+            pred = reg.to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q)
         cp = catch_point(t_q, pred, **self._plane())
         return cp.point[..., [0, 2]], cp.time, cp.reachable
 

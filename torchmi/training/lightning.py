@@ -354,7 +354,7 @@ _CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "
                   "imagined_reward", "world_model_error", "gap", "diverged")
 # MentalTraining's progress between cycles (set by its reset()), saved for resuming
 _COUNTERS = ("cycle", "physical_throws", "imagined_throws", "current_chi", "last_imagined",
-             "last_imagined_se")
+             "last_imagined_se", "model_perceives")
 
 
 class MentalTrainingRun(_Run):
@@ -387,6 +387,7 @@ class MentalTrainingRun(_Run):
             ``bandwidth``, ``weight_std``...).
         seed: seed of the run's generator (throws, exploration) and of the world model's
             initialisation.
+        perception: ``"world_model"`` or ``"regression"`` (:class:`~torchmi.MentalTraining`).
     """
 
     def __init__(self, eta: int = 10, chi: int = 30, cycles: int = 4,
@@ -394,7 +395,8 @@ class MentalTrainingRun(_Run):
                  eval_seed: int = 12345, divergence_threshold: float = 0.25,
                  adapt_ratio: bool = True, world_model: str = "graybox", fit_iter: int = 30,
                  widen: float = 1.0, obstacles: bool = False, preselect: bool = False,
-                 physics: dict | None = None, momp: dict | None = None, seed: int = 0) -> None:
+                 physics: dict | None = None, momp: dict | None = None, seed: int = 0,
+                 perception: str = "world_model") -> None:
         momp_module: MoMP = catching_momp(**(momp or {}))
         super().__init__(momp_module)
         self.save_hyperparameters()
@@ -405,7 +407,7 @@ class MentalTrainingRun(_Run):
             task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
             eval_seed=eval_seed, divergence_threshold=divergence_threshold,
-            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen)
+            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen, perception=perception)
         self.cycles, self.seed = cycles, seed
         self.records: list[CycleRecord] = []
         self.automatic_optimization = False

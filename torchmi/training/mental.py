@@ -98,7 +98,10 @@ def concat_throws(batches: Sequence[BallTrajectories]) -> BallTrajectories:
     vel = None
     if all(b.vel is not None for b in batches):
         vel = torch.cat([pad(b.vel, 0.0) for b in batches])
-    return BallTrajectories(t, pos, mask=mask, vel=vel)
+    spin = None
+    if all(b.spin is not None for b in batches):
+        spin = torch.cat([b.spin for b in batches])
+    return BallTrajectories(t, pos, mask=mask, vel=vel, spin=spin)
 
 
 def _state_fingerprint(module: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -132,6 +135,13 @@ class MentalTraining:
             imagines noise-free observations; None estimates the real capture noise from the world
             model's fit residual (``rmse / sqrt(3)``). Measured: noise-free imagination learns
             faster (``torchmi experiment ratio --imagined-noise estimate``).
+        perception: how the robot predicts the catch point. ``"world_model"`` (default): once
+            the world model has been fitted by a capture, physical *and* imagined trials and the
+            held-out evaluation perceive through it (``CatchingTask(predictor=world_model)``);
+            before the first capture they use the task's own predictor. With perception through
+            the model a capture (world-model fit) happens every cycle, also with ``chi = 0``, so
+            physical-only practice perceives as well as mixed practice. ``"regression"``: the
+            task's own predictor throughout (the seed's per-flight quadratic fit by default).
     """
 
     def __init__(self, task: CatchingTask, momp: MoMP,
@@ -140,7 +150,7 @@ class MentalTraining:
                  batch_size: int = 10, n_eval: int = 300, eval_seed: int = 12345,
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
-                 imagined_noise: float | None = 0.0):
+                 imagined_noise: float | None = 0.0, perception: str = "world_model"):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
         if not isinstance(momp, MoMP):
@@ -168,6 +178,12 @@ class MentalTraining:
         self.widen = check_positive(widen, "widen", allow_zero=True)
         self.imagined_noise = None if imagined_noise is None else check_positive(
             imagined_noise, "imagined_noise", allow_zero=True)
+        if perception not in ("world_model", "regression"):
+            raise ValueError(f"perception: expected 'world_model' or 'regression', "
+                             f"got {perception!r}")
+        self.perception = perception
+        # True once a capture has fitted the world model the robot then perceives with
+        self.model_perceives = False
         ref = momp.stimuli
         g = torch.Generator(device=ref.device).manual_seed(self.eval_seed)
         self.eval_balls = task.world.throw(self.n_eval, generator=g)
@@ -207,6 +223,7 @@ class MentalTraining:
         for p in wm.parameters():
             p.requires_grad_(True)
         wm.fit(flights, n_iter=self.fit_iter, generator=generator)
+        self.model_perceives = self.perception == "world_model"
         rmse = wm.history.final("rmse")
         physics = self.task.world
         dt = getattr(physics, "dt", None)
@@ -219,8 +236,17 @@ class MentalTraining:
 
     def evaluate(self) -> float:
         """Catch success on the fixed held-out physical throws (no exploration, no learning)."""
-        _, info = self.task.run(self.momp, self.n_eval, balls=self.eval_balls)
+        _, info = self.perceiving(self.task).run(self.momp, self.n_eval, balls=self.eval_balls)
         return info.success_rate()
+
+    def perceiving(self, task: CatchingTask) -> CatchingTask:
+        """``task`` as the robot now perceives it: predicting catch points with the fitted world
+        model (``perception="world_model"``, after the first capture), else unchanged."""
+        if not self.model_perceives:
+            return task
+        task = copy.copy(task)
+        task.predictor = self.world_model
+        return task
 
     # -------------------------------------------------------------------------- run
     def reset(self) -> None:
@@ -239,8 +265,8 @@ class MentalTraining:
         Advances the counters set by :meth:`reset`; randomness only from ``generator``.
         """
         cycle = self.cycle
-        r_phys, se_phys = self._practice(self.task, self.eta, generator, 1.0, store=True) \
-            if self.eta else (float("nan"), float("nan"))
+        r_phys, se_phys = self._practice(self.perceiving(self.task), self.eta, generator, 1.0,
+                                         store=True) if self.eta else (float("nan"), float("nan"))
         self.physical_throws += self.eta
         last_imagined = self.last_imagined
         gap = abs(last_imagined - r_phys) if not math.isnan(last_imagined) else float("nan")
@@ -257,11 +283,14 @@ class MentalTraining:
                 self.current_chi //= 2
         chi = self.current_chi
         r_imag, wm_err = float("nan"), float("nan")
-        if chi > 0:
+        perceive = (self.perception == "world_model" and self.world_model is not None
+                    and self.imagined_world is None and bool(self.flights))
+        if chi > 0 or perceive:
             if not self.flights and self.imagined_world is None:
                 raise ValueError("eta: imagined practice needs physical flights to capture; "
                                  "got eta=0 and no imagined_world")
             mind, wm_err = self.capture(generator)
+        if chi > 0:
             r_imag, self.last_imagined_se = self._imagine(mind, chi, generator)
             self.imagined_throws += chi
             self.last_imagined = r_imag
@@ -300,7 +329,7 @@ class MentalTraining:
             for p in wm.parameters():
                 p.requires_grad_(False)
             before = _state_fingerprint(mind)
-        task = copy.copy(self.task)
+        task = copy.copy(self.perceiving(self.task))
         task.world = mind
         reward = self._practice(task, chi, generator, self.imagined_reward_weight, store=False)
         if before is not None:

@@ -59,21 +59,30 @@ def hermite(states: torch.Tensor, dt: float, t_query: torch.Tensor) -> torch.Ten
     """Cubic Hermite interpolation of sampled ``(p, v)`` at arbitrary times.
 
     Args:
-        states: ``(..., T, 6)`` samples at ``t_k = k * dt``.
+        states: ``(..., T, D)`` samples at ``t_k = k * dt``, position ``[..., :3]`` and velocity
+            ``[..., 3:6]`` first (further columns, e.g. a latent spin, are ignored).
         t_query: ``(..., Tq)`` times relative to the first sample, clamped to ``[0, (T-1) dt]``.
 
     Returns:
         ``(..., Tq, 3)`` positions (error O(dt^4), uses the sampled velocities as slopes).
     """
     T = states.shape[-2]
-    s = (t_query / dt).clamp(0, T - 1)
-    i = s.floor().clamp(max=max(T - 2, 0)).long()
-    u = (s - i)[..., None]
     if T == 1:
         return states[..., :1, :3].expand(*t_query.shape, 3)
-    idx = i[..., None].expand(*i.shape, 6)
-    a = states.gather(-2, idx)
-    b = states.gather(-2, idx + 1)
+    states = states[..., :6]
+    flat = t_query.reshape(-1, t_query.shape[-1])
+    shared = flat.shape[0] > 1 and bool((flat == flat[:1]).all())
+    # one clock for every flight (the common case): index the samples once, not per flight
+    s = ((flat[0] if shared else t_query) / dt).clamp(0, T - 1)
+    i = s.floor().clamp(max=T - 2).long()
+    u = (s - i)[..., None]
+    if shared:
+        a, b = states.index_select(-2, i), states.index_select(-2, i + 1)
+    else:
+        idx = i[..., None].expand(*i.shape, 6)
+        a, b = states.gather(-2, idx), states.gather(-2, idx + 1)
     h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
     h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
-    return h00 * a[..., :3] + h10 * dt * a[..., 3:] + h01 * b[..., :3] + h11 * dt * b[..., 3:]
+    out = (h00 * a[..., :3] + h10 * dt * a[..., 3:6] + h01 * b[..., :3]
+           + h11 * dt * b[..., 3:6])
+    return out.expand(*t_query.shape, 3) if shared else out

@@ -17,10 +17,12 @@ class Imagination(nn.Module):
     """The mental world (seed §4.2.2, §5.1.2): ``throw(n)`` like :meth:`BallPhysics.throw`.
 
     On construction with ``captured`` throws, the release state (position, velocity at each
-    throw's first sample) is estimated through ``world_model`` and a Gaussian mixture with
-    ``n_components`` components is fitted to them by EM (one component = a Gaussian). Sampling
-    widens every covariance by ``widen^2`` ("specific noise" that makes imagined throws vary more
-    than the captured ones) and flies the states through the world model.
+    throw's first sample, and the latent spin for the spinning graybox: ``world_model.state_dim``
+    numbers) is estimated through ``world_model`` and a Gaussian mixture with ``n_components``
+    components is fitted to them by EM (one component = a Gaussian), so the spin distribution and
+    its correlation with the release are captured too. Sampling widens every covariance by
+    ``widen^2`` ("specific noise" that makes imagined throws vary more than the captured ones) and
+    flies the states through the world model.
 
     Args:
         world_model: a fitted :class:`WorldModel` (or its ``config()`` dict, for loading).
@@ -28,12 +30,15 @@ class Imagination(nn.Module):
             ``load_state_dict``).
         n_components: mixture size; None picks 1 below 20 throws, else ``min(3, n // 10)``.
         widen: std multiplier of the sampled release states (1 = the captured distribution).
-        duration: imagined flight duration in seconds; dt: sample spacing (default: the model's).
+        duration: imagined flight duration in seconds.
+        dt: sample spacing of imagined flights; default: the captured throws' own (median
+            spacing of their clock, the physical world's time grid), else the model's ``dt``.
         reg: covariance regularisation added to the diagonal (m^2, (m/s)^2).
         noise_std: capture noise (m, per axis) added to imagined observed positions, so that
             imagined perception is as noisy as the real one (0: noise-free).
 
-    Buffers: ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)``, ``captured`` (bool).
+    Buffers: ``weights (K,)``, ``means (K, D)``, ``covs (K, D, D)``, ``captured`` (bool), with
+    ``D = world_model.state_dim``.
     """
 
     def __init__(self, world_model: WorldModel | dict, captured: BallTrajectories | None = None,
@@ -48,13 +53,16 @@ class Imagination(nn.Module):
         K = check_int(n_components, "n_components")
         self.widen = check_positive(widen, "widen", allow_zero=True)
         self.duration = check_positive(duration, "duration")
+        if dt is None and captured is not None:
+            dt = _spacing(captured)
         self.dt = self.world_model.dt if dt is None else check_positive(dt, "dt")
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
         ref = self.world_model.in_mean
         self.register_buffer("weights", torch.full((K,), 1.0 / K, dtype=ref.dtype))
-        self.register_buffer("means", torch.zeros(K, 6, dtype=ref.dtype))
-        self.register_buffer("covs", torch.eye(6, dtype=ref.dtype).repeat(K, 1, 1))
+        D = self.world_model.state_dim
+        self.register_buffer("means", torch.zeros(K, D, dtype=ref.dtype))
+        self.register_buffer("covs", torch.eye(D, dtype=ref.dtype).repeat(K, 1, 1))
         self.register_buffer("captured", torch.tensor(False))
         if captured is not None:
             self.capture(captured)
@@ -67,7 +75,8 @@ class Imagination(nn.Module):
 
     @torch.no_grad()
     def release_states(self, throws: BallTrajectories) -> torch.Tensor:
-        """State (position, velocity) at each throw's first observed sample, ``(n, 6)``."""
+        """State (position, velocity, latent spin) at each throw's first observed sample,
+        ``(n, world_model.state_dim)``."""
         return self.world_model.estimate_state(throws.times, throws.pos, throws.mask)[0]
 
     @torch.no_grad()
@@ -81,7 +90,6 @@ class Imagination(nn.Module):
         n, K = x.shape[0], len(self.weights)
         if n < K:
             raise ValueError(f"captured: need at least n_components={K} throws, got {n}")
-        eye = torch.eye(6, dtype=x.dtype, device=x.device)
         # init: split along the first principal direction into K equal sections
         xc = x - x.mean(0)
         proj = xc @ torch.linalg.svd(xc, full_matrices=False).Vh[0]
@@ -93,8 +101,9 @@ class Imagination(nn.Module):
             means = resp.T @ x / nk[:, None]
             d = x[None] - means[:, None]
             covs = torch.einsum("kn,kni,knj->kij", resp.T, d, d) / nk[:, None, None]
-            covs = covs + (self.reg + 1e-9 * covs.diagonal(dim1=-2, dim2=-1).mean(-1)
-                           [:, None, None]) * eye
+            # jitter relative to each coordinate's own variance: the release and spin columns
+            # differ by orders of magnitude, and few throws leave the 9-d covariance singular
+            covs = covs + torch.diag_embed(self.reg + 1e-5 * covs.diagonal(dim1=-2, dim2=-1))
             weights = nk / n
             if K > 1:
                 logp = torch.distributions.MultivariateNormal(means, covs).log_prob(x[:, None])
@@ -106,28 +115,39 @@ class Imagination(nn.Module):
         return self
 
     def sample_release(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``n`` release states ``(n, 6)`` from the widened mixture."""
+        """``n`` release states ``(n, D)`` from the widened mixture."""
         check_int(n, "n")
         if not bool(self.captured):
             raise RuntimeError("Imagination: nothing captured yet; pass captured throws to the "
                                "constructor or call capture(throws) first")
         gdev = generator.device if generator is not None else self.means.device
         k = torch.multinomial(self.weights.to(gdev), n, replacement=True, generator=generator)
-        z = torch.randn(n, 6, generator=generator, dtype=self.means.dtype, device=gdev)
+        z = torch.randn(n, self.means.shape[-1], generator=generator, dtype=self.means.dtype,
+                        device=gdev)
         k, z = k.to(self.means.device), z.to(self.means.device)
         L = torch.linalg.cholesky(self.covs)
         return self.means[k] + self.widen * (L[k] @ z[..., None])[..., 0]
 
     @torch.no_grad()
     def throw(self, n: int, generator: torch.Generator | None = None) -> BallTrajectories:
-        """``n`` imagined flights: ``t (T,)``, ``pos, vel (n, T, 3)`` through the world model."""
+        """``n`` imagined flights: ``t (T,)``, ``pos, vel (n, T, 3)`` through the world model
+        (and ``spin (n, 3)``, each flight's Magnus vector, for the spinning graybox)."""
         n_steps = int(math.floor(self.duration / self.dt + 1e-9)) + 1
-        states = self.world_model.rollout_states(self.sample_release(n, generator), n_steps,
-                                                 self.dt)
+        release = self.sample_release(n, generator)
+        states = self.world_model.rollout_states(release, n_steps, self.dt)
         t = torch.arange(n_steps, dtype=states.dtype, device=states.device) * self.dt
         pos = states[..., :3]
         if self.noise_std > 0:  # imagined perception as noisy as the real capture
             gdev = generator.device if generator is not None else pos.device
             noise = torch.randn(pos.shape, generator=generator, dtype=pos.dtype, device=gdev)
             pos = pos + self.noise_std * noise.to(pos.device)
-        return BallTrajectories(t, pos, vel=states[..., 3:])
+        spin = self.world_model.magnus_vector(release) if self.world_model.spin else None
+        return BallTrajectories(t, pos, vel=states[..., 3:], spin=spin)
+
+
+def _spacing(throws: BallTrajectories) -> float | None:
+    """Median spacing of consecutive observed samples (the recording's clock), or None."""
+    both = throws.mask[:, 1:] & throws.mask[:, :-1]
+    dt = throws.times.diff(dim=-1)[both]
+    dt = dt[dt > 0]
+    return float(dt.median()) if dt.numel() else None

@@ -22,8 +22,19 @@ class WorldModel(nn.Module):
     """Ball dynamics ``p'' = a_theta(p, v)`` learned from observed positions.
 
     Kinds:
-        ``"graybox"``: ``a = g_theta - k_theta |v| v + r_theta(p, v)`` with a learnable gravity
-        vector, a learnable drag ``k >= 0`` and a small MLP residual ``r`` (zero at init).
+        ``"graybox"``: ``a = g_theta - k_theta |v| v + (s_bar + c_M w) x v + r_theta(p, v)``
+        with a learnable gravity vector, a learnable drag ``k >= 0``, a small MLP residual ``r``
+        (zero at init) and a Magnus term: every throw carries its own latent spin ``w``
+        (estimated with its release state, so the per-throw state is position, velocity and
+        spin, ``(..., 9)``), scaled by the learned Magnus coefficient ``c_M`` (1/s) around the
+        learned mean Magnus vector ``s_bar``. Only the product ``c_M w`` acts on the ball, so the
+        scale is fixed by a prior ``w ~ N(0, I)``: ``c_M`` and ``s_bar`` are the std and mean of
+        the throws' Magnus vectors, learned by empirical Bayes (EM on the Laplace posteriors of
+        the fitted spins), and the prior shrinks a short observation's spin towards ``s_bar``
+        (a spin-free flight estimates ``w ~ 0``). The fit keeps the spin only as far as it
+        predicts the captured flights from their beginnings; otherwise it keeps the spin-free
+        physics with ``c_M ~ 0`` (see :meth:`fit`). ``spin=False`` drops the term (state
+        ``(..., 6)``: the gray box before spin).
         ``"ensemble"``: ``n_members`` probabilistic MLPs over normalised ``(p, v)``, each giving a
         mean acceleration and a (process-noise) variance (Chua et al. 2018, PETS); the members'
         spread is the epistemic uncertainty. ``rollout`` flies the members' mean acceleration.
@@ -43,11 +54,16 @@ class WorldModel(nn.Module):
         drag: initial (graybox) or fixed (ballistic) drag coefficient in 1/m.
         residual_scale: output scale of the graybox residual in m/s^2.
         seed: seed of the MLPs' initial weights (graybox residual, ensemble members).
+        spin: graybox only: per-throw latent spin and the Magnus term (default True).
+        magnus: graybox with spin: initial Magnus coefficient ``c_M`` in 1/s.
+        noise_std: graybox with spin: initial capture noise (m per axis; re-estimated by
+            :meth:`fit` from the residual), which weighs the spin prior against the data.
     """
 
     def __init__(self, kind: str = "graybox", dt: float = 0.05, hidden: int = 32,
                  n_members: int = 5, gravity: float = 9.81, drag: float = 0.01,
-                 residual_scale: float = 0.5, seed: int = 0) -> None:
+                 residual_scale: float = 0.5, seed: int = 0, spin: bool = True,
+                 magnus: float = 0.1, noise_std: float = 0.001) -> None:
         super().__init__()
         self.seed = check_int(seed, "seed", minimum=0)
         if kind not in _KINDS:
@@ -59,6 +75,11 @@ class WorldModel(nn.Module):
         self.gravity0 = check_positive(gravity, "gravity", allow_zero=True)
         self.drag0 = check_positive(drag, "drag", allow_zero=True)
         self.residual_scale = check_positive(residual_scale, "residual_scale", allow_zero=True)
+        if not isinstance(spin, bool):
+            raise TypeError(f"spin: expected a bool, got {spin!r}")
+        self.spin = spin and kind == "graybox"
+        self.magnus0 = check_positive(magnus, "magnus")
+        self.noise_std0 = check_positive(noise_std, "noise_std")
         g = torch.tensor([0.0, 0.0, -self.gravity0])
         # input/output normalisation statistics (set by fit, saved in the state dict)
         self.register_buffer("in_mean", torch.zeros(6))
@@ -80,6 +101,10 @@ class WorldModel(nn.Module):
                                               nn.Linear(hidden, 3))
             nn.init.zeros_(self.residual[2].weight)
             nn.init.zeros_(self.residual[2].bias)
+            if self.spin:  # learned by EM in fit, not by gradient (see the class docstring)
+                self.register_buffer("magnus", torch.tensor(self.magnus0))
+                self.register_buffer("spin_mean", torch.zeros(3))
+                self.register_buffer("noise_var", torch.tensor(self.noise_std0 ** 2))
         else:
             E, H = self.n_members, hidden
             gen = torch.Generator().manual_seed(self.seed)
@@ -101,7 +126,23 @@ class WorldModel(nn.Module):
         """JSON-serialisable constructor kwargs (``WorldModel(**wm.config())`` + state dict)."""
         return {"kind": self.kind, "dt": self.dt, "hidden": self.hidden,
                 "n_members": self.n_members, "gravity": self.gravity0, "drag": self.drag0,
-                "residual_scale": self.residual_scale, "seed": self.seed}
+                "residual_scale": self.residual_scale, "seed": self.seed, "spin": self.spin,
+                "magnus": self.magnus0, "noise_std": self.noise_std0}
+
+    @property
+    def state_dim(self) -> int:
+        """Per-throw state size: 9 (position, velocity, latent spin) for the spinning graybox,
+        else 6 (position, velocity)."""
+        return 9 if self.spin else 6
+
+    def magnus_vector(self, state: torch.Tensor) -> torch.Tensor:
+        """Magnus vector ``s = s_bar + c_M w`` (1/s) of states ``(..., state_dim)`` -> ``(..., 3)``.
+
+        The acceleration it adds is ``s x v``; zeros for the kinds without spin.
+        """
+        if not self.spin:
+            return state.new_zeros(*state.shape[:-1], 3)
+        return self.spin_mean.to(state) + self.magnus.to(state) * state[..., 6:9]
 
     # ------------------------------------------------------------------ dynamics
     def _heads(self) -> tuple[torch.Tensor, ...]:
@@ -127,12 +168,16 @@ class WorldModel(nn.Module):
         out = torch.baddbmm(b3, h, w3).reshape(*shape[:-1], 6)
         return out[..., :3], self.acc_std**2 * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
 
-    def _deriv_fn(self, members: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
+    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None
+                  ) -> Callable[[torch.Tensor], torch.Tensor]:
         """State derivative ``x = (p, v) (..., 6) -> (v, a(p, v))`` with the parameter transforms
         computed once (the RK4 loop calls it 4 times per step).
 
         Graybox (the ``"graybox"`` equation of the class docstring): the input normalisation is
-        folded into the residual's first layer and ``residual_scale`` into its last.
+        folded into the residual's first layer and ``residual_scale`` into its last; with spin,
+        ``magnus`` holds each flight's Magnus vector ``s = s_bar + c_M w`` (``(..., 3)``,
+        broadcast against ``x[..., :3]``; default ``s_bar``), constant in flight, so RK4 integrates
+        only ``(p, v)``.
         """
         if self.kind == "ensemble":
             heads = self._heads()
@@ -156,33 +201,63 @@ class WorldModel(nn.Module):
             w2 = self.residual_scale * lin2.weight
             b2 = self.residual_scale * lin2.bias + self.gravity
 
+            spin = None
+            if self.spin:
+                spin = self.spin_mean if magnus is None else magnus
+
             def accel(x: torch.Tensor) -> torch.Tensor:
                 v = x[..., 3:]
                 h = torch.tanh(nn.functional.linear(x, w1, b1))
-                return nn.functional.linear(h, w2, b2) - drag * v.norm(dim=-1, keepdim=True) * v
+                a = nn.functional.linear(h, w2, b2) - drag * v.norm(dim=-1, keepdim=True) * v
+                return a if spin is None else a + torch.linalg.cross(spin.expand_as(v), v)
 
         return lambda x: torch.cat([x[..., 3:], accel(x)], -1)
 
-    def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False
-                     ) -> torch.Tensor:
+    def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
+                     w: torch.Tensor | None = None) -> torch.Tensor:
         """Model acceleration for ``p, v (..., 3)`` -> ``(..., 3)``.
 
         With ``members=True`` (ensemble) the inputs carry a leading member dim ``(E, ..., 3)``
         and member ``e`` is applied to slice ``e``; otherwise the ensemble mean is returned.
+        ``w``: the graybox's latent spin ``(..., 3)`` (default 0, i.e. the mean Magnus vector).
         """
-        return self._deriv_fn(members)(torch.cat([p, v], -1))[..., 3:]
+        x = self._full_state(torch.cat([p, v], -1) if w is None else torch.cat([p, v, w], -1))
+        return self._deriv_fn(members, self._magnus_of(x))(x[..., :6])[..., 3:]
+
+    def _magnus_of(self, state: torch.Tensor) -> torch.Tensor | None:
+        """Magnus vectors of full states for :meth:`_deriv_fn` (None without spin)."""
+        return self.magnus_vector(state) if self.spin else None
+
+    def _flights(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
+        """RK4 flights of full states ``(..., state_dim)`` -> ``(..., T, 6)`` (mean model)."""
+        return rk4(self._deriv_fn(magnus=self._magnus_of(state)), state[..., :6], n_steps, dt)
+
+    def _full_state(self, state: torch.Tensor) -> torch.Tensor:
+        """``(..., 6)`` or ``(..., state_dim)`` -> ``(..., state_dim)`` (no spin given: w = 0)."""
+        if state.shape[-1] == self.state_dim:
+            return state
+        if state.shape[-1] != 6:
+            raise ValueError(f"state0: expected last dimension 6 (position, velocity) or "
+                             f"{self.state_dim}, got {tuple(state.shape)}")
+        return torch.cat([state, state.new_zeros(*state.shape[:-1], self.state_dim - 6)], -1)
 
     def rollout_states(self, state0, n_steps: int, dt: float | None = None,
                        members: bool = False) -> torch.Tensor:
-        """RK4 flights ``(..., 6)`` -> ``(..., T, 6)``; ``members=True``: ``(E, ..., T, 6)``."""
-        state0 = check_finite(as_tensor(state0, "state0"), "state0")
-        check_last_dim(state0, "state0", 6, "position, velocity")
+        """RK4 flights ``(..., D)`` -> ``(..., T, 6)`` (position, velocity); ``members=True``:
+        ``(E, ..., T, 6)``.
+
+        ``D`` is 6 (position, velocity; a spinning graybox then flies the mean spin ``w = 0``) or
+        :attr:`state_dim` (e.g. a state from :meth:`estimate_state`).
+        """
+        state0 = self._full_state(check_finite(as_tensor(state0, "state0"), "state0"))
         check_int(n_steps, "n_steps")
         dt = self.dt if dt is None else check_positive(dt, "dt")
         members = members and self.kind == "ensemble"
         if members:
             state0 = state0.expand(self.n_members, *state0.shape)
-        return rk4(self._deriv_fn(members), state0, n_steps, dt)
+        if members:
+            return rk4(self._deriv_fn(True), state0, n_steps, dt)
+        return self._flights(state0, n_steps, dt)
 
     def rollout(self, state0, n_steps: int, dt: float | None = None) -> torch.Tensor:
         """Positions of flights from ``state0 (..., 6)``: ``(..., T, 3)`` at ``t_k = k dt``."""
@@ -203,15 +278,16 @@ class WorldModel(nn.Module):
     def _steps_for(self, horizon: torch.Tensor) -> int:
         return int(math.ceil(float(horizon.max()) / self.dt - 1e-9)) + 2
 
-    @staticmethod
-    def _initial_guess(tr: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor,
+    def _initial_guess(self, tr: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor,
                        degrees: tuple[int, int, int]) -> torch.Tensor:
+        """Release state ``(B, state_dim)`` from a polynomial fit (spin ``w = 0``)."""
         reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
         zero = tr.new_zeros(*tr.shape[:-1], 1)
-        return torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :]
+        return self._full_state(torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :])
 
     def fit(self, trajectories: BallTrajectories, n_iter: int = 30, lr: float = 1.0,
-            generator: torch.Generator | None = None, n_physics: int = 20) -> WorldModel:
+            generator: torch.Generator | None = None, n_physics: int = 20,
+            spin_rounds: int = 5) -> WorldModel:
         """Train on observed flights through differentiable multi-step rollouts.
 
         The loss is the masked mean squared position error of RK4 rollouts of every whole flight
@@ -225,6 +301,15 @@ class WorldModel(nn.Module):
             generator: randomness of the ensemble's bootstrap resampling.
             n_physics: graybox only: L-BFGS iterations on gravity and drag alone before the
                 ``n_iter`` iterations on all parameters (0: all from the start).
+            spin_rounds: spinning graybox only: EM rounds on the spin prior (``s_bar``, ``c_M``,
+                capture noise) before and after the spin stage (:meth:`_update_spin_prior`).
+
+        The spinning graybox runs the all-parameter stage twice from the physics stage's result:
+        spin-free (every throw flies ``s_bar = 0``: the gray box without spin), then with each
+        throw's latent spin free under its EM-fitted prior; :meth:`_select_spin_scale` keeps
+        the variant (and spin scale) that best predicts the captured flights' ends from their
+        first 20 % and 40 %, so flights whose deviations are not Magnus-like (the shipped real
+        arcs) keep the spin-free physics.
 
         Returns:
             self; the per-iteration record is in ``self.history`` (:class:`FitHistory`: loss,
@@ -235,6 +320,7 @@ class WorldModel(nn.Module):
                             f"got {type(trajectories).__name__}")
         check_int(n_iter, "n_iter", minimum=0)
         check_int(n_physics, "n_physics", minimum=0)
+        check_int(spin_rounds, "spin_rounds", minimum=0)
         ref = next(iter(self.buffers()))
         data = trajectories.to(dtype=ref.dtype, device=ref.device)
         mask, pos = data.mask, data.pos
@@ -281,7 +367,10 @@ class WorldModel(nn.Module):
             # variable projection: the initial states are eliminated by Gauss-Newton inside the
             # objective, f(theta) = min_s L(theta, s), whose gradient is dL/dtheta at s*(theta)
             # (envelope theorem); L-BFGS then sees only the few, well-scaled physics parameters
-            s0 = self._gauss_newton(s0, tr, pos, w, 3)
+            # the spin joins in a last stage (spins would otherwise soak up a wrong initial drag
+            # or gravity); until then every throw flies the mean spin (the spin-free gray box)
+            n_free = 6 if self.spin else None
+            s0 = self._gauss_newton(s0, tr, pos, w, 3, n_free=n_free)
         n_obs = w.sum()
 
         def closure() -> torch.Tensor:
@@ -297,8 +386,8 @@ class WorldModel(nn.Module):
                 loss = (nll * wm).sum() / wm.sum()
                 rmse = ((err2.sum(-1) * w).sum() / (E * n_obs)).sqrt()
             else:
-                s0 = self._gauss_newton(s0, tr, pos, w, 1)
-                states = rk4(self._deriv_fn(), s0, n_steps, self.dt)
+                s0 = self._gauss_newton(s0, tr, pos, w, 1, n_free=n_free)
+                states = self._flights(s0, n_steps, self.dt)
                 err2 = ((hermite(states, self.dt, tr) - pos) ** 2).sum(-1)
                 loss = (err2 * w).sum() / n_obs
                 rmse = loss.sqrt()
@@ -320,10 +409,25 @@ class WorldModel(nn.Module):
                 "s0": s0.detach().clone()}
 
         # graybox: physics first (gravity, drag: a few well-determined parameters), then the
-        # residual joins; trained jointly from the start it absorbs gravity and drag badly
-        stages = [[self.gravity, self.raw_drag], list(self.parameters())] \
-            if self.kind == "graybox" and n_physics > 0 else [list(self.parameters())]
-        for params, its in zip(stages, [n_physics, n_iter][-len(stages):], strict=True):
+        # residual joins; trained jointly from the start it absorbs gravity and drag badly.
+        # With spin, the second stage runs twice from the first one's result: spin-free (today's
+        # gray box), then with every throw's spin free (its prior fitted by EM around it); the
+        # one that predicts the captured flights better is kept (_select_spin_scale).
+        held = 6 if self.spin else None
+        stages = [(list(self.parameters()), n_iter, held)]
+        if self.kind == "graybox" and n_physics > 0:
+            stages.insert(0, ([self.gravity, self.raw_drag], n_physics, held))
+        if self.spin:
+            stages.append((list(self.parameters()), n_iter, None))
+        spinless = None
+        start_of = (_snapshot(), s0.detach().clone())
+        for k, (params, its, n_free) in enumerate(stages):
+            if self.spin and n_free is None:
+                spinless = _snapshot()
+                with torch.no_grad():
+                    for p, v in zip([*self.parameters(), *extra], start_of[0], strict=True):
+                        p.copy_(v)
+                s0 = self._fit_spin_prior(start_of[1].clone(), tr, pos, w, spin_rounds)
             opt = torch.optim.LBFGS([*params, *extra], lr=lr, max_iter=its, history_size=20,
                                     line_search_fn="strong_wolfe", tolerance_grad=1e-12,
                                     tolerance_change=1e-14)
@@ -340,8 +444,57 @@ class WorldModel(nn.Module):
                 hist.record(loss=best["loss"], rmse=best["rmse"],
                             seconds=time.perf_counter() - start)
                 break
-        hist.converged = hist.n_iter < n_iter + (n_physics if len(stages) == 2 else 0)
+            if self.spin and n_free is None:  # the spin prior follows the physics it sits in
+                s0 = self._fit_spin_prior(s0, tr, pos, w, spin_rounds)
+            if self.spin and k == len(stages) - 3:  # after the physics-only stage
+                start_of = (_snapshot(), s0.detach().clone())
+        hist.converged = hist.n_iter < sum(its for _, its, _ in stages)
+        if self.spin and spinless is not None:
+            self._select_spin_scale(data, hist, spinless)
         return self
+
+    @torch.no_grad()
+    def _select_spin_scale(self, data: BallTrajectories, hist: FitHistory,
+                           spinless: list[torch.Tensor],
+                           factors: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.0),
+                           fractions: tuple[float, ...] = (0.2, 0.4)) -> None:
+        """Keep the spin only as far as it predicts: the EM scale is right when the throws'
+        deviations really are Magnus forces, but real arcs also deviate in other ways (a
+        per-recording tilt, the hand's push), which a spin then extrapolates. Each candidate,
+        ``factor * c_M`` with the physics fitted with spin, or the spin-free physics of the stage
+        before (``spinless``, with ``c_M ~ 0``), predicts the end of every captured flight from
+        its first ``fractions`` (state and spin re-estimated under that prior); the one with the
+        least mean end-point error is kept (ties: the larger scale) and reported in
+        ``hist.events``.
+        """
+        c_em = float(self.magnus)
+        spun = [p.detach().clone() for p in self.parameters()]
+        s_bar = self.spin_mean.clone()
+
+        def use(physics: list[torch.Tensor], c: float, mean: torch.Tensor) -> None:
+            for p, v in zip(self.parameters(), physics, strict=True):
+                p.copy_(v)
+            self.magnus.fill_(c)
+            self.spin_mean.copy_(mean)
+
+        candidates = [(f"x{f}", spun, max(c_em * f, 1e-3), s_bar) for f in factors]
+        candidates.append(("spin-free physics", spinless, 1e-3, torch.zeros_like(s_bar)))
+        errors = []
+        for _, physics, c, mean in candidates:
+            use(physics, c, mean)
+            err = 0.0
+            for frac in fractions:
+                obs = data.head(frac)
+                pred = self.predict(obs.times, obs.pos, data.end_times[:, None], mask=obs.mask)
+                err += float((pred[:, 0] - data.end_points).norm(dim=-1).mean()) / len(fractions)
+            errors.append(err)
+        best = min(range(len(candidates)), key=lambda i: errors[i] + 1e-9 * i)
+        use(*candidates[best][1:])
+        hist.events.append(f"spin: EM c_M {c_em:.4g} 1/s; kept {candidates[best][0]} (end-point "
+                           "errors from the first " + "/".join(f"{x:.0%}" for x in fractions)
+                           + " of the captured flights: " + ", ".join(
+                               f"{c[0]}: {e:.4g} m" for c, e in zip(candidates, errors,
+                                                                   strict=True)) + ")")
 
     def _process_var(self, states: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Position variance from independent per-step acceleration noise (members' heads).
@@ -361,47 +514,130 @@ class WorldModel(nn.Module):
     # ------------------------------------------------------------------ state estimation
     @torch.no_grad()
     def _gauss_newton(self, s: torch.Tensor, tr: torch.Tensor, pos: torch.Tensor,
-                      w: torch.Tensor, n_iter: int) -> torch.Tensor:
-        """``n_iter`` Gauss-Newton steps on ``min_s sum_k w_k |rollout(s)(tr_k) - p_k|^2``.
+                      w: torch.Tensor, n_iter: int, return_hessian: bool = False,
+                      chord: bool = False, n_free: int | None = None):
+        """``n_iter`` Gauss-Newton steps on the (MAP) state-estimation least squares.
 
-        ``s (B, 6)``, ``tr, w (B, T)``, ``pos (B, T, 3)``. The Jacobian comes from central
-        differences of one batched RK4 rollout of the 13 perturbed states (the residual itself
-        is exact, so the fixed point is too); steps ~ eps^(1/3) balance truncation and rounding.
+        ``min_s sum_k w_k |rollout(s)(tr_k) - p_k|^2 + sigma^2 |w_spin|^2`` for ``s (B, D)``,
+        ``tr, w (B, T)``, ``pos (B, T, 3)``; the second term (spinning graybox only) is the prior
+        ``w_spin ~ N(0, I)`` against capture noise of variance ``sigma^2`` (``noise_var``).
+        The Jacobian comes from central differences of one batched RK4 rollout of the
+        ``2 D + 1`` perturbed states (the residual itself is exact, so the fixed point is too);
+        steps ~ eps^(1/3) balance truncation and rounding. ``chord=True`` (perception) evaluates
+        the Jacobian once, from ``D + 1`` one-sided differences (steps ~ eps^(1/4): the flight is
+        nearly linear in the state, and the small effect of a spin step must stand above
+        rounding), and reuses it: each further step costs one rollout. (With a residual left at
+        the optimum the fixed point moves slightly with the Jacobian; measured on 0.25-s
+        observations: median catch-point error 5.58 cm vs 5.55 cm with full central-difference
+        Gauss-Newton, drag 0.05, spin std 0.1 1/s, 2 mm noise.)
+
+        Returns:
+            ``s (B, D)``; with ``return_hessian`` also ``H = J^T W J + P (B, D, D)`` at the input
+            (the posterior precision times ``sigma^2``). ``n_free``: estimate only the first
+            ``n_free`` columns (6: position and velocity, the spin held).
         """
-        if n_iter == 0:
-            return s
+        B, D_all = s.shape
+        D = D_all if n_free is None else n_free
+        s_all, s = s, s[:, :D]
+        if n_iter == 0 and not return_hessian:
+            return s_all
+        eye = torch.eye(D, dtype=s.dtype, device=s.device)
+        prior = torch.zeros(D, dtype=s.dtype, device=s.device)
+        if self.spin:
+            prior[6:] = self.noise_var.to(s)
+        held = s_all[:, D:]
+
+        def full(x: torch.Tensor) -> torch.Tensor:
+            return torch.cat([x, held.expand(*x.shape[:-1], -1)], -1)
+
         n_steps = self._steps_for(tr.amax(-1))
-        deriv = self._deriv_fn()
-        eye = torch.eye(6, dtype=s.dtype, device=s.device)
-        tr13 = tr.expand(13, *tr.shape)
-        for _ in range(n_iter):
-            step = torch.finfo(s.dtype).eps ** (1 / 3) * (1 + s.abs())           # (B, 6)
-            delta = torch.cat([eye, -eye])[:, None] * step                      # (12, B, 6)
-            states = rk4(deriv, torch.cat([s[None], s + delta]), n_steps, self.dt)
-            out = hermite(states, self.dt, tr13)                                # (13, B, T, 3)
-            r = (pos - out[0]) * w[..., None]                                   # (B, T, 3)
-            jac = (out[1:7] - out[7:]) / (2 * step.T[:, :, None, None])         # (6, B, T, 3)
-            J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(len(s), -1, 6)
-            JtJ = J.transpose(-1, -2) @ J
-            damp = 1e-9 * JtJ.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
-            s = s + torch.linalg.solve(JtJ + damp * eye, J.transpose(-1, -2)
-                                       @ r.reshape(len(s), -1, 1))[..., 0]
+        H0 = lu = None
+        for it in range(max(n_iter, 1)):
+            if it == 0 or not chord:
+                eps = torch.finfo(s.dtype).eps
+                step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())           # (B, D)
+                delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step  # (nd, B, D)
+                states = self._flights(full(torch.cat([s[None], s + delta])), n_steps, self.dt)
+                out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
+                jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
+                    (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])  # (D, B, T, 3)
+                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                H = J.transpose(-1, -2) @ J + torch.diag(prior)
+                H0 = H if H0 is None else H0
+                if n_iter == 0:
+                    break
+                damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
+                lu = torch.linalg.lu_factor(H + damp * eye)
+                fit = out[0]
+            else:
+                fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
+            r = (pos - fit) * w[..., None]                                      # (B, T, 3)
+            grad = J.transpose(-1, -2) @ r.reshape(B, -1, 1) - (prior * s)[..., None]
+            s = s + torch.linalg.lu_solve(*lu, grad)[..., 0]
+        return (full(s), H0) if return_hessian else full(s)
+
+    @torch.no_grad()
+    def _update_spin_prior(self, s: torch.Tensor, H: torch.Tensor, sse: torch.Tensor,
+                           n_obs: torch.Tensor) -> torch.Tensor:
+        """One empirical-Bayes (EM) step for ``s_bar``, ``c_M`` and the capture noise.
+
+        With the Laplace posterior of each throw's Magnus vector ``m_i = s_bar + c_M w_i``
+        (mean ``mu_i``, covariance ``C_i = c_M^2 sigma^2 [H_i^-1]_ww``)::
+
+            s_bar <- mean_i mu_i,   c_M^2 <- mean_i (|mu_i - s_bar|^2 + tr C_i) / 3,
+            sigma^2 <- sse / (3 n_obs - D B)
+
+        The latent spins are re-expressed in the new scale, so every rollout is unchanged.
+
+        Returns:
+            the states ``s (B, D)`` with the re-scaled latent spins.
+        """
+        c = self.magnus.to(s)
+        mu = self.spin_mean.to(s) + c * s[:, 6:9]
+        eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+        damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
+        cov_w = self.noise_var.to(s) * torch.linalg.inv(H + damp * eye)[:, 6:9, 6:9]
+        s_bar = mu.mean(0)
+        c_new = (((mu - s_bar) ** 2).sum(-1) + c**2 * cov_w.diagonal(dim1=-2, dim2=-1).sum(-1)
+                 ).mean().div(3).sqrt().clamp(1e-3, 10.0)
+        dof = (3 * n_obs - s.shape[-1] * s.shape[0]).clamp_min(1)
+        self.noise_var.copy_((sse / dof).clamp(1e-12, 1.0))
+        self.spin_mean.copy_(s_bar)
+        self.magnus.copy_(c_new)
+        return torch.cat([s[:, :6], (mu - s_bar) / c_new], -1)
+
+    def _fit_spin_prior(self, s: torch.Tensor, tr: torch.Tensor, pos: torch.Tensor,
+                        w: torch.Tensor, rounds: int) -> torch.Tensor:
+        """``rounds`` of (Gauss-Newton step on the states, EM step on the spin prior)."""
+        n_obs = w.sum()
+        for _ in range(rounds):
+            s, H = self._gauss_newton(s, tr, pos, w, 1, return_hessian=True)
+            with torch.no_grad():
+                n_steps = self._steps_for(tr.amax(-1))
+                pred = hermite(self._flights(s, n_steps, self.dt), self.dt, tr)
+                sse = (((pred - pos) ** 2).sum(-1) * w).sum()
+            s = self._update_spin_prior(s, H, sse, n_obs)
         return s
 
-    def estimate_state(self, t_obs, p_obs, mask=None, n_iter: int = 3
+    def estimate_state(self, t_obs, p_obs, mask=None, n_iter: int = 4
                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Initial state of each throw from its observed samples (seed §5.1: observe, then fit).
 
         A quadratic/linear regression gives the first guess; ``n_iter`` Gauss-Newton steps then
         solve the nonlinear least squares ``min_s sum_k |rollout(s)(t_k - t_0) - p_k|^2``
         through the model (:meth:`_gauss_newton`: finite-difference Jacobian, exact residual).
+        The spinning graybox estimates the latent spin too, as the MAP under its learned prior
+        (``+ sigma^2 |w|^2``): a short or noisy observation gives a spin shrunk towards the
+        throws' mean, never an extrapolated one.
 
         Args:
             t_obs: ``(T,)`` or ``(..., T)`` observation times. p_obs: ``(..., T, 3)``.
             mask: optional ``(..., T)`` valid observations.
 
         Returns:
-            ``(state (..., 6), t0 (...,))``: position and velocity at the first valid time ``t0``.
+            ``(state (..., state_dim), t0 (...,))``: position and velocity (and, for the spinning
+            graybox, the latent spin ``w``; :meth:`magnus_vector` turns it into 1/s) at the first
+            valid time ``t0``.
         """
         p_obs = check_finite(as_tensor(p_obs, "p_obs"), "p_obs")
         check_last_dim(p_obs, "p_obs", 3, "x, y, z")
@@ -422,8 +658,8 @@ class WorldModel(nn.Module):
         deg = (1, 1, 2) if int(m.sum(-1).min()) >= 3 else (1, 1, 1)
         with torch.no_grad():
             s = self._initial_guess(tr, p_obs, m, deg)
-            s = self._gauss_newton(s, tr, p_obs, w, n_iter)
-        return s.reshape(*batch, 6), t0.reshape(batch)
+            s = self._gauss_newton(s, tr, p_obs, w, n_iter, chord=True)
+        return s.reshape(*batch, self.state_dim), t0.reshape(batch)
 
     def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
         """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 
 from .._validation import check_int, check_positive
-from ._integrate import rk4_rollout
+from ._integrate import rk4, rk4_rollout
 from .trajectories import BallTrajectories
 
 
@@ -72,7 +72,7 @@ class BallPhysics:
     Dynamics (standard ballistics with air resistance, e.g. Mueller et al. 2011; the seed's §5.1
     parabola is the ``drag = 0`` case)::
 
-        p'' = g - k |v| v + s x v
+        p'' = g - k |v| v + s_i x v,        s_i = spin + spin_std * z_i,   z_i ~ N(0, I_3)
 
     integrated with RK4 (``substeps`` steps per sample); observed positions get i.i.d. Gaussian
     capture noise of std ``noise_std`` (the true velocities are returned noise-free).
@@ -80,7 +80,12 @@ class BallPhysics:
     Args:
         gravity: magnitude along -z (float, m/s^2) or a full 3-vector.
         drag: quadratic drag coefficient ``k = rho C_d A / (2 m)`` in 1/m (tennis ball ~0.02).
-        spin: Magnus vector ``s = C_M omega`` in 1/s (float: about the x axis), 0 for none.
+        spin: Magnus vector ``s = C_M omega`` in 1/s (float: about the x axis), 0 for none;
+            the mean over throws.
+        spin_std: per-throw spin: every throw draws its own Magnus vector around ``spin`` with
+            this std per axis (1/s), as real thrown balls each carry their own spin. 0 (the
+            default) draws nothing, so throws stay bit-identical to a spin-free generator stream.
+            The drawn vectors are returned in ``BallTrajectories.spin``.
         noise_std: capture noise in metres.
         dt: sample spacing in seconds.
         duration: flight duration in seconds (samples ``t_k = k dt`` up to ``duration``).
@@ -93,7 +98,8 @@ class BallPhysics:
     """
 
     def __init__(self, gravity: float | Sequence[float] = 9.81, drag: float = 0.02,
-                 spin: float | Sequence[float] = 0.0, noise_std: float = 0.001,
+                 spin: float | Sequence[float] = 0.0, spin_std: float = 0.0,
+                 noise_std: float = 0.001,
                  dt: float = 0.01, duration: float = 1.5, release: AimedRelease | None = None,
                  floor: float | None = None, substeps: int = 4,
                  dtype: torch.dtype | None = None, device: torch.device | str | None = None
@@ -103,6 +109,7 @@ class BallPhysics:
         self.gravity = torch.tensor(g, dtype=dtype, device=device)
         self.drag = check_positive(drag, "drag", allow_zero=True)
         self.spin = torch.tensor(_vec3(spin, "spin", 0), dtype=dtype, device=device)
+        self.spin_std = check_positive(spin_std, "spin_std", allow_zero=True)
         self.noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
         self.dt = check_positive(dt, "dt")
         self.duration = check_positive(duration, "duration")
@@ -112,17 +119,36 @@ class BallPhysics:
         self.floor = None if floor is None else float(floor)
         self.substeps = check_int(substeps, "substeps")
 
-    def acceleration(self, p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """``g - k|v|v + s x v`` for ``p, v`` of shape ``(..., 3)`` -> ``(..., 3)``."""
+    def acceleration(self, p: torch.Tensor, v: torch.Tensor,
+                     spin: torch.Tensor | None = None) -> torch.Tensor:
+        """``g - k|v|v + s x v`` for ``p, v (..., 3)`` -> ``(..., 3)``.
+
+        ``spin``: per-throw Magnus vectors ``(..., 3)`` (default: the fixed ``self.spin``).
+        """
         a = self.gravity.to(v) - self.drag * v.norm(dim=-1, keepdim=True) * v
-        if bool(self.spin.any()):
-            a = a + torch.linalg.cross(self.spin.to(v).expand_as(v), v)
+        s = self.spin.to(v) if spin is None else spin
+        if spin is not None or bool(self.spin.any()):
+            a = a + torch.linalg.cross(s.expand_as(v), v)
         return a
 
-    def fly(self, state0: torch.Tensor, n_steps: int | None = None) -> torch.Tensor:
-        """Noise-free flights from release states ``(..., 6)`` -> ``(..., T, 6)`` (RK4)."""
+    def fly(self, state0: torch.Tensor, n_steps: int | None = None,
+            spin: torch.Tensor | None = None) -> torch.Tensor:
+        """Noise-free flights from release states ``(..., 6)`` -> ``(..., T, 6)`` (RK4).
+
+        ``spin``: optional per-throw Magnus vectors ``(..., 3)`` (default: ``self.spin``).
+        """
         n_steps = self.n_steps if n_steps is None else check_int(n_steps, "n_steps")
-        return rk4_rollout(self.acceleration, state0, n_steps, self.dt, self.substeps)
+        if spin is None:
+            return rk4_rollout(self.acceleration, state0, n_steps, self.dt, self.substeps)
+        # the spin rides along as a constant part of the state, so RK4 sees one vector field
+        x0 = torch.cat([state0, spin.to(state0).expand(*state0.shape[:-1], 3)], -1)
+
+        def deriv(x: torch.Tensor) -> torch.Tensor:
+            v = x[..., 3:6]
+            return torch.cat([v, self.acceleration(x[..., :3], v, x[..., 6:]),
+                              torch.zeros_like(v)], -1)
+
+        return rk4(deriv, x0, n_steps, self.dt, self.substeps)[..., :6]
 
     @property
     def n_steps(self) -> int:
@@ -133,7 +159,11 @@ class BallPhysics:
         """Throw ``n`` balls: ``t (T,)``, noisy ``pos (n, T, 3)``, true ``vel``, ``mask (n, T)``."""
         check_int(n, "n")
         state0 = self.release.sample(n, self.gravity, generator=generator)
-        states = self.fly(state0)
+        spin = None
+        if self.spin_std > 0:
+            z = torch.randn(n, 3, generator=generator, dtype=state0.dtype, device=state0.device)
+            spin = self.spin.to(state0) + self.spin_std * z
+        states = self.fly(state0, spin=spin)
         pos, vel = states[..., :3], states[..., 3:]
         if self.noise_std > 0:
             noise = torch.randn(pos.shape, generator=generator, dtype=pos.dtype,
@@ -144,4 +174,6 @@ class BallPhysics:
         if self.floor is not None:
             # once below the floor the ball stays lost (the bounce is not simulated)
             mask = torch.cumprod((states[..., 2] >= self.floor).to(torch.int8), -1).bool()
-        return BallTrajectories(t, pos, mask=mask, vel=vel)
+        if spin is None:
+            spin = self.spin.to(pos).expand(n, 3)
+        return BallTrajectories(t, pos, mask=mask, vel=vel, spin=spin)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -24,24 +25,43 @@ def _times_like(t: torch.Tensor, pos: torch.Tensor, name: str) -> torch.Tensor:
 class BallRegression(nn.Module):
     """Least-squares polynomial in time per axis, batched over throws (seed §5.1.1).
 
-    ``p_d(t) = sum_j c_dj ((t - t_shift) / t_scale)^j`` with degree ``degrees[d]`` per axis; the
-    default ``(1, 1, 2)`` is the drag-free ballistic model (x, y linear, z quadratic). Time is
+    ``p_d(t) = a_d (t - t_shift)^2 / 2 + sum_j c_dj ((t - t_shift) / t_scale)^j`` with degree
+    ``degrees[d]`` per axis. Without ``gravity`` (``a = 0``) the default ``(1, 1, 2)`` is the
+    drag-free ballistic model with a free curvature per throw (x, y linear, z quadratic). With a
+    known or learned acceleration ``gravity`` only the release state is fitted (degrees default
+    to ``(1, 1, 1)``: position and velocity, the seed's Setting C), a linear fit that stays
+    bounded on short or noisy observations where a free quadratic extrapolates wildly. Time is
     shifted and scaled per throw for conditioning.
 
     Args:
-        degrees: polynomial degree of x, y, z.
+        degrees: polynomial degree of x, y, z (default ``(1, 1, 2)``, or ``(1, 1, 1)`` with
+            ``gravity``).
         batch_shape: batch shape of the fitted coefficients (set by :meth:`fit`; a constructor
             argument so that ``BallRegression(**reg.config())`` can load ``reg.state_dict()``).
         ridge: relative Tikhonov regularisation of the normal equations (keeps fits on too few
             points finite; such fits are reported with a warning).
+        gravity: known acceleration: a magnitude along -z (m/s^2) or a 3-vector (e.g. a world
+            model's learned gravity); None fits the curvature freely.
 
     Buffers: ``coef (*batch_shape, 3, max_degree + 1)``, ``t_shift``, ``t_scale``
     ``(*batch_shape,)``, ``fitted`` (bool scalar).
     """
 
-    def __init__(self, degrees: Sequence[int] = (1, 1, 2), batch_shape: Sequence[int] = (),
-                 ridge: float = 1e-12) -> None:
+    def __init__(self, degrees: Sequence[int] | None = None, batch_shape: Sequence[int] = (),
+                 ridge: float = 1e-12, gravity: float | Sequence[float] | None = None) -> None:
         super().__init__()
+        if gravity is None:
+            acc = [0.0, 0.0, 0.0]
+        elif isinstance(gravity, (int, float)):
+            acc = [0.0, 0.0, -check_positive(gravity, "gravity", allow_zero=True)]
+        else:
+            acc = [float(a) for a in gravity]
+            if len(acc) != 3 or not all(math.isfinite(a) for a in acc):
+                raise ValueError(f"gravity: expected a magnitude or 3 finite numbers, "
+                                 f"got {gravity!r}")
+        self.gravity = None if gravity is None else acc
+        if degrees is None:
+            degrees = (1, 1, 2) if gravity is None else (1, 1, 1)
         degrees = [int(d) for d in degrees]
         if len(degrees) != 3 or min(degrees) < 0:
             raise ValueError(f"degrees: expected 3 non-negative ints (x, y, z), got {degrees!r}")
@@ -59,7 +79,12 @@ class BallRegression(nn.Module):
     def config(self) -> dict:
         """JSON-serialisable constructor kwargs (see HELPERS: save/load round trip)."""
         return {"degrees": list(self.degrees), "batch_shape": list(self.coef.shape[:-2]),
-                "ridge": self.ridge}
+                "ridge": self.ridge, "gravity": self.gravity}
+
+    def _known(self, t: torch.Tensor) -> torch.Tensor:
+        """The known-acceleration part ``a (t - t_shift)^2 / 2``, ``(..., T, 3)``."""
+        u = t - self.t_shift[..., None]
+        return 0.5 * u[..., None] ** 2 * torch.tensor(self.gravity, dtype=t.dtype, device=t.device)
 
     def _vander(self, t: torch.Tensor) -> torch.Tensor:
         u = (t - self.t_shift[..., None]) / self.t_scale[..., None]
@@ -104,6 +129,8 @@ class BallRegression(nn.Module):
         eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
         scale = A.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None].clamp_min(1e-300)
         A = A + eye * (1 - self._colmask.to(pos))[:, :, None] + self.ridge * scale * eye
+        if self.gravity is not None:
+            pos = pos - self._known(t)
         b = Vw.transpose(-1, -2) @ pos.transpose(-1, -2)[..., None]
         self.coef = torch.linalg.solve(A, b)[..., 0]
         self.fitted = torch.tensor(True, device=pos.device)
@@ -117,7 +144,8 @@ class BallRegression(nn.Module):
         """Positions at ``t_query`` (``(Tq,)`` or ``(*batch_shape, Tq)``) -> ``(*batch, Tq, 3)``."""
         self._check_fitted()
         t_query = self._query_times(t_query)
-        return self._vander(t_query) @ self.coef.transpose(-1, -2)
+        out = self._vander(t_query) @ self.coef.transpose(-1, -2)
+        return out if self.gravity is None else out + self._known(t_query)
 
     def _query_times(self, t_query) -> torch.Tensor:
         """``t_query`` as ``(*batch_shape, Tq)``, checked (finite; ``(Tq,)`` or batched)."""
@@ -137,7 +165,11 @@ class BallRegression(nn.Module):
         j = torch.arange(P, device=t_query.device, dtype=t_query.dtype)
         u = (t_query - self.t_shift[..., None]) / self.t_scale[..., None]
         dV = j * u[..., None] ** (j - 1).clamp_min(0)
-        return dV @ self.coef.transpose(-1, -2) / self.t_scale[..., None, None]
+        vel = dV @ self.coef.transpose(-1, -2) / self.t_scale[..., None, None]
+        if self.gravity is not None:
+            acc = torch.tensor(self.gravity, dtype=vel.dtype, device=vel.device)
+            vel = vel + (t_query - self.t_shift[..., None])[..., None] * acc
+        return vel
 
 
 class CatchPoint(NamedTuple):

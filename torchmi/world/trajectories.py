@@ -20,12 +20,14 @@ class BallTrajectories:
         mask: ``(n, T)`` bool, True where a sample was observed. Default: all True. Padded or
             missing samples keep finite placeholder values (whatever ``pos`` holds there).
         vel: optional true velocities ``(n, T, 3)`` (simulated and imagined throws carry them).
+        spin: optional true per-throw Magnus vectors ``(n, 3)`` in 1/s (simulated throws carry
+            them; the acceleration they add is ``spin x v``).
 
     The batch is also a *replay world*: :meth:`throw` draws recorded flights with the same
     interface as :meth:`BallPhysics.throw`, so recorded throws can stand in for the physical world.
     """
 
-    def __init__(self, t, pos, mask=None, vel=None) -> None:
+    def __init__(self, t, pos, mask=None, vel=None, spin=None) -> None:
         pos = check_finite(as_tensor(pos, "pos"), "pos")
         check_ndim(pos, "pos", (3,), "(n_throws, T, 3)")
         check_last_dim(pos, "pos", 3, "x, y, z")
@@ -47,7 +49,12 @@ class BallTrajectories:
             if vel.shape != pos.shape:
                 raise ShapeError(f"vel: expected shape {tuple(pos.shape)} like pos, "
                                  f"got {tuple(vel.shape)}")
-        self.t, self.pos, self.mask, self.vel = t, pos, mask, vel
+        if spin is not None:
+            spin = check_finite(as_tensor(spin, "spin", dtype=pos.dtype, device=pos.device),
+                                "spin")
+            if spin.shape != (n, 3):
+                raise ShapeError(f"spin: expected shape ({n}, 3), got {tuple(spin.shape)}")
+        self.t, self.pos, self.mask, self.vel, self.spin = t, pos, mask, vel, spin
 
     # ------------------------------------------------------------------ basic views
     def __len__(self) -> int:
@@ -94,8 +101,9 @@ class BallTrajectories:
     def to(self, *args, **kwargs) -> BallTrajectories:
         """Move/cast the float tensors (``mask`` stays bool), like ``Tensor.to``."""
         vel = None if self.vel is None else self.vel.to(*args, **kwargs)
+        spin = None if self.spin is None else self.spin.to(*args, **kwargs)
         return BallTrajectories(self.t.to(*args, **kwargs), self.pos.to(*args, **kwargs),
-                                self.mask.to(self.pos.to(*args, **kwargs).device), vel)
+                                self.mask.to(self.pos.to(*args, **kwargs).device), vel, spin)
 
     # ------------------------------------------------------------------ indexing / splitting
     def __getitem__(self, index) -> BallTrajectories:
@@ -104,7 +112,8 @@ class BallTrajectories:
             index = slice(index, index + 1) if index != -1 else slice(-1, None)
         t = self.t if self.t.ndim == 1 else self.t[index]
         vel = None if self.vel is None else self.vel[index]
-        return BallTrajectories(t, self.pos[index], self.mask[index], vel)
+        spin = None if self.spin is None else self.spin[index]
+        return BallTrajectories(t, self.pos[index], self.mask[index], vel, spin)
 
     def split(self, fraction: float = 0.5, generator: torch.Generator | None = None
               ) -> tuple[BallTrajectories, BallTrajectories]:
@@ -142,7 +151,7 @@ class BallTrajectories:
             k = min(k, self.pos.shape[1])
             t = self.t[..., :k]
             vel = None if self.vel is None else self.vel[:, :k]
-            return BallTrajectories(t, self.pos[:, :k], self.mask[:, :k], vel)
+            return BallTrajectories(t, self.pos[:, :k], self.mask[:, :k], vel, self.spin)
         frac = float(k)
         if not 0.0 < frac <= 1.0 or math.isnan(frac):
             raise ValueError(f"k: a fraction must lie in (0, 1], got {k!r}")
@@ -152,7 +161,7 @@ class BallTrajectories:
         T_new = int(torch.where(keep.any(0))[0].max()) + 1 if bool(keep.any()) else 1
         t = self.t[..., :T_new]
         vel = None if self.vel is None else self.vel[:, :T_new]
-        return BallTrajectories(t, self.pos[:, :T_new], keep[:, :T_new], vel)
+        return BallTrajectories(t, self.pos[:, :T_new], keep[:, :T_new], vel, self.spin)
 
     # ------------------------------------------------------------------ replay world
     def throw(self, n: int, generator: torch.Generator | None = None) -> BallTrajectories:

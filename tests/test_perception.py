@@ -1,0 +1,239 @@
+"""Per-throw spin, the spin-aware gray box, known-gravity regression, perception through the model.
+
+Independent truths: the simulator's own spin and catch point, an analytic circular orbit under a
+pure Magnus force, the exact parabola, gradcheck of the gray box's dynamics, and the gray box with
+the simulator's true parameters (the "true model").
+"""
+
+import math
+
+import pytest
+import torch
+
+import torchmi as tm
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# ---------------------------------------------------------------- per-throw spin in the world
+def test_spin_std_zero_draws_nothing_and_spin_draws_around_the_mean():
+    base = tm.BallPhysics(dtype=torch.float64)
+    g1, g2 = gen(3), gen(3)
+    a = base.throw(6, generator=g1)
+    # spin_std=0: the generator stream is release, then capture noise, nothing else
+    state0 = base.release.sample(6, base.gravity, generator=g2)
+    clean = base.fly(state0)
+    noise = torch.randn(clean[..., :3].shape, generator=g2, dtype=torch.float64)
+    assert torch.equal(a.pos, clean[..., :3] + base.noise_std * noise)
+    assert torch.equal(a.spin, torch.zeros(6, 3, dtype=torch.float64))
+    spun = tm.BallPhysics(spin=(0.1, 0.0, -0.2), spin_std=0.3, dtype=torch.float64)
+    b = spun.throw(4000, generator=gen(1))
+    assert torch.allclose(b.spin.mean(0), torch.tensor([0.1, 0.0, -0.2], dtype=torch.float64),
+                          atol=0.02)
+    assert torch.allclose(b.spin.std(0), torch.full((3,), 0.3, dtype=torch.float64), atol=0.02)
+    # head / indexing keep each throw's spin
+    assert torch.equal(b[5:7].spin, b.spin[5:7]) and torch.equal(b.head(0.3).spin, b.spin)
+
+
+def test_per_throw_spin_flies_like_a_fixed_spin_and_a_pure_magnus_force_circles():
+    spun = tm.BallPhysics(spin_std=0.4, noise_std=0.0, dtype=torch.float64)
+    b = spun.throw(3, generator=gen(2))
+    state0 = torch.cat([b.pos[:, 0], b.vel[:, 0]], -1)
+    for i in range(3):
+        fixed = tm.BallPhysics(spin=b.spin[i].tolist(), noise_std=0.0, dtype=torch.float64)
+        assert torch.allclose(fixed.fly(state0[i])[..., :3], b.pos[i], atol=1e-12)
+    # gravity and drag off, spin s perpendicular to v: a circle of radius |v| / |s| at rate |s|
+    orbit = tm.BallPhysics(gravity=0.0, drag=0.0, noise_std=0.0, dt=0.01, duration=3.0,
+                           dtype=torch.float64)
+    s = torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
+    x0 = torch.tensor([[1.0, 0.0, 0.0, 0.0, 3.0, 0.0]], dtype=torch.float64)
+    states = orbit.fly(x0, spin=s)[0]
+    r = 3.0 / 2.0
+    center = torch.tensor([1.0 - r, 0.0, 0.0], dtype=torch.float64)
+    assert torch.allclose((states[:, :3] - center).norm(dim=-1), torch.full((301,), r,
+                          dtype=torch.float64), atol=1e-8)
+    t = torch.arange(301, dtype=torch.float64) * 0.01
+    angle = 2.0 * t
+    expect = center + r * torch.stack([angle.cos(), angle.sin(), torch.zeros_like(t)], -1)
+    assert torch.allclose(states[:, :3], expect, atol=1e-8)
+
+
+# ---------------------------------------------------------------- the spin-aware gray box
+def _true_model(drag, spin_std, noise, spin=(0.0, 0.0, 0.0)):
+    """The gray box with the simulator's parameters: the best any spin estimate can do."""
+    wm = tm.WorldModel(drag=drag).double()
+    with torch.no_grad():
+        wm.gravity.copy_(torch.tensor([0.0, 0.0, -9.81]))
+        wm.magnus.fill_(spin_std)
+        wm.spin_mean.copy_(torch.tensor(spin))
+        wm.noise_var.fill_(noise**2)
+    wm.fitted.fill_(True)
+    return wm
+
+
+def test_graybox_dynamics_are_the_simulators_and_pass_gradcheck():
+    wm = _true_model(0.05, 0.3, 0.001, spin=(0.1, -0.2, 0.05))
+    with torch.no_grad():  # a non-zero residual, so that its gradient is checked too
+        wm.residual[2].weight.normal_(0, 0.1, generator=gen(0))
+    p = torch.randn(4, 3, dtype=torch.float64, generator=gen(1))
+    v = torch.randn(4, 3, dtype=torch.float64, generator=gen(2)) * 3
+    w = torch.randn(4, 3, dtype=torch.float64, generator=gen(3))
+    # residual-free part against the simulator's acceleration with the same Magnus vectors
+    s = wm.magnus_vector(torch.cat([p, v, w], -1))
+    assert torch.allclose(s, torch.tensor([0.1, -0.2, 0.05], dtype=torch.float64) + 0.3 * w)
+    phys = tm.BallPhysics(drag=0.05, dtype=torch.float64)
+    r = wm.residual_scale * wm.residual(torch.cat([p, v], -1))
+    assert torch.allclose(wm.acceleration(p, v, w=w) - r, phys.acceleration(p, v, spin=s),
+                          atol=1e-12)
+    # gradcheck: acceleration in the state, a whole RK4 flight in the state and the physics
+    fn = lambda p, v, w: wm.acceleration(p, v, w=w)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (p.requires_grad_(), v.requires_grad_(),
+                                         w.requires_grad_()))
+    x0 = torch.cat([p, v, w], -1).detach()[:2].requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: wm.rollout(x, 6), (x0,))
+
+    g0 = wm.gravity.detach().clone()
+    out = wm.rollout(x0.detach(), 6).sum()
+    grads = torch.autograd.grad(out, [wm.gravity, wm.raw_drag])
+    eps = 1e-6  # central differences of the physics parameters
+    for i, (param, grad) in enumerate(zip([wm.gravity, wm.raw_drag], grads, strict=True)):
+        for j in range(param.numel()):
+            with torch.no_grad():
+                param.view(-1)[j] += eps
+                up = float(wm.rollout(x0.detach(), 6).sum())
+                param.view(-1)[j] -= 2 * eps
+                down = float(wm.rollout(x0.detach(), 6).sum())
+                param.view(-1)[j] += eps
+            assert abs((up - down) / (2 * eps) - float(grad.view(-1)[j])) < 1e-5, (i, j)
+    assert torch.allclose(wm.gravity.detach(), g0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def spinning():
+    physics = tm.BallPhysics(drag=0.05, spin_std=0.2, noise_std=0.002, dtype=torch.float64)
+    train, test = physics.throw(25, generator=gen(0)), physics.throw(150, generator=gen(1))
+    wm = tm.WorldModel(seed=0).double().fit(train, n_iter=10, n_physics=10)
+    return physics, train, test, wm
+
+
+def _perpendicular(x, v):
+    """Components of ``x`` perpendicular to ``v`` (a spin along v does nothing to the ball)."""
+    u = v / v.norm(dim=-1, keepdim=True)
+    return x - (x * u).sum(-1, keepdim=True) * u
+
+
+def test_graybox_recovers_each_throws_spin_and_the_spin_distribution(spinning):
+    physics, train, test, wm = spinning
+    assert abs(float(wm.magnus) - 0.2) < 0.05           # c_M: the std of the Magnus vectors
+    # capture noise from the residual (an upper bound while model error remains)
+    assert 0.0016 < math.sqrt(float(wm.noise_var)) < 0.0032
+    obs = test.head(0.3)
+    state, _ = wm.estimate_state(obs.times, obs.pos, obs.mask)
+    assert state.shape == (150, 9)
+    v0 = test.vel[:, 0]
+    est, true = _perpendicular(wm.magnus_vector(state), v0), _perpendicular(test.spin, v0)
+    corr = torch.corrcoef(torch.stack([est.flatten(), true.flatten()]))[0, 1]
+    assert corr > 0.9
+    # end-point error from 30 % of the flight within 1.5x of the true model's (and far
+    # better than the spin-free gray box)
+    truth = _true_model(0.05, 0.2, 0.002)
+
+    def end_error(model):
+        pred = model.predict(obs.times, obs.pos, test.end_times[:, None], mask=obs.mask)[:, 0]
+        return float((pred - test.end_points).norm(dim=-1).median())
+    assert end_error(wm) < 1.5 * end_error(truth)
+    # the captured throw distribution includes the spin; imagined flights sit on the
+    # physical world's 0.01-s grid by default
+    mind = tm.Imagination(wm, train)
+    assert mind.dt == pytest.approx(physics.dt) and mind.means.shape[-1] == 9
+    imagined = mind.throw(2000, generator=gen(5))
+    assert torch.allclose(imagined.t[1] - imagined.t[0], torch.tensor(0.01, dtype=torch.float64))
+    captured = wm.magnus_vector(mind.release_states(train))
+    assert torch.allclose(imagined.spin.std(0), captured.std(0), rtol=0.15)
+
+
+def test_spin_free_flights_estimate_no_spin():
+    physics = tm.BallPhysics(drag=0.03, noise_std=0.001, dtype=torch.float64)
+    train = physics.throw(15, generator=gen(7))
+    wm = tm.WorldModel(seed=0).double().fit(train, n_iter=10, n_physics=10)
+    state, _ = wm.estimate_state(train.times, train.pos, train.mask)
+    magnus = wm.magnus_vector(state) - wm.spin_mean
+    # |c_M w| ~ 0: the spin part adds under 2 cm/s^2 of acceleration at 5 m/s
+    assert float(magnus.norm(dim=-1).max()) * 5 < 0.02 and float(wm.magnus) < 0.01
+
+
+# ---------------------------------------------------------------- regression under known gravity
+def test_known_gravity_regression_is_exact_and_bounded_on_short_noisy_observations():
+    physics = tm.BallPhysics(drag=0.0, noise_std=0.0, dtype=torch.float64)
+    b = physics.throw(5, generator=gen(0))
+    reg = tm.BallRegression(gravity=9.81).double().fit(b.t[:2], b.pos[:, :2])  # two samples
+    assert torch.allclose(reg.predict(b.t), b.pos, atol=1e-9)
+    assert torch.allclose(reg.velocity(b.t), b.vel, atol=1e-9)
+    assert tm.BallRegression(**reg.config()).gravity == [0.0, 0.0, -9.81]
+    # three noisy samples 10 ms apart: the free quadratic extrapolates metres off, the
+    # known-gravity fit stays bounded by the velocity error
+    noisy = tm.BallPhysics(drag=0.02, noise_std=0.003, dtype=torch.float64)
+    c = noisy.throw(200, generator=gen(1))
+    free = tm.BallRegression().double().fit(c.t[:3], c.pos[:, :3]).predict(c.t[100:101])
+    known = tm.BallRegression(gravity=9.81).double().fit(c.t[:3], c.pos[:, :3])
+    err_free = (free[:, 0] - c.pos[:, 100]).norm(dim=-1)
+    err_known = (known.predict(c.t[100:101])[:, 0] - c.pos[:, 100]).norm(dim=-1)
+    assert float(err_free.max()) > 20.0 and float(err_known.max()) < 1.5
+    assert float(err_known.median()) < 0.2 * float(err_free.median())
+    with pytest.raises(ValueError, match="gravity"):
+        tm.BallRegression(gravity=(0.0, float("nan"), 1.0))
+
+
+# ---------------------------------------------------------------- perception in the task
+def test_task_perceives_through_a_world_model_and_a_known_gravity_regression():
+    physics = tm.BallPhysics(drag=0.0, noise_std=0.0, dtype=torch.float64)
+    balls = physics.throw(50, generator=gen(2))
+    arm = tm.default_arm().double()
+    reg_task = tm.CatchingTask(arm, physics, predictor=tm.BallRegression(gravity=9.81))
+    p_true, t_true, catchable = reg_task.true_catch(balls)
+    p, t, ok = reg_task.predict_catch(balls)
+    assert bool(catchable.any())
+    assert torch.allclose(p[catchable], p_true[catchable], atol=1e-3)
+    assert torch.allclose(t[catchable], t_true[catchable], atol=1e-3)
+    spun = tm.BallPhysics(drag=0.05, spin_std=0.1, noise_std=0.0, dtype=torch.float64)
+    balls = spun.throw(50, generator=gen(3))
+    wm_task = tm.CatchingTask(arm, spun, predictor=_true_model(0.05, 0.1, 1e-4))
+    free_task = tm.CatchingTask(arm, spun)
+    p_true, _, catchable = wm_task.true_catch(balls)
+    err_wm = (wm_task.predict_catch(balls)[0] - p_true).norm(dim=-1)[catchable]
+    err_free = (free_task.predict_catch(balls)[0] - p_true).norm(dim=-1)[catchable]
+    assert float(err_wm.median()) < 0.01 < float(err_free.median())
+    with pytest.raises(ValueError, match="predictor"):
+        tm.CatchingTask(arm, spun, predictor="graybox")
+
+
+def test_mental_training_perceives_through_its_world_model_after_the_first_capture():
+    physics = tm.BallPhysics(drag=0.1)
+    task = tm.CatchingTask(tm.default_arm(), physics)
+
+    def run(perception, chi):
+        mt = tm.MentalTraining(task, tm.catching_momp(), world_model=tm.WorldModel(seed=0),
+                               eta=10, chi=chi, cycles=1, n_eval=100, fit_iter=5,
+                               perception=perception)
+        assert mt.perceiving(task) is task              # before any capture: the task's own
+        rec = mt.run(seed=0).cycles[0]
+        return mt, rec
+    mt, rec = run("world_model", 0)                     # physical-only practice captures too
+    assert mt.model_perceives and mt.perceiving(task).predictor is mt.world_model
+    assert task.predictor == "regression"                # the user's task is left alone
+    seed, seed_rec = run("regression", 0)
+    assert not seed.model_perceives and seed.perceiving(task) is task
+    # with drag 0.1 the seed's quadratic misses (issue 12: 33 cm); the model perceives
+    assert rec.eval_success > seed_rec.eval_success + 0.3
+    with pytest.raises(ValueError, match="perception"):
+        tm.MentalTraining(task, tm.catching_momp(), perception="oracle")
