@@ -34,3 +34,13 @@ class CheckpointError(TorchmiError, ValueError):
 
 class DataFormatError(TorchmiError, ValueError):
     """A data file is malformed (names the file and the line)."""
+
+
+class RankError(TorchmiError, RuntimeError):
+    """A process of a distributed run failed; raised on every rank so that none hangs.
+
+    ``failures`` maps each failed rank to its message."""
+
+    def __init__(self, message: str, failures: dict[int, str]) -> None:
+        super().__init__(message)
+        self.failures = failures

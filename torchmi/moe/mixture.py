@@ -22,6 +22,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from .._distributed import Collective
 from .._validation import (
     as_tensor,
     check_finite,
@@ -202,12 +203,26 @@ class MixtureOfExperts(nn.Module):
                              f"and t {tuple(t.shape)}")
         return x, t
 
-    def _check_fit_data(self, x, t, t_true) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _check_fit_data(self, x, t, t_true, comm: Collective | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Checked fit data; with a distributed ``comm``, every rank checks its own shard (a
+        failure on any rank raises :class:`~torchmi.errors.RankError` on all of them) and the
+        union must hold ``n_experts`` points."""
+        comm = comm or Collective()
+        x, t, t_true = comm.checked(lambda: self._check_shard(x, t, t_true, comm.active),
+                                    "checking the fit data (x, t)")
+        n = int(comm.sizes(x.shape[0], x.device).sum()) if comm.active else x.shape[0]
+        if n < self.n_experts:
+            raise ValueError(f"x: need at least n_experts={self.n_experts} points to fit, "
+                             f"got N={n}")
+        return x, t, t_true
+
+    def _check_shard(self, x, t, t_true, sharded: bool
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x, t = self._check_xt(x, t)
         check_ndim(x, "x", (2,), "(N, in_dim) for fitting")
-        if x.shape[0] < self.n_experts:
-            raise ValueError(f"x: need at least n_experts={self.n_experts} points to fit, "
-                             f"got N={x.shape[0]}")
+        if sharded and x.shape[0] == 0:
+            raise ValueError("x: this rank's shard is empty (N=0); give every rank data")
         if t_true is None:
             return x, t, t
         t_true = check_finite(as_tensor(t_true, "t_true", dtype=t.dtype, device=t.device),
@@ -326,55 +341,83 @@ class MixtureOfExperts(nn.Module):
         return mean + (chol[j] @ eps[..., None])[..., 0]
 
     # ------------------------------------------------------------------ EM
-    def _m_step(self, x: torch.Tensor, resp: torch.Tensor, outer: torch.Tensor,
-                reg_covar: float, hold_noise: bool, newton_steps: int) -> torch.Tensor:
-        """Maximise the expected complete-data log-likelihood (eq. 2.30) given ``resp`` (K, N).
-
-        ``outer`` (N, P(P+1)/2): :func:`joint_outer` of ``u = [phi(x), t]``, fixed during a fit,
-        so every statistic comes from one product ``M_j = sum_n resp_jn u_n u_n^T`` (K, P, P):
-        ``N_j = M_j[0, 0]``, ``sum l phi phi^T``, ``sum l phi t^T``, ``sum l t t^T`` and, as
-        ``phi = [1, x, ...]``, ``sum l x`` and ``sum l x x^T``. Returns ``N_j`` (K,).
-        """
-        d, f = self.in_dim, self.n_features
-        p = f + self.out_dim
-        a, b = torch.triu_indices(p, p, device=x.device)
-        packed = resp @ outer                                     # (K, P(P+1)/2)
+    def _moments(self, packed: torch.Tensor) -> torch.Tensor:
+        """Symmetric moments (K, P, P) from their upper triangles (K, P(P+1)/2)."""
+        p = self.n_features + self.out_dim
+        a, b = torch.triu_indices(p, p, device=packed.device)
         moments = packed.new_empty(packed.shape[0], p, p)
         moments[:, a, b] = packed
         moments[:, b, a] = packed
+        return moments
+
+    def _m_step(self, packed: torch.Tensor, x: torch.Tensor, resp: torch.Tensor,
+                reg_covar: float, hold_noise: bool, newton_steps: int,
+                comm: Collective | None = None) -> torch.Tensor:
+        """Maximise the expected complete-data log-likelihood (eq. 2.30) given the E-step.
+
+        ``packed`` (K, P(P+1)/2): the sufficient statistics ``M_j = sum_n resp_jn u_n u_n^T`` of
+        the joint features ``u = [phi(x), t]`` (upper triangles; ``resp @ joint_outer(u)``,
+        summed over the ranks of a distributed fit). Every statistic is a block of ``M_j``:
+        ``N_j = M_j[0, 0]``, ``sum l phi phi^T``, ``sum l phi t^T``, ``sum l t t^T`` and, as
+        ``phi = [1, x, ...]``, ``sum l x`` and ``sum l x x^T``. Only the softmax gate's Newton
+        steps need the points ``x`` (N, D) and responsibilities ``resp`` (K, N) themselves.
+        Returns ``N_j`` (K,).
+        """
+        fit = self._closed_form(packed, reg_covar, hold_noise)
+        self.expert_weight.copy_(fit["expert_weight"])
+        if not hold_noise:
+            self.expert_scale.copy_(fit["expert_scale"])
+        if self.gate_type == "gaussian":  # eqs. 2.36–2.38, weighted moments in general
+            self.gate_logits.copy_(fit["gate_logits"])
+            self.gate_means.copy_(fit["gate_means"])
+            self.gate_scale.copy_(fit["gate_scale"])
+        else:
+            self._softmax_gate_newton(x, resp.T, newton_steps, comm or Collective())
+        return fit["count"]
+
+    def _closed_form(self, packed: torch.Tensor, reg_covar: float, hold_noise: bool
+                     ) -> dict[str, torch.Tensor]:
+        """The closed-form part of the M-step from the moments ``packed`` (K, P(P+1)/2) (see
+        :meth:`_m_step`): ``count`` N_j (K,), ``expert_weight`` (eq. 2.46), ``expert_scale``
+        (eq. 2.51; unless ``hold_noise``) and, for the Gaussian gate, ``gate_logits``,
+        ``gate_means``, ``gate_scale`` (eqs. 2.36–2.38), as raw parameters."""
+        d, f = self.in_dim, self.n_features
+        dtype, device = packed.dtype, packed.device
+        moments = self._moments(packed)
         count = moments[:, 0, 0]
-        nk = count + 10 * torch.finfo(resp.dtype).eps
+        nk = count + 10 * torch.finfo(dtype).eps
         gram, cross, tt = moments[:, :f, :f], moments[:, :f, f:], moments[:, f:, f:]
         xs, xx = moments[:, 0, 1:1 + d], moments[:, 1:1 + d, 1:1 + d]
         # experts: weighted least squares A_j = (sum l t phi^T)(sum l phi phi^T)^-1 (eq. 2.46)
-        eye_f = torch.eye(f, dtype=x.dtype, device=x.device)
-        ridge = 1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1) + torch.finfo(x.dtype).eps
+        eye_f = torch.eye(f, dtype=dtype, device=device)
+        ridge = 1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1) + torch.finfo(dtype).eps
         weight, info = torch.linalg.solve_ex(gram + ridge[:, None, None] * eye_f, cross)
         if bool((info != 0).any()):
             raise FitError("x: the experts' weighted least squares is singular (constant or "
                            "collinear input columns?); drop redundant columns of x")
         weight = weight.transpose(1, 2)
-        self.expert_weight.copy_(weight)
+        out = {"count": count, "expert_weight": weight}
         if not hold_noise:  # eq. 2.51: sum l (t - A phi)(t - A phi)^T / N_j, expanded
             ab = weight @ cross
             resid = tt - ab - ab.transpose(1, 2) + weight @ gram @ weight.transpose(1, 2)
-            self.expert_scale.copy_(G.raw_from_cov(resid / nk[:, None, None],
-                                                   self.expert_covariance, reg_covar))
-        if self.gate_type == "gaussian":  # eqs. 2.36–2.38, weighted moments in general
-            self.gate_logits.copy_((nk / nk.sum()).log())
+            out["expert_scale"] = G.raw_from_cov(resid / nk[:, None, None],
+                                                 self.expert_covariance, reg_covar)
+        if self.gate_type == "gaussian":
             mu = xs / nk[:, None]
-            self.gate_means.copy_(mu)
             cov = xx / nk[:, None, None] - mu[:, :, None] * mu[:, None, :]
-            self.gate_scale.copy_(G.raw_from_cov(cov, self.gate_covariance, reg_covar))
-        else:
-            self._softmax_gate_newton(x, resp.T, newton_steps)
-        return count
+            out.update(gate_logits=(nk / nk.sum()).log(), gate_means=mu,
+                       gate_scale=G.raw_from_cov(cov, self.gate_covariance, reg_covar))
+        return out
 
-    def _softmax_gate_newton(self, x: torch.Tensor, resp: torch.Tensor, n_steps: int) -> None:
+    def _softmax_gate_newton(self, x: torch.Tensor, resp: torch.Tensor, n_steps: int,
+                             comm: Collective) -> None:
         """Generalised-EM M-step of the softmax gate: damped Newton (IRLS) with backtracking.
 
         Maximises ``Q(V) = sum_n sum_j resp_nj log softmax(V psi_n)_j`` (the first term of eq.
         2.30, psi = [1, x]); a step is taken only if Q does not decrease, so EM stays monotone.
+        ``x`` (N, D), ``resp`` (N, K): this rank's points; Q, its gradient and its Hessian are
+        sums over points, hence summed over the ranks (one all-reduce per Newton step and per
+        backtracking trial).
         """
         n, k = resp.shape
         psi = torch.cat([torch.ones_like(x[:, :1]), x], 1)
@@ -384,7 +427,7 @@ class MixtureOfExperts(nn.Module):
         weight = self.gate_weight.detach().clone()
 
         def q_value(v: torch.Tensor) -> torch.Tensor:
-            return (resp * torch.log_softmax(psi @ v.T, -1)).sum()
+            return comm.sum1((resp * torch.log_softmax(psi @ v.T, -1)).sum())
 
         q_old = q_value(weight)
         for _ in range(n_steps):  # Newton iterations on the gate, not a loop over data
@@ -392,6 +435,7 @@ class MixtureOfExperts(nn.Module):
             grad = (resp - g).T @ psi                                             # (K, Fg)
             h_diag = (g.T @ pp).reshape(k, fg, fg)
             h_cross = ((g[:, :, None] * g[:, None, :]).reshape(n, k * k).T @ pp)
+            grad, h_diag, h_cross = comm.sum(grad, h_diag, h_cross)
             hess = (eye_k[:, None, :, None] * h_diag[:, :, None, :]
                     - h_cross.reshape(k, k, fg, fg).permute(0, 2, 1, 3)).reshape(k * fg, k * fg)
             # softmax logits are shift-invariant: damping makes the Hessian invertible
@@ -414,32 +458,32 @@ class MixtureOfExperts(nn.Module):
                 break
         self.gate_weight.copy_(weight)
 
-    def _reinit_collapsed(self, x: torch.Tensor, t: torch.Tensor, nk: torch.Tensor,
+    def _reinit_collapsed(self, x: torch.Tensor, outer: torch.Tensor, nk: torch.Tensor,
                           point_ll: torch.Tensor, min_count: float, reg_covar: float,
-                          hold_noise: bool) -> list[int]:
+                          hold_noise: bool, comm: Collective | None = None) -> list[int]:
         """Re-initialise components whose responsibility mass ``nk`` (K,) fell below ``min_count``.
 
         A collapsed component is moved onto the worst-explained points (lowest ``point_ll``,
-        (N,)) with the global data covariance and the global least-squares expert, and a
-        prior of 1/K; the others are renormalised. Returns the collapsed indices.
+        (N,)) with the global data covariance and the global least-squares expert (the M-step
+        of all points with weight 1: ``outer`` (N, P(P+1)/2) summed, over the ranks too), and
+        a prior of 1/K; the others are renormalised. Returns the collapsed indices.
         """
+        comm = comm or Collective()
         bad = torch.nonzero(nk < min_count).flatten()
         if bad.numel() == 0:
             return []
-        n = x.shape[0]
-        phi = self.features(x)
-        weight = torch.linalg.lstsq(phi, t).solution.T                      # (O, F)
-        self.expert_weight[bad] = weight
+        fit = self._closed_form(comm.sum1(outer.sum(0))[None], reg_covar, hold_noise)
+        self.expert_weight[bad] = fit["expert_weight"][0]
         if not hold_noise:
-            resid = t - phi @ weight.T
-            self.expert_scale[bad] = G.raw_from_cov((resid.T @ resid / n)[None],
-                                                    self.expert_covariance, reg_covar)[0]
-        worst = torch.topk(point_ll, bad.numel(), largest=False).indices
+            self.expert_scale[bad] = fit["expert_scale"][0]
+        # the worst-explained points of the union: each rank's worst, then the worst of those
+        m = min(bad.numel(), point_ll.shape[0])
+        low = torch.topk(point_ll, m, largest=False)
+        values, points = comm.cat(low.values), comm.cat(x[low.indices])
+        worst = points[torch.topk(values, bad.numel(), largest=False).indices]
         if self.gate_type == "gaussian":
-            xc = x - x.mean(0)
-            self.gate_scale[bad] = G.raw_from_cov((xc.T @ xc / n)[None], self.gate_covariance,
-                                                  reg_covar)[0]
-            self.gate_means[bad] = x[worst]
+            self.gate_scale[bad] = fit["gate_scale"][0]
+            self.gate_means[bad] = worst
             log_prior = torch.log_softmax(self.gate_logits, 0)
             log_prior[bad] = -math.log(self.n_experts)
             self.gate_logits.copy_(torch.log_softmax(log_prior, 0))
@@ -451,7 +495,8 @@ class MixtureOfExperts(nn.Module):
 
     @torch.no_grad()
     def initialize(self, x, t, method: str = "kmeans", generator: torch.Generator | None = None,
-                   reg_covar: float = 1e-6, newton_steps: int = 10) -> list[str]:
+                   reg_covar: float = 1e-6, newton_steps: int = 10,
+                   process_group=None) -> list[str]:
         """Set the parameters from a hard partition of the data, by one M-step.
 
         Args:
@@ -459,30 +504,41 @@ class MixtureOfExperts(nn.Module):
             method: ``"sections"`` (seed §5.2.1, along the first principal direction of x),
                 ``"kmeans"`` (k-means++ seeding then Lloyd, on the joint ``[x, t]``, O(N K)
                 memory) or ``"random"`` (nearest of K random data points in ``[x, t]``).
-            generator: source of randomness for ``"kmeans"`` and ``"random"``.
+            generator: source of randomness for ``"kmeans"`` and ``"random"`` (seeded alike on
+                every rank of a distributed fit).
+            process_group: a ``torch.distributed`` group: ``x``, ``t`` are this rank's shard and
+                the partition is that of the union of the shards (see :meth:`fit_em`).
 
         Returns the events (empty partitions re-initialised), also recorded by ``fit_em``.
         For the softmax gate the hard labels are smoothed (0.9 one-hot + 0.1 uniform) so the
         initial gate weights stay finite.
         """
-        x, t, _ = self._check_fit_data(x, t, None)
+        comm = Collective(process_group)
+        x, t, _ = self._check_fit_data(x, t, None, comm)
+        return self._initialize(x, t, method, generator, reg_covar, newton_steps, comm)
+
+    @torch.no_grad()
+    def _initialize(self, x: torch.Tensor, t: torch.Tensor, method: str,
+                    generator: torch.Generator | None, reg_covar: float, newton_steps: int,
+                    comm: Collective) -> list[str]:
         if method not in INIT_METHODS:
             raise ValueError(f"init: expected one of {INIT_METHODS} or None, got {method!r}")
         k = self.n_experts
         if method == "sections":
-            labels = section_labels(x, k)
+            labels = section_labels(x, k, comm)
         elif method == "kmeans":
-            labels = kmeans_labels(torch.cat([x, t], 1), k, generator)
+            labels = kmeans_labels(torch.cat([x, t], 1), k, generator, comm=comm)
         else:
-            labels = random_labels(torch.cat([x, t], 1), k, generator)
-        resp = torch.nn.functional.one_hot(labels, k).to(x.dtype)
+            labels = random_labels(torch.cat([x, t], 1), k, generator, comm)
+        resp = torch.nn.functional.one_hot(labels, k).to(x.dtype).T       # (K, N)
         if self.gate_type == "softmax":
             resp = 0.9 * resp + 0.1 / k
         hold = self.fixed_variance is not None
-        u = torch.cat([self.features(x), t], 1)
-        nk = self._m_step(x, resp.T, joint_outer(u), reg_covar, hold, newton_steps)
+        outer = joint_outer(torch.cat([self.features(x), t], 1))
+        nk = self._m_step(comm.sum1(resp @ outer), x, resp, reg_covar, hold, newton_steps, comm)
         point_ll = self._terms(x, t).cond()
-        bad = self._reinit_collapsed(x, t, nk, point_ll, self._min_count(), reg_covar, hold)
+        bad = self._reinit_collapsed(x, outer, nk, point_ll, self._min_count(), reg_covar, hold,
+                                     comm)
         return [f"init: empty component(s) {bad} re-initialised"] if bad else []
 
     def _min_count(self) -> float:
@@ -528,36 +584,58 @@ class MixtureOfExperts(nn.Module):
         mean = mixed.mul_(data.phit).sum(1).div_(gate_sum).T
         return (log_sum if self.gate_type == "gaussian" else cond), cond, resp, mean
 
-    @staticmethod
-    def _rmse(terms: _Terms, t_true: torch.Tensor) -> float:
-        """Eq. 5.3 over all outputs."""
-        return float((terms.mean().detach() - t_true).square().mean().sqrt())
+    def _e_stats(self, data: _EMData, t_true: torch.Tensor, comm: Collective
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[float]]:
+        """E-step and its sufficient statistics, summed over the ranks in one all-reduce.
+
+        Returns the moments ``resp @ outer`` (K, P(P+1)/2), this rank's objective per point
+        (N,) and responsibilities (K, N), and the means over the union of the shards of the
+        objective, of ``log p(t|x)`` and the RMSE (eq. 5.3) against ``t_true`` (N, O).
+        """
+        ll, cond, resp, pred = self._e_step(data)
+        sums = torch.stack([ll.sum(), cond.sum(), (pred - t_true).square().sum(),
+                            ll.new_tensor(float(ll.shape[0]))])
+        packed, sums = comm.sum(resp @ data.outer, sums)
+        n = float(sums[3])
+        metrics = [float(sums[0]) / n, float(sums[1]) / n,
+                   math.sqrt(float(sums[2]) / (n * t_true.shape[1]))]
+        return packed, ll, resp, metrics
+
+    def _broadcast_parameters(self, comm: Collective) -> None:
+        """Rank 0's parameters and buffers on every rank (a fit that starts from the current
+        parameters must start from the same ones everywhere)."""
+        for tensor in [*self.parameters(), *self.buffers()]:
+            comm.broadcast_(tensor.data)
 
     @torch.no_grad()
-    def em_step(self, x, t, reg_covar: float = 1e-6, newton_steps: int = 10) -> float:
+    def em_step(self, x, t, reg_covar: float = 1e-6, newton_steps: int = 10,
+                process_group=None) -> float:
         """One EM iteration (E-step eq. 2.29, then the M-step of ``fit_em``).
 
-        ``x`` (N, D), ``t`` (N, O). Returns the mean objective log-likelihood per point at the
-        parameters *before* the update (joint for the Gaussian gate, conditional for softmax).
-        A collapsed component is re-initialised with a ``RuntimeWarning``.
+        ``x`` (N, D), ``t`` (N, O); with ``process_group``, this rank's shard (see
+        :meth:`fit_em`; every rank takes the same M-step). Returns the mean objective
+        log-likelihood per point at the parameters *before* the update (joint for the Gaussian
+        gate, conditional for softmax), over the union of the shards. A collapsed component is
+        re-initialised with a ``RuntimeWarning``.
         """
-        x, t, _ = self._check_fit_data(x, t, None)
+        comm = Collective(process_group)
+        x, t, _ = self._check_fit_data(x, t, None, comm)
+        reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
         data = _EMData(self, x, t)
-        ll, _, resp, _ = self._e_step(data)
+        packed, ll, resp, metrics = self._e_stats(data, t, comm)
         hold = self.fixed_variance is not None
-        nk = self._m_step(x, resp, data.outer,
-                          check_positive(reg_covar, "reg_covar", allow_zero=True), hold,
-                          newton_steps)
-        bad = self._reinit_collapsed(x, t, nk, ll, self._min_count(), reg_covar, hold)
+        nk = self._m_step(packed, x, resp, reg_covar, hold, newton_steps, comm)
+        bad = self._reinit_collapsed(x, data.outer, nk, ll, self._min_count(), reg_covar, hold,
+                                     comm)
         if bad:
             warnings.warn(f"em_step: component(s) {bad} collapsed, re-initialised", RuntimeWarning)
-        return float(ll.mean())
+        return metrics[0]
 
     @torch.no_grad()
     def fit_em(self, x, t, n_iter: int = 100, tol: float = 1e-6, init: str | None = "kmeans",
                generator: torch.Generator | None = None, reg_covar: float = 1e-6,
                fixed_variance: float | None = None, newton_steps: int = 10,
-               t_true=None) -> FitHistory:
+               t_true=None, process_group=None) -> FitHistory:
         """Fit by expectation–maximisation (Xu, Jordan & Hinton 1994; seed §2.3).
 
         E-step: responsibilities (eq. 2.29). M-step: Gaussian gate in closed form (weighted
@@ -566,6 +644,18 @@ class MixtureOfExperts(nn.Module):
         by ``newton_steps`` damped Newton/IRLS steps with backtracking (generalised EM). Every
         iteration is guaranteed not to decrease the objective, except where a collapsed
         component is re-initialised (recorded in ``events``).
+
+        Distributed: with ``process_group`` (an initialised ``torch.distributed`` group, e.g.
+        ``torch.distributed.group.WORLD``), call it on every rank with that rank's shard of the
+        data; the fit is that of the union of the shards (in rank order). Each iteration sums
+        the E-step's sufficient statistics (the moments ``sum_n resp_jn u_n u_n^T`` of the joint
+        features, the log-likelihood and squared-error sums) over the ranks in one all-reduce,
+        and every rank takes the same M-step (the softmax gate's Newton steps all-reduce their
+        gradient and Hessian). The initialisers are computed on the union as well (global
+        moments, and random draws made alike on every rank from the same ``generator`` seed), so
+        the parameters equal the single-process fit of the concatenated data up to round-off.
+        A shard that fails its checks (wrong shape, NaN) raises
+        :class:`~torchmi.errors.RankError` on every rank, naming the failed rank.
 
         Args:
             x: inputs (N, D), N >= n_experts. t: targets (N, O).
@@ -580,6 +670,7 @@ class MixtureOfExperts(nn.Module):
             newton_steps: Newton steps per M-step of the softmax gate.
             t_true: values (N, O) the RMSE (eq. 5.3) is measured against (default ``t``), e.g.
                 the noise-free function.
+            process_group: see above; None (default) fits in this process alone.
 
         Returns:
             :class:`~torchmi.FitHistory` (``method="em"``): ``loglik`` the mean objective
@@ -587,31 +678,31 @@ class MixtureOfExperts(nn.Module):
             iteration, ``cond_loglik``, ``rmse``, cumulative ``seconds``, ``events``.
         """
         start = time.perf_counter()
-        x, t, t_true = self._check_fit_data(x, t, t_true)
+        comm = Collective(process_group)
+        x, t, t_true = self._check_fit_data(x, t, t_true, comm)
         n_iter = check_int(n_iter, "n_iter")
         tol = check_positive(tol, "tol", allow_zero=True)
         reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
         check_int(newton_steps, "newton_steps", minimum=0)
         hist = FitHistory(method="em")
         if init is not None:
-            hist.events += self.initialize(x, t, init, generator, reg_covar, newton_steps)
+            hist.events += self._initialize(x, t, init, generator, reg_covar, newton_steps, comm)
+        else:
+            self._broadcast_parameters(comm)
         if fixed_variance is not None:  # after init: the experts' least squares ignore the noise
             self._set_noise_variance(check_positive(fixed_variance, "fixed_variance"))
         hold = self.fixed_variance is not None or fixed_variance is not None
         min_count = self._min_count()
         data = _EMData(self, x, t)
-        ll, _, resp, _ = self._e_step(data)
-        prev = float(ll.mean())
+        packed, ll, resp, (prev, _, _) = self._e_stats(data, t_true, comm)
         for it in range(1, n_iter + 1):
-            nk = self._m_step(x, resp, data.outer, reg_covar, hold, newton_steps)
-            bad = self._reinit_collapsed(x, t, nk, ll, min_count, reg_covar, hold)
+            nk = self._m_step(packed, x, resp, reg_covar, hold, newton_steps, comm)
+            bad = self._reinit_collapsed(x, data.outer, nk, ll, min_count, reg_covar, hold, comm)
             if bad:
                 hist.events.append(f"iter {it}: component(s) {bad} collapsed "
                                    f"(responsibility mass < {min_count:g}), re-initialised")
-            ll, cond, resp, pred = self._e_step(data)
-            cur = float(ll.mean())
-            hist.record(loglik=cur, cond_loglik=float(cond.mean()),
-                        rmse=float((pred - t_true).square().mean().sqrt()),
+            packed, ll, resp, (cur, cond, rmse) = self._e_stats(data, t_true, comm)
+            hist.record(loglik=cur, cond_loglik=cond, rmse=rmse,
                         seconds=time.perf_counter() - start)
             if abs(cur - prev) < tol and not bad:
                 hist.converged = True
@@ -623,7 +714,7 @@ class MixtureOfExperts(nn.Module):
     def fit_gradient(self, x, t, n_iter: int = 500, lr: float | None = None,
                      optimizer: str = "adam", objective: str | None = None,
                      init: str | None = None, generator: torch.Generator | None = None,
-                     t_true=None) -> FitHistory:
+                     t_true=None, process_group=None) -> FitHistory:
         """Maximise the log-likelihood with ``torch.optim`` through the unconstrained parameters.
 
         Priors enter through a log-softmax, covariances through Cholesky factors with
@@ -639,6 +730,10 @@ class MixtureOfExperts(nn.Module):
             init: as in :meth:`fit_em`; None (default) starts from the current parameters.
             generator: randomness of the initialiser.
             t_true: values the RMSE (eq. 5.3) is measured against (default ``t``).
+            process_group: a ``torch.distributed`` group: ``x``, ``t`` are this rank's shard;
+                each evaluation sums the gradient of ``sum_n ll_n / N`` (N: the union's size)
+                over the ranks in one all-reduce, so every rank takes the full-batch step of the
+                union (as :meth:`fit_em`).
 
         Returns:
             :class:`~torchmi.FitHistory` (``method`` = the optimiser): ``loglik`` the objective,
@@ -646,7 +741,8 @@ class MixtureOfExperts(nn.Module):
             ``seconds``.
         """
         start = time.perf_counter()
-        x, t, t_true = self._check_fit_data(x, t, t_true)
+        comm = Collective(process_group)
+        x, t, t_true = self._check_fit_data(x, t, t_true, comm)
         n_iter = check_int(n_iter, "n_iter")
         if optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer: expected 'adam' or 'lbfgs', got {optimizer!r}")
@@ -659,23 +755,36 @@ class MixtureOfExperts(nn.Module):
                             "lr")
         hist = FitHistory(method=optimizer)
         if init is not None:
-            hist.events += self.initialize(x, t, init, generator)
+            hist.events += self._initialize(x, t, init, generator, 1e-6, 10, comm)
+        else:
+            self._broadcast_parameters(comm)
+        n = float(comm.sizes(x.shape[0], x.device).sum())
         params = [p for p in self.parameters() if p.requires_grad]
         opt = (torch.optim.Adam(params, lr=lr) if optimizer == "adam" else
                torch.optim.LBFGS(params, lr=lr, max_iter=1, max_eval=25, history_size=20,
                                  line_search_fn="strong_wolfe"))
         pending: list[float] = []   # metrics of the parameters the next closure call sees
 
+        def sums(terms: _Terms) -> tuple[torch.Tensor, torch.Tensor]:
+            """The objective (N,) and the sums of objective, log p(t|x), squared error."""
+            ll, cond = self._objective(terms, objective)
+            sse = (terms.mean() - t_true).square().sum()
+            return ll, torch.stack([ll.sum(), cond.sum(), sse]).detach()
+
+        def metrics(total: torch.Tensor) -> list[float]:
+            return [float(total[0]) / n, float(total[1]) / n,
+                    math.sqrt(float(total[2]) / (n * t_true.shape[1]))]
+
         def closure() -> torch.Tensor:
             opt.zero_grad()
-            terms = self._terms(x, t)
-            ll, cond = self._objective(terms, objective)
-            loss = -ll.mean()
-            loss.backward()
+            ll, local = sums(self._terms(x, t))
+            (-ll.sum() / n).backward()
+            *grads, total = comm.sum(*[p.grad for p in params], local)
+            for p, g in zip(params, grads, strict=True):
+                p.grad.copy_(g)
             if not pending:  # the first evaluation of a step sees the previous step's result
-                pending.extend([-float(loss.detach()), float(cond.detach().mean()),
-                                self._rmse(terms, t_true)])
-            return loss
+                pending.extend(metrics(total))
+            return -total[0] / n
 
         step_seconds: list[float] = []
         for _ in range(n_iter):
@@ -685,10 +794,8 @@ class MixtureOfExperts(nn.Module):
                 self._record_gradient(hist, pending, step_seconds[-1])
             step_seconds.append(time.perf_counter() - start)
         with torch.no_grad():
-            terms = self._terms(x, t)
-            ll, cond = self._objective(terms, objective)
-            self._record_gradient(hist, [float(ll.mean()), float(cond.mean()),
-                                         self._rmse(terms, t_true)], step_seconds[-1])
+            self._record_gradient(hist, metrics(comm.sum1(sums(self._terms(x, t))[1])),
+                                  step_seconds[-1])
         return hist
 
     @staticmethod

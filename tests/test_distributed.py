@@ -1,0 +1,120 @@
+"""Distributed fits on two CPU processes (gloo): the union of the shards equals one process.
+
+One spawn runs every case (starting processes dominates the cost); each case fits the same
+model on rank-ordered shards of one data set, and rank 0 saves what the test compares with the
+single-process fit of the concatenated data.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+import torchmi as tm
+from torchmi._distributed import Collective
+from torchmi.errors import RankError
+
+F64 = torch.float64
+SPLIT = 230  # unequal shards: rank 0 holds points [0, 230), rank 1 the rest of 400
+
+CASES = {
+    # name: (model kwargs, fit method, fit kwargs)
+    "gaussian_kmeans": (dict(gate="gaussian"), "em", dict(n_iter=25, init="kmeans")),
+    "gaussian_sections": (dict(gate="gaussian", gate_covariance="diag"), "em",
+                          dict(n_iter=25, init="sections")),
+    "gaussian_random": (dict(gate="gaussian", expert_covariance="spherical"), "em",
+                        dict(n_iter=25, init="random")),
+    "softmax_kmeans": (dict(gate="softmax"), "em", dict(n_iter=10, init="kmeans")),
+    "gradient_adam": (dict(gate="gaussian"), "gradient",
+                      dict(n_iter=40, init="sections", lr=2e-2)),
+    "gradient_lbfgs_softmax": (dict(gate="softmax"), "gradient",
+                               dict(n_iter=8, init="kmeans", optimizer="lbfgs")),
+}
+
+
+def data(n: int = 400) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(n, 2, generator=g, dtype=F64) * 4 - 2
+    t = torch.stack([torch.sin(2 * x[:, 0]) + x[:, 1], torch.cos(x[:, 1]) * x[:, 0]], 1)
+    return x, t + 0.1 * torch.randn(n, 2, generator=g, dtype=F64)
+
+
+def fit(name: str, x: torch.Tensor, t: torch.Tensor, group=None) -> tuple[dict, list]:
+    kwargs, method, fit_kwargs = CASES[name]
+    model = tm.MixtureOfExperts(2, 2, 4, **kwargs).double()
+    g = torch.Generator().manual_seed(3)
+    fn = model.fit_em if method == "em" else model.fit_gradient
+    hist = fn(x, t, generator=g, process_group=group, **fit_kwargs)
+    return model.state_dict(), hist.loglik
+
+
+def _worker(rank: int, store: str, out: str) -> None:
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    try:
+        x, t = data()
+        part = slice(0, SPLIT) if rank == 0 else slice(SPLIT, None)
+        results = {name: fit(name, x[part], t[part], dist.group.WORLD) for name in CASES}
+        # every rank holds the same model
+        ref = torch.cat([v.flatten() for v in results["softmax_kmeans"][0].values()])
+        assert torch.equal(Collective(dist.group.WORLD).max(ref), ref)
+        # a bad shard (NaN on rank 1) stops both ranks with an error naming rank 1
+        bad = t[part].clone()
+        if rank == 1:
+            bad[3, 0] = float("nan")
+        try:
+            tm.MixtureOfExperts(2, 2, 4).double().fit_em(x[part], bad, n_iter=2,
+                                                        process_group=dist.group.WORLD)
+            results["error"] = None
+        except RankError as exc:
+            results["error"] = (str(exc), exc.failures)
+        torch.save(results, f"{out}.{rank}")
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.fixture(scope="module")
+def two_process_results(tmp_path_factory) -> list[dict]:
+    tmp = tmp_path_factory.mktemp("dist")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    mp.spawn(_worker, args=(str(tmp / "store"), str(tmp / "out")), nprocs=2, join=True)
+    return [torch.load(Path(f"{tmp / 'out'}.{r}"), weights_only=False) for r in range(2)]
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_two_processes_equal_one(two_process_results, name):
+    x, t = data()
+    state, loglik = fit(name, x, t)
+    for rank in range(2):
+        d_state, d_loglik = two_process_results[rank][name]
+        for key, value in state.items():
+            if key == "gate_weight":  # softmax logits are defined up to a shift over experts
+                value, d_value = value - value.mean(0), d_state[key] - d_state[key].mean(0)
+            else:
+                d_value = d_state[key]
+            torch.testing.assert_close(d_value, value, rtol=1e-9, atol=1e-9 * (
+                1 + float(value.abs().max())), msg=f"{name}: {key} on rank {rank}")
+        torch.testing.assert_close(torch.tensor(d_loglik), torch.tensor(loglik), rtol=1e-9,
+                                   atol=0)
+
+
+def test_bad_shard_stops_every_rank_naming_it(two_process_results):
+    for rank in range(2):
+        message, failures = two_process_results[rank]["error"]
+        assert list(failures) == [1]
+        assert "rank 1" in message and "NaN" in message and "t:" in message
+
+
+def test_single_process_collective_is_identity():
+    c = Collective()
+    v = torch.arange(3.0)
+    assert c.world_size == 1 and torch.equal(c.sum1(v), v) and torch.equal(c.cat(v), v)
+    with pytest.raises(ZeroDivisionError):
+        c.checked(lambda: 1 / 0, "dividing")
+    with pytest.raises(ValueError, match="process_group: torch.distributed is not initialised"):
+        Collective(object())
