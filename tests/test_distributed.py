@@ -1,13 +1,16 @@
 """Distributed fits on two CPU processes (gloo): the union of the shards equals one process.
 
 One spawn runs every case (starting processes dominates the cost); each case fits the same
-model on rank-ordered shards of one data set, and rank 0 saves what the test compares with the
-single-process fit of the concatenated data.
+model on rank-ordered shards of one data set, and every rank saves what the test compares with
+the single-process fit of the concatenated data. The Lightning cases run ``MoERun`` under
+Lightning's DDP strategy in the same two processes (``RANK``/``LOCAL_RANK``/``WORLD_SIZE`` set,
+as torchrun does), on :class:`SineData`'s per-rank shards.
 """
 
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -53,9 +56,31 @@ def fit(name: str, x: torch.Tensor, t: torch.Tensor, group=None) -> tuple[dict, 
     return model.state_dict(), hist.loglik
 
 
-def _worker(rank: int, store: str, out: str) -> None:
+LIGHTNING_CASES = {"lightning_em": ("em", 12), "lightning_adam": ("gradient", 25)}
+
+
+def lightning_fit(name: str, devices: int) -> dict:
+    import lightning as L
+
+    from torchmi.training import MoERun, SineData
+
+    method, steps = LIGHTNING_CASES[name]
+    run = MoERun(tm.MixtureOfExperts(1, 1, 3), method=method, init="sections", lr=2e-2)
+    data = SineData(n=301, steps_per_epoch=steps)  # 301: unequal shards (150 + 151)
+    trainer = L.Trainer(accelerator="cpu", devices=devices,
+                        strategy="ddp" if devices > 1 else "auto", precision="64-true",
+                        max_steps=steps, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False,
+                        limit_val_batches=0, deterministic=True)
+    trainer.fit(run, datamodule=data)
+    return run.model.state_dict()
+
+
+def _worker(rank: int, port: int, out: str) -> None:
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      LOCAL_RANK=str(rank), WORLD_SIZE="2", NODE_RANK="0")
+    dist.init_process_group("gloo", rank=rank, world_size=2)
     try:
         x, t = data()
         part = slice(0, SPLIT) if rank == 0 else slice(SPLIT, None)
@@ -73,6 +98,8 @@ def _worker(rank: int, store: str, out: str) -> None:
             results["error"] = None
         except RankError as exc:
             results["error"] = (str(exc), exc.failures)
+        for name in LIGHTNING_CASES:
+            results[name] = (lightning_fit(name, 2), [])
         torch.save(results, f"{out}.{rank}")
     finally:
         dist.destroy_process_group()
@@ -81,23 +108,35 @@ def _worker(rank: int, store: str, out: str) -> None:
 @pytest.fixture(scope="module")
 def two_process_results(tmp_path_factory) -> list[dict]:
     tmp = tmp_path_factory.mktemp("dist")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    mp.spawn(_worker, args=(str(tmp / "store"), str(tmp / "out")), nprocs=2, join=True)
+    with socket.socket() as sock:  # a free port for the rendezvous
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    mp.spawn(_worker, args=(port, str(tmp / "out")), nprocs=2, join=True)
     return [torch.load(Path(f"{tmp / 'out'}.{r}"), weights_only=False) for r in range(2)]
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", [*CASES, *LIGHTNING_CASES])
 def test_two_processes_equal_one(two_process_results, name):
-    x, t = data()
-    state, loglik = fit(name, x, t)
+    if name in LIGHTNING_CASES:
+        state, loglik = lightning_fit(name, 1), []
+    else:
+        x, t = data()
+        state, loglik = fit(name, x, t)
     for rank in range(2):
         d_state, d_loglik = two_process_results[rank][name]
         for key, value in state.items():
-            if key == "gate_weight":  # softmax logits are defined up to a shift over experts
-                value, d_value = value - value.mean(0), d_state[key] - d_state[key].mean(0)
-            else:
-                d_value = d_state[key]
-            torch.testing.assert_close(d_value, value, rtol=1e-9, atol=1e-9 * (
+            if key == "gate_weight":
+                # softmax logits are defined up to a shift over experts, and a gate that turns
+                # into hard boundaries (weights in the hundreds) is ill-conditioned in its
+                # parameters, not in its probabilities: compare those to 1e-9
+                gate = tm.MixtureOfExperts(2, 2, 4, gate="softmax").double()
+                probs = [gate.load_state_dict(st) or gate.gate(data()[0]) for st in
+                         (state, d_state)]
+                torch.testing.assert_close(probs[1], probs[0], rtol=0, atol=1e-9)
+                shift = [w - w.mean(0) for w in (value, d_state[key])]
+                assert float((shift[1] - shift[0]).norm() / shift[0].norm()) < 1e-8
+                continue
+            torch.testing.assert_close(d_state[key], value, rtol=1e-9, atol=1e-9 * (
                 1 + float(value.abs().max())), msg=f"{name}: {key} on rank {rank}")
         torch.testing.assert_close(torch.tensor(d_loglik), torch.tensor(loglik), rtol=1e-9,
                                    atol=0)

@@ -62,6 +62,10 @@ def quiet_lightning() -> None:
     warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
     warnings.filterwarnings("ignore", message=r".*is smaller than the logging interval.*")
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    # the one-item iterable datasets serve every rank every step (on purpose, see training.data)
+    warnings.filterwarnings("ignore", message=r".*`IterableDataset` has `__len__` defined.*")
+    # MoERun logs metrics already summed over the ranks' shards
+    warnings.filterwarnings("ignore", message=r".*sync_dist=True.*")
 
 
 def default_loggers(save_dir: Path, name: str) -> list[Logger]:

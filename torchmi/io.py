@@ -209,8 +209,11 @@ def load(path: str | os.PathLike, map_location: Any = "cpu") -> nn.Module:
                               f"torchmi class (one of {sorted(_saveable_classes())})")
     prefix = str(record.get("prefix", ""))
     state = {k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+    dtypes = {v.dtype for v in state.values() if torch.is_tensor(v) and v.is_floating_point()}
     try:
         module = cls(**record["config"])
+        if len(dtypes) == 1:  # a float64 run loads as float64 (not rounded to the default dtype)
+            module = module.to(dtypes.pop())
         module.load_state_dict(state, strict=True)
     except (TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"path: {str(path)!r} does not rebuild a {name} from its config and "

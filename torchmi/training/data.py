@@ -2,7 +2,9 @@
 
 Every dataset here is small and lives in memory; a batch is the whole split (EM, closed-form
 fits and rollouts over all throws are full-batch), as a tuple or dict of tensors that Lightning
-moves to the module's device.
+moves to the module's device. Under a multi-process strategy (DDP) every rank is served every
+batch (no distributed sampler splits the steps); :class:`SineData` serves each rank its own
+shard of the points instead, and :class:`NpyData` streams each rank's shard of ``.npy`` files.
 """
 
 from __future__ import annotations
@@ -12,14 +14,19 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, IterableDataset
+
+from .._distributed import Collective, world_group
 
 __all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData",
            "batch_throws", "throws_batch"]
 
 
-class _Whole(Dataset):
-    """The whole split as one item, served ``repeat`` times (one batch = one full-batch step)."""
+class _Whole(IterableDataset):
+    """The whole split as one item, served ``repeat`` times (one batch = one full-batch step).
+
+    Iterable, so that Lightning never puts a distributed sampler in front of it: under DDP
+    every rank takes every step (a run that shards its data serves each rank its shard)."""
 
     def __init__(self, item, repeat: int = 1) -> None:
         self.item, self.repeat = item, repeat
@@ -27,8 +34,16 @@ class _Whole(Dataset):
     def __len__(self) -> int:
         return self.repeat
 
-    def __getitem__(self, index: int):
-        return self.item
+    def __iter__(self):
+        return (self.item for _ in range(self.repeat))
+
+
+def shard_rows(n: int) -> slice:
+    """This process's contiguous block of ``n`` rows under ``torch.distributed`` (rank ``r`` of
+    ``R`` gets rows ``[r n // R, (r + 1) n // R)``, so the shards in rank order are the data);
+    all rows in a single process."""
+    comm = Collective(world_group())
+    return slice(comm.rank * n // comm.world_size, (comm.rank + 1) * n // comm.world_size)
 
 
 def _loader(item, repeat: int = 1) -> DataLoader:
@@ -40,7 +55,9 @@ class SineData(L.LightningDataModule):
 
     Drawn by :func:`torchmi.moe.datasets.sine_data`. Batches are ``(x, t, t_true)``, each
     (N, 1): inputs, noisy targets and the noise-free ``sin(x)`` (the RMSE of eq. 5.3 is measured
-    against it). The validation/test split is drawn independently with the same size.
+    against it). The validation/test split is drawn independently with the same size. Under
+    DDP each rank gets its block of the points (:func:`shard_rows`), and :class:`MoERun` sums
+    the fit's statistics over the ranks.
 
     Args:
         n: points per split. noise: standard deviation of the additive Gaussian noise.
@@ -61,7 +78,8 @@ class SineData(L.LightningDataModule):
         from ..moe.datasets import sine_data
 
         g = torch.Generator().manual_seed(self.seed * 1000 + index)
-        return sine_data(self.n, self.noise, generator=g)
+        rows = shard_rows(self.n)
+        return tuple(v[rows] for v in sine_data(self.n, self.noise, generator=g))
 
     def train_dataloader(self) -> DataLoader:
         return _loader(self._split(0), self.steps_per_epoch)

@@ -25,6 +25,7 @@ from lightning.fabric.utilities.cloud_io import get_filesystem
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from torch import nn
 
+from .._distributed import Collective, world_group
 from ..dmp import DMP
 from ..io import atomic_save, model_record
 from ..moe import MixtureOfExperts
@@ -101,6 +102,13 @@ class MoERun(_Run):
     against ``t_true`` when the batch carries it) after the update, and the same under ``val/``
     and ``test/``.
 
+    Under DDP (``--trainer.strategy ddp --trainer.devices R``) each rank's batch is its shard
+    of the data (:class:`SineData`, :class:`NpyData`): an EM step sums the E-step statistics
+    over the ranks (``process_group`` of :meth:`~torchmi.MixtureOfExperts.fit_em`), a gradient
+    step's loss is scaled so that DDP's averaged gradient is the full-batch one, the
+    initialiser runs on the union of the shards, and the logged metrics are those of the union.
+    Every rank ends with the same model, equal to the single-process run's up to round-off.
+
     Args:
         model: the mixture to train.
         method: ``"em"`` or ``"gradient"``.
@@ -133,40 +141,50 @@ class MoERun(_Run):
         return self.model.predict(x)
 
     def _objective(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The objective per point (N,): joint for the Gaussian gate, else conditional."""
         if self.model.gate_type == "gaussian":
-            return self.model.joint_log_prob(x, t).mean()
-        return self.model.log_prob(x, t).mean()
+            return self.model.joint_log_prob(x, t)
+        return self.model.log_prob(x, t)
 
     @torch.no_grad()
     def _log_metrics(self, stage: str, batch) -> None:
         x, t = batch[0], batch[1]
         t_true = batch[2] if len(batch) > 2 else t
-        metrics = {
-            "loglik": self._objective(x, t),
-            "cond_loglik": self.model.log_prob(x, t).mean(),
-            "rmse": (self.model.predict(x) - t_true).square().mean().sqrt(),
-        }
+        sums = torch.stack([self._objective(x, t).sum(), self.model.log_prob(x, t).sum(),
+                            (self.model.predict(x) - t_true).square().sum(),
+                            x.new_tensor(float(x.shape[0]))])
+        total = Collective(world_group()).sum1(sums)   # the union of the ranks' shards
+        n = total[3]
+        metrics = {"loglik": total[0] / n, "cond_loglik": total[1] / n,
+                   "rmse": (total[2] / (n * t.shape[1])).sqrt()}
         on_step = stage == "train"
         self.log_dict({f"{stage}/{k}": v for k, v in metrics.items()}, on_step=on_step,
                       on_epoch=not on_step, prog_bar=True, batch_size=x.shape[0])
 
     def training_step(self, batch, batch_idx: int) -> torch.Tensor | None:
         x, t = batch[0], batch[1]
+        group = world_group()
         if self._needs_init:
             self.model.initialize(x, t, self.init, self._generator(self.seed, x.device),
-                                  self.reg_covar)
+                                  self.reg_covar, process_group=group)
             self._needs_init = False
         if self.method == "em":
-            loss = -torch.tensor(self.model.em_step(x, t, reg_covar=self.reg_covar))
+            loss = -torch.tensor(self.model.em_step(x, t, reg_covar=self.reg_covar,
+                                                    process_group=group))
             self._count_step()
+            step_loss = None
         else:
-            loss = -self._objective(x, t)
+            comm = Collective(group)
+            ll = self._objective(x, t)
+            total, n = comm.sum1(torch.stack([ll.sum().detach(), ll.new_tensor(x.shape[0])]))
+            loss = -total / n
+            # DDP averages the ranks' gradients: this rank's share of the union's mean, times R
+            step_loss = -ll.sum() * (comm.world_size / n)
         # train/loss: the negative objective at the parameters before this step's update
         self.log("train/loss", loss.detach(), on_step=True, on_epoch=False, batch_size=x.shape[0])
         if self.method == "em":
             self._log_metrics("train", batch)
-            return None
-        return loss
+        return step_loss
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         if self.method == "gradient":
