@@ -13,6 +13,7 @@ import os
 import socket
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
@@ -37,6 +38,8 @@ CASES = {
                       dict(n_iter=40, init="sections", lr=2e-2)),
     "gradient_lbfgs_softmax": (dict(gate="softmax"), "gradient",
                                dict(n_iter=8, init="kmeans", optimizer="lbfgs")),
+    # each rank streams its block of .npy files; reference: in-memory EM from the same start
+    "stream_exact": (dict(gate="gaussian"), "stream", dict(n_iter=20, tol=0, init=None)),
 }
 
 
@@ -47,10 +50,20 @@ def data(n: int = 400) -> tuple[torch.Tensor, torch.Tensor]:
     return x, t + 0.1 * torch.randn(n, 2, generator=g, dtype=F64)
 
 
-def fit(name: str, x: torch.Tensor, t: torch.Tensor, group=None) -> tuple[dict, list]:
+def fit(name: str, x: torch.Tensor, t: torch.Tensor, group=None, folder: str = ""
+        ) -> tuple[dict, list]:
     kwargs, method, fit_kwargs = CASES[name]
     model = tm.MixtureOfExperts(2, 2, 4, **kwargs).double()
     g = torch.Generator().manual_seed(3)
+    if method == "stream":
+        full_x, full_t = data()
+        model.initialize(full_x, full_t, "kmeans", generator=g)   # the same start everywhere
+        if group is None:
+            return model.state_dict(), model.fit_em(full_x, full_t, **fit_kwargs).loglik
+        chunks = tm.NpyChunks(f"{folder}/x.npy", f"{folder}/t.npy", chunk_size=60, dtype=F64,
+                              process_group=group)
+        return model.state_dict(), model.fit_em_stream(chunks, process_group=group,
+                                                       **fit_kwargs).loglik
     fn = model.fit_em if method == "em" else model.fit_gradient
     hist = fn(x, t, generator=g, process_group=group, **fit_kwargs)
     return model.state_dict(), hist.loglik
@@ -76,7 +89,7 @@ def lightning_fit(name: str, devices: int) -> dict:
     return run.model.state_dict()
 
 
-def _worker(rank: int, port: int, out: str) -> None:
+def _worker(rank: int, port: int, out: str, folder: str) -> None:
     torch.set_num_threads(1)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       LOCAL_RANK=str(rank), WORLD_SIZE="2", NODE_RANK="0")
@@ -84,7 +97,8 @@ def _worker(rank: int, port: int, out: str) -> None:
     try:
         x, t = data()
         part = slice(0, SPLIT) if rank == 0 else slice(SPLIT, None)
-        results = {name: fit(name, x[part], t[part], dist.group.WORLD) for name in CASES}
+        results = {name: fit(name, x[part], t[part], dist.group.WORLD, folder)
+                   for name in CASES}
         # every rank holds the same model
         ref = torch.cat([v.flatten() for v in results["softmax_kmeans"][0].values()])
         assert torch.equal(Collective(dist.group.WORLD).max(ref), ref)
@@ -98,6 +112,15 @@ def _worker(rank: int, port: int, out: str) -> None:
             results["error"] = None
         except RankError as exc:
             results["error"] = (str(exc), exc.failures)
+        # a NaN in rank 1's block of a streamed file: every rank stops, naming rank 1 and the file
+        try:
+            chunks = tm.NpyChunks(f"{folder}/x.npy", f"{folder}/bad_t.npy", chunk_size=60,
+                                  dtype=F64, process_group=dist.group.WORLD)
+            tm.MixtureOfExperts(2, 2, 4).double().fit_em_stream(chunks, n_iter=2, init=None,
+                                                                process_group=dist.group.WORLD)
+            results["stream_error"] = None
+        except RankError as exc:
+            results["stream_error"] = (str(exc), exc.failures)
         for name in LIGHTNING_CASES:
             results[name] = (lightning_fit(name, 2), [])
         torch.save(results, f"{out}.{rank}")
@@ -111,7 +134,11 @@ def two_process_results(tmp_path_factory) -> list[dict]:
     with socket.socket() as sock:  # a free port for the rendezvous
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    mp.spawn(_worker, args=(port, str(tmp / "out")), nprocs=2, join=True)
+    x, t = data()
+    tm.save_npy_chunks(x, t, tmp)
+    t[300, 1] = float("nan")                                   # row 300: rank 1's block
+    np.save(tmp / "bad_t.npy", t.numpy())
+    mp.spawn(_worker, args=(port, str(tmp / "out"), str(tmp)), nprocs=2, join=True)
     return [torch.load(Path(f"{tmp / 'out'}.{r}"), weights_only=False) for r in range(2)]
 
 
@@ -147,6 +174,14 @@ def test_bad_shard_stops_every_rank_naming_it(two_process_results):
         message, failures = two_process_results[rank]["error"]
         assert list(failures) == [1]
         assert "rank 1" in message and "NaN" in message and "t:" in message
+
+
+def test_bad_streamed_file_stops_every_rank_naming_rank_and_file(two_process_results):
+    for rank in range(2):
+        message, failures = two_process_results[rank]["stream_error"]
+        assert list(failures) == [1]
+        assert "rank 1: NonFiniteError" in message and "bad_t.npy" in message
+        assert "first at row 300" in message
 
 
 def test_single_process_collective_is_identity():

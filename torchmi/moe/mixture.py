@@ -710,6 +710,161 @@ class MixtureOfExperts(nn.Module):
             prev = cur
         return hist
 
+    @torch.no_grad()
+    def fit_em_stream(self, chunks, n_iter: int = 100, tol: float = 1e-6,
+                      init: str | None = "kmeans", generator: torch.Generator | None = None,
+                      reg_covar: float = 1e-6, method: str = "exact", alpha: float = 0.6,
+                      process_group=None) -> FitHistory:
+        """EM over data that does not fit in memory, one chunk at a time (Gaussian gate).
+
+        ``chunks``: a re-iterable of ``(x (n, D), t (n, O))`` pairs, e.g.
+        :class:`~torchmi.moe.NpyChunks` (memory-mapped ``.npy`` files) or a list of tensors.
+
+        - ``method="exact"``: batch EM. Each iteration is one pass that sums the E-step's
+          sufficient statistics ``sum_n resp_jn u_n u_n^T`` over the chunks (and the ranks), then
+          one M-step: the same iterates as :meth:`fit_em` on the concatenated chunks, with one
+          chunk of working memory.
+        - ``method="stepwise"``: stepwise (online) EM (Cappé & Moulines 2009; mini-batch form
+          of Liang & Klein 2009): after each chunk ``c`` (the k-th, from 0), the running
+          per-point statistics ``s <- (1 - g_k) s + g_k s_c`` with ``g_k = (k + 1)^-alpha``,
+          ``0.5 < alpha <= 1``, then an M-step from ``s``. ``n_iter`` counts passes; one pass
+          already gives a fit (its held-out log-likelihood against the exact fit is in the
+          README's scale-out section).
+
+        The Gaussian gate only: its joint model has finite sufficient statistics (the softmax
+        gate's Newton M-step needs every point's responsibilities; fit it with :meth:`fit_em`).
+        ``init`` runs on the first chunk (of every rank: their union); None keeps the current
+        parameters. ``process_group``: as in :meth:`fit_em`, each rank streams its own chunks
+        (:class:`~torchmi.moe.NpyChunks` gives every rank the same number of chunks).
+
+        Returns:
+            :class:`~torchmi.FitHistory` (``method="em"`` or ``"stepwise_em"``): per iteration
+            (pass) the mean joint log-likelihood, ``cond_loglik`` and ``rmse`` (exact: after
+            the update, as :meth:`fit_em`; stepwise: averaged over the pass's chunks, each before
+            its update), cumulative ``seconds``, ``events``.
+        """
+        start = time.perf_counter()
+        if self.gate_type != "gaussian":
+            raise ValueError("gate: fit_em_stream needs gate='gaussian' (the softmax gate's "
+                             "M-step needs every point's responsibilities; use fit_em)")
+        if method not in ("exact", "stepwise"):
+            raise ValueError(f"method: expected 'exact' or 'stepwise', got {method!r}")
+        if not 0.5 < float(alpha) <= 1.0:
+            raise ValueError(f"alpha: expected 0.5 < alpha <= 1 (Cappé & Moulines 2009), "
+                             f"got {alpha!r}")
+        comm = Collective(process_group)
+        n_iter = check_int(n_iter, "n_iter")
+        tol = check_positive(tol, "tol", allow_zero=True)
+        reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
+        hist = FitHistory(method="em" if method == "exact" else "stepwise_em")
+        if init is not None:
+            x0, t0 = comm.checked(lambda: next(iter(chunks)), "reading the first chunk")
+            x0, t0, _ = self._check_fit_data(x0, t0, None, comm)
+            hist.events += self._initialize(x0, t0, init, generator, reg_covar, 0, comm)
+        else:
+            self._broadcast_parameters(comm)
+        hold = self.fixed_variance is not None
+        if method == "stepwise":
+            return self._stepwise_em(chunks, n_iter, alpha, reg_covar, hold, comm, hist, start)
+        packed, sums, worst, outer_sum = self._stream_pass(chunks, comm)
+        prev = float(sums[0] / sums[3])
+        for it in range(1, n_iter + 1):
+            nk = self._m_step(packed, worst[1], None, reg_covar, hold, 0, comm)
+            bad = self._reinit_collapsed(worst[1], outer_sum[None], nk, worst[0],
+                                         self._min_count(), reg_covar, hold, comm)
+            if bad:
+                hist.events.append(f"iter {it}: component(s) {bad} collapsed, re-initialised")
+            packed, sums, worst, outer_sum = self._stream_pass(chunks, comm)
+            cur, n = float(sums[0] / sums[3]), float(sums[3])
+            hist.record(loglik=cur, cond_loglik=float(sums[1]) / n,
+                        rmse=math.sqrt(float(sums[2]) / (n * self.out_dim)),
+                        seconds=time.perf_counter() - start)
+            if abs(cur - prev) < tol and not bad:
+                hist.converged = True
+                break
+            prev = cur
+        return hist
+
+    def _chunk_stats(self, x, t) -> tuple[torch.Tensor, torch.Tensor, _EMData, torch.Tensor,
+                                          torch.Tensor]:
+        """E-step of one chunk: moments (K, P(P+1)/2), sums [objective, log p(t|x), squared
+        error, count] (4,), the chunk's buffers, objective per point and the checked x."""
+        x, t, _ = self._check_shard(x, t, None, True)
+        data = _EMData(self, x, t)
+        ll, cond, resp, pred = self._e_step(data)
+        sums = torch.stack([ll.sum(), cond.sum(), (pred - t).square().sum(),
+                            ll.new_tensor(float(ll.shape[0]))])
+        return resp @ data.outer, sums, data, ll, x
+
+    def _stream_pass(self, chunks, comm: Collective):
+        """One pass of exact streamed EM: the E-step statistics summed over the chunks, then
+        over the ranks (one all-reduce), the K worst-explained points seen (for re-initialising
+        a collapsed component) and this rank's ``sum_n u_n u_n^T``."""
+        def local_pass():
+            packed = sums = outer_sum = worst_ll = worst_x = None
+            for x, t in chunks:
+                p, s, data, ll, x = self._chunk_stats(x, t)
+                packed = p if packed is None else packed.add_(p)
+                sums = s if sums is None else sums.add_(s)
+                o = data.outer.sum(0)
+                outer_sum = o if outer_sum is None else outer_sum.add_(o)
+                low = torch.topk(ll, min(self.n_experts, ll.shape[0]), largest=False)
+                cand_ll = low.values if worst_ll is None else torch.cat([worst_ll, low.values])
+                cand_x = x[low.indices] if worst_x is None else torch.cat([worst_x,
+                                                                            x[low.indices]])
+                keep = torch.topk(cand_ll, min(self.n_experts, cand_ll.shape[0]), largest=False)
+                worst_ll, worst_x = keep.values, cand_x[keep.indices]
+            if packed is None:
+                raise ValueError("chunks: yielded no (x, t) chunk")
+            return packed, sums, (worst_ll, worst_x), outer_sum
+
+        # a chunk that fails (unreadable, NaN) on one rank stops every rank, naming it
+        packed, sums, worst, outer_sum = comm.checked(local_pass, "streaming the chunks")
+        packed, sums = comm.sum(packed, sums)
+        return packed, sums, worst, outer_sum
+
+    def _next_chunk_stats(self, it, comm: Collective
+                          ) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """The next chunk's E-step statistics summed over the ranks (one mini-batch), and how
+        many ranks still had a chunk; a chunk that fails on any rank stops every rank."""
+        def local():
+            item = next(it, None)
+            return None if item is None else self._chunk_stats(*item)[:2]
+
+        got = comm.checked(local, "streaming the chunks")
+        ref = self.expert_weight
+        q = (self.n_features + self.out_dim) * (self.n_features + self.out_dim + 1) // 2
+        p, s = got if got is not None else (ref.new_zeros(self.n_experts, q), ref.new_zeros(4))
+        p, s, live = comm.sum(p, s, ref.new_tensor([float(got is not None)]))
+        return p, s, int(live)
+
+    def _stepwise_em(self, chunks, n_passes: int, alpha: float, reg_covar: float, hold: bool,
+                     comm: Collective, hist: FitHistory, start: float) -> FitHistory:
+        """Stepwise EM (see :meth:`fit_em_stream`): an M-step after every chunk."""
+        running, k = None, 0
+        for _ in range(n_passes):
+            total, it = None, iter(chunks)
+            while True:
+                p, s, live = self._next_chunk_stats(it, comm)
+                if live == 0:
+                    break
+                if live != comm.world_size:
+                    raise ValueError("chunks: the ranks yielded different numbers of chunks "
+                                     "(NpyChunks gives every rank the same number)")
+                gain = (k + 1.0) ** -alpha
+                stats = p / s[3]                       # per-point statistics of the mini-batch
+                running = stats if running is None else running.mul_(1 - gain).add_(gain * stats)
+                self._m_step(running, None, None, reg_covar, hold, 0, comm)
+                total = s if total is None else total + s
+                k += 1
+            if total is None:
+                raise ValueError("chunks: yielded no (x, t) chunk")
+            n = float(total[3])
+            hist.record(loglik=float(total[0]) / n, cond_loglik=float(total[1]) / n,
+                        rmse=math.sqrt(float(total[2]) / (n * self.out_dim)),
+                        seconds=time.perf_counter() - start)
+        return hist
+
     # ------------------------------------------------------------------ gradient descent
     def fit_gradient(self, x, t, n_iter: int = 500, lr: float | None = None,
                      optimizer: str = "adam", objective: str | None = None,
