@@ -103,3 +103,23 @@ def test_stream_argument_errors(tmp_path):
                                                                               (33, 100))]
     got = torch.cat([c[0] for p in parts for c in p])
     torch.testing.assert_close(got, x.to(got.dtype))
+
+
+def test_lightning_chunked_em_on_npy_data_equals_fit_em_stream(files):
+    import lightning as L
+
+    from torchmi.training import MoERun, NpyData
+
+    x, t, (xp, tp) = files
+    run = MoERun(tm.MixtureOfExperts(2, 2, 4), init="sections", chunked=True)
+    data = NpyData(str(xp), str(tp), chunk_size=1500, dtype="float64")
+    trainer = L.Trainer(accelerator="cpu", devices=1, precision="64-true", max_steps=6,
+                        logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False)
+    trainer.fit(run, datamodule=data)
+    assert trainer.global_step == 6 and trainer.current_epoch == 6
+    ref = tm.MixtureOfExperts(2, 2, 4).double()
+    ref.fit_em_stream(tm.NpyChunks(xp, tp, chunk_size=1500, dtype=F64), n_iter=6, tol=0,
+                      init="sections")
+    for key, value in ref.state_dict().items():
+        torch.testing.assert_close(run.model.state_dict()[key], value, rtol=1e-9, atol=1e-12)

@@ -22,6 +22,7 @@ _LAZY = {
     "MentalTrainingRun": "lightning",
     "AtomicCheckpointIO": "lightning",
     "SineData": "data",
+    "NpyData": "data",
     "DemoData": "data",
     "SimulatedThrowsData": "data",
     "RecordedThrowsData": "data",

@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, IterableDataset
 
 from .._distributed import Collective, world_group
 
-__all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData",
+__all__ = ["DemoData", "NpyData", "RecordedThrowsData", "SimulatedThrowsData", "SineData",
            "batch_throws", "throws_batch"]
 
 
@@ -91,6 +91,73 @@ class SineData(L.LightningDataModule):
         return _loader(self._split(2))
 
     predict_dataloader = test_dataloader
+
+
+class _Chunks(IterableDataset):
+    """The chunks of a :class:`~torchmi.moe.NpyChunks` as one pass (one epoch)."""
+
+    def __init__(self, chunks) -> None:
+        self.chunks = chunks
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def __iter__(self):
+        return iter(self.chunks)
+
+
+class NpyData(L.LightningDataModule):
+    """``(x, t)`` streamed from memory-mapped ``.npy`` files in chunks (data larger than memory).
+
+    Each training batch is one chunk ``(x (n, D), t (n, O))`` of :class:`~torchmi.moe.NpyChunks`
+    and an epoch is one pass over the file; under DDP each rank streams its own block of rows
+    (as many chunks on every rank). With ``MoERun(method="em", chunked=True)`` an epoch is one
+    exact EM iteration. ``setup`` reads this rank's rows once and checks them: a bad shard (NaN,
+    unreadable file) stops every rank with :class:`~torchmi.errors.RankError` naming the rank and
+    the file, before any step or checkpoint.
+
+    Args:
+        x_path, t_path: training arrays (N, D) and (N, O).
+        val_x_path, val_t_path: optional held-out arrays (default: no validation).
+        chunk_size: rows per chunk. dtype: ``"float64"`` or ``"float32"`` (default: torch's).
+    """
+
+    def __init__(self, x_path: str, t_path: str, val_x_path: str | None = None,
+                 val_t_path: str | None = None, chunk_size: int = 1 << 16,
+                 dtype: str | None = None) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.paths = (x_path, t_path)
+        self.val_paths = (val_x_path, val_t_path) if val_x_path and val_t_path else None
+        self.chunk_size = chunk_size
+        self.dtype = getattr(torch, dtype) if dtype else None
+        self.train = self.val = None
+
+    def _chunks(self, paths):
+        from ..moe import NpyChunks
+
+        return NpyChunks(*paths, chunk_size=self.chunk_size, dtype=self.dtype,
+                         process_group=world_group())
+
+    def setup(self, stage: str | None = None) -> None:
+        comm = Collective(world_group())
+        for attr, paths in (("train", self.paths), ("val", self.val_paths)):
+            if paths is None or getattr(self, attr) is not None:
+                continue
+
+            def check(paths=paths):
+                chunks = self._chunks(paths)
+                for _ in chunks:   # one read of this rank's rows: NpyChunks checks each chunk
+                    pass
+                return chunks
+
+            setattr(self, attr, comm.checked(check, f"reading {paths[0]}, {paths[1]}"))
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(_Chunks(self.train), batch_size=None)
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(_Chunks(self.val), batch_size=None) if self.val else []
 
 
 _SHAPES = ("min_jerk_sine", "min_jerk", "parabola")

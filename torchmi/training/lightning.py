@@ -117,12 +117,17 @@ class MoERun(_Run):
         seed: seed of the initialiser's generator.
         optimizer: ``"adam"`` or ``"lbfgs"`` (gradient method). lr: its learning rate.
         reg_covar: covariance regularisation of the EM M-step.
+        chunked: EM on streamed chunks (:class:`NpyData`): each batch of an epoch adds its
+            E-step statistics, the epoch's last batch sums them over the ranks and takes the
+            M-step, so one epoch is one exact EM iteration and one step (Gaussian gate; see
+            :meth:`~torchmi.MixtureOfExperts.fit_em_stream`). The initialiser runs on the first
+            chunk (of every rank).
     """
 
     def __init__(self, model: MixtureOfExperts, method: Literal["em", "gradient"] = "em",
                  init: Literal["sections", "kmeans", "random"] | None = "sections", seed: int = 0,
                  optimizer: Literal["adam", "lbfgs"] = "adam", lr: float = 1e-2,
-                 reg_covar: float = 1e-6) -> None:
+                 reg_covar: float = 1e-6, chunked: bool = False) -> None:
         super().__init__(model)
         if method not in ("em", "gradient"):
             raise ValueError(f"method: expected 'em' or 'gradient', got {method!r}")
@@ -130,8 +135,13 @@ class MoERun(_Run):
         self._save_model_hparams()
         self.method, self.init, self.seed = method, init, seed
         self.optimizer_name, self.lr, self.reg_covar = optimizer, lr, reg_covar
+        if chunked and (method != "em" or model.gate_type != "gaussian"):
+            raise ValueError("chunked: streamed EM needs method='em' and a Gaussian gate, got "
+                             f"method={method!r}, gate={model.gate_type!r}")
         self.automatic_optimization = method == "gradient"
+        self.chunked = chunked
         self._needs_init = init is not None
+        self._pass: list[torch.Tensor] | None = None   # chunked EM: statistics of this epoch
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self._needs_init = False  # resuming: the checkpoint holds the fitted parameters
@@ -168,6 +178,9 @@ class MoERun(_Run):
             self.model.initialize(x, t, self.init, self._generator(self.seed, x.device),
                                   self.reg_covar, process_group=group)
             self._needs_init = False
+        if self.chunked:
+            self._chunk_step(x, t, batch_idx, group)
+            return None
         if self.method == "em":
             loss = -torch.tensor(self.model.em_step(x, t, reg_covar=self.reg_covar,
                                                     process_group=group))
@@ -185,6 +198,31 @@ class MoERun(_Run):
         if self.method == "em":
             self._log_metrics("train", batch)
         return step_loss
+
+    @torch.no_grad()
+    def _chunk_step(self, x: torch.Tensor, t: torch.Tensor, batch_idx: int, group) -> None:
+        """Chunked EM: add this chunk's E-step statistics; after the epoch's last chunk, sum
+        them over the ranks and take the M-step (one exact EM iteration per epoch)."""
+        packed, sums = self.model._chunk_stats(x, t)[:2]
+        if batch_idx == 0 or self._pass is None:
+            self._pass = [packed, sums]
+        else:
+            self._pass[0].add_(packed)
+            self._pass[1].add_(sums)
+        if batch_idx + 1 < self.trainer.num_training_batches:
+            return
+        comm = Collective(group)
+        packed, sums = comm.sum(*self._pass)
+        self._pass = None
+        self.model._m_step(packed, x, None, self.reg_covar, self.model.fixed_variance is not None,
+                           0, comm)
+        self._count_step()
+        n = sums[3]
+        # the pass's metrics are those of the parameters before this epoch's M-step
+        self.log_dict({"train/loss": -sums[0] / n, "train/loglik": sums[0] / n,
+                       "train/cond_loglik": sums[1] / n,
+                       "train/rmse": (sums[2] / (n * t.shape[1])).sqrt()},
+                      on_step=True, on_epoch=False, prog_bar=True, batch_size=x.shape[0])
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         if self.method == "gradient":
