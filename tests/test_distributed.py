@@ -89,6 +89,23 @@ def lightning_fit(name: str, devices: int) -> dict:
     return run.model.state_dict()
 
 
+def mental_fit(devices: int) -> tuple[dict, list]:
+    """A tiny MentalTrainingRun (batches of 5 trials split 2 + 3 over two ranks)."""
+    import lightning as L
+
+    from torchmi.training import MentalTrainingRun
+
+    run = MentalTrainingRun(eta=5, chi=10, cycles=2, batch_size=5, n_eval=20, fit_iter=3)
+    trainer = L.Trainer(accelerator="cpu", devices=devices,
+                        strategy="ddp" if devices > 1 else "auto", max_epochs=2, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, limit_val_batches=0, deterministic=True)
+    trainer.fit(run)
+    state = {**run.model.state_dict(), **{f"world_model.{k}": v for k, v in
+                                          run.world_model.state_dict().items()}}
+    return state, [vars(r) for r in run.records]
+
+
 def _worker(rank: int, port: int, out: str, folder: str) -> None:
     torch.set_num_threads(1)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
@@ -123,6 +140,7 @@ def _worker(rank: int, port: int, out: str, folder: str) -> None:
             results["stream_error"] = (str(exc), exc.failures)
         for name in LIGHTNING_CASES:
             results[name] = (lightning_fit(name, 2), [])
+        results["mental"] = mental_fit(2)
         torch.save(results, f"{out}.{rank}")
     finally:
         dist.destroy_process_group()
@@ -167,6 +185,17 @@ def test_two_processes_equal_one(two_process_results, name):
                 1 + float(value.abs().max())), msg=f"{name}: {key} on rank {rank}")
         torch.testing.assert_close(torch.tensor(d_loglik), torch.tensor(loglik), rtol=1e-9,
                                    atol=0)
+
+
+def test_mental_training_across_two_processes_is_bit_identical(two_process_results):
+    state, records = mental_fit(1)
+    assert records[-1]["imagined_throws"] == 20
+    for rank in range(2):
+        d_state, d_records = two_process_results[rank]["mental"]
+        assert d_state.keys() == state.keys()
+        for key, value in state.items():
+            assert torch.equal(d_state[key], value), f"{key} differs on rank {rank}"
+        assert str(d_records) == str(records)   # NaN-safe comparison of the cycle records
 
 
 def test_bad_shard_stops_every_rank_naming_it(two_process_results):

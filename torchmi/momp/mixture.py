@@ -165,15 +165,20 @@ class MoMP(nn.Module):
         off = self.std[:, 1:2] if self.learn_offsets else torch.zeros_like(self.std[:, 1:2])
         return torch.cat([self.std[:, :1].expand(-1, DN), off.expand(-1, self.n_dims)], dim=-1)
 
-    def explore(self, x, generator: torch.Generator | None = None) -> Tensor:
+    def explore(self, x, generator: torch.Generator | None = None,
+                noise: Tensor | None = None) -> Tensor:
         """Gaussian exploration of the executed movement for stimuli ``x (J, S)``: ``(J, P)``.
 
         One ``eps_j ~ N(0, diag(sigma_j^2))`` per trial, added to every primitive (so the gated
         movement of eq. 2.56 is explored by exactly ``eps_j``, as in Muelling et al. 2010); the
         scale ``sigma_j = sum_i g_i(x_j) sigma_i`` mixes the primitives' adapted scales.
+        ``noise``: standard-normal draws ``(J, P)`` to scale instead of drawing them (a
+        distributed run draws a whole batch's on every rank and keeps its own trials' rows).
         """
         std = self.gate(x) @ self._std_vector()                       # (J, P)
-        noise = torch.randn(std.shape, generator=generator, dtype=std.dtype, device=std.device)
+        if noise is None:
+            noise = torch.randn(std.shape, generator=generator, dtype=std.dtype,
+                                device=std.device)
         return noise * std
 
     # --------------------------------------------------------------------------- gate

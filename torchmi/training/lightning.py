@@ -35,7 +35,8 @@ from ..world import BallPhysics, BallTrajectories, WorldModel
 from .data import _loader, batch_throws
 from .mental import CycleRecord, MentalTraining, concat_throws
 
-__all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "WorldModelRun"]
+__all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "ShardedCatchingTask",
+           "WorldModelRun"]
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -406,6 +407,65 @@ class WorldModelRun(_Run):
         return self._noop_optimizer()
 
 
+class _PresetExploration:
+    """A MoMP whose exploration uses given standard-normal draws (rows of a whole batch's)."""
+
+    def __init__(self, policy: MoMP, noise: torch.Tensor) -> None:
+        self._policy, self._noise = policy, noise
+
+    def __getattr__(self, name: str):
+        return getattr(self._policy, name)
+
+    def explore(self, x, generator=None) -> torch.Tensor:
+        return self._policy.explore(x, noise=self._noise)
+
+
+class ShardedCatchingTask(CatchingTask):
+    """A :class:`~torchmi.CatchingTask` whose practice splits each batch across DDP ranks.
+
+    Under ``torch.distributed`` (more than one process), every rank draws a batch's throws and
+    exploration noise from the same generator, in the order one process would, runs the
+    episodes (planning, execution, reward) of its own block of trials only, and the ranks
+    gather every trial's reward, stimulus, exploration and shares (one all-gather per batch),
+    so all ranks take the same PoWER update: the run equals the single-process one for the same
+    seed. In one process it is :class:`~torchmi.CatchingTask` itself. (The throws themselves,
+    physical or imagined, are drawn on every rank: only the episodes are split.)
+    """
+
+    def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
+                 generator: torch.Generator | None = None, weight: float = 1.0) -> list[dict]:
+        comm = Collective(world_group())
+        if not comm.active:
+            return super().practice(policy, n_trials, batch_size, generator, weight)
+        ref = policy.stimuli
+        k, p = policy.n_primitives, policy.n_params
+        stats = []
+        for start in range(0, n_trials, batch_size):  # sequential by nature: learn, then act
+            n = min(batch_size, n_trials - start)
+            balls = self.world.throw(n, generator=generator)
+            noise = torch.randn((n, p), generator=generator, dtype=ref.dtype, device=ref.device)
+            rows = slice(comm.rank * n // comm.world_size, (comm.rank + 1) * n // comm.world_size)
+            mine = ref.new_zeros(0, 5 + k + p)
+            if rows.stop > rows.start:
+                reward, info = self.run(_PresetExploration(policy, noise[rows]),
+                                        rows.stop - rows.start, balls=balls[rows], explore=True)
+                mine = torch.cat([reward[:, None], info.catchable[:, None].to(ref),
+                                  info.success[:, None].to(ref), info.stimulus, info.shares,
+                                  info.eps], 1)
+            trials = comm.cat(mine)                                   # (n, 5 + K + P)
+            reward, c, success = trials[:, 0], trials[:, 1] > 0, trials[:, 2] > 0
+            stimulus, shares, eps = trials[:, 3:5], trials[:, 5:5 + k], trials[:, 5 + k:]
+            if bool(c.any()) and weight > 0:
+                policy.update(stimulus[c], eps[c], reward[c], shares=shares[c],
+                              weight=torch.full_like(reward[c], weight))
+            n_c = int(c.sum())
+            stats.append({"trials": n, "catchable": n_c,
+                          "reward": float(reward[c].mean()) if n_c else float("nan"),
+                          "success": int(success[c].sum()) / n_c if n_c else float("nan"),
+                          "rewards": reward[c], "balls": balls})
+        return stats
+
+
 _CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "physical_reward",
                   "imagined_reward", "world_model_error", "gap", "diverged")
 # MentalTraining's progress between cycles (set by its reset()), saved for resuming
@@ -418,7 +478,10 @@ class MentalTrainingRun(_Run):
 
     Each epoch is one :meth:`~torchmi.MentalTraining.step_cycle` (``eta`` physical throws,
     capture, ``chi`` imagined throws, held-out evaluation), counted as one step (manual
-    optimisation). Training stops after ``cycles`` cycles (or the trainer's own limits).
+    optimisation). Under DDP every rank runs the cycle and each batch of trials (physical and
+    imagined) is split across the ranks (:class:`ShardedCatchingTask`), so all ranks hold the
+    same MoMP, equal to the single-process run for the same seed. Training stops after
+    ``cycles`` cycles (or the trainer's own limits).
     ``self.model`` is the :class:`~torchmi.MoMP`, so ``tm.load(ckpt)`` returns the trained MoMP;
     the world model is ``self.world_model`` (in the checkpoint's ``state_dict`` under
     ``world_model.``). Checkpoints also hold what resuming needs: the stored flights, the cycle
@@ -455,8 +518,9 @@ class MentalTrainingRun(_Run):
         super().__init__(momp_module)
         self.save_hyperparameters()
         self.world_model = WorldModel(kind=world_model, seed=seed)
-        task = CatchingTask(default_arm(), BallPhysics(**(physics or {})),
-                            obstacles=obstacle_scene() if obstacles else (), preselect=preselect)
+        task = ShardedCatchingTask(default_arm(), BallPhysics(**(physics or {})),
+                                   obstacles=obstacle_scene() if obstacles else (),
+                                   preselect=preselect)
         self.mental = MentalTraining(
             task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
