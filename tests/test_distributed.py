@@ -106,6 +106,28 @@ def mental_fit(devices: int) -> tuple[dict, list]:
     return state, [vars(r) for r in run.records]
 
 
+def lightning_bad_shard(folder: str) -> tuple[str, dict, list]:
+    """MoERun on NpyData whose rank-1 rows hold a NaN: the error, and what was checkpointed."""
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from torchmi.training import AtomicCheckpointIO, MoERun, NpyData
+
+    run = MoERun(tm.MixtureOfExperts(2, 2, 4), init="sections", chunked=True)
+    data = NpyData(f"{folder}/x.npy", f"{folder}/bad_t.npy", chunk_size=60, dtype="float64")
+    ckpt = Path(folder) / "ckpt_bad"
+    trainer = L.Trainer(accelerator="cpu", devices=2, strategy="ddp", precision="64-true",
+                        max_steps=3, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, plugins=[AtomicCheckpointIO()],
+                        callbacks=[ModelCheckpoint(dirpath=ckpt, save_last=True)])
+    try:
+        trainer.fit(run, datamodule=data)
+    except RankError as exc:
+        return str(exc), exc.failures, sorted(p.name for p in ckpt.glob("*")) if ckpt.exists() \
+            else []
+    return "", {}, []
+
+
 def _worker(rank: int, port: int, out: str, folder: str) -> None:
     torch.set_num_threads(1)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
@@ -141,6 +163,7 @@ def _worker(rank: int, port: int, out: str, folder: str) -> None:
         for name in LIGHTNING_CASES:
             results[name] = (lightning_fit(name, 2), [])
         results["mental"] = mental_fit(2)
+        results["lightning_bad_shard"] = lightning_bad_shard(folder)
         torch.save(results, f"{out}.{rank}")
     finally:
         dist.destroy_process_group()
@@ -211,6 +234,14 @@ def test_bad_streamed_file_stops_every_rank_naming_rank_and_file(two_process_res
         assert list(failures) == [1]
         assert "rank 1: NonFiniteError" in message and "bad_t.npy" in message
         assert "first at row 300" in message
+
+
+def test_lightning_run_with_a_bad_shard_stops_before_any_checkpoint(two_process_results):
+    for rank in range(2):
+        message, failures, written = two_process_results[rank]["lightning_bad_shard"]
+        assert list(failures) == [1], message
+        assert "bad_t.npy" in message and "rank 1: NonFiniteError" in message
+        assert written == []
 
 
 def test_single_process_collective_is_identity():
