@@ -1,5 +1,7 @@
 """Benchmark torchmi.world: imagined throws/s per world model; end-point error vs observed fraction;
-CPU time of fit / predict / capture; the seed's regression curves (Settings A, B, C, §5.1.1).
+CPU time of fit / predict / capture; perception speed (1,000 catch-point predictions from 0.25 s
+of flight through the world model, beside the regression); the seed's regression curves
+(Settings A, B, C, §5.1.1).
 
 Run: ``python benchmarks/bench_world.py`` (one thread, CPU time beside wall time, best of 3).
 """
@@ -58,6 +60,34 @@ def speed_table(train: tm.BallTrajectories) -> None:
         print(f"| {name} | {cpu:.3f} | {wall:.3f} |")
 
 
+def perception_speed() -> None:
+    """CPU time of 1,000 catch-point predictions from the first 0.25 s of flight (issue 12:
+    <= 0.1 s on one thread), the world model beside the seed's regression (best of 5)."""
+    g = torch.Generator().manual_seed(3)
+    sim = tm.BallPhysics(drag=0.05, spin_std=0.1, noise_std=0.002)
+    train, test = sim.throw(40, generator=g), sim.throw(1000, generator=g)
+    wm = tm.WorldModel().fit(train)
+    arm = tm.default_arm()
+    obs = test.head(26)                                    # t = 0 .. 0.25 s at 100 Hz
+    t_q = torch.arange(0.25, 2.0, 0.005)
+    rows = [("regression (seed): CatchingTask.predict_catch",
+             tm.CatchingTask(arm, sim).predict_catch),
+            ("BallRegression(gravity=9.81): predict_catch",
+             tm.CatchingTask(arm, sim, predictor=tm.BallRegression(gravity=9.81)).predict_catch),
+            ("WorldModel('graybox'): CatchingTask.predict_catch",
+             tm.CatchingTask(arm, sim, predictor=wm).predict_catch),
+            ("WorldModel('graybox'): wm.predict on the 5-ms grid", None)]
+    print("\n| 1,000 throws, 0.25 s observed | CPU s | wall s | vs regression (CPU) |")
+    print("|---|---|---|---|")
+    base = None
+    for name, fn in rows:
+        call = (lambda fn=fn: fn(test)) if fn is not None else \
+            (lambda: wm.predict(obs.times, obs.pos, t_q, mask=obs.mask))
+        cpu, wall = best_of(call, repeats=5)
+        base = cpu if base is None else base
+        print(f"| {name} | {cpu:.3f} | {wall:.3f} | {cpu / base:.1f}x |")
+
+
 def main() -> None:
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(0)
@@ -65,6 +95,7 @@ def main() -> None:
     train, test = real.split(0.5, generator=g)
     models = {
         "ballistic g=9.81": tm.WorldModel(kind="ballistic", drag=0.0),
+        "graybox, no spin (before issue 12)": tm.WorldModel(kind="graybox", spin=False).fit(train),
         "graybox": tm.WorldModel(kind="graybox").fit(train),
         "ensemble": tm.WorldModel(kind="ensemble", hidden=16, n_members=4).fit(train, n_iter=15),
     }
@@ -82,6 +113,7 @@ def main() -> None:
         print(f"| {name} | {1000 / cpu:,.0f} | {wall:.3f} | "
               + " | ".join(f"{e * 100:.1f} cm" for e in errs) + " |")
     speed_table(train)
+    perception_speed()
     regression_table(real)
 
 

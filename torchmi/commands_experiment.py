@@ -5,6 +5,11 @@
 * ``torchmi experiment ratio``: held-out catch success against physical throws for imagined
   shares 0-95% (writes ``ratio.csv``; ``torchmi plot ratio --csv ratio.csv`` draws it).
 * ``torchmi experiment misspecified``: heavy imagery in a wrong world model, validation off/on.
+* ``torchmi experiment perception``: catch-point error and untrained catch success across a
+  family of physics (drag, per-throw spin, capture noise) for the regression, the gray-box world
+  model fitted on 10 and 40 flights and the true model; spin recovery.
+  ``torchmi experiment catching --perception world_model``: the catching table perceiving through
+  a gray box fitted on 40 physical flights.
 """
 
 from __future__ import annotations
@@ -34,8 +39,11 @@ def _noise(text: str) -> float | None:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("which", choices=("catching", "ratio", "misspecified"))
-    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
+    p.add_argument("which", choices=("catching", "ratio", "misspecified", "perception"))
+    p.add_argument("--seeds", type=int, default=None,
+                   help="number of seeds (0, 1, ...); default 3 (perception: 2)")
+    p.add_argument("--perception", choices=("regression", "world_model"), default="regression",
+                   help="'catching': how the robot predicts the catch point")
     p.add_argument("--n-eval", type=int, default=None, help="held-out physical throws")
     p.add_argument("--shares", type=float, nargs="+", default=[0.0, 0.5, 0.75, 0.9, 0.95],
                    help="imagined shares for 'ratio'")
@@ -49,17 +57,22 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-@subcommand("experiment", "measured results: catching | ratio | misspecified")
+@subcommand("experiment", "measured results: catching | ratio | misspecified | perception")
 def experiment(argv: list[str]) -> int:
     """Run one experiment, print its table and write its CSV under ``--out``."""
     from .training import experiments as ex
 
     args = _parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    seeds = tuple(range(args.seeds))
+    seeds = tuple(range(args.seeds if args.seeds is not None
+                        else 2 if args.which == "perception" else 3))
     start = time.perf_counter()
-    if args.which == "catching":
-        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds)
+    if args.which == "perception":
+        _perception(ex, seeds, 400 if args.n_eval is None else args.n_eval, args.out)
+    elif args.which == "catching":
+        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds,
+                                 perception=args.perception)
+        print(f"perception: {args.perception}")
         print("| scene | pre-selection | goal variations | policy | catch success |\n"
               "|---|---|---|---|---|")
         for r in rows:
@@ -99,3 +112,45 @@ def experiment(argv: list[str]) -> int:
                                                            "imagined_throws"))
     print(f"({time.perf_counter() - start:.0f} s; CSV in {args.out}/)")
     return 0
+
+
+def _perception(ex, seeds, n_eval: int, out: Path) -> None:
+    """Print the perception tables (issue 12) and write ``perception.csv``."""
+    rows = ex.perception_table(seeds=seeds, n_eval=n_eval)
+    summary = ex.summarise_perception(rows)
+    cols = ["regression", "regression, known g", "graybox@10", "graybox@40", "true model"]
+
+    def key(s):
+        return s["predictor"] if s["predictor"] != "graybox" else f"graybox@{s['flights']}"
+
+    def rng(stat, scale, fmt):
+        lo, hi, mean = stat
+        return f"{mean * scale:{fmt}} ({lo * scale:{fmt}}-{hi * scale:{fmt}})"
+    physics = sorted({(s["drag"], s["spin_std"], s["noise_std"]) for s in summary},
+                     key=lambda x: (x[1], x[0]))
+    cell = {(s["drag"], s["spin_std"], s["noise_std"], key(s)): s for s in summary}
+    print(f"median catch-point error from 0.25 s of flight (cm) / untrained MoMP success "
+          f"(open scene, pre-selection on); mean (range) over seeds {list(seeds)}, "
+          f"{n_eval} throws each\n")
+    print("| drag (1/m) | spin std (1/s) | Magnus p90 (m/s^2) | noise (mm) | "
+          + " | ".join(cols) + " |")
+    print("|---|---|---|---|" + "---|" * len(cols))
+    for d, sp, nz in physics:
+        cells = []
+        for c in cols:
+            s = cell.get((d, sp, nz, c))
+            cells.append("" if s is None else f"{rng(s['median_error'], 100, '.1f')} / "
+                         f"{rng(s['success'], 1, '.2f')}")
+        p90 = cell[(d, sp, nz, "true model")]["magnus_p90"]
+        print(f"| {d} | {sp} | {p90:.1f} | {nz * 1000:.0f} | " + " | ".join(cells) + " |")
+    print("\nspin recovery: median end-point error from 30 % of the flight (cm), fitted gray box "
+          "vs true model, and corr(estimated, true Magnus vector)\n")
+    print("| drag | spin std | noise (mm) | graybox@40 | true model | ratio | corr graybox@40 "
+          "| corr true model |\n|---|---|---|---|---|---|---|---|")
+    for d, sp, nz in physics:
+        g, t = cell[(d, sp, nz, "graybox@40")], cell[(d, sp, nz, "true model")]
+        ratio = g["end_error_30"][2] / t["end_error_30"][2]
+        print(f"| {d} | {sp} | {nz * 1000:.0f} | {rng(g['end_error_30'], 100, '.2f')} | "
+              f"{rng(t['end_error_30'], 100, '.2f')} | {ratio:.2f} | "
+              f"{rng(g['spin_corr'], 1, '.3f')} | {rng(t['spin_corr'], 1, '.3f')} |")
+    ex.write_csv(rows, out / "perception.csv", ex.PERCEPTION_COLUMNS)

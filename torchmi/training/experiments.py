@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
-from ..world import BallPhysics, WorldModel
+from ..world import BallPhysics, BallRegression, WorldModel
 from .mental import MentalTraining
 
 RATIO_COLUMNS = ("imagery_share", "physical_budget", "seed", "success", "imagined_throws",
@@ -158,26 +158,34 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
 
 
 def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int] = (0, 1, 2),
-                   eval_seed: int = 2024) -> list[dict]:
+                   eval_seed: int = 2024, perception: str = "regression",
+                   n_flights: int = 40) -> list[dict]:
     """Catch success on ``n_eval`` held-out simulated throws (issue: MoMP and catching).
 
     For the open workspace and the obstacle scene, with imagined pre-selection off and on (and,
     in the obstacle scene, pre-selection with 8 goal variations 3 cm around the catch point): an
     untrained :func:`catching_momp`, and the same MoMP after ``n_trials`` physical PoWER trials
     (mean over ``seeds``). Success: reward above the task's threshold 0.5, i.e. the hand within
-    ``1.18 * reward_sigma`` = 5.9 cm of the ball at the crossing time.
+    ``1.18 * reward_sigma`` = 5.9 cm of the ball at the crossing time. ``perception``:
+    ``"regression"`` (the seed's per-flight quadratic) or ``"world_model"`` (a gray-box
+    :class:`WorldModel` fitted on ``n_flights`` physical flights predicts the catch points).
 
     Returns:
         rows ``{"scene", "preselect", "goal_variations", "policy", "success", "std"}``.
     """
     world = BallPhysics()
     held_out = world.throw(n_eval, generator=torch.Generator().manual_seed(eval_seed))
+    if perception not in ("regression", "world_model"):
+        raise ValueError(f"perception: expected 'regression' or 'world_model', got {perception!r}")
+    predictor = "regression" if perception == "regression" else WorldModel(seed=0).fit(
+        world.throw(n_flights, generator=torch.Generator().manual_seed(eval_seed + 1)))
     rows = []
     settings = [("open", False, 0), ("open", True, 0), ("obstacle", False, 0),
                 ("obstacle", True, 0), ("obstacle", True, 8)]
     for scene, pre, variations in settings:
         task = CatchingTask(default_arm(), world, preselect=pre, goal_variations=variations,
-                            obstacles=obstacle_scene() if scene == "obstacle" else ())
+                            obstacles=obstacle_scene() if scene == "obstacle" else (),
+                            predictor=predictor)
         untrained = task.run(catching_momp(), n_eval, balls=held_out)[1].success_rate()
         rows.append({"scene": scene, "preselect": pre, "goal_variations": variations,
                      "policy": "untrained", "success": untrained, "std": 0.0})
@@ -192,3 +200,111 @@ def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int]
                      "policy": f"after {n_trials} physical trials", "success": mean,
                      "std": std})
     return rows
+
+
+PERCEPTION_SETTINGS = ((0.02, 0.0, 0.001), (0.0, 0.0, 0.001), (0.12, 0.0, 0.003),
+                       (0.05, 0.05, 0.002), (0.02, 0.1, 0.003), (0.12, 0.1, 0.003))
+PERCEPTION_COLUMNS = ("drag", "spin_std", "noise_std", "magnus_p90", "flights", "seed",
+                      "predictor", "median_error", "success", "end_error_30", "spin_corr")
+
+
+def true_world_model(physics: BallPhysics) -> WorldModel:
+    """The gray box holding ``physics``'s own parameters (gravity, drag, spin distribution,
+    capture noise) and no residual: the best perception the model family allows."""
+    wm = WorldModel(drag=physics.drag).to(physics.gravity.dtype)
+    with torch.no_grad():
+        wm.gravity.copy_(physics.gravity)
+        wm.magnus.fill_(max(physics.spin_std, 1e-3))
+        wm.spin_mean.copy_(physics.spin)
+        wm.noise_var.fill_(max(physics.noise_std, 1e-4) ** 2)
+    wm.fitted.fill_(True)
+    return wm
+
+
+def perception_table(settings: Sequence[tuple[float, float, float]] = PERCEPTION_SETTINGS,
+                     flights: Sequence[int] = (10, 40), seeds: Sequence[int] = (0, 1),
+                     n_eval: int = 400, progress: Callable[[str], None] | None = None
+                     ) -> list[dict]:
+    """How well the robot perceives across a family of physics (issue 12).
+
+    For every ``(drag, spin_std, noise_std)`` of ``settings`` (per-throw Magnus spin
+    ``spin_std`` 1/s per axis), seed and number of physical ``flights`` the world model is
+    fitted on: the median catch-point error from the first 0.25 s of flight on ``n_eval``
+    held-out throws, and the catch success of an untrained :func:`catching_momp` in the open
+    scene with the imagined pre-selection on, for the seed's regression, the known-gravity
+    regression, the fitted ``WorldModel("graybox")`` and the true model
+    (:func:`true_world_model`). For the gray box and the true model also the median end-point
+    error from 30 % of each flight and, with spin, the correlation of the estimated with the
+    true Magnus vectors (components perpendicular to the release velocity, the ones that act).
+
+    Returns:
+        rows with the keys of :data:`PERCEPTION_COLUMNS` (NaN where a number does not apply).
+    """
+    rows = []
+    arm = default_arm()
+    for drag, spin_std, noise in settings:
+        physics = BallPhysics(drag=drag, spin_std=spin_std, noise_std=noise)
+        for seed in seeds:
+            test = physics.throw(n_eval, generator=torch.Generator().manual_seed(1000 + seed))
+            vel = test.vel
+            magnus = torch.linalg.cross(test.spin[:, None].expand_as(vel), vel).norm(dim=-1)
+            p90 = float(magnus.amax(-1).quantile(0.9))
+            models = [("regression", "regression"),
+                      ("regression, known g", BallRegression(gravity=9.81)),
+                      ("true model", true_world_model(physics))]
+            for n in flights:
+                train = physics.throw(n, generator=torch.Generator().manual_seed(seed))
+                models.append((f"graybox ({n} flights)", WorldModel(seed=seed).fit(train)))
+            for name, predictor in models:
+                task = CatchingTask(arm, physics, predictor=predictor, preselect=True)
+                p_pred = task.predict_catch(test)[0]
+                p_true, _, catchable = task.true_catch(test)
+                err = (p_pred - p_true).norm(dim=-1)[catchable]
+                success = task.run(catching_momp(), n_eval, balls=test)[1].success_rate()
+                end, corr = _spin_recovery(predictor, test) if isinstance(
+                    predictor, WorldModel) else (math.nan, math.nan)
+                n_fl = int(name.split("(")[1].split()[0]) if "flights" in name else 0
+                rows.append({"drag": drag, "spin_std": spin_std, "noise_std": noise,
+                             "magnus_p90": p90, "flights": n_fl, "seed": seed,
+                             "predictor": name.split(" (")[0], "median_error": float(
+                                 err.median()), "success": success, "end_error_30": end,
+                             "spin_corr": corr})
+            if progress is not None:
+                progress(f"drag {drag} spin {spin_std} noise {noise} seed {seed}: done")
+    return rows
+
+
+def _spin_recovery(wm: WorldModel, test) -> tuple[float, float]:
+    """Median end-point error from 30 % of each flight; spin correlation (NaN without spin)."""
+    obs = test.head(0.3)
+    pred = wm.predict(obs.times, obs.pos, test.end_times[:, None], mask=obs.mask)[:, 0]
+    end = float((pred - test.end_points).norm(dim=-1).median())
+    if not bool(test.spin.any()):
+        return end, math.nan
+    state, _ = wm.estimate_state(obs.times, obs.pos, obs.mask)
+    u = test.vel[:, 0] / test.vel[:, 0].norm(dim=-1, keepdim=True)
+
+    def perp(x):
+        return x - (x * u).sum(-1, keepdim=True) * u
+    est, true = perp(wm.magnus_vector(state)).flatten(), perp(test.spin).flatten()
+    return end, float(torch.corrcoef(torch.stack([est, true]))[0, 1])
+
+
+def summarise_perception(rows: Sequence[dict]) -> list[dict]:
+    """Mean (and spread over seeds) per (physics, predictor, flights)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        key = (r["drag"], r["spin_std"], r["noise_std"], r["predictor"], r["flights"])
+        groups.setdefault(key, []).append(r)
+    out = []
+    def stat(rs: list[dict], name: str) -> tuple[float, float, float]:
+        vals = [r[name] for r in rs]
+        return min(vals), max(vals), sum(vals) / len(vals)
+
+    for key, rs in groups.items():
+        out.append({"drag": key[0], "spin_std": key[1], "noise_std": key[2], "predictor": key[3],
+                    "flights": key[4], "magnus_p90": stat(rs, "magnus_p90")[2],
+                    "median_error": stat(rs, "median_error"), "success": stat(rs, "success"),
+                    "end_error_30": stat(rs, "end_error_30"),
+                    "spin_corr": stat(rs, "spin_corr")})
+    return out

@@ -451,6 +451,11 @@ class WorldModel(nn.Module):
         hist.converged = hist.n_iter < sum(its for _, its, _ in stages)
         if self.spin and spinless is not None:
             self._select_spin_scale(data, hist, spinless)
+        elif self.spin:  # the spin stage never ran: the spin-free physics, no spin
+            with torch.no_grad():
+                self.magnus.fill_(1e-3)
+                self.spin_mean.zero_()
+            hist.events.append("spin: not fitted (the fit stopped before the spin stage); c_M ~ 0")
         return self
 
     @torch.no_grad()
