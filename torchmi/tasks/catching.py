@@ -106,8 +106,9 @@ class CatchingTask:
         observe_time: seconds of flight the robot sees before it moves.
         predictor: how the robot perceives the throw: a fitted :class:`WorldModel` (its
             release state, and spin, estimated from the observed samples, then flown through
-            the learned dynamics; 1,000 predictions from 0.25 s of flight cost about 0.05 CPU s,
-            ``benchmarks/bench_world.py``), a :class:`BallRegression` (a template: a fresh
+            the learned dynamics; 1,000 predictions from 0.25 s of flight: 0.12-0.15 CPU s on
+            one thread, 3.7x the regression, ``benchmarks/bench_world.py``), a
+            :class:`BallRegression` (a template: a fresh
             ``BallRegression(**predictor.config())`` is fitted to each batch, e.g.
             ``BallRegression(gravity=9.81)``, only the release state under known gravity), or
             ``"regression"`` (the seed's free per-axis quadratic, §5.1.1; the default).
