@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import torchmi as tm
+from torchmi.training.experiments import summarise_perception, true_world_model
 
 
 def gen(seed=0):
@@ -71,14 +72,8 @@ def test_per_throw_spin_flies_like_a_fixed_spin_and_a_pure_magnus_force_circles(
 # ---------------------------------------------------------------- the spin-aware gray box
 def _true_model(drag, spin_std, noise, spin=(0.0, 0.0, 0.0)):
     """The gray box with the simulator's parameters: the best any spin estimate can do."""
-    wm = tm.WorldModel(drag=drag).double()
-    with torch.no_grad():
-        wm.gravity.copy_(torch.tensor([0.0, 0.0, -9.81]))
-        wm.magnus.fill_(spin_std)
-        wm.spin_mean.copy_(torch.tensor(spin))
-        wm.noise_var.fill_(noise**2)
-    wm.fitted.fill_(True)
-    return wm
+    return true_world_model(tm.BallPhysics(drag=drag, spin=spin, spin_std=spin_std,
+                                           noise_std=noise, dtype=torch.float64))
 
 
 def test_graybox_dynamics_are_the_simulators_and_pass_gradcheck():
@@ -237,3 +232,16 @@ def test_mental_training_perceives_through_its_world_model_after_the_first_captu
     assert rec.eval_success > seed_rec.eval_success + 0.3
     with pytest.raises(ValueError, match="perception"):
         tm.MentalTraining(task, tm.catching_momp(), perception="oracle")
+
+
+def test_perception_summary_reports_mean_and_range_over_seeds():
+    rows = [{"drag": 0.1, "spin_std": 0.0, "noise_std": 0.001, "magnus_p90": 0.0, "flights": 10,
+             "seed": seed, "predictor": "graybox", "median_error": err, "success": suc,
+             "end_error_30": 0.01, "spin_corr": math.nan}
+            for seed, err, suc in ((0, 0.01, 0.9), (1, 0.03, 0.7))]
+    (s,) = summarise_perception(rows)
+    assert s["median_error"] == pytest.approx((0.01, 0.03, 0.02))
+    assert s["success"] == pytest.approx((0.7, 0.9, 0.8)) and s["flights"] == 10
+    wm = true_world_model(tm.BallPhysics(drag=0.07, spin=(0.0, 0.1, 0.0), spin_std=0.2))
+    assert float(wm.magnus) == pytest.approx(0.2) and float(wm.spin_mean[1]) == pytest.approx(0.1)
+    assert float(torch.nn.functional.softplus(wm.raw_drag)) == pytest.approx(0.07, rel=1e-4)
