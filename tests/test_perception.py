@@ -244,4 +244,5 @@ def test_perception_summary_reports_mean_and_range_over_seeds():
     assert s["success"] == pytest.approx((0.7, 0.9, 0.8)) and s["flights"] == 10
     wm = true_world_model(tm.BallPhysics(drag=0.07, spin=(0.0, 0.1, 0.0), spin_std=0.2))
     assert float(wm.magnus) == pytest.approx(0.2) and float(wm.spin_mean[1]) == pytest.approx(0.1)
-    assert float(torch.nn.functional.softplus(wm.raw_drag)) == pytest.approx(0.07, rel=1e-4)
+    drag = float(torch.nn.functional.softplus(wm.raw_drag.detach()))
+    assert drag == pytest.approx(0.07, rel=1e-4)
