@@ -28,6 +28,11 @@ class FitError(TorchmiError, RuntimeError):
     """A fit degenerated beyond what regularisation can repair."""
 
 
+class NotFittedError(TorchmiError, ValueError, RuntimeError):
+    """A model is used before it was fitted (``predict`` before ``fit``, imagining before a
+    capture); says which call is missing."""
+
+
 class CheckpointError(TorchmiError, ValueError):
     """A checkpoint file is missing, truncated, foreign or unsafe to load."""
 

@@ -2,28 +2,40 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from .._validation import check_int, check_positive
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_generator,
+    check_int,
+    check_last_dim,
+    check_positive,
+    check_real,
+)
 from ._integrate import rk4_rollout
 from .trajectories import BallTrajectories
 
 
+def _is_scalar(value) -> bool:
+    return isinstance(value, int | float) or (isinstance(value, torch.Tensor) and value.ndim == 0)
+
+
 def _vec3(value: float | Sequence[float], name: str, scalar_axis: int | None) -> list[float]:
-    if isinstance(value, (int, float)):
+    if _is_scalar(value):
         if scalar_axis is None:
             raise TypeError(f"{name}: expected 3 numbers, got {value!r}")
-        if not math.isfinite(float(value)):
-            raise ValueError(f"{name}: expected a finite number, got {value!r}")
         out = [0.0, 0.0, 0.0]
-        out[scalar_axis] = float(value)
+        out[scalar_axis] = check_real(value, name)
         return out
-    out = [float(v) for v in value]
-    if len(out) != 3 or not all(math.isfinite(v) for v in out):
+    if isinstance(value, str) or not hasattr(value, "__len__"):
+        raise TypeError(f"{name}: expected a number or 3 numbers, got {type(value).__name__} "
+                        f"{value!r}")
+    out = [check_real(v, name) for v in value]
+    if len(out) != 3:
         raise ValueError(f"{name}: expected 3 finite numbers, got {value!r}")
     return out
 
@@ -99,7 +111,9 @@ class BallPhysics:
                  dtype: torch.dtype | None = None, device: torch.device | str | None = None
                  ) -> None:
         g = [0.0, 0.0, -check_positive(gravity, "gravity", allow_zero=True)] \
-            if isinstance(gravity, (int, float)) else _vec3(gravity, "gravity", None)
+            if _is_scalar(gravity) else _vec3(gravity, "gravity", None)
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
         self.gravity = torch.tensor(g, dtype=dtype, device=device)
         self.drag = check_positive(drag, "drag", allow_zero=True)
         self.spin = torch.tensor(_vec3(spin, "spin", 0), dtype=dtype, device=device)
@@ -107,9 +121,10 @@ class BallPhysics:
         self.dt = check_positive(dt, "dt")
         self.duration = check_positive(duration, "duration")
         self.release = AimedRelease() if release is None else release
-        if floor is not None and not math.isfinite(float(floor)):
-            raise ValueError(f"floor: expected a finite height or None, got {floor!r}")
-        self.floor = None if floor is None else float(floor)
+        if not callable(getattr(self.release, "sample", None)):
+            raise TypeError(f"release: expected a release distribution with sample(n, gravity, "
+                            f"generator) -> (n, 6) (e.g. AimedRelease()), got {release!r}")
+        self.floor = None if floor is None else check_real(floor, "floor")
         self.substeps = check_int(substeps, "substeps")
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -122,6 +137,8 @@ class BallPhysics:
     def fly(self, state0: torch.Tensor, n_steps: int | None = None) -> torch.Tensor:
         """Noise-free flights from release states ``(..., 6)`` -> ``(..., T, 6)`` (RK4)."""
         n_steps = self.n_steps if n_steps is None else check_int(n_steps, "n_steps")
+        state0 = check_finite(as_tensor(state0, "state0"), "state0")
+        check_last_dim(state0, "state0", 6, "position and velocity")
         return rk4_rollout(self.acceleration, state0, n_steps, self.dt, self.substeps)
 
     @property
@@ -132,6 +149,7 @@ class BallPhysics:
     def throw(self, n: int, generator: torch.Generator | None = None) -> BallTrajectories:
         """Throw ``n`` balls: ``t (T,)``, noisy ``pos (n, T, 3)``, true ``vel``, ``mask (n, T)``."""
         check_int(n, "n")
+        check_generator(generator)
         state0 = self.release.sample(n, self.gravity, generator=generator)
         states = self.fly(state0)
         pos, vel = states[..., :3], states[..., 3:]

@@ -2,15 +2,30 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_last_dim, check_positive
-from ..errors import ShapeError
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_int,
+    check_last_dim,
+    check_mask,
+    check_positive,
+    check_real,
+    check_shape,
+)
+from ..errors import NotFittedError, ShapeError
+
+
+def _point3(value, name: str, like: torch.Tensor) -> torch.Tensor:
+    if isinstance(value, str) or not hasattr(value, "__len__") or len(value) != 3:
+        raise ValueError(f"{name}: expected 3 numbers (x, y, z), got {value!r}")
+    return torch.tensor([check_real(v, name) for v in value], dtype=like.dtype,
+                        device=like.device)
 
 
 def _times_like(t: torch.Tensor, pos: torch.Tensor, name: str) -> torch.Tensor:
@@ -42,12 +57,12 @@ class BallRegression(nn.Module):
     def __init__(self, degrees: Sequence[int] = (1, 1, 2), batch_shape: Sequence[int] = (),
                  ridge: float = 1e-12) -> None:
         super().__init__()
-        degrees = [int(d) for d in degrees]
-        if len(degrees) != 3 or min(degrees) < 0:
+        if isinstance(degrees, str) or not hasattr(degrees, "__len__") or len(degrees) != 3:
             raise ValueError(f"degrees: expected 3 non-negative ints (x, y, z), got {degrees!r}")
+        degrees = [check_int(d, "degrees", minimum=0) for d in degrees]
         self.degrees = degrees
         self.ridge = check_positive(ridge, "ridge", allow_zero=True)
-        batch_shape = tuple(int(b) for b in batch_shape)
+        batch_shape = check_shape(batch_shape, "batch_shape")
         P = max(degrees) + 1
         self.register_buffer("coef", torch.zeros(*batch_shape, 3, P))
         self.register_buffer("t_shift", torch.zeros(batch_shape))
@@ -82,16 +97,20 @@ class BallRegression(nn.Module):
         check_last_dim(pos, "pos", 3, "x, y, z")
         t = check_finite(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), "t")
         t = _times_like(t, pos, "t")
-        w = torch.ones_like(t) if mask is None else \
-            torch.as_tensor(mask, device=pos.device).to(pos.dtype).expand_as(t)
+        w = torch.ones_like(t) if mask is None else check_mask(mask, t.shape, "mask").to(pos)
         n_obs = w.sum(-1)
-        if bool((n_obs < max(self.degrees) + 1).any()):
-            warnings.warn(f"BallRegression.fit: some throws have fewer than {max(self.degrees) + 1}"
-                          f" observed samples (min {int(n_obs.min())}); their fits are "
-                          "regularised towards zero higher-order coefficients")
+        need = max(self.degrees) + 1
+        if bool((n_obs < need).any()):
+            i = int((n_obs < need).flatten().nonzero()[0])
+            raise ValueError(f"mask: throw {i} has {int(n_obs.flatten()[i])} observed sample(s); "
+                             f"a polynomial of degree {need - 1} needs at least {need} (observe "
+                             f"longer, or fit lower degrees=)")
         wsum = n_obs.clamp_min(1)
         shift = (w * t).sum(-1) / wsum
         spread = ((w * (t - shift[..., None]) ** 2).sum(-1) / wsum).sqrt()
+        if need > 1 and bool((spread <= 0).any()):
+            raise ValueError("t: the observed sample times of a throw are all equal; a "
+                             "polynomial in time needs distinct times")
         batch = pos.shape[:-2]
         if self.coef.shape[:-2] != batch:
             self.coef = torch.zeros(*batch, *self.coef.shape[-2:], dtype=pos.dtype,
@@ -111,7 +130,7 @@ class BallRegression(nn.Module):
 
     def _check_fitted(self) -> None:
         if not bool(self.fitted):
-            raise RuntimeError("BallRegression: call fit(t, pos) before predicting")
+            raise NotFittedError("BallRegression: call fit(t, pos) before predict/velocity")
 
     def predict(self, t_query) -> torch.Tensor:
         """Positions at ``t_query`` (``(Tq,)`` or ``(*batch_shape, Tq)``) -> ``(*batch, Tq, 3)``."""
@@ -169,18 +188,22 @@ def catch_point(t, pos, mask=None, *, base: Sequence[float] = (0.0, 0.0, 0.0),
     """
     pos = check_finite(as_tensor(pos, "pos"), "pos")
     check_last_dim(pos, "pos", 3, "x, y, z")
-    t = _times_like(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), pos, "t")
-    base_t = torch.tensor([float(b) for b in base], dtype=pos.dtype, device=pos.device)
-    n = torch.tensor([float(v) for v in normal], dtype=pos.dtype, device=pos.device)
-    if base_t.shape != (3,) or n.shape != (3,) or float(n.norm()) == 0:
-        raise ValueError(f"base/normal: expected 3 numbers each and a non-zero normal, got "
-                         f"{base!r}, {normal!r}")
-    if not 0 <= r_min <= r_max:
-        raise ValueError(f"r_min, r_max: expected 0 <= r_min <= r_max, got {r_min}, {r_max}")
+    t = check_finite(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), "t")
+    t = _times_like(t, pos, "t")
+    base_t = _point3(base, "base", pos)
+    n = _point3(normal, "normal", pos)
+    if float(n.norm()) == 0:
+        raise ValueError(f"normal: expected a non-zero vector, got {normal!r}")
+    r_min = check_positive(r_min, "r_min", allow_zero=True)
+    r_max = check_positive(r_max, "r_max", allow_zero=True)
+    if not r_min <= r_max:
+        raise ValueError(f"r_max: expected r_min <= r_max, got r_min={r_min}, r_max={r_max}")
     n = n / n.norm()
     d = (pos - base_t) @ n
     valid = torch.ones_like(d, dtype=torch.bool) if mask is None else \
-        torch.as_tensor(mask, device=pos.device).bool().expand_as(d)
+        check_mask(mask, d.shape, "mask").to(pos.device)
+    if bool((valid[..., :-1] & valid[..., 1:] & (t[..., 1:] <= t[..., :-1])).any()):
+        raise ValueError("t: sample times must increase along the last dimension")
     d0, d1 = d[..., :-1], d[..., 1:]
     seg = valid[..., :-1] & valid[..., 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & valid[..., :-1]
     crossed = seg.any(-1)

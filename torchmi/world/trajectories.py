@@ -7,7 +7,15 @@ from pathlib import Path
 
 import torch
 
-from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_ndim
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_generator,
+    check_int,
+    check_last_dim,
+    check_ndim,
+    check_real,
+)
 from ..errors import ShapeError
 
 
@@ -30,6 +38,9 @@ class BallTrajectories:
         check_ndim(pos, "pos", (3,), "(n_throws, T, 3)")
         check_last_dim(pos, "pos", 3, "x, y, z")
         n, T = pos.shape[:2]
+        if n == 0 or T == 0:
+            raise ShapeError(f"pos: expected at least one throw of at least one sample, got "
+                             f"shape {tuple(pos.shape)}")
         t = check_finite(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), "t")
         check_ndim(t, "t", (1, 2), "(T,) or (n_throws, T)")
         if t.shape[-1] != T or (t.ndim == 2 and t.shape[0] != n):
@@ -38,7 +49,14 @@ class BallTrajectories:
         if mask is None:
             mask = torch.ones(n, T, dtype=torch.bool, device=pos.device)
         else:
-            mask = torch.as_tensor(mask, device=pos.device)
+            try:
+                mask = torch.as_tensor(mask, device=pos.device)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise TypeError(f"mask: expected a bool tensor of shape ({n}, {T}), got "
+                                f"{type(mask).__name__}") from exc
+            if mask.is_complex() or mask.is_floating_point() and not bool(
+                    ((mask == 0) | (mask == 1)).all()):
+                raise TypeError(f"mask: expected bools (or 0/1), got dtype {mask.dtype}")
             if mask.shape != (n, T):
                 raise ShapeError(f"mask: expected shape ({n}, {T}), got {tuple(mask.shape)}")
             mask = mask.to(torch.bool)
@@ -47,6 +65,17 @@ class BallTrajectories:
             if vel.shape != pos.shape:
                 raise ShapeError(f"vel: expected shape {tuple(pos.shape)} like pos, "
                                  f"got {tuple(vel.shape)}")
+        # observed samples of a throw must be in time order (a file with interleaved throws or a
+        # clock in the wrong order would otherwise fit nonsense silently)
+        times = t.expand(n, T)
+        last = torch.where(mask, times, -math.inf).cummax(1).values
+        back = mask[:, 1:] & (times[:, 1:] <= last[:, :-1])
+        if bool(back.any()):
+            i, j = (int(v) for v in back.nonzero()[0])
+            raise ValueError(f"t: sample times of throw {i} do not increase (sample {j + 1} at "
+                             f"{float(times[i, j + 1]):.6g} s comes after "
+                             f"{float(last[i, j]):.6g} s); each throw's observed samples must "
+                             f"be in time order")
         self.t, self.pos, self.mask, self.vel = t, pos, mask, vel
 
     # ------------------------------------------------------------------ basic views
@@ -113,8 +142,10 @@ class BallTrajectories:
         Without a generator the split is by order (first throws, remaining throws); with one it is
         a random permutation drawn from ``generator``.
         """
-        if not 0.0 < float(fraction) < 1.0:
+        fraction = check_real(fraction, "fraction")
+        if not 0.0 < fraction < 1.0:
             raise ValueError(f"fraction: expected a number in (0, 1), got {fraction!r}")
+        check_generator(generator)
         n = len(self)
         k = min(max(int(round(fraction * n)), 1), n - 1) if n > 1 else n
         if generator is None:
@@ -143,7 +174,7 @@ class BallTrajectories:
             t = self.t[..., :k]
             vel = None if self.vel is None else self.vel[:, :k]
             return BallTrajectories(t, self.pos[:, :k], self.mask[:, :k], vel)
-        frac = float(k)
+        frac = check_real(k, "k")
         if not 0.0 < frac <= 1.0 or math.isnan(frac):
             raise ValueError(f"k: a fraction must lie in (0, 1], got {k!r}")
         t0, t1 = self.start_times, self.end_times
@@ -162,6 +193,7 @@ class BallTrajectories:
         replacement beyond that. Randomness only from ``generator``.
         """
         check_int(n, "n")
+        check_generator(generator)
         N = len(self)
         gdev = generator.device if generator is not None else self.pos.device
         if n <= N:
