@@ -122,6 +122,9 @@ def save(module: nn.Module, path: str | os.PathLike) -> Path:
     The file holds the class name, ``module.config()`` and ``module.state_dict()``; it is written
     atomically and read back by :func:`load`. Returns the path written.
     """
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"path: expected a file path (str or os.PathLike), got "
+                        f"{type(path).__name__} {path!r}")
     record = model_record(module)
     return atomic_save({_KEY: record, "state_dict": module.state_dict()}, path)
 

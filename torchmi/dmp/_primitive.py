@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_int, check_positive
+from .._validation import as_tensor, check_finite, check_int, check_positive, check_real
 from ..errors import ShapeError
 from ..history import FitHistory
 from ._response import oversampling, responses
@@ -49,7 +49,9 @@ class LinearPrimitive(nn.Module):
         self.n_basis = check_int(n_basis, "n_basis")
         self.alpha_z = check_positive(alpha_z, "alpha_z")
         self.beta_z = self.alpha_z / 4.0 if beta_z is None else check_positive(beta_z, "beta_z")
-        self.overlap = float(overlap)
+        self.overlap = check_real(overlap, "overlap")
+        if not 0.0 < self.overlap < 1.0:
+            raise ValueError(f"overlap: expected a number in (0, 1), got {overlap!r}")
         self.batch_shape = _batch_shape(batch_shape)
         self.history: FitHistory | None = None
         self._allocate(self.batch_shape)
@@ -103,6 +105,14 @@ class LinearPrimitive(nn.Module):
         ydd = (_derivative(yd, dt, periodic) if ydd is None
                else self._check_like(ydd, "ydd", y))
         return y, yd, ydd, dt
+
+    @staticmethod
+    def _check_fit_options(regularization, n_iter, lr) -> None:
+        """Checked for every method (not only the one that uses them), so typos surface early."""
+        if regularization is not None:
+            check_positive(regularization, "regularization", allow_zero=True)
+        check_int(n_iter, "n_iter")
+        check_positive(lr, "lr")
 
     def _check_like(self, value, name: str, like: torch.Tensor) -> torch.Tensor:
         d = as_tensor(value, name, dtype=like.dtype, device=like.device)

@@ -30,6 +30,9 @@ class GaussianBasis:
                  overlap: float = 0.5) -> None:
         self.n_basis = check_int(n_basis, "n_basis")
         overlap = _check_overlap(overlap)
+        if not callable(getattr(phase, "value", None)):
+            raise TypeError(f"phase: expected a phase system (ExponentialPhase or SchaalPhase), "
+                            f"got {type(phase).__name__} {phase!r}")
         s = torch.linspace(0.0, 1.0, n_basis, dtype=torch.float64)
         centres = phase.value(s)
         if n_basis == 1:

@@ -7,7 +7,8 @@ from collections.abc import Sequence
 
 import torch
 
-from .._validation import check_int, check_positive
+from .._validation import as_tensor, check_finite, check_int, check_positive
+from ..errors import ShapeError
 from ._primitive import LinearPrimitive
 from .basis import GaussianBasis
 from .phase import make_phase
@@ -26,6 +27,12 @@ def similarity(u: torch.Tensor, v: torch.Tensor, eps: float = 1e-9) -> torch.Ten
     reflection when they are opposite). In one dimension ``S = v / u``. Applied to a demonstration
     around its start, ``S`` maps it onto a new start-goal pair without distorting its shape.
     """
+    u = check_finite(as_tensor(u, "u"), "u")
+    v = check_finite(as_tensor(v, "v", dtype=u.dtype, device=u.device), "v")
+    if u.ndim == 0 or v.ndim == 0 or u.shape[-1] != v.shape[-1]:
+        raise ShapeError(f"v: expected the same last dimension as u {tuple(u.shape)}, got "
+                         f"{tuple(v.shape)}")
+    eps = check_positive(eps, "eps")
     if u.shape[-1] == 1:
         return (v / _nonzero(u, eps))[..., None]
     nu = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
@@ -158,6 +165,7 @@ class DMP(LinearPrimitive):
         scaled; its amplitude is regularised to 1e-6 of the demo's range and a warning is issued.
         """
         y, yd, ydd, dt = self._check_demo(demo, dt, method, yd, ydd, periodic=False)
+        self._check_fit_options(regularization, n_iter, lr)
         rest = check_positive(rest, "rest", allow_zero=True)
         n_t = y.shape[-2]
         tau = (n_t - 1) * dt

@@ -61,6 +61,7 @@ class RhythmicDMP(LinearPrimitive):
         Returns ``self``; the forcing target is eq. 2.8 over the period.
         """
         y, yd, ydd, dt = self._check_demo(demo, dt, method, yd, ydd, periodic=True)
+        self._check_fit_options(regularization, n_iter, lr)
         n_t = y.shape[-2]
         tau = n_t * dt
         goal = y.mean(-2)

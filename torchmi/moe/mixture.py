@@ -25,6 +25,7 @@ from torch import nn
 from .._validation import (
     as_tensor,
     check_finite,
+    check_generator,
     check_int,
     check_last_dim,
     check_ndim,
@@ -315,6 +316,7 @@ class MixtureOfExperts(nn.Module):
 
         ``x`` (..., D) -> (..., O).
         """
+        check_generator(generator)
         phi = self.features(self._check_x(x))
         g = self._log_gate(phi)[0].exp()
         flat = g.reshape(-1, self.n_experts)
@@ -467,7 +469,11 @@ class MixtureOfExperts(nn.Module):
         """
         x, t, _ = self._check_fit_data(x, t, None)
         if method not in INIT_METHODS:
-            raise ValueError(f"init: expected one of {INIT_METHODS} or None, got {method!r}")
+            raise ValueError(f"method (init= of fit_em/fit_gradient): expected one of "
+                             f"{INIT_METHODS} (or init=None to continue), got {method!r}")
+        check_generator(generator)
+        reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
+        check_int(newton_steps, "newton_steps", minimum=0)
         k = self.n_experts
         if method == "sections":
             labels = section_labels(x, k)
@@ -542,6 +548,7 @@ class MixtureOfExperts(nn.Module):
         A collapsed component is re-initialised with a ``RuntimeWarning``.
         """
         x, t, _ = self._check_fit_data(x, t, None)
+        check_int(newton_steps, "newton_steps", minimum=0)
         data = _EMData(self, x, t)
         ll, _, resp, _ = self._e_step(data)
         hold = self.fixed_variance is not None

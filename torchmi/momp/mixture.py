@@ -24,7 +24,13 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call
 
-from .._validation import as_tensor, check_finite, check_last_dim, check_positive
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_generator,
+    check_last_dim,
+    check_positive,
+)
 from ..dmp import DMP, Trajectory
 from ..errors import ShapeError
 from ..history import FitHistory
@@ -114,6 +120,9 @@ class MoMP(nn.Module):
         self.adapt_exploration = bool(adapt_exploration)
         self.min_std_fraction = check_positive(min_std_fraction, "min_std_fraction",
                                                allow_zero=True)
+        if self.min_std_fraction > 1:
+            raise ValueError(f"min_std_fraction: expected a fraction in [0, 1], got "
+                             f"{min_std_fraction!r}")
         self.register_buffer("stimuli", x.clone())
         self.register_buffer("bandwidth", h)
         self.goal_offset = nn.Parameter(torch.zeros(K, D, dtype=ref.dtype, device=ref.device))
@@ -172,6 +181,7 @@ class MoMP(nn.Module):
         movement of eq. 2.56 is explored by exactly ``eps_j``, as in Muelling et al. 2010); the
         scale ``sigma_j = sum_i g_i(x_j) sigma_i`` mixes the primitives' adapted scales.
         """
+        check_generator(generator)
         std = self.gate(x) @ self._std_vector()                       # (J, P)
         noise = torch.randn(std.shape, generator=generator, dtype=std.dtype, device=std.device)
         return noise * std
@@ -356,6 +366,10 @@ class MoMP(nn.Module):
         """
         r = self._check_rewards(rewards, "rewards")
         x = self._check_stimulus(x)
+        if x.shape[:-1] != r.shape:
+            raise ShapeError(f"rewards: expected one reward per trial of x {tuple(x.shape)}, got "
+                             f"shape {tuple(r.shape)}")
+        eps = check_finite(as_tensor(eps, "eps", dtype=r.dtype, device=r.device), "eps")
         if shares is None:
             shares = self.gate(x)
         w = r if weight is None else r * self._check_weight(weight, r)

@@ -12,13 +12,16 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_positive
+from .._validation import as_tensor, check_finite, check_last_dim, check_positive
 from ..errors import ShapeError
 from ._checks import finite
 from .obstacles import Obstacle
 
 
 def _obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
+    if not isinstance(obstacles, Obstacle | Sequence):
+        raise TypeError(f"obstacles: expected a tm.Circle/tm.Box or a sequence of them, got "
+                        f"{type(obstacles).__name__} {obstacles!r}")
     items = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
     for i, o in enumerate(items):
         if not isinstance(o, Obstacle):
@@ -29,7 +32,13 @@ def _obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
 
 def _links(arm: nn.Module, q_traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Start and end points ``(..., T, n, 2)`` of every link at every step."""
+    if not callable(getattr(arm, "joint_positions", None)):
+        raise TypeError(f"arm: expected an arm with joint_positions(q) (e.g. tm.PlanarArm), got "
+                        f"{type(arm).__name__} {arm!r}")
     q_traj = as_tensor(q_traj, "q_traj")
+    n_joints = getattr(arm, "n_joints", None)
+    if isinstance(n_joints, int):
+        check_last_dim(q_traj, "q_traj", n_joints, "one angle per joint of the arm")
     if q_traj.ndim < 2:
         raise ShapeError(f"q_traj: expected shape (..., T, n_joints), got {tuple(q_traj.shape)}")
     finite(q_traj, "q_traj")

@@ -95,6 +95,10 @@ class Circle(Obstacle):
         check_finite(r, "radius")
         if bool((r <= 0).any()):
             raise ValueError(f"radius: expected values > 0, got {r.tolist()}")
+        kc, kr = c.reshape(-1, 2).shape[0], r.numel()
+        if kc != kr and 1 not in (kc, kr):
+            raise ShapeError(f"radius: {kr} radii for {kc} centres (expected one radius per "
+                             f"centre, or one for all)")
         c, r = torch.broadcast_tensors(c.reshape(-1, 2), r.reshape(-1, 1))
         self.register_buffer("center", c)
         self.register_buffer("radius", r[:, 0])
@@ -158,6 +162,10 @@ class Box(Obstacle):
                              f"{tuple(hi.shape)}")
         check_finite(lo, "low")
         check_finite(hi, "high")
+        kl, kh = lo.reshape(-1, 2).shape[0], hi.reshape(-1, 2).shape[0]
+        if kl != kh and 1 not in (kl, kh):
+            raise ShapeError(f"high: {kh} upper corners for {kl} lower corners (expected one "
+                             f"per box, or one for all)")
         lo, hi = torch.broadcast_tensors(lo.reshape(-1, 2), hi.reshape(-1, 2))
         if bool((hi <= lo).any()):
             raise ValueError(f"high: expected high > low componentwise, got low={lo.tolist()}, "

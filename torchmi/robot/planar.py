@@ -13,7 +13,7 @@ import pytorch_kinematics as pk
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_last_dim
+from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
 from ..errors import ShapeError, UnreachableError
 from ._checks import finite
 
@@ -331,7 +331,18 @@ class PlanarArm(nn.Module):
                 ``tol`` after ``n_iter`` steps.
         """
         _check_elbow(elbow)
+        # checked for every arm, although the closed forms (1-2 links) do not use them
+        check_int(n_iter, "n_iter")
+        damping = check_positive(damping, "damping", allow_zero=True)
+        tol = None if tol is None else check_positive(tol, "tol")
         d, r = self._relative_targets(p, "p")
+        if q0 is not None:
+            q0 = self._joints(q0, "q0").to(d.dtype)
+            try:
+                q0 = q0.expand(*d.shape[:-1], self.n_joints)
+            except RuntimeError:
+                raise ShapeError(f"q0: expected shape {(*d.shape[:-1], self.n_joints)} or one "
+                                 f"that broadcasts to it, got {tuple(q0.shape)}") from None
         self._raise_out_of_reach(r, "p")
         if self.n_joints == 1:
             return self._limited(torch.atan2(d[..., 1], d[..., 0])[..., None], "p")
@@ -339,8 +350,6 @@ class PlanarArm(nn.Module):
             return self._limited(self._two_link_branches(d, elbow), "p", elbow)
         if q0 is None:
             q0 = self._initial_pose(d, elbow)
-        else:
-            q0 = self._joints(q0, "q0").to(d.dtype).expand(*d.shape[:-1], self.n_joints)
         return self._dls(d + self._params(d)[1], q0, n_iter, damping, tol)
 
     def _limited(self, q: torch.Tensor, name: str, elbow: str | None = None) -> torch.Tensor:

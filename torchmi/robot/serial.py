@@ -4,12 +4,27 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from xml.etree import ElementTree
 
 import pytorch_kinematics as pk
 import torch
 from torch import nn
 
 from .._validation import as_tensor, check_finite, check_last_dim
+
+
+def _link_names(urdf: str) -> list[str]:
+    """The ``<link name=...>`` of a URDF robot; ``ValueError`` naming ``urdf`` if it is none."""
+    try:
+        root = ElementTree.fromstring(urdf)
+    except ElementTree.ParseError as exc:
+        raise ValueError(f"urdf: not well-formed XML ({exc})") from None
+    if root.tag != "robot":
+        raise ValueError(f"urdf: expected a <robot> document, got <{root.tag}>")
+    links = [link.get("name") for link in root.iter("link") if link.get("name")]
+    if not links:
+        raise ValueError("urdf: the <robot> has no <link name=...> elements")
+    return links
 
 
 class SerialArm(nn.Module):
@@ -28,11 +43,17 @@ class SerialArm(nn.Module):
         super().__init__()
         if not isinstance(urdf, str) or not urdf.lstrip().startswith("<"):
             raise TypeError("urdf: expected URDF XML text (use SerialArm.from_urdf for a path)")
+        if not isinstance(end_link, str):
+            raise TypeError(f"end_link: expected a link name (str), got {end_link!r}")
+        links = _link_names(urdf)
+        if end_link not in links:
+            raise ValueError(f"end_link: {end_link!r} is not a link of this URDF (its links: "
+                             f"{', '.join(links)})")
         try:
             chain = pk.build_serial_chain_from_urdf(urdf, end_link)
-        except (KeyError, ValueError, AttributeError) as exc:
-            raise ValueError(f"end_link: {end_link!r} is not a link of this URDF "
-                             f"({exc})") from exc
+        except Exception as exc:  # noqa: BLE001 - pytorch-kinematics raises many types
+            raise ValueError(f"urdf: pytorch-kinematics cannot build a serial chain to "
+                             f"{end_link!r} ({type(exc).__name__}: {exc})") from exc
         self.urdf = urdf
         self.end_link = end_link
         self.chain = chain
@@ -45,7 +66,15 @@ class SerialArm(nn.Module):
     def from_urdf(cls, urdf_or_path: str | os.PathLike, end_link: str) -> SerialArm:
         """Build from URDF text or from the path of a ``.urdf`` file."""
         if isinstance(urdf_or_path, str) and urdf_or_path.lstrip().startswith("<"):
-            return cls(urdf_or_path, end_link)
+            try:
+                return cls(urdf_or_path, end_link)
+            except ValueError as exc:
+                if str(exc).startswith("end_link"):
+                    raise
+                raise ValueError(f"urdf_or_path: {exc}") from None
+        if not isinstance(urdf_or_path, str | os.PathLike):
+            raise TypeError(f"urdf_or_path: expected URDF text or a file path, got "
+                            f"{type(urdf_or_path).__name__} {urdf_or_path!r}")
         path = Path(urdf_or_path)
         if not path.is_file():
             raise FileNotFoundError(f"urdf_or_path: {str(path)!r} is neither URDF text nor a file")

@@ -33,7 +33,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .._validation import check_int, check_positive
+from .._validation import (
+    as_tensor,
+    check_choice,
+    check_finite,
+    check_generator,
+    check_int,
+    check_positive,
+    check_real,
+)
 from ..momp import MoMP
 from ..robot import Obstacle, PlanarArm, collides, path_length
 from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
@@ -93,6 +101,12 @@ class CatchInfo:
         return int(self.success[self.catchable].sum()) / n if n else float("nan")
 
 
+def _check_policy(policy) -> None:
+    if not isinstance(policy, MoMP):
+        raise TypeError(f"policy: expected a tm.MoMP (e.g. tm.catching_momp()), got "
+                        f"{type(policy).__name__}")
+
+
 class CatchingTask:
     """Catch balls thrown by ``world`` with a planar arm and a MoMP.
 
@@ -129,21 +143,40 @@ class CatchingTask:
                  min_duration: float = 0.1, preselect: bool = False, goal_variations: int = 0,
                  variation_radius: float = 0.03, link_radius: float = 0.0,
                  elbow: str = "down"):
-        if not hasattr(world, "throw"):
+        if not isinstance(arm, PlanarArm):
+            raise TypeError(f"arm: expected a tm.PlanarArm, got {type(arm).__name__} {arm!r}")
+        if not callable(getattr(world, "throw", None)):
             raise TypeError(f"world: expected an object with throw(n, generator=), got "
                             f"{type(world).__name__}")
-        if not (predictor == "regression" or isinstance(predictor, WorldModel)):
+        if not (isinstance(predictor, WorldModel) or predictor == "regression"):
             raise ValueError(f"predictor: expected 'regression' or a WorldModel, got {predictor!r}")
         self.arm = arm
         self.world = world
+        if not isinstance(obstacles, Obstacle | Sequence) or isinstance(obstacles, str):
+            raise TypeError(f"obstacles: expected a tm.Circle/tm.Box or a sequence of them, got "
+                            f"{type(obstacles).__name__} {obstacles!r}")
         self.obstacles = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
+        for i, o in enumerate(self.obstacles):
+            if not isinstance(o, Obstacle):
+                raise TypeError(f"obstacles[{i}]: expected a tm.Circle or tm.Box, got "
+                                f"{type(o).__name__}")
         self.observe_time = check_positive(observe_time, "observe_time")
+        duration, dt = getattr(world, "duration", None), getattr(world, "dt", None)
+        if isinstance(duration, float) and self.observe_time >= duration:
+            raise ValueError(f"observe_time: {observe_time} s is not shorter than the world's "
+                             f"flights ({duration} s): nothing would be left to catch")
+        if isinstance(dt, float) and int(self.observe_time / dt + 1e-9) + 1 < 3:
+            raise ValueError(f"observe_time: {observe_time} s shows only "
+                             f"{int(self.observe_time / dt + 1e-9) + 1} sample(s) of the world's "
+                             f"{dt} s clock; predicting a flight needs at least 3")
         self.predictor = predictor
-        self.rest = torch.as_tensor(rest, dtype=torch.get_default_dtype())
+        self.rest = check_finite(as_tensor(rest, "rest", dtype=torch.get_default_dtype()),
+                                 "rest")
         if self.rest.shape != (2,) or not bool(arm.reachable(self.rest)):
-            raise ValueError(f"rest: expected a reachable 2-D point, got {list(rest)!r}")
+            raise ValueError(f"rest: expected a reachable 2-D point, got {rest!r}")
         self.reward_sigma = check_positive(reward_sigma, "reward_sigma")
-        self.success_threshold = float(success_threshold)
+        self.success_threshold = check_real(success_threshold, "success_threshold", low=0.0,
+                                            high=1.0)
         self.control_dt = check_positive(control_dt, "control_dt")
         self.phase_step = check_positive(phase_step, "phase_step")
         self.plan_span = check_positive(plan_span, "plan_span")
@@ -152,7 +185,7 @@ class CatchingTask:
         self.goal_variations = check_int(goal_variations, "goal_variations", minimum=0)
         self.variation_radius = check_positive(variation_radius, "variation_radius")
         self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
-        self.elbow = elbow
+        self.elbow = check_choice(elbow, "elbow", ("down", "up"))
 
     # ----------------------------------------------------------------------- perception
     def predict_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
@@ -169,12 +202,26 @@ class CatchingTask:
         horizon = float(balls.end_times.max()) + 0.5
         t_q = torch.arange(self.observe_time, horizon, self.control_dt / 2,
                            dtype=balls.pos.dtype, device=balls.pos.device)
+        # a throw seen fewer than 3 times (missing frames, a sparse clock) cannot be predicted:
+        # it is planned as "no crossing predicted" instead of extrapolating a degenerate fit
+        seen_ok = m_obs.sum(-1) >= 3
+        if not bool(seen_ok.any()):
+            raise ValueError(f"observe_time: no throw has 3 observed samples within the first "
+                             f"{self.observe_time} s (at most {int(m_obs.sum(-1).max())}); "
+                             f"observe longer")
+        keep = seen_ok.nonzero()[:, 0]
+        t_obs, p_obs, m_obs = t_obs[keep], p_obs[keep], m_obs[keep]
         if self.predictor == "regression":
             pred = BallRegression().to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q)
         else:
             pred = self.predictor.predict(t_obs, p_obs, t_q, mask=m_obs)
         cp = catch_point(t_q, pred, **self._plane())
-        return cp.point[..., [0, 2]], cp.time, cp.reachable
+        n = len(balls)
+        point = cp.point.new_zeros(n, 3).index_copy(0, keep, cp.point)
+        time = cp.time.new_full((n,), math.inf).index_copy(0, keep, cp.time)
+        ok = seen_ok.clone()
+        ok[keep] = cp.reachable
+        return point[..., [0, 2]], time, ok
 
     def true_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
         """True crossing of every flight: ``point (n, 2)``, ``time (n,)``, ``catchable (n,)``."""
@@ -207,8 +254,16 @@ class CatchingTask:
             ``rewards (n,)`` in [0, 1] and a :class:`CatchInfo`.
         """
         check_int(n, "n")
+        _check_policy(policy)
+        check_generator(generator)
         if balls is None:
             balls = self.world.throw(n, generator=generator)
+            if not isinstance(balls, BallTrajectories) or len(balls) != n:
+                got = len(balls) if isinstance(balls, BallTrajectories) else type(balls).__name__
+                raise ValueError(f"world: throw({n}) returned {got} throws, not {n} "
+                                 f"tm.BallTrajectories (a replay world with too few throws?)")
+        elif not isinstance(balls, BallTrajectories):
+            raise TypeError(f"balls: expected tm.BallTrajectories, got {type(balls).__name__}")
         elif len(balls) != n:
             raise ValueError(f"balls: expected {n} throws (n), got {len(balls)}")
         ref = policy.stimuli
@@ -278,6 +333,7 @@ class CatchingTask:
             catchable ones), ``success`` (their success rate), ``rewards`` (the catchable trials'
             rewards, a tensor) and ``balls`` (the batch's throws).
         """
+        _check_policy(policy)
         check_int(n_trials, "n_trials")
         check_int(batch_size, "batch_size")
         check_positive(weight, "weight", allow_zero=True)

@@ -7,6 +7,14 @@ from collections.abc import Sequence
 
 import torch
 
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_int,
+    check_last_dim,
+    check_ndim,
+    check_positive,
+)
 from ..dmp import DMP
 from ..dmp.examples import REACHING_NAMES, reaching_demos
 from ..momp import MoMP
@@ -55,10 +63,18 @@ def catching_momp(rest: Sequence[float] = REST, stimuli: torch.Tensor | None = N
         weight_std, offset_std: initial PoWER exploration of weights and goal offsets.
         **momp_kwargs: passed on to :class:`MoMP` (``kappa``, ``xi``, ``memory`` ...).
     """
-    goals = catch_stimuli() if stimuli is None else torch.as_tensor(stimuli)
+    goals = catch_stimuli() if stimuli is None else check_finite(as_tensor(stimuli, "stimuli"),
+                                                                 "stimuli")
+    check_ndim(goals, "stimuli", (2,), "(G, 2) catch points")
+    check_last_dim(goals, "stimuli", 2, "arm-plane catch points (world x, world z)")
+    rest = check_finite(as_tensor(rest, "rest"), "rest")
+    check_ndim(rest, "rest", (1,), "(2,) arm-plane point")
+    check_last_dim(rest, "rest", 2, "arm-plane point (world x, world z)")
+    check_positive(bandwidth, "bandwidth")
+    check_int(n_basis, "n_basis")
     # With feature scaling a primitive rolled out to any goal is its demonstration rotated and
     # scaled, so one demonstration per shape serves every stimulus: imitate it once per copy.
-    t, demo = reaching_demos(start=tuple(rest), goal=tuple(goals.mean(0).tolist()), T=201,
+    t, demo = reaching_demos(start=tuple(rest.tolist()), goal=tuple(goals.mean(0).tolist()), T=201,
                              duration=1.0, bump=bump, wave_amplitude=wave_amplitude,
                              n_waves=n_waves)
     y = demo.repeat(len(goals), 1, 1)                                   # (G * 3, T, 2)

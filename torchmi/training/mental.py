@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from .._validation import check_int, check_positive
+from .._validation import check_generator, check_int, check_positive
 from ..momp import MoMP
 from ..tasks import CatchingTask
 from ..world import BallTrajectories, Imagination, WorldModel
@@ -76,6 +76,10 @@ class MentalHistory:
 
 def concat_throws(batches: Sequence[BallTrajectories]) -> BallTrajectories:
     """Stack batches of throws into one, padding shorter clocks with masked samples."""
+    if isinstance(batches, BallTrajectories | str) or not isinstance(batches, Sequence) or \
+            not batches or not all(isinstance(b, BallTrajectories) for b in batches):
+        raise TypeError(f"batches: expected a non-empty sequence of tm.BallTrajectories, got "
+                        f"{batches!r}")
     if len(batches) == 1:
         return batches[0]
     T = max(b.pos.shape[1] for b in batches)
@@ -146,21 +150,27 @@ class MentalTraining:
         if not isinstance(momp, MoMP):
             raise TypeError(f"momp: expected a tm.MoMP, got {type(momp).__name__}")
         if isinstance(world_model, str):
-            world_model = WorldModel(kind=world_model)
+            try:
+                world_model = WorldModel(kind=world_model)
+            except ValueError as exc:
+                raise ValueError(f"world_model: {exc}") from None
+        elif world_model is not None and not isinstance(world_model, WorldModel):
+            raise TypeError(f"world_model: expected a tm.WorldModel, a kind name or None, got "
+                            f"{type(world_model).__name__} {world_model!r}")
         if world_model is None and imagined_world is None and chi > 0:
             raise ValueError("world_model: needed for imagined practice (chi > 0) unless "
                              "imagined_world is given")
         if imagined_world is not None and not hasattr(imagined_world, "throw"):
             raise TypeError("imagined_world: expected an object with throw(n, generator=)")
         self.task, self.momp, self.world_model = task, momp, world_model
-        self.eta = check_int(eta, "eta", minimum=0)
+        self.eta = check_int(eta, "eta")
         self.chi = check_int(chi, "chi", minimum=0)
         self.cycles = check_int(cycles, "cycles")
         self.imagined_reward_weight = check_positive(imagined_reward_weight,
                                                      "imagined_reward_weight", allow_zero=True)
         self.batch_size = check_int(batch_size, "batch_size")
         self.n_eval = check_int(n_eval, "n_eval")
-        self.eval_seed = int(eval_seed)
+        self.eval_seed = check_int(eval_seed, "eval_seed", minimum=0)
         self.divergence_threshold = check_positive(divergence_threshold, "divergence_threshold")
         self.adapt_ratio = bool(adapt_ratio)
         self.imagined_world = imagined_world
@@ -285,6 +295,8 @@ class MentalTraining:
         Returns:
             :class:`MentalHistory`, one :class:`CycleRecord` per cycle.
         """
+        check_generator(generator)
+        seed = check_int(seed, "seed", minimum=0)
         if generator is None:
             generator = torch.Generator(device=self.momp.stimuli.device).manual_seed(seed)
         self.reset()

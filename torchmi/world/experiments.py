@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from .._validation import check_positive
+from .._validation import check_generator, check_int, check_positive
 from .regression import BallRegression
 from .trajectories import BallTrajectories
 
@@ -71,7 +71,9 @@ def regression_curves(throws: BallTrajectories, ks: Sequence[int] | torch.Tensor
     """
     if not isinstance(throws, BallTrajectories):
         raise TypeError(f"throws: expected tm.BallTrajectories, got {type(throws).__name__}")
-    degrees = [int(d) for d in degrees]
+    if isinstance(degrees, str) or not hasattr(degrees, "__len__"):
+        raise TypeError(f"degrees: expected 3 ints, each 1 or 2, got {degrees!r}")
+    degrees = [check_int(d, "degrees", minimum=0) for d in degrees]
     if len(degrees) != 3 or not all(d in (1, 2) for d in degrees):
         raise ValueError(f"degrees: expected 3 degrees, each 1 or 2, got {degrees!r}")
     noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
@@ -80,10 +82,22 @@ def regression_curves(throws: BallTrajectories, ks: Sequence[int] | torch.Tensor
     lengths = throws.lengths
     if ks is None:
         ks = [k for k in (3, 5, 10, 15, 20, 30, 40, 60, 80, 100) if k < int(lengths.max())]
-    ks = torch.as_tensor(ks, dtype=torch.long).reshape(-1).cpu()
+    check_generator(generator)
+    if isinstance(ks, str):
+        raise TypeError(f"ks: expected a sequence of ints, got {ks!r}")
+    try:
+        ks_t = torch.as_tensor(ks)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise TypeError(f"ks: expected a sequence of ints, got {type(ks).__name__}") from exc
+    if ks_t.is_floating_point() or ks_t.is_complex() or ks_t.dtype == torch.bool:
+        raise TypeError(f"ks: expected ints, got {ks!r}")
+    ks = ks_t.to(torch.long).reshape(-1).cpu()
     if ks.numel() == 0 or int(ks.min()) < max(degrees) + 1:
         raise ValueError(f"ks: expected visible-point counts >= {max(degrees) + 1} "
                          f"(max degree + 1), got {ks.tolist()}")
+    if int(ks.max()) >= int(lengths.max()):
+        raise ValueError(f"ks: {int(ks.max())} visible points leave nothing to predict: the "
+                         f"longest throw has {int(lengths.max())} samples")
     if n < 2 and captured is None:
         raise ValueError(f"throws: Setting C's leave-one-out model needs at least 2 throws, "
                          f"got {n}; pass captured=")

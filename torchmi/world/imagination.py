@@ -7,8 +7,8 @@ import math
 import torch
 from torch import nn
 
-from .._validation import check_int, check_positive
-from ..errors import FitError
+from .._validation import check_generator, check_int, check_positive
+from ..errors import FitError, NotFittedError
 from .model import WorldModel
 from .trajectories import BallTrajectories
 
@@ -40,6 +40,12 @@ class Imagination(nn.Module):
                  n_components: int | None = None, widen: float = 1.0, duration: float = 1.0,
                  dt: float | None = None, reg: float = 1e-8, noise_std: float = 0.0) -> None:
         super().__init__()
+        if not isinstance(world_model, WorldModel | dict):
+            raise TypeError(f"world_model: expected a fitted tm.WorldModel (or its config dict), "
+                            f"got {type(world_model).__name__} {world_model!r}")
+        if captured is not None and not isinstance(captured, BallTrajectories):
+            raise TypeError(f"captured: expected tm.BallTrajectories or None, got "
+                            f"{type(captured).__name__}")
         self.world_model = world_model if isinstance(world_model, WorldModel) else \
             WorldModel(**world_model)
         if n_components is None:
@@ -73,6 +79,13 @@ class Imagination(nn.Module):
     @torch.no_grad()
     def capture(self, captured: BallTrajectories, n_iter: int = 50) -> Imagination:
         """Fit the release-state mixture to ``captured`` throws by EM (Gaussian if K = 1)."""
+        if not isinstance(captured, BallTrajectories):
+            raise TypeError(f"captured: expected tm.BallTrajectories, got "
+                            f"{type(captured).__name__}")
+        check_int(n_iter, "n_iter")
+        if bool((captured.lengths < 2).any()):
+            raise ValueError(f"captured: every throw needs at least 2 observed samples, got "
+                             f"{int(captured.lengths.min())} (empty capture?)")
         x = self.release_states(captured).to(self.means)
         if not bool(torch.isfinite(x).all()):
             raise FitError("captured: the world model gives non-finite release states for "
@@ -108,8 +121,9 @@ class Imagination(nn.Module):
     def sample_release(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` release states ``(n, 6)`` from the widened mixture."""
         check_int(n, "n")
+        check_generator(generator)
         if not bool(self.captured):
-            raise RuntimeError("Imagination: nothing captured yet; pass captured throws to the "
+            raise NotFittedError("Imagination: nothing captured yet; pass captured throws to the "
                                "constructor or call capture(throws) first")
         gdev = generator.device if generator is not None else self.means.device
         k = torch.multinomial(self.weights.to(gdev), n, replacement=True, generator=generator)

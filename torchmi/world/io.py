@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+import os
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .._validation import check_int, check_positive
 from ..errors import DataFormatError
 from .trajectories import BallTrajectories
 
@@ -278,7 +280,20 @@ def load_throws(path: str | Path, *, units: str | None = None, split_arcs: bool 
     Raises:
         DataFormatError: malformed file, naming the file and the line.
     """
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"path: expected a file path (str or os.PathLike), got "
+                        f"{type(path).__name__} {path!r}")
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"path: no file at {str(path)!r}")
+    max_gap = check_int(max_gap, "max_gap", minimum=0)
+    min_duration = check_positive(min_duration, "min_duration", allow_zero=True)
+    gravity = check_positive(gravity, "gravity")
+    accel_tol = check_positive(accel_tol, "accel_tol")
+    window = check_positive(window, "window")
+    fit_tol = check_positive(fit_tol, "fit_tol")
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
     try:
         lines = path.read_text().splitlines()
     except UnicodeDecodeError as exc:
@@ -307,7 +322,10 @@ def load_throws(path: str | Path, *, units: str | None = None, split_arcs: bool 
         segments = arcs
         if not segments:
             raise DataFormatError(f"{path}: no free-flight arc of at least {min_duration} s found")
-    return _pad(segments, dtype)
+    try:
+        return _pad(segments, dtype)
+    except ValueError as exc:  # e.g. a throw's rows out of time order
+        raise DataFormatError(f"{path}: {exc}") from None
 
 
 def jugglebot_throws(dtype: torch.dtype | None = None) -> BallTrajectories:

@@ -9,7 +9,18 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
+from .._validation import (
+    as_tensor,
+    check_choice,
+    check_finite,
+    check_generator,
+    check_int,
+    check_last_dim,
+    check_mask,
+    check_ndim,
+    check_positive,
+)
+from ..errors import NotFittedError, ShapeError
 from ..history import FitHistory
 from ._integrate import hermite, rk4
 from .regression import BallRegression, _times_like
@@ -45,17 +56,20 @@ class WorldModel(nn.Module):
         seed: seed of the MLPs' initial weights (graybox residual, ensemble members).
     """
 
+    #: longest flight (seconds) that predict/rollout integrate: a ball flight lasts seconds, so a
+    #: longer horizon is a unit mistake (milliseconds) and would otherwise run for minutes
+    MAX_HORIZON = 60.0
+
     def __init__(self, kind: str = "graybox", dt: float = 0.05, hidden: int = 32,
                  n_members: int = 5, gravity: float = 9.81, drag: float = 0.01,
                  residual_scale: float = 0.5, seed: int = 0) -> None:
         super().__init__()
         self.seed = check_int(seed, "seed", minimum=0)
-        if kind not in _KINDS:
-            raise ValueError(f"kind: expected one of {_KINDS}, got {kind!r}")
-        self.kind = kind
+        self.kind = check_choice(kind, "kind", _KINDS)
         self.dt = check_positive(dt, "dt")
         self.hidden = check_int(hidden, "hidden")
         self.n_members = check_int(n_members, "n_members") if kind == "ensemble" else 1
+        check_int(n_members, "n_members")
         self.gravity0 = check_positive(gravity, "gravity", allow_zero=True)
         self.drag0 = check_positive(drag, "drag", allow_zero=True)
         self.residual_scale = check_positive(residual_scale, "residual_scale", allow_zero=True)
@@ -179,6 +193,11 @@ class WorldModel(nn.Module):
         check_last_dim(state0, "state0", 6, "position, velocity")
         check_int(n_steps, "n_steps")
         dt = self.dt if dt is None else check_positive(dt, "dt")
+        if (n_steps - 1) * dt > self.MAX_HORIZON:
+            raise ValueError(f"n_steps: {n_steps} steps of {dt:g} s fly "
+                             f"{(n_steps - 1) * dt:.4g} s; "
+                             f"a WorldModel flies balls for at most MAX_HORIZON = "
+                             f"{self.MAX_HORIZON:g} s")
         members = members and self.kind == "ensemble"
         if members:
             state0 = state0.expand(self.n_members, *state0.shape)
@@ -235,6 +254,8 @@ class WorldModel(nn.Module):
                             f"got {type(trajectories).__name__}")
         check_int(n_iter, "n_iter", minimum=0)
         check_int(n_physics, "n_physics", minimum=0)
+        check_positive(lr, "lr")
+        check_generator(generator)
         ref = next(iter(self.buffers()))
         data = trajectories.to(dtype=ref.dtype, device=ref.device)
         mask, pos = data.mask, data.pos
@@ -403,19 +424,25 @@ class WorldModel(nn.Module):
         Returns:
             ``(state (..., 6), t0 (...,))``: position and velocity at the first valid time ``t0``.
         """
+        if not bool(self.fitted):
+            raise NotFittedError("WorldModel: call fit(trajectories) before estimate_state/"
+                                 "predict (an unfitted model would return plausible numbers)")
+        check_int(n_iter, "n_iter", minimum=0)
         p_obs = check_finite(as_tensor(p_obs, "p_obs"), "p_obs")
         check_last_dim(p_obs, "p_obs", 3, "x, y, z")
+        check_ndim(p_obs, "p_obs", range(2, 64), "(..., T, 3)")
         ref = next(iter(self.buffers()))
         p_obs = p_obs.to(ref)
-        t_obs = _times_like(as_tensor(t_obs, "t_obs").to(ref), p_obs, "t_obs")
+        t_obs = check_finite(as_tensor(t_obs, "t_obs").to(ref), "t_obs")
+        t_obs = _times_like(t_obs, p_obs, "t_obs")
         batch = p_obs.shape[:-2]
         T = p_obs.shape[-2]
         t_obs, p_obs = t_obs.reshape(-1, T), p_obs.reshape(-1, T, 3)
         m = torch.ones_like(t_obs, dtype=torch.bool) if mask is None else \
-            torch.as_tensor(mask, device=p_obs.device).bool().expand(*batch, T).reshape(-1, T)
+            check_mask(mask, (*batch, T)).to(p_obs.device).reshape(-1, T)
         if bool((m.sum(-1) < 2).any()):
-            raise ValueError("p_obs: every throw needs at least 2 observed samples to estimate "
-                             f"its state, got {int(m.sum(-1).min())}")
+            raise ValueError("mask: every throw needs at least 2 observed samples of p_obs to "
+                             f"estimate its state, got {int(m.sum(-1).min())}")
         t0 = torch.where(m, t_obs, torch.full_like(t_obs, float("inf"))).amin(-1)
         tr = torch.where(m, t_obs - t0[:, None], torch.zeros_like(t_obs))
         w = m.to(p_obs.dtype)
@@ -440,7 +467,17 @@ class WorldModel(nn.Module):
         state, t0 = self.estimate_state(t_obs, p_obs, mask)
         tq = as_tensor(t_query, "t_query").to(state)
         check_finite(tq, "t_query")
-        tq = (tq.expand(*t0.shape, tq.shape[-1]) - t0[..., None]).clamp_min(0)
+        check_ndim(tq, "t_query", range(1, 64), "(Tq,) or (..., Tq)")
+        try:
+            tq = (tq.expand(*t0.shape, tq.shape[-1]) - t0[..., None]).clamp_min(0)
+        except RuntimeError:
+            raise ShapeError(f"t_query: expected (Tq,) or {(*t0.shape, 'Tq')} to match the "
+                             f"throws of p_obs, got {tuple(tq.shape)}") from None
+        horizon = float(tq.max()) if tq.numel() else 0.0
+        if horizon > self.MAX_HORIZON:
+            raise ValueError(f"t_query: reaches {horizon:.4g} s after the first observation; a "
+                             f"WorldModel flies balls for at most MAX_HORIZON = "
+                             f"{self.MAX_HORIZON:g} s (are the times in seconds?)")
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
         with torch.no_grad():
             states = self.rollout_states(state, n_steps)
