@@ -14,6 +14,7 @@ Other subcommands (``torchmi catch``, ...) are plain functions registered with
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import warnings
@@ -62,6 +63,12 @@ def quiet_lightning() -> None:
     warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
     warnings.filterwarnings("ignore", message=r".*is smaller than the logging interval.*")
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    # torchmi always passes the command line to LightningCLI as `args` (it parses its own
+    # subcommand first), and a re-run overwrites its checkpoints by name (see TorchmiCLI)
+    warnings.filterwarnings("ignore", message=r".*args.* parameter is intended to run from "
+                                              r"within Python.*")
+    warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not "
+                                              r"empty.*")
 
 
 def default_loggers(save_dir: Path, name: str) -> list[Logger]:
@@ -90,7 +97,9 @@ class TorchmiCLI(LightningCLI):
             args=None if args is None else list(args),
             run=run,
             seed_everything_default=0,
-            trainer_defaults={"deterministic": True, "log_every_n_steps": 1},
+            # the model summary of these few-parameter models is noise ("Total FLOPs: 0")
+            trainer_defaults={"deterministic": True, "log_every_n_steps": 1,
+                              "enable_model_summary": False},
             save_config_kwargs={"overwrite": True},
             auto_configure_optimizers=False,
         )
@@ -118,9 +127,13 @@ class TorchmiCLI(LightningCLI):
         callbacks = list(trainer_cfg.get("callbacks") or [])
         if not any(isinstance(c, ModelCheckpoint) for c in callbacks) and \
                 trainer_cfg.get("enable_checkpointing", True) is not False:
+            # every epoch's checkpoint is kept (save_top_k=-1), and a re-run overwrites the files
+            # of the same names instead of writing last-v1.ckpt beside the previous run's
+            # last.ckpt, so last.ckpt is always the newest run's
             callbacks.append(ModelCheckpoint(dirpath=root / "checkpoints" / name,
                                              filename="{epoch}-{step}", save_last=True,
-                                             save_on_train_epoch_end=True))
+                                             save_top_k=-1, save_on_train_epoch_end=True,
+                                             enable_version_counter=False))
         kwargs["callbacks"] = callbacks
         plugins = trainer_cfg.get("plugins") or []
         plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins]
@@ -198,9 +211,16 @@ def catch(argv: list[str]) -> int:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: the catching run's tensors are "
                              "small, and extra threads only contend)")
+    parser.epilog = "Any other option is an option of `torchmi fit` (see torchmi fit --help)."
     args, rest = parser.parse_known_args(argv)
     torch.set_num_threads(args.threads)
-    run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
+    try:  # progress (bars, Lightning's messages) on stderr; the results below on stdout
+        with contextlib.redirect_stdout(sys.stderr):
+            run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            print(parser.format_usage().rstrip() + "\n" + parser.epilog, file=sys.stderr)
+        raise
     print(final_report(run.trainer, run.model))
     return 0
 

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -35,18 +36,32 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("which", choices=("catching", "ratio", "misspecified"))
-    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
-    p.add_argument("--n-eval", type=int, default=None, help="held-out physical throws")
+    p.add_argument("--seeds", type=int, default=3,
+                   help="number of seeds, run as seeds 0, 1, ... (default: 3)")
+    p.add_argument("--n-eval", type=int, default=None,
+                   help="held-out physical throws the success is measured on (default: 1000 "
+                        "for 'catching', 300 for 'ratio' and 'misspecified')")
     p.add_argument("--shares", type=float, nargs="+", default=[0.0, 0.5, 0.75, 0.9, 0.95],
-                   help="imagined shares for 'ratio'")
-    p.add_argument("--max-budget", type=int, default=40, help="physical throws for 'ratio'")
-    p.add_argument("--eta", type=int, default=10, help="physical throws per cycle")
-    p.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
+                   help="'ratio': shares of imagined practice, each in [0, 1) (default: "
+                        "0 0.5 0.75 0.9 0.95, i.e. physical only up to 95%% imagined)")
+    p.add_argument("--max-budget", type=int, default=40,
+                   help="'ratio', 'misspecified': physical throws per run, in cycles of --eta "
+                        "(default: 40; the README's table uses 80)")
+    p.add_argument("--eta", type=int, default=10,
+                   help="physical throws per mental-training cycle (default: 10)")
+    p.add_argument("--out", type=Path, default=Path("experiments"),
+                   help="folder the CSV is written to, created if missing (default: "
+                        "./experiments/, git-ignored)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
     return p
+
+
+def _progress(line: str) -> None:
+    """Progress goes to stderr, so that stdout holds only the results."""
+    print(line, file=sys.stderr, flush=True)
 
 
 @subcommand("experiment", "measured results: catching | ratio | misspecified")
@@ -56,10 +71,13 @@ def experiment(argv: list[str]) -> int:
 
     args = _parser().parse_args(argv)
     torch.set_num_threads(args.threads)
+    _progress(f"torchmi experiment {args.which}: {args.seeds} seed(s); progress below, the "
+              f"table on stdout at the end")
     seeds = tuple(range(args.seeds))
     start = time.perf_counter()
     if args.which == "catching":
-        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds)
+        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds,
+                                 progress=_progress)
         print("| scene | pre-selection | goal variations | policy | catch success |\n"
               "|---|---|---|---|---|")
         for r in rows:
@@ -72,7 +90,7 @@ def experiment(argv: list[str]) -> int:
         noise = args.imagined_noise
         rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
                                    seeds=seeds, n_eval=300 if args.n_eval is None else args.n_eval,
-                                   imagined_noise=noise, progress=print)
+                                   imagined_noise=noise, progress=_progress)
         summary = ex.summarise(rows)
         print(ex.format_table(summary))
         base = [s for s in summary if s["imagery_share"] == 0.0]
@@ -88,7 +106,8 @@ def experiment(argv: list[str]) -> int:
     else:
         n_eval = 300 if args.n_eval is None else args.n_eval
         rows = ex.misspecified_experiment(seeds=seeds, n_eval=n_eval,
-                                          max_budget=args.max_budget, eta=args.eta)
+                                          max_budget=args.max_budget, eta=args.eta,
+                                          progress=_progress)
         print("| world model | validation adapts ratio | seed | success | divergence "
               "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")
         for r in rows:

@@ -191,13 +191,16 @@ def load(path: str | os.PathLike, map_location: Any = "cpu") -> nn.Module:
 
     Reads files written by :func:`save` and Lightning ``.ckpt`` files written by torchmi's
     training runs (``torchmi fit``). ``path`` may also name a shipped checkpoint (see
-    :func:`shipped_checkpoints`), e.g. ``tm.load("checkpoints/moe_sine.ckpt")``. Tensors go to
-    ``map_location`` (default ``"cpu"``; move the module with ``.to(device)`` afterwards).
+    :func:`shipped_checkpoints`), e.g. ``tm.load("checkpoints/moe_sine.ckpt")``. The module gets
+    the floating dtype of the saved tensors (a float64 model comes back float64, bit for bit);
+    tensors go to ``map_location`` (default ``"cpu"``, whatever device the model was saved
+    from; move it with ``.to(device)`` afterwards).
 
     Raises:
         CheckpointError: the file is missing, truncated, not a torch checkpoint, foreign (no
             torchmi record), written by a newer format, names a class outside torchmi's saveable
-            classes, holds pickled code, or does not match the class's parameters.
+            classes, holds pickled code, holds NaN/Inf weights, or does not match the class's
+            parameters.
     """
     if not isinstance(path, str | os.PathLike):
         raise TypeError(f"path: expected a file path (str or os.PathLike), got "
@@ -212,8 +215,17 @@ def load(path: str | os.PathLike, map_location: Any = "cpu") -> nn.Module:
                               f"torchmi class (one of {sorted(_saveable_classes())})")
     prefix = str(record.get("prefix", ""))
     state = {k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+    bad = [k for k, v in state.items() if isinstance(v, torch.Tensor) and v.is_floating_point()
+           and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"path: {str(path)!r} holds NaN/Inf in {', '.join(bad[:5])}"
+                              f"{' ...' if len(bad) > 5 else ''} (a diverged or corrupt model)")
+    floats = {v.dtype for v in state.values()
+              if isinstance(v, torch.Tensor) and v.is_floating_point()}
     try:
         module = cls(**record["config"])
+        if len(floats) == 1:  # keep the saved precision (a float64 model stays float64)
+            module = module.to(floats.pop())
         module.load_state_dict(state, strict=True)
     except (TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"path: {str(path)!r} does not rebuild a {name} from its config and "

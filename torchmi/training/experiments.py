@@ -127,7 +127,8 @@ def write_csv(rows: Sequence[dict], path: str | Path, columns: Sequence[str] = R
 
 
 def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int = 10,
-                            seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300) -> list[dict]:
+                            seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300,
+                            progress: Callable[[str], None] | None = None) -> list[dict]:
     """Heavy imagery in a wrong world model: learned vs mis-specified, validation on and off.
 
     Two mis-specified models, fixed ballistic physics in which nothing can learn: no drag and
@@ -150,6 +151,9 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
                 mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,
                                  adapt_ratio=adapt)
                 hist = mt.run(seed=seed)
+                if progress is not None:
+                    progress(f"{label}, adapt_ratio={adapt}, seed {seed}: success "
+                             f"{hist.final_success:.3f}")
                 rows.append({"model": label, "adapt_ratio": adapt, "seed": seed,
                              "success": hist.final_success,
                              "detected": [c.cycle for c in hist.cycles if c.diverged],
@@ -158,7 +162,8 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
 
 
 def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int] = (0, 1, 2),
-                   eval_seed: int = 2024) -> list[dict]:
+                   eval_seed: int = 2024, progress: Callable[[str], None] | None = None
+                   ) -> list[dict]:
     """Catch success on ``n_eval`` held-out simulated throws (issue: MoMP and catching).
 
     For the open workspace and the obstacle scene, with imagined pre-selection off and on (and,
@@ -187,6 +192,9 @@ def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int]
             task.practice(momp, n_trials, generator=torch.Generator().manual_seed(seed))
             trained.append(task.run(momp, n_eval, balls=held_out)[1].success_rate())
         mean = sum(trained) / len(trained)
+        if progress is not None:
+            progress(f"{scene}, preselect={pre}, goal_variations={variations}: untrained "
+                     f"{untrained:.3f}, trained {mean:.3f}")
         std = math.sqrt(sum((v - mean) ** 2 for v in trained) / max(len(trained) - 1, 1))
         rows.append({"scene": scene, "preselect": pre, "goal_variations": variations,
                      "policy": f"after {n_trials} physical trials", "success": mean,
