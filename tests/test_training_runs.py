@@ -45,7 +45,8 @@ def test_fit_writes_checkpoint_named_by_step_and_load_is_bit_for_bit(tmp_path):
     ckpt_dir = tmp_path / "checkpoints" / "em"
     names = sorted(p.name for p in ckpt_dir.glob("*.ckpt"))
     # EM steps are counted: global_step and {step} follow the EM iterations, max_steps stops it
-    assert names == ["epoch=1-step=6.ckpt", "last.ckpt"], names
+    # every epoch end keeps its checkpoint (the README's promise), plus last.ckpt
+    assert names == ["epoch=0-step=3.ckpt", "epoch=1-step=6.ckpt", "last.ckpt"], names
     assert cli.trainer.global_step == 6
     assert not list(ckpt_dir.glob("*.tmp"))
     model = tm.load(ckpt_dir / "last.ckpt")
@@ -171,7 +172,8 @@ def _flights(n: int = 4, seed: int = 7):
 def test_world_model_run_checkpoint_load_and_resume(tmp_path):
     full = fit(world_config(tmp_path, "full", steps=2))
     ckpt_dir = tmp_path / "checkpoints" / "full"
-    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == ["epoch=1-step=2.ckpt", "last.ckpt"]
+    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == \
+        ["epoch=0-step=1.ckpt", "epoch=1-step=2.ckpt", "last.ckpt"]
     model = tm.load(ckpt_dir / "last.ckpt")
     assert type(model) is tm.WorldModel and bool(model.fitted)
     seen, t_query = _flights()
@@ -229,7 +231,8 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
     config = mental_config(tmp_path, "mental", cycles=2)
     cli = fit(config)
     ckpt_dir = tmp_path / "checkpoints" / "mental"
-    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == ["epoch=1-step=2.ckpt", "last.ckpt"]
+    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == \
+        ["epoch=0-step=1.ckpt", "epoch=1-step=2.ckpt", "last.ckpt"]
     assert cli.trainer.global_step == 2 and cli.trainer.current_epoch == 2
     plain = plain_mental_training(cycles=2)
     hist = plain.run(seed=0)

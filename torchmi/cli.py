@@ -20,18 +20,14 @@ import sys
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import lightning as L
 import torch
-from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
-from lightning.pytorch.loggers import CSVLogger, Logger
-from lightning.pytorch.plugins.io import CheckpointIO
 
-from .training import lightning as _runs  # noqa: F401 - registers the LightningModules for --model
-from .training.data import DemoData, RecordedThrowsData, SimulatedThrowsData, SineData  # noqa: F401
-from .training.lightning import AtomicCheckpointIO
+if TYPE_CHECKING:  # Lightning is imported only when a run starts (fast --help)
+    import lightning as L
+    from lightning.pytorch.loggers import Logger
+
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
@@ -73,6 +69,8 @@ def quiet_lightning() -> None:
 
 def default_loggers(save_dir: Path, name: str) -> list[Logger]:
     """CSV logs under ``save_dir/NAME/version_k/``, plus TensorBoard when it is installed."""
+    from lightning.pytorch.loggers import CSVLogger
+
     loggers: list[Logger] = [CSVLogger(save_dir, name=name)]
     try:
         from lightning.pytorch.loggers import TensorBoardLogger
@@ -81,66 +79,6 @@ def default_loggers(save_dir: Path, name: str) -> list[Logger]:
     except ModuleNotFoundError:
         pass
     return loggers
-
-
-class TorchmiCLI(LightningCLI):
-    """LightningCLI with torchmi's defaults: seeded, deterministic, named runs, atomic checkpoints.
-
-    Configs name their LightningModule and DataModule by ``class_path`` (e.g.
-    ``torchmi.training.MoERun`` and ``torchmi.training.SineData``).
-    """
-
-    def __init__(self, args: Sequence[str] | None = None, run: bool = True) -> None:
-        super().__init__(
-            model_class=None,
-            datamodule_class=None,
-            args=None if args is None else list(args),
-            run=run,
-            seed_everything_default=0,
-            # the model summary of these few-parameter models is noise ("Total FLOPs: 0")
-            trainer_defaults={"deterministic": True, "log_every_n_steps": 1,
-                              "enable_model_summary": False},
-            save_config_kwargs={"overwrite": True},
-            auto_configure_optimizers=False,
-        )
-
-    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_argument("--name", type=str | None, default=None,
-                            help="run name: checkpoints go to ROOT/checkpoints/NAME/, logs to "
-                                 "ROOT/logs/NAME/ (default: the config file's stem)")
-
-    def _run_name(self) -> str:
-        name = self._get(self.config, "name")
-        if name:
-            return str(name)
-        configs = self._get(self.config, "config") or []
-        if configs:
-            return Path(str(configs[-1])).stem
-        return type(self.model).__name__.lower()
-
-    def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
-        trainer_cfg = self._get(self.config_init, "trainer", default={})
-        root = Path(trainer_cfg.get("default_root_dir") or ".")
-        name = self._run_name()
-        if trainer_cfg.get("logger") in (None, True):
-            kwargs["logger"] = default_loggers(root / "logs", name)
-        callbacks = list(trainer_cfg.get("callbacks") or [])
-        if not any(isinstance(c, ModelCheckpoint) for c in callbacks) and \
-                trainer_cfg.get("enable_checkpointing", True) is not False:
-            # every epoch's checkpoint is kept (save_top_k=-1), and a re-run overwrites the files
-            # of the same names instead of writing last-v1.ckpt beside the previous run's
-            # last.ckpt, so last.ckpt is always the newest run's
-            callbacks.append(ModelCheckpoint(dirpath=root / "checkpoints" / name,
-                                             filename="{epoch}-{step}", save_last=True,
-                                             save_top_k=-1, save_on_train_epoch_end=True,
-                                             enable_version_counter=False))
-        kwargs["callbacks"] = callbacks
-        plugins = trainer_cfg.get("plugins") or []
-        plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins]
-        if not any(isinstance(p, CheckpointIO) for p in plugins):
-            plugins.append(AtomicCheckpointIO())
-        kwargs["plugins"] = plugins
-        return super().instantiate_trainer(**kwargs)
 
 
 def config_path(name: str, folder: Path = CONFIGS, command: str = "torchmi") -> Path:
@@ -178,6 +116,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[0] not in LIGHTNING_SUBCOMMANDS and not argv[0].startswith("-"):
         print(f"torchmi: unknown subcommand {argv[0]!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    from ._lightning_cli import TorchmiCLI
+
     TorchmiCLI(shipped_config_args(argv))
     return 0
 
@@ -214,6 +154,8 @@ def catch(argv: list[str]) -> int:
     parser.epilog = "Any other option is an option of `torchmi fit` (see torchmi fit --help)."
     args, rest = parser.parse_known_args(argv)
     torch.set_num_threads(args.threads)
+    from ._lightning_cli import TorchmiCLI
+
     try:  # progress (bars, Lightning's messages) on stderr; the results below on stdout
         with contextlib.redirect_stdout(sys.stderr):
             run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
@@ -240,6 +182,14 @@ def final_report(trainer: L.Trainer, model: L.LightningModule | None = None) -> 
     if ckpt:
         lines.append(f"checkpoint: {ckpt}  (tm.load({str(ckpt)!r}) returns the trained model)")
     return "\n".join(lines)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "TorchmiCLI":  # lazily: importing it imports Lightning
+        from ._lightning_cli import TorchmiCLI
+
+        return TorchmiCLI
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # registers compare, plot and experiment

@@ -338,6 +338,8 @@ class WorldModelRun(_Run):
         self._log_metrics("train", balls, extra)
 
     def validation_step(self, batch, batch_idx: int) -> None:
+        if not bool(self.model.fitted):  # Lightning's sanity check runs before the first fit
+            return
         self._log_metrics("val", batch_throws(batch))
 
     def test_step(self, batch, batch_idx: int) -> None:
