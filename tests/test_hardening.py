@@ -7,6 +7,7 @@ import time
 
 import pytest
 import torch
+import yaml
 
 import torchmi as tm
 from torchmi import cli
@@ -126,3 +127,24 @@ def test_experiment_help_states_defaults_and_output_folder(capsys):
         cli.main(["experiment", "--help"])
     out = capsys.readouterr().out
     assert "default: 1000 for 'catching'" in out and "./experiments/" in out
+
+
+def test_print_config_shows_the_logger_and_callbacks_used_and_runs_back(tmp_path, monkeypatch,
+                                                                       capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["fit", "--config", "moe_sine_em", "--print_config"])
+    assert exc.value.code in (0, None)
+    text = capsys.readouterr().out
+    cfg = yaml.safe_load(text)
+    assert cfg["trainer"]["logger"][0]["class_path"].endswith("CSVLogger")
+    (ckpt,) = cfg["trainer"]["callbacks"]
+    assert ckpt["class_path"].endswith("ModelCheckpoint")
+    assert ckpt["init_args"]["dirpath"] == "checkpoints/moe_sine_em"
+    (tmp_path / "printed.yaml").write_text(text)
+    assert cli.main(["fit", "--config", "printed.yaml", "--trainer.max_steps", "10",
+                     "--trainer.enable_progress_bar", "false"]) == 0
+    out = capsys.readouterr().out
+    assert "checkpoints/moe_sine_em/last.ckpt" in out                # the summary on stdout
+    assert (tmp_path / "checkpoints" / "moe_sine_em" / "epoch=0-step=10.ckpt").is_file()
+    assert (tmp_path / "logs" / "moe_sine_em" / "version_0" / "metrics.csv").is_file()

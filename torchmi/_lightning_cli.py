@@ -16,7 +16,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.plugins.io import CheckpointIO
 
-from .cli import default_loggers
+from .cli import build, checkpoint_spec, default_loggers
 from .training import lightning as _runs  # noqa: F401 - registers the LightningModules for --model
 from .training.data import DemoData, RecordedThrowsData, SimulatedThrowsData, SineData  # noqa: F401
 from .training.lightning import AtomicCheckpointIO
@@ -66,13 +66,7 @@ class TorchmiCLI(LightningCLI):
         callbacks = list(trainer_cfg.get("callbacks") or [])
         if not any(isinstance(c, ModelCheckpoint) for c in callbacks) and \
                 trainer_cfg.get("enable_checkpointing", True) is not False:
-            # every epoch's checkpoint is kept (save_top_k=-1), and a re-run overwrites the files
-            # of the same names instead of writing last-v1.ckpt beside the previous run's
-            # last.ckpt, so last.ckpt is always the newest run's
-            callbacks.append(ModelCheckpoint(dirpath=root / "checkpoints" / name,
-                                             filename="{epoch}-{step}", save_last=True,
-                                             save_top_k=-1, save_on_train_epoch_end=True,
-                                             enable_version_counter=False))
+            callbacks.append(build(checkpoint_spec(root, name)))  # see CHECKPOINT_KWARGS
         kwargs["callbacks"] = callbacks
         plugins = trainer_cfg.get("plugins") or []
         plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins]

@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
+import importlib.util
+import io
 import logging
 import sys
 import warnings
@@ -23,6 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
+import yaml
 
 if TYPE_CHECKING:  # Lightning is imported only when a run starts (fast --help)
     import lightning as L
@@ -67,18 +71,76 @@ def quiet_lightning() -> None:
                                               r"empty.*")
 
 
+#: the checkpoint callback torchmi adds when a config names none: every epoch end is kept
+#: (save_top_k=-1), and a re-run overwrites the files of the same names instead of writing
+#: last-v1.ckpt beside the previous run's last.ckpt, so last.ckpt is always the newest run's
+CHECKPOINT_KWARGS = {"filename": "{epoch}-{step}", "save_last": True, "save_top_k": -1,
+                     "save_on_train_epoch_end": True, "enable_version_counter": False}
+
+
+def logger_specs(save_dir: Path, name: str) -> list[dict]:
+    """``class_path``/``init_args`` of the default loggers: CSV logs under
+    ``save_dir/NAME/version_k/``, plus TensorBoard when it is installed."""
+    specs = [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+              "init_args": {"save_dir": str(save_dir), "name": name}}]
+    if importlib.util.find_spec("tensorboard") or importlib.util.find_spec("tensorboardX"):
+        specs.append({"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
+                      "init_args": {"save_dir": str(save_dir), "name": name,
+                                    "default_hp_metric": False}})
+    return specs
+
+
+def checkpoint_spec(root: Path, name: str) -> dict:
+    """``class_path``/``init_args`` of the default checkpoint callback, in
+    ``ROOT/checkpoints/NAME``."""
+    return {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+            "init_args": {"dirpath": str(root / "checkpoints" / name), **CHECKPOINT_KWARGS}}
+
+
+def build(spec: dict) -> Any:
+    """Instantiate a ``{"class_path": ..., "init_args": {...}}`` spec."""
+    module, cls = spec["class_path"].rsplit(".", 1)
+    return getattr(importlib.import_module(module), cls)(**spec["init_args"])
+
+
 def default_loggers(save_dir: Path, name: str) -> list[Logger]:
-    """CSV logs under ``save_dir/NAME/version_k/``, plus TensorBoard when it is installed."""
-    from lightning.pytorch.loggers import CSVLogger
+    """The default loggers of :func:`logger_specs`, instantiated."""
+    return [build(spec) for spec in logger_specs(save_dir, name)]
 
-    loggers: list[Logger] = [CSVLogger(save_dir, name=name)]
+
+def _print_config(argv: list[str]) -> int:
+    """``--print_config`` with the logger and checkpoint callback a run would add filled in, so
+    the printed config is what runs (and, passed back with ``--config``, runs the same)."""
+    from ._lightning_cli import TorchmiCLI
+
+    buffer, code = io.StringIO(), 0
+    with contextlib.redirect_stdout(buffer):
+        try:
+            TorchmiCLI(shipped_config_args(argv))
+        except SystemExit as exc:
+            code = exc.code
+    text = buffer.getvalue()
     try:
-        from lightning.pytorch.loggers import TensorBoardLogger
-
-        loggers.append(TensorBoardLogger(save_dir, name=name, default_hp_metric=False))
-    except ModuleNotFoundError:
-        pass
-    return loggers
+        cfg = yaml.safe_load(text)
+    except yaml.YAMLError:
+        cfg = None
+    trainer = cfg.get("trainer") if isinstance(cfg, dict) else None
+    if isinstance(trainer, dict):
+        configs = [a.split("=", 1)[1] if a.startswith("--config=") else argv[i + 1]
+                   for i, a in enumerate(argv)
+                   if a.startswith("--config=") or (a == "--config" and i + 1 < len(argv))]
+        name = cfg.get("name") or (Path(configs[-1]).stem if configs else "run")
+        root = Path(trainer.get("default_root_dir") or ".")
+        if trainer.get("logger") in (None, True):
+            trainer["logger"] = logger_specs(root / "logs", name)
+        callbacks = list(trainer.get("callbacks") or [])
+        if trainer.get("enable_checkpointing", True) is not False and not any(
+                isinstance(c, dict) and str(c.get("class_path", "")).endswith("ModelCheckpoint")
+                for c in callbacks):
+            trainer["callbacks"] = [*callbacks, checkpoint_spec(root, name)]
+        text = yaml.safe_dump(cfg, sort_keys=False)
+    print(text, end="")
+    raise SystemExit(code)
 
 
 def config_path(name: str, folder: Path = CONFIGS, command: str = "torchmi") -> Path:
@@ -116,9 +178,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[0] not in LIGHTNING_SUBCOMMANDS and not argv[0].startswith("-"):
         print(f"torchmi: unknown subcommand {argv[0]!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    if any(a == "--print_config" or a.startswith("--print_config=") for a in argv):
+        return _print_config(argv)
     from ._lightning_cli import TorchmiCLI
 
-    TorchmiCLI(shipped_config_args(argv))
+    if argv[0] != "fit":
+        TorchmiCLI(shipped_config_args(argv))
+        return 0
+    with contextlib.redirect_stdout(sys.stderr):  # progress on stderr, the summary on stdout
+        run = TorchmiCLI(shipped_config_args(argv))
+    print(final_report(run.trainer, run.model))
     return 0
 
 
