@@ -95,10 +95,16 @@ def compare(argv: list[str]) -> int:
     return 0
 
 
+#: where ``torchmi plot ratio`` looks for its CSV when ``--csv`` is not given, in order
+RATIO_CSVS = (Path("experiments") / "ratio.csv", Path("docs") / "results" / "ratio.csv")
+
+
 @subcommand("plot", "the seed's figures as PNGs (torchmi plot TARGET|all)")
 def plot(argv: list[str]) -> int:
     """``torchmi plot TARGET [--out PATH] [--csv RATIO_CSV] [--show]``; ``all`` makes every
-    target except ``ratio`` (which needs ``--csv``) into ``--out`` (a folder)."""
+    target into ``--out`` (a folder). ``ratio`` draws the CSV of ``torchmi experiment ratio``:
+    ``--csv``, else the first of ``experiments/ratio.csv`` (where the experiment writes) and
+    ``docs/results/ratio.csv`` (the README's) that exists; ``all`` says so when there is none."""
     from .plotting import TARGETS
 
     targets = "\n".join(f"  {name:<16} {help}" for name, (_, help) in TARGETS.items())
@@ -110,15 +116,24 @@ def plot(argv: list[str]) -> int:
                         help="PNG path (default figures/TARGET.png); a folder for 'all'")
     parser.add_argument("--csv", default=None,
                         help="ratio: the CSV of `torchmi experiment ratio` (imagery_share, "
-                             "physical_budget, seed, success)")
+                             "physical_budget, seed, success); default: experiments/ratio.csv "
+                             "or docs/results/ratio.csv, the first that exists")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--show", action="store_true", help="show the figure if a display exists")
     args = parser.parse_args(argv)
+    if args.csv is None:
+        args.csv = next((p for p in RATIO_CSVS if p.is_file()), None)
     if args.target == "ratio" and args.csv is None:
-        parser.error("ratio: --csv PATH is required")
+        parser.error("ratio: --csv PATH is required (no experiments/ratio.csv or "
+                     "docs/results/ratio.csv here; run `torchmi experiment ratio` first)")
     if args.target == "all":
         folder = Path(args.out or "figures")
-        jobs = [(name, folder / f"{name}.png") for name in TARGETS if name != "ratio"]
+        jobs = [(name, folder / f"{name}.png") for name in TARGETS
+                if name != "ratio" or args.csv is not None]
+        if args.csv is None:
+            print("torchmi plot all: skipped ratio: it draws the CSV of `torchmi experiment "
+                  "ratio`, and there is no experiments/ratio.csv or docs/results/ratio.csv "
+                  "here (pass --csv PATH)", file=sys.stderr)
     else:
         out = Path(args.out or "figures")
         # an existing folder (or a path without a suffix) gets TARGET.png inside it

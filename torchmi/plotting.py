@@ -146,6 +146,13 @@ def fig_moe_em(path: str | Path, n_iter: int = 40, snapshots: tuple[int, ...] = 
         axes[1, 3].plot(range(1, hist.n_iter + 1), hist.rmse, label=init)
     axes[1, 2].set_title("g) log-likelihood log p(t|x) per point")
     axes[1, 3].set_title("h) RMSE to sin(x)")
+    for ax in (*axes[0], axes[1, 0]):
+        ax.set_xlabel("x")
+        ax.set_ylabel("t")
+    axes[1, 1].set_xlabel("x")
+    axes[1, 1].set_ylabel("gate g_j(x)")
+    axes[1, 2].set_ylabel("mean log p(t|x)")
+    axes[1, 3].set_ylabel("RMSE against sin(x)")
     axes[1, 3].set_yscale("log")
     for ax in axes[1, 2:]:
         ax.set_xlabel("EM iteration")
@@ -199,6 +206,7 @@ def fig_dmp_imitation(path: str | Path, T: int = 400) -> Path:
         ax.plot(t, y[:, d], color="C2", lw=4, alpha=0.5, label="demonstration" if d == 0 else None)
         ax.plot(rep.t, rep.y[:, d], color="C1", label="DMP (to 1.5 tau)" if d == 0 else None)
     ax.set_xlabel("t (s)")
+    ax.set_ylabel("y_d (y1 and y2)")
     ax.set_title("b) per dimension over time")
     ax.legend()
     ax = axes[0, 2]
@@ -207,6 +215,7 @@ def fig_dmp_imitation(path: str | Path, T: int = 400) -> Path:
         psi = few.basis(few.phase.value(t / t[-1]))
     ax.plot(t, psi)
     ax.set_xlabel("t (s)")
+    ax.set_ylabel("psi_i (normalised)")
     ax.set_title("c) normalised basis functions (10 of them, Fig. 5.11)")
     new_goal = y[-1] + torch.tensor([0.6, -0.6], dtype=y.dtype)
     sweeps = (("alpha_z", "d) alpha_z (Fig. 5.10)", (8.8, 12.0, 25.0, 60.0), {}),
@@ -214,12 +223,12 @@ def fig_dmp_imitation(path: str | Path, T: int = 400) -> Path:
               ("beta_z", "f) beta_z at alpha_z = 25 (Fig. 5.13)", (1.0, 6.25, 15.0, 40.0), {}))
     for ax, (name, title, values, extra) in zip(axes[1], sweeps, strict=True):
         ax.plot(y[:, 0], y[:, 1], color="C2", lw=4, alpha=0.5, label="demonstration")
-        for v in values:
+        for v, color in zip(values, ("C0", "C1", "C3", "C4"), strict=True):  # C2: the demo
             kwargs = {"n_basis": 30, **extra, name: v}
             d = DMP(2, **kwargs).double().imitate(y, dt)
             with torch.no_grad():
                 r = d.rollout(goal=new_goal, n_steps=int(1.5 * (T - 1)) + 1)
-            ax.plot(r.y[:, 0], r.y[:, 1], label=f"{name} = {v:g}")
+            ax.plot(r.y[:, 0], r.y[:, 1], color=color, label=f"{name} = {v:g}")
         ax.plot(*new_goal.tolist(), "k*", ms=12)
         ax.set_title(title + ", new goal *")
         ax.legend(fontsize=8)
@@ -266,6 +275,8 @@ def fig_dmp_scaling(path: str | Path) -> Path:
                     else None)
             ax.plot(*g, "k*", ms=12)
         ax.set_title(title)
+        ax.set_xlabel("y1")
+        ax.set_ylabel("y2")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
         ax.legend()
@@ -316,6 +327,7 @@ def fig_ball_regression(path: str | Path, throw: int = 0, ks: tuple[int, ...] = 
     for ax, title in zip(axes[1], ("error of the predicted last point (m)", "flight RMSE (m)",
                                    "last-point error per axis (m)"), strict=True):
         ax.set_xlabel("visible points")
+        ax.set_ylabel(title)
         ax.set_title(title)
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
@@ -394,9 +406,9 @@ def fig_arm_obstacle(path: str | Path, n_goals: int = 7) -> Path:
     # the primitives demonstrated for the stimulus nearest to the catch point
     nearest = (ref - goal).norm(dim=-1).argmin()
     order = [k for k in range(len(names)) if bool((ref[k] == ref[nearest]).all())]
-    for k in order:
-        color = "C3" if bool(hit[k]) else "C2"
-        ax.plot(cand[k, :, 0], cand[k, :, 1], color=color, lw=2,
+    for i, k in enumerate(order):  # one colour per primitive (C0: the arm); dashed: collides
+        ax.plot(cand[k, :, 0], cand[k, :, 1], color=f"C{i + 1}", lw=2,
+                ls="--" if bool(hit[k]) else "-",
                 label=f"{names[k].split('@')[0]}: length {float(length[k]):.2f}"
                       f"{', collides' if bool(hit[k]) else ''}")
     free = [k for k in order if not bool(hit[k])]
