@@ -148,3 +148,21 @@ def test_print_config_shows_the_logger_and_callbacks_used_and_runs_back(tmp_path
     assert "checkpoints/moe_sine_em/last.ckpt" in out                # the summary on stdout
     assert (tmp_path / "checkpoints" / "moe_sine_em" / "epoch=0-step=10.ckpt").is_file()
     assert (tmp_path / "logs" / "moe_sine_em" / "version_0" / "metrics.csv").is_file()
+
+
+def test_release_covariance_of_fewer_throws_than_dimensions_is_factorised():
+    """5 captured throws give a rank-4 covariance of the 6-D release state; in float32 the
+    plain Cholesky factorisation fails (seen in `torchmi catch` with eta=5): jitter is added only
+    then, and a factor that works is returned unchanged."""
+    from torchmi.world.imagination import _cholesky
+
+    x = torch.randn(5, 6, generator=torch.Generator().manual_seed(0)) * torch.tensor(
+        [0.3, 0.3, 0.2, 2.0, 3.0, 2.0])
+    xc = x - x.mean(0)
+    singular = (xc.T @ xc / 5)[None]                                    # rank 4
+    assert int(torch.linalg.cholesky_ex(singular)[1]) != 0
+    L = _cholesky(singular)
+    assert bool(torch.isfinite(L).all())
+    torch.testing.assert_close(L @ L.mT, singular, atol=1e-4, rtol=1e-3)
+    fine = singular + torch.eye(6)
+    assert torch.equal(_cholesky(fine), torch.linalg.cholesky(fine))

@@ -13,6 +13,24 @@ from .model import WorldModel
 from .trajectories import BallTrajectories
 
 
+def _cholesky(covs: torch.Tensor) -> torch.Tensor:
+    """Cholesky factors of ``covs (K, 6, 6)``; a factor that fails (fewer captured throws than
+    dimensions, in float32) gets jitter growing from ``10 eps`` of the mean variance (results
+    are unchanged wherever the plain factorisation works)."""
+    L, info = torch.linalg.cholesky_ex(covs)
+    scale = covs.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None]
+    eye = torch.eye(covs.shape[-1], dtype=covs.dtype, device=covs.device)
+    jitter = 10 * torch.finfo(covs.dtype).eps
+    while bool((info != 0).any()) and jitter < 1.0:
+        L_j, info_j = torch.linalg.cholesky_ex(covs + jitter * scale * eye)
+        bad = (info != 0)[:, None, None]
+        L, info = torch.where(bad, L_j, L), torch.where(info != 0, info_j, info)
+        jitter *= 10
+    if bool((info != 0).any()):
+        raise FitError("captured: the release-state covariance is not positive definite")
+    return L
+
+
 class Imagination(nn.Module):
     """The mental world (seed §4.2.2, §5.1.2): ``throw(n)`` like :meth:`BallPhysics.throw`.
 
@@ -129,7 +147,7 @@ class Imagination(nn.Module):
         k = torch.multinomial(self.weights.to(gdev), n, replacement=True, generator=generator)
         z = torch.randn(n, 6, generator=generator, dtype=self.means.dtype, device=gdev)
         k, z = k.to(self.means.device), z.to(self.means.device)
-        L = torch.linalg.cholesky(self.covs)
+        L = _cholesky(self.covs)
         return self.means[k] + self.widen * (L[k] @ z[..., None])[..., 0]
 
     @torch.no_grad()
