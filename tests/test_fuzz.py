@@ -411,6 +411,63 @@ spec("load", tm.load, {"path": "moe_sine"},
      path=[3, None, "/nonexistent/file.ckpt", __file__])
 
 
+# ----------------------------------------------------------------------------- more methods
+spec("MoMP.rollouts", lambda **kw: momp().rollouts(**kw),
+     {"y0": torch.tensor([[1.2, 0.3]]), "goal": _STIM, "tau": torch.tensor([0.8])},
+     y0=tensor_bad((1, 2)), goal=tensor_bad((1, 2)),
+     tau=[torch.tensor([NAN]), torch.tensor([0.0]), "t"], n_steps=[0, -1, 2.5])
+spec("MoMP.update_responsibilities", lambda **kw: momp().update_responsibilities(**kw),
+     {"x": _STIM, "rewards": torch.tensor([0.5])},
+     x=tensor_bad((1, 2)), rewards=[torch.tensor([NAN]), "r", torch.tensor([0.5, 0.5])],
+     weight=[NAN, -1.0, "w"])
+spec("MoMP.fit_gate", lambda **kw: momp().fit_gate(**kw),
+     {"x": torch.rand(40, 2) + 0.5, "t": torch.rand(40, 2) * 0.01, "n_iter": 2},
+     x=tensor_bad((40, 2)), t=tensor_bad((40, 2))[:4], n_iter="int1",
+     gate_covariance="choice", reg_covar="nonneg", tol="nonneg")
+spec("MoMP.set_theta", lambda **kw: momp().set_theta(**kw),
+     {"theta": momp().theta()}, theta=[torch.full_like(momp().theta(), NAN), torch.zeros(3),
+                                       "theta"])
+spec("PoWERMemory.add", lambda **kw: tm.PoWERMemory(3, 4).add(**kw),
+     {"theta": torch.zeros(2, 3, 4), "share": torch.full((2, 3), 1 / 3),
+      "reward": torch.tensor([0.5, 0.2])},
+     theta=[torch.full((2, 3, 4), NAN), torch.zeros(2, 3, 5), "th"],
+     share=[torch.full((2, 3), NAN), torch.zeros(2, 4)],
+     reward=[torch.tensor([NAN, 0.0]), torch.tensor([0.5]), "r"])
+spec("BallRegression.velocity", lambda **kw: tm.BallRegression().fit(_T, _P).velocity(**kw),
+     {"t_query": torch.linspace(0, 1, 5)}, t_query=[torch.tensor([0.0, NAN]), "t"])
+spec("WorldModel.spread", lambda **kw: world_model().spread(**kw),
+     {"state0": torch.tensor([[0.0, 3.0, 1.0, 0.0, -3.0, 3.0]]), "n_steps": 5},
+     state0=tensor_bad((1, 6))[:4], n_steps=[0, -1, 2.5, "5"])
+spec("WorldModel.acceleration", lambda **kw: world_model().acceleration(**kw),
+     {"p": torch.rand(4, 3), "v": torch.rand(4, 3)}, p=tensor_bad((4, 3)), v=tensor_bad((4, 3)))
+spec("Imagination.capture", lambda **kw: tm.Imagination(world_model()).capture(**kw),
+     {"captured": balls()}, captured=[None, "b", torch.rand(3, 5, 3)], n_iter="int1")
+spec("Imagination.sample_release",
+     lambda **kw: tm.Imagination(world_model(), balls()).sample_release(**kw), {"n": 3},
+     n="int1", generator="gen")
+spec("BallTrajectories.to_csv", lambda **kw: balls().to_csv(**kw),
+     {"path": "/tmp/torchmi_fuzz_throws.csv"}, path=[3, None])
+spec("RhythmicDMP.rollout",
+     lambda **kw: tm.RhythmicDMP(2, 10).imitate(
+         torch.stack([torch.sin(torch.linspace(0, 6.28, 100)),
+                      torch.cos(torch.linspace(0, 6.28, 100))], -1), dt=0.01).rollout(**kw),
+     {}, y0=tensor_bad((2,))[:4], goal=tensor_bad((2,))[:4],
+     tau=[NAN, 0.0, -1.0, "t"], amplitude=[NAN, -1.0, "a"], n_steps=[0, -1, 2.5],
+     dt=[NAN, 0.0, "dt"])
+spec("Circle.sdf", lambda **kw: tm.Circle([[1.0, 0.0]], [0.1]).sdf(**kw),
+     {"p": torch.rand(4, 2)}, p=tensor_bad((4, 2)))
+spec("Box.segment_distance", lambda **kw: tm.Box([0, 0], [1, 1]).segment_distance(**kw),
+     {"a": torch.rand(4, 2), "b": torch.rand(4, 2)}, a=tensor_bad((4, 2)), b=tensor_bad((4, 2)))
+spec("Circle.segment_hits", lambda **kw: tm.Circle([[1.0, 0.0]], [0.1]).segment_hits(**kw),
+     {"a": torch.rand(4, 2), "b": torch.rand(4, 2)}, a=tensor_bad((4, 2))[:4],
+     radius="nonneg")
+spec("CatchingTask.predict_catch", lambda **kw: task().predict_catch(**kw), {"balls": balls()},
+     balls=[None, "b", torch.rand(2, 5, 3)])
+spec("MentalTraining.run(world model kind)", lambda **kw: tm.MentalTraining(**kw),
+     {"task": tm.CatchingTask(tm.default_arm(), tm.BallPhysics()), "momp": momp(),
+      "world_model": "graybox"}, world_model=["bayesian"], imagined_world=[3, "world"])
+
+
 # ----------------------------------------------------------------------------- the checks
 @contextmanager
 def time_limit(seconds: int):

@@ -164,6 +164,12 @@ class MoMP(nn.Module):
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:
         """Write ``(K, P)`` parameter vectors back into the weights and goal offsets."""
+        ref = self.goal_offset
+        theta = check_finite(as_tensor(theta, "theta", dtype=ref.dtype, device=ref.device),
+                             "theta")
+        if theta.shape != (self.n_primitives, self.n_params):
+            raise ShapeError(f"theta: expected shape ({self.n_primitives}, {self.n_params}), got "
+                             f"{tuple(theta.shape)}")
         DN = self.n_dims * self.primitives.n_basis
         self.primitives.weights.copy_(theta[:, :DN].reshape(self.primitives.weights.shape))
         self.goal_offset.copy_(theta[:, DN:])

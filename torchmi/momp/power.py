@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .._validation import check_finite, check_int
+from .._validation import as_tensor, check_finite, check_int
 
 
 class PoWERMemory(nn.Module):
@@ -63,14 +63,18 @@ class PoWERMemory(nn.Module):
             share: ``(J, K)`` each policy's share ``k_j`` of rollout ``j`` (>= 0).
             reward: ``(J,)`` importance-weighted returns ``r_j >= 0``.
         """
-        J = theta.shape[0]
-        if theta.shape[1:] != (self.n_policies, self.n_params):
+        theta = as_tensor(theta, "theta")
+        share = as_tensor(share, "share", dtype=theta.dtype, device=theta.device)
+        reward = as_tensor(reward, "reward", dtype=theta.dtype, device=theta.device)
+        J = theta.shape[0] if theta.ndim else 0
+        if theta.ndim != 3 or theta.shape[1:] != (self.n_policies, self.n_params):
             raise ValueError(f"theta: expected shape (J, {self.n_policies}, {self.n_params}), "
                              f"got {tuple(theta.shape)}")
         if share.shape != (J, self.n_policies) or reward.shape != (J,):
             raise ValueError(f"share/reward: expected shapes ({J}, {self.n_policies}) and ({J},), "
                              f"got {tuple(share.shape)} and {tuple(reward.shape)}")
         check_finite(theta, "theta")
+        check_finite(share, "share")
         check_finite(reward, "reward")
         if bool((reward < 0).any()):
             raise ValueError("reward: PoWER needs non-negative returns, got a negative value")

@@ -12,7 +12,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_last_dim
+from .._validation import as_tensor, check_finite, check_last_dim, check_positive
 from ..errors import ShapeError
 from ._checks import finite
 
@@ -132,7 +132,7 @@ class Circle(Obstacle):
         """``|centre - segment|^2 <= (r + radius)^2``: ``(..., 2)`` x2 -> bool ``(..., K)``."""
         a, b = _points(a, "a"), _points(b, "b")
         c, r = self._like(a)
-        reach = r + radius
+        reach = r + check_positive(radius, "radius", allow_zero=True)
         return _point_segment_sq(c[:, 0], c[:, 1], *_split(a, b)) <= reach * reach
 
 
@@ -227,6 +227,8 @@ class Box(Obstacle):
         """Separating-axis test (box normals and the segment normal) for overlap, plus, for a
         thick link, the vertex distances of :meth:`segment_distance`: bool ``(..., K)``."""
         a, b = _points(a, "a"), _points(b, "b")
+        radius = check_positive(radius, "radius", allow_zero=True)
+        radius = check_positive(radius, "radius", allow_zero=True)
         centre, half = self._like(a)
         cx, cz, hx, hz = centre[:, 0], centre[:, 1], half[:, 0], half[:, 1]
         ax, az, bx, bz = _split(a, b)

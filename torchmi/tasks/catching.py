@@ -195,6 +195,8 @@ class CatchingTask:
             ``point (n, 2)`` in arm coordinates, ``time (n,)`` and ``ok (n,)`` (the predicted
             crossing exists, lies in the reachable annulus and after the observation).
         """
+        if not isinstance(balls, BallTrajectories):
+            raise TypeError(f"balls: expected tm.BallTrajectories, got {type(balls).__name__}")
         times = balls.times                                             # (n, T)
         seen = balls.mask & (times <= self.observe_time + 1e-9)
         T_obs = int(seen.any(0).nonzero().max()) + 1 if bool(seen.any()) else 1

@@ -184,6 +184,12 @@ class WorldModel(nn.Module):
         With ``members=True`` (ensemble) the inputs carry a leading member dim ``(E, ..., 3)``
         and member ``e`` is applied to slice ``e``; otherwise the ensemble mean is returned.
         """
+        p = check_finite(as_tensor(p, "p"), "p")
+        v = check_finite(as_tensor(v, "v", dtype=p.dtype, device=p.device), "v")
+        check_last_dim(p, "p", 3, "x, y, z")
+        check_last_dim(v, "v", 3, "x, y, z")
+        if p.shape != v.shape:
+            raise ShapeError(f"v: expected the shape of p {tuple(p.shape)}, got {tuple(v.shape)}")
         return self._deriv_fn(members)(torch.cat([p, v], -1))[..., 3:]
 
     def rollout_states(self, state0, n_steps: int, dt: float | None = None,
@@ -213,8 +219,9 @@ class WorldModel(nn.Module):
         Zero for the single-model kinds.
         """
         if self.kind != "ensemble":
-            state0 = as_tensor(state0, "state0")
-            return state0.new_zeros(*state0.shape[:-1], n_steps)
+            state0 = check_finite(as_tensor(state0, "state0"), "state0")
+            check_last_dim(state0, "state0", 6, "position, velocity")
+            return state0.new_zeros(*state0.shape[:-1], check_int(n_steps, "n_steps"))
         pos = self.rollout_states(state0, n_steps, dt, members=True)[..., :3]
         return pos.std(0).pow(2).mean(-1).sqrt()
 

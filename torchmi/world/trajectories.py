@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import torch
@@ -205,6 +206,9 @@ class BallTrajectories:
     # ------------------------------------------------------------------ files
     def to_csv(self, path: str | Path) -> None:
         """Write the observed samples as CSV ``throw,t,x,y,z`` (seconds, metres)."""
+        if not isinstance(path, str | os.PathLike):
+            raise TypeError(f"path: expected a file path (str or os.PathLike), got "
+                            f"{type(path).__name__} {path!r}")
         keep = self.mask.cpu()
         throw_id = torch.arange(len(self))[:, None].expand_as(keep)[keep]
         t = self.times.detach().cpu().double()[keep]
