@@ -468,6 +468,15 @@ spec("MentalTraining.run(world model kind)", lambda **kw: tm.MentalTraining(**kw
       "world_model": "graybox"}, world_model=["bayesian"], imagined_world=[3, "world"])
 
 
+# ----------------------------------------------------------------------------- wrong units
+spec("BallPhysics(units)", tm.BallPhysics, {}, dt=[10.0, 1.0], duration=[1500.0])
+spec("WorldModel(units)", tm.WorldModel, {}, dt=[50.0])
+spec("Imagination(units)", tm.Imagination, {"world_model": world_model()},
+     duration=[1000.0], dt=[10.0])
+spec("CatchingTask(units)", tm.CatchingTask, {"arm": tm.default_arm(), "world": tm.BallPhysics()},
+     reward_sigma=[5.0], variation_radius=[3.0], control_dt=[10.0], observe_time=[250.0])
+
+
 # ----------------------------------------------------------------------------- the checks
 @contextmanager
 def time_limit(seconds: int):

@@ -16,7 +16,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.plugins.io import CheckpointIO
 
-from .cli import build, checkpoint_spec, default_loggers
+from .cli import build, checkpoint_spec, default_loggers, quiet_lightning
 from .training import lightning as _runs  # noqa: F401 - registers the LightningModules for --model
 from .training.data import DemoData, RecordedThrowsData, SimulatedThrowsData, SineData  # noqa: F401
 from .training.lightning import AtomicCheckpointIO
@@ -30,6 +30,7 @@ class TorchmiCLI(LightningCLI):
     """
 
     def __init__(self, args: Sequence[str] | None = None, run: bool = True) -> None:
+        quiet_lightning()  # also when used from Python, not only through `torchmi`
         super().__init__(
             model_class=None,
             datamodule_class=None,

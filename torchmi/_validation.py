@@ -80,6 +80,16 @@ def check_positive(value: float, name: str, *, allow_zero: bool = False) -> floa
     return v
 
 
+def check_seconds(value: float, name: str, most: float) -> float:
+    """A duration in seconds: finite, > 0 and at most ``most`` (a larger value is taken for a
+    unit mistake, e.g. milliseconds, and refused instead of simulated for minutes)."""
+    v = check_positive(value, name)
+    if v > most:
+        raise ValueError(f"{name}: {value!r} s is longer than the {most:g} s this allows; "
+                         f"times are in seconds (milliseconds?)")
+    return v
+
+
 def check_real(value: float, name: str, *, low: float = -math.inf, high: float = math.inf
                ) -> float:
     """Raise unless ``value`` is a finite number in ``[low, high]``; returns it as a float."""

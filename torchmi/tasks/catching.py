@@ -41,6 +41,7 @@ from .._validation import (
     check_int,
     check_positive,
     check_real,
+    check_seconds,
 )
 from ..momp import MoMP
 from ..robot import Obstacle, PlanarArm, collides, path_length
@@ -175,9 +176,15 @@ class CatchingTask:
         if self.rest.shape != (2,) or not bool(arm.reachable(self.rest)):
             raise ValueError(f"rest: expected a reachable 2-D point, got {rest!r}")
         self.reward_sigma = check_positive(reward_sigma, "reward_sigma")
+        reach = float(arm.reach[1])
+        for value, what in ((self.reward_sigma, "reward_sigma"),
+                            (variation_radius, "variation_radius"), (link_radius, "link_radius")):
+            if check_positive(value, what, allow_zero=True) > reach:
+                raise ValueError(f"{what}: {value!r} m is longer than the arm's reach "
+                                 f"{reach:g} m; lengths are in metres (centimetres?)")
         self.success_threshold = check_real(success_threshold, "success_threshold", low=0.0,
                                             high=1.0)
-        self.control_dt = check_positive(control_dt, "control_dt")
+        self.control_dt = check_seconds(control_dt, "control_dt", 1.0)
         self.phase_step = check_positive(phase_step, "phase_step")
         self.plan_span = check_positive(plan_span, "plan_span")
         self.min_duration = check_positive(min_duration, "min_duration")

@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from .._validation import check_generator, check_int, check_positive
+from .._validation import check_generator, check_int, check_positive, check_seconds
 from ..errors import FitError, NotFittedError
 from .model import WorldModel
 from .trajectories import BallTrajectories
@@ -71,8 +71,8 @@ class Imagination(nn.Module):
             n_components = 1 if n < 20 else min(3, n // 10)
         K = check_int(n_components, "n_components")
         self.widen = check_positive(widen, "widen", allow_zero=True)
-        self.duration = check_positive(duration, "duration")
-        self.dt = self.world_model.dt if dt is None else check_positive(dt, "dt")
+        self.duration = check_seconds(duration, "duration", self.world_model.MAX_HORIZON)
+        self.dt = self.world_model.dt if dt is None else check_seconds(dt, "dt", 1.0)
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
         ref = self.world_model.in_mean

@@ -19,6 +19,7 @@ from .._validation import (
     check_mask,
     check_ndim,
     check_positive,
+    check_seconds,
 )
 from ..errors import NotFittedError, ShapeError
 from ..history import FitHistory
@@ -66,7 +67,7 @@ class WorldModel(nn.Module):
         super().__init__()
         self.seed = check_int(seed, "seed", minimum=0)
         self.kind = check_choice(kind, "kind", _KINDS)
-        self.dt = check_positive(dt, "dt")
+        self.dt = check_seconds(dt, "dt", 1.0)
         self.hidden = check_int(hidden, "hidden")
         self.n_members = check_int(n_members, "n_members") if kind == "ensemble" else 1
         check_int(n_members, "n_members")

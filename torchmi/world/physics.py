@@ -15,6 +15,7 @@ from .._validation import (
     check_last_dim,
     check_positive,
     check_real,
+    check_seconds,
 )
 from ._integrate import rk4_rollout
 from .trajectories import BallTrajectories
@@ -118,8 +119,8 @@ class BallPhysics:
         self.drag = check_positive(drag, "drag", allow_zero=True)
         self.spin = torch.tensor(_vec3(spin, "spin", 0), dtype=dtype, device=device)
         self.noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
-        self.dt = check_positive(dt, "dt")
-        self.duration = check_positive(duration, "duration")
+        self.duration = check_seconds(duration, "duration", 60.0)
+        self.dt = check_seconds(dt, "dt", self.duration / 2)  # at least 3 samples a flight
         self.release = AimedRelease() if release is None else release
         if not callable(getattr(self.release, "sample", None)):
             raise TypeError(f"release: expected a release distribution with sample(n, gravity, "
