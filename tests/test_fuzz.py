@@ -477,6 +477,13 @@ spec("CatchingTask(units)", tm.CatchingTask, {"arm": tm.default_arm(), "world": 
      reward_sigma=[5.0], variation_radius=[3.0], control_dt=[10.0], observe_time=[250.0])
 
 
+spec("AimedRelease", tm.AimedRelease, {},
+     x_range=[(NAN, 0.5), (1.0, 0.0), (0.0,), "ab", None], time_range=[(0.0, 1.0), (-1.0, 1.0)],
+     radius_range=[(-1.0, 1.0)], angle_range_deg=[(INF, 10.0)])
+spec("regression_curves(captured)", tm.regression_curves,
+     {"throws": cached("real", tm.jugglebot_throws), "ks": [3, 5]}, captured=["c", 3])
+
+
 # ----------------------------------------------------------------------------- the checks
 @contextmanager
 def time_limit(seconds: int):

@@ -77,6 +77,9 @@ def regression_curves(throws: BallTrajectories, ks: Sequence[int] | torch.Tensor
     if len(degrees) != 3 or not all(d in (1, 2) for d in degrees):
         raise ValueError(f"degrees: expected 3 degrees, each 1 or 2, got {degrees!r}")
     noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
+    if captured is not None and not isinstance(captured, BallTrajectories):
+        raise TypeError(f"captured: expected tm.BallTrajectories or None, got "
+                        f"{type(captured).__name__}")
     pos, mask, t = throws.pos, throws.mask, throws.times
     n = len(throws)
     lengths = throws.lengths

@@ -65,6 +65,20 @@ class AimedRelease:
     angle_range_deg: tuple[float, float] = (20.0, 160.0)
     time_range: tuple[float, float] = (0.6, 1.0)
 
+    def __post_init__(self) -> None:
+        for name in ("x_range", "y_range", "z_range", "radius_range", "angle_range_deg",
+                     "time_range"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not hasattr(value, "__len__") or len(value) != 2:
+                raise ValueError(f"{name}: expected (low, high), got {value!r}")
+            lo, hi = (check_real(v, name) for v in value)
+            if lo > hi:
+                raise ValueError(f"{name}: expected low <= high, got {value!r}")
+            setattr(self, name, (lo, hi))
+        if self.time_range[0] <= 0 or self.radius_range[0] < 0:
+            raise ValueError(f"time_range/radius_range: flight times must be > 0 and radii >= 0, "
+                             f"got time_range={self.time_range}, radius_range={self.radius_range}")
+
     def sample(self, n: int, gravity: torch.Tensor, generator: torch.Generator | None = None
                ) -> torch.Tensor:
         """Release states ``(n, 6)`` (position, velocity) on ``gravity``'s dtype/device."""
