@@ -248,6 +248,8 @@ def final_report(trainer: L.Trainer, model: L.LightningModule | None = None) -> 
         lines += [f"  {k} = {float(v):.6g}" for k, v in sorted(trainer.callback_metrics.items())]
     ckpt = getattr(trainer.checkpoint_callback, "last_model_path", "") or \
         getattr(trainer.checkpoint_callback, "best_model_path", "")
+    if ckpt and Path(ckpt).is_absolute() and Path(ckpt).is_relative_to(Path.cwd()):
+        ckpt = str(Path(ckpt).relative_to(Path.cwd()))  # as the README prints it
     if ckpt:
         lines.append(f"checkpoint: {ckpt}  (tm.load({str(ckpt)!r}) returns the trained model)")
     return "\n".join(lines)
