@@ -14,23 +14,24 @@ Other subcommands (``torchmi catch``, ...) are plain functions registered with
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib
+import importlib.util
+import io
 import logging
 import sys
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import lightning as L
 import torch
-from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
-from lightning.pytorch.loggers import CSVLogger, Logger
-from lightning.pytorch.plugins.io import CheckpointIO
+import yaml
 
-from .training import lightning as _runs  # noqa: F401 - registers the LightningModules for --model
-from .training.data import DemoData, RecordedThrowsData, SimulatedThrowsData, SineData  # noqa: F401
-from .training.lightning import AtomicCheckpointIO
+if TYPE_CHECKING:  # Lightning is imported only when a run starts (fast --help)
+    import lightning as L
+    from lightning.pytorch.loggers import Logger
+
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
@@ -66,72 +67,84 @@ def quiet_lightning() -> None:
     warnings.filterwarnings("ignore", message=r".*`IterableDataset` has `__len__` defined.*")
     # MoERun logs metrics already summed over the ranks' shards
     warnings.filterwarnings("ignore", message=r".*sync_dist=True.*")
+    # torchmi always passes the command line to LightningCLI as `args` (it parses its own
+    # subcommand first), and a re-run overwrites its checkpoints by name (see TorchmiCLI)
+    warnings.filterwarnings("ignore", message=r".*args.* parameter is intended to run from "
+                                              r"within Python.*")
+    warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not "
+                                              r"empty.*")
+
+
+#: the checkpoint callback torchmi adds when a config names none: every epoch end is kept
+#: (save_top_k=-1), and a re-run overwrites the files of the same names instead of writing
+#: last-v1.ckpt beside the previous run's last.ckpt, so last.ckpt is always the newest run's
+CHECKPOINT_KWARGS = {"filename": "{epoch}-{step}", "save_last": True, "save_top_k": -1,
+                     "save_on_train_epoch_end": True, "enable_version_counter": False}
+
+
+def logger_specs(save_dir: Path, name: str) -> list[dict]:
+    """``class_path``/``init_args`` of the default loggers: CSV logs under
+    ``save_dir/NAME/version_k/``, plus TensorBoard when it is installed."""
+    specs = [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+              "init_args": {"save_dir": str(save_dir), "name": name}}]
+    if importlib.util.find_spec("tensorboard") or importlib.util.find_spec("tensorboardX"):
+        specs.append({"class_path": "lightning.pytorch.loggers.TensorBoardLogger",
+                      "init_args": {"save_dir": str(save_dir), "name": name,
+                                    "default_hp_metric": False}})
+    return specs
+
+
+def checkpoint_spec(root: Path, name: str) -> dict:
+    """``class_path``/``init_args`` of the default checkpoint callback, in
+    ``ROOT/checkpoints/NAME``."""
+    return {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+            "init_args": {"dirpath": str(root / "checkpoints" / name), **CHECKPOINT_KWARGS}}
+
+
+def build(spec: dict) -> Any:
+    """Instantiate a ``{"class_path": ..., "init_args": {...}}`` spec."""
+    module, cls = spec["class_path"].rsplit(".", 1)
+    return getattr(importlib.import_module(module), cls)(**spec["init_args"])
 
 
 def default_loggers(save_dir: Path, name: str) -> list[Logger]:
-    """CSV logs under ``save_dir/NAME/version_k/``, plus TensorBoard when it is installed."""
-    loggers: list[Logger] = [CSVLogger(save_dir, name=name)]
+    """The default loggers of :func:`logger_specs`, instantiated."""
+    return [build(spec) for spec in logger_specs(save_dir, name)]
+
+
+def _print_config(argv: list[str]) -> int:
+    """``--print_config`` with the logger and checkpoint callback a run would add filled in, so
+    the printed config is what runs (and, passed back with ``--config``, runs the same)."""
+    from ._lightning_cli import TorchmiCLI
+
+    buffer, code = io.StringIO(), 0
+    with contextlib.redirect_stdout(buffer):
+        try:
+            TorchmiCLI(shipped_config_args(argv))
+        except SystemExit as exc:
+            code = exc.code
+    text = buffer.getvalue()
     try:
-        from lightning.pytorch.loggers import TensorBoardLogger
-
-        loggers.append(TensorBoardLogger(save_dir, name=name, default_hp_metric=False))
-    except ModuleNotFoundError:
-        pass
-    return loggers
-
-
-class TorchmiCLI(LightningCLI):
-    """LightningCLI with torchmi's defaults: seeded, deterministic, named runs, atomic checkpoints.
-
-    Configs name their LightningModule and DataModule by ``class_path`` (e.g.
-    ``torchmi.training.MoERun`` and ``torchmi.training.SineData``).
-    """
-
-    def __init__(self, args: Sequence[str] | None = None, run: bool = True) -> None:
-        super().__init__(
-            model_class=None,
-            datamodule_class=None,
-            args=None if args is None else list(args),
-            run=run,
-            seed_everything_default=0,
-            trainer_defaults={"deterministic": True, "log_every_n_steps": 1},
-            save_config_kwargs={"overwrite": True},
-            auto_configure_optimizers=False,
-        )
-
-    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_argument("--name", type=str | None, default=None,
-                            help="run name: checkpoints go to ROOT/checkpoints/NAME/, logs to "
-                                 "ROOT/logs/NAME/ (default: the config file's stem)")
-
-    def _run_name(self) -> str:
-        name = self._get(self.config, "name")
-        if name:
-            return str(name)
-        configs = self._get(self.config, "config") or []
-        if configs:
-            return Path(str(configs[-1])).stem
-        return type(self.model).__name__.lower()
-
-    def instantiate_trainer(self, **kwargs: Any) -> L.Trainer:
-        trainer_cfg = self._get(self.config_init, "trainer", default={})
-        root = Path(trainer_cfg.get("default_root_dir") or ".")
-        name = self._run_name()
-        if trainer_cfg.get("logger") in (None, True):
-            kwargs["logger"] = default_loggers(root / "logs", name)
-        callbacks = list(trainer_cfg.get("callbacks") or [])
-        if not any(isinstance(c, ModelCheckpoint) for c in callbacks) and \
-                trainer_cfg.get("enable_checkpointing", True) is not False:
-            callbacks.append(ModelCheckpoint(dirpath=root / "checkpoints" / name,
-                                             filename="{epoch}-{step}", save_last=True,
-                                             save_on_train_epoch_end=True))
-        kwargs["callbacks"] = callbacks
-        plugins = trainer_cfg.get("plugins") or []
-        plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins]
-        if not any(isinstance(p, CheckpointIO) for p in plugins):
-            plugins.append(AtomicCheckpointIO())
-        kwargs["plugins"] = plugins
-        return super().instantiate_trainer(**kwargs)
+        cfg = yaml.safe_load(text)
+    except yaml.YAMLError:
+        cfg = None
+    trainer = cfg.get("trainer") if isinstance(cfg, dict) else None
+    if isinstance(trainer, dict):
+        configs = [a.split("=", 1)[1] if a.startswith("--config=") else argv[i + 1]
+                   for i, a in enumerate(argv)
+                   if a.startswith("--config=") or (a == "--config" and i + 1 < len(argv))]
+        name = cfg.get("name") or (Path(configs[-1]).stem if configs else "run")
+        root = Path(trainer.get("default_root_dir") or ".")
+        if trainer.get("logger") in (None, True):
+            trainer["logger"] = logger_specs(root / "logs", name)
+        callbacks = list(trainer.get("callbacks") or [])
+        if trainer.get("enable_checkpointing", True) is not False and not any(
+                isinstance(c, dict) and str(c.get("class_path", "")).endswith("ModelCheckpoint")
+                for c in callbacks):
+            trainer["callbacks"] = [*callbacks, checkpoint_spec(root, name)]
+        text = yaml.safe_dump(cfg, sort_keys=False)
+    print(text, end="")
+    raise SystemExit(code)
 
 
 def config_path(name: str, folder: Path = CONFIGS, command: str = "torchmi") -> Path:
@@ -169,7 +182,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[0] not in LIGHTNING_SUBCOMMANDS and not argv[0].startswith("-"):
         print(f"torchmi: unknown subcommand {argv[0]!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    TorchmiCLI(shipped_config_args(argv))
+    if any(a == "--print_config" or a.startswith("--print_config=") for a in argv):
+        return _print_config(argv)
+    from ._lightning_cli import TorchmiCLI
+
+    if argv[0] != "fit":
+        TorchmiCLI(shipped_config_args(argv))
+        return 0
+    with contextlib.redirect_stdout(sys.stderr):  # progress on stderr, the summary on stdout
+        run = TorchmiCLI(shipped_config_args(argv))
+    print(final_report(run.trainer, run.model))
     return 0
 
 
@@ -202,9 +224,18 @@ def catch(argv: list[str]) -> int:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: the catching run's tensors are "
                              "small, and extra threads only contend)")
+    parser.epilog = "Any other option is an option of `torchmi fit` (see torchmi fit --help)."
     args, rest = parser.parse_known_args(argv)
     torch.set_num_threads(args.threads)
-    run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
+    from ._lightning_cli import TorchmiCLI
+
+    try:  # progress (bars, Lightning's messages) on stderr; the results below on stdout
+        with contextlib.redirect_stdout(sys.stderr):
+            run = TorchmiCLI(["fit", "--config", str(config_path(args.config)), *rest])
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            print(parser.format_usage().rstrip() + "\n" + parser.epilog, file=sys.stderr)
+        raise
     print(final_report(run.trainer, run.model))
     return 0
 
@@ -221,9 +252,19 @@ def final_report(trainer: L.Trainer, model: L.LightningModule | None = None) -> 
         lines += [f"  {k} = {float(v):.6g}" for k, v in sorted(trainer.callback_metrics.items())]
     ckpt = getattr(trainer.checkpoint_callback, "last_model_path", "") or \
         getattr(trainer.checkpoint_callback, "best_model_path", "")
+    if ckpt and Path(ckpt).is_absolute() and Path(ckpt).is_relative_to(Path.cwd()):
+        ckpt = str(Path(ckpt).relative_to(Path.cwd()))  # as the README prints it
     if ckpt:
         lines.append(f"checkpoint: {ckpt}  (tm.load({str(ckpt)!r}) returns the trained model)")
     return "\n".join(lines)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "TorchmiCLI":  # lazily: importing it imports Lightning
+        from ._lightning_cli import TorchmiCLI
+
+        return TorchmiCLI
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # registers compare, plot and experiment

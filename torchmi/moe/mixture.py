@@ -26,6 +26,7 @@ from .._distributed import Collective
 from .._validation import (
     as_tensor,
     check_finite,
+    check_generator,
     check_int,
     check_last_dim,
     check_ndim,
@@ -330,6 +331,7 @@ class MixtureOfExperts(nn.Module):
 
         ``x`` (..., D) -> (..., O).
         """
+        check_generator(generator)
         phi = self.features(self._check_x(x))
         g = self._log_gate(phi)[0].exp()
         flat = g.reshape(-1, self.n_experts)
@@ -522,7 +524,11 @@ class MixtureOfExperts(nn.Module):
                     generator: torch.Generator | None, reg_covar: float, newton_steps: int,
                     comm: Collective) -> list[str]:
         if method not in INIT_METHODS:
-            raise ValueError(f"init: expected one of {INIT_METHODS} or None, got {method!r}")
+            raise ValueError(f"method (init= of fit_em/fit_gradient): expected one of "
+                             f"{INIT_METHODS} (or init=None to continue), got {method!r}")
+        check_generator(generator)
+        reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
+        check_int(newton_steps, "newton_steps", minimum=0)
         k = self.n_experts
         if method == "sections":
             labels = section_labels(x, k, comm)
@@ -621,6 +627,7 @@ class MixtureOfExperts(nn.Module):
         comm = Collective(process_group)
         x, t, _ = self._check_fit_data(x, t, None, comm)
         reg_covar = check_positive(reg_covar, "reg_covar", allow_zero=True)
+        check_int(newton_steps, "newton_steps", minimum=0)
         data = _EMData(self, x, t)
         packed, ll, resp, metrics = self._e_stats(data, t, comm)
         hold = self.fixed_variance is not None

@@ -24,7 +24,13 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call
 
-from .._validation import as_tensor, check_finite, check_last_dim, check_positive
+from .._validation import (
+    as_tensor,
+    check_finite,
+    check_generator,
+    check_last_dim,
+    check_positive,
+)
 from ..dmp import DMP, Trajectory
 from ..errors import ShapeError
 from ..history import FitHistory
@@ -114,6 +120,9 @@ class MoMP(nn.Module):
         self.adapt_exploration = bool(adapt_exploration)
         self.min_std_fraction = check_positive(min_std_fraction, "min_std_fraction",
                                                allow_zero=True)
+        if self.min_std_fraction > 1:
+            raise ValueError(f"min_std_fraction: expected a fraction in [0, 1], got "
+                             f"{min_std_fraction!r}")
         self.register_buffer("stimuli", x.clone())
         self.register_buffer("bandwidth", h)
         self.goal_offset = nn.Parameter(torch.zeros(K, D, dtype=ref.dtype, device=ref.device))
@@ -155,6 +164,12 @@ class MoMP(nn.Module):
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:
         """Write ``(K, P)`` parameter vectors back into the weights and goal offsets."""
+        ref = self.goal_offset
+        theta = check_finite(as_tensor(theta, "theta", dtype=ref.dtype, device=ref.device),
+                             "theta")
+        if theta.shape != (self.n_primitives, self.n_params):
+            raise ShapeError(f"theta: expected shape ({self.n_primitives}, {self.n_params}), got "
+                             f"{tuple(theta.shape)}")
         DN = self.n_dims * self.primitives.n_basis
         self.primitives.weights.copy_(theta[:, :DN].reshape(self.primitives.weights.shape))
         self.goal_offset.copy_(theta[:, DN:])
@@ -175,6 +190,7 @@ class MoMP(nn.Module):
         ``noise``: standard-normal draws ``(J, P)`` to scale instead of drawing them (a
         distributed run draws a whole batch's on every rank and keeps its own trials' rows).
         """
+        check_generator(generator)
         std = self.gate(x) @ self._std_vector()                       # (J, P)
         if noise is None:
             noise = torch.randn(std.shape, generator=generator, dtype=std.dtype,
@@ -361,6 +377,10 @@ class MoMP(nn.Module):
         """
         r = self._check_rewards(rewards, "rewards")
         x = self._check_stimulus(x)
+        if x.shape[:-1] != r.shape:
+            raise ShapeError(f"rewards: expected one reward per trial of x {tuple(x.shape)}, got "
+                             f"shape {tuple(r.shape)}")
+        eps = check_finite(as_tensor(eps, "eps", dtype=r.dtype, device=r.device), "eps")
         if shares is None:
             shares = self.gate(x)
         w = r if weight is None else r * self._check_weight(weight, r)

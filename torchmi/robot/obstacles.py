@@ -12,7 +12,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_last_dim
+from .._validation import as_tensor, check_finite, check_last_dim, check_positive
 from ..errors import ShapeError
 from ._checks import finite
 
@@ -95,6 +95,10 @@ class Circle(Obstacle):
         check_finite(r, "radius")
         if bool((r <= 0).any()):
             raise ValueError(f"radius: expected values > 0, got {r.tolist()}")
+        kc, kr = c.reshape(-1, 2).shape[0], r.numel()
+        if kc != kr and 1 not in (kc, kr):
+            raise ShapeError(f"radius: {kr} radii for {kc} centres (expected one radius per "
+                             f"centre, or one for all)")
         c, r = torch.broadcast_tensors(c.reshape(-1, 2), r.reshape(-1, 1))
         self.register_buffer("center", c)
         self.register_buffer("radius", r[:, 0])
@@ -128,7 +132,7 @@ class Circle(Obstacle):
         """``|centre - segment|^2 <= (r + radius)^2``: ``(..., 2)`` x2 -> bool ``(..., K)``."""
         a, b = _points(a, "a"), _points(b, "b")
         c, r = self._like(a)
-        reach = r + radius
+        reach = r + check_positive(radius, "radius", allow_zero=True)
         return _point_segment_sq(c[:, 0], c[:, 1], *_split(a, b)) <= reach * reach
 
 
@@ -158,6 +162,10 @@ class Box(Obstacle):
                              f"{tuple(hi.shape)}")
         check_finite(lo, "low")
         check_finite(hi, "high")
+        kl, kh = lo.reshape(-1, 2).shape[0], hi.reshape(-1, 2).shape[0]
+        if kl != kh and 1 not in (kl, kh):
+            raise ShapeError(f"high: {kh} upper corners for {kl} lower corners (expected one "
+                             f"per box, or one for all)")
         lo, hi = torch.broadcast_tensors(lo.reshape(-1, 2), hi.reshape(-1, 2))
         if bool((hi <= lo).any()):
             raise ValueError(f"high: expected high > low componentwise, got low={lo.tolist()}, "
@@ -219,6 +227,8 @@ class Box(Obstacle):
         """Separating-axis test (box normals and the segment normal) for overlap, plus, for a
         thick link, the vertex distances of :meth:`segment_distance`: bool ``(..., K)``."""
         a, b = _points(a, "a"), _points(b, "b")
+        radius = check_positive(radius, "radius", allow_zero=True)
+        radius = check_positive(radius, "radius", allow_zero=True)
         centre, half = self._like(a)
         cx, cz, hx, hz = centre[:, 0], centre[:, 1], half[:, 0], half[:, 1]
         ax, az, bx, bz = _split(a, b)

@@ -7,10 +7,28 @@ import math
 import torch
 from torch import nn
 
-from .._validation import check_int, check_positive
-from ..errors import FitError
+from .._validation import check_generator, check_int, check_positive, check_seconds
+from ..errors import FitError, NotFittedError
 from .model import WorldModel
 from .trajectories import BallTrajectories
+
+
+def _cholesky(covs: torch.Tensor) -> torch.Tensor:
+    """Cholesky factors of ``covs (K, 6, 6)``; a factor that fails (fewer captured throws than
+    dimensions, in float32) gets jitter growing from ``10 eps`` of the mean variance (results
+    are unchanged wherever the plain factorisation works)."""
+    L, info = torch.linalg.cholesky_ex(covs)
+    scale = covs.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None]
+    eye = torch.eye(covs.shape[-1], dtype=covs.dtype, device=covs.device)
+    jitter = 10 * torch.finfo(covs.dtype).eps
+    while bool((info != 0).any()) and jitter < 1.0:
+        L_j, info_j = torch.linalg.cholesky_ex(covs + jitter * scale * eye)
+        bad = (info != 0)[:, None, None]
+        L, info = torch.where(bad, L_j, L), torch.where(info != 0, info_j, info)
+        jitter *= 10
+    if bool((info != 0).any()):
+        raise FitError("captured: the release-state covariance is not positive definite")
+    return L
 
 
 class Imagination(nn.Module):
@@ -45,6 +63,12 @@ class Imagination(nn.Module):
                  n_components: int | None = None, widen: float = 1.0, duration: float = 1.0,
                  dt: float | None = None, reg: float = 1e-8, noise_std: float = 0.0) -> None:
         super().__init__()
+        if not isinstance(world_model, WorldModel | dict):
+            raise TypeError(f"world_model: expected a fitted tm.WorldModel (or its config dict), "
+                            f"got {type(world_model).__name__} {world_model!r}")
+        if captured is not None and not isinstance(captured, BallTrajectories):
+            raise TypeError(f"captured: expected tm.BallTrajectories or None, got "
+                            f"{type(captured).__name__}")
         self.world_model = world_model if isinstance(world_model, WorldModel) else \
             WorldModel(**world_model)
         if n_components is None:
@@ -52,10 +76,10 @@ class Imagination(nn.Module):
             n_components = 1 if n < 20 else min(3, n // 10)
         K = check_int(n_components, "n_components")
         self.widen = check_positive(widen, "widen", allow_zero=True)
-        self.duration = check_positive(duration, "duration")
+        self.duration = check_seconds(duration, "duration", self.world_model.MAX_HORIZON)
         if dt is None and captured is not None:
             dt = _spacing(captured)
-        self.dt = self.world_model.dt if dt is None else check_positive(dt, "dt")
+        self.dt = self.world_model.dt if dt is None else check_seconds(dt, "dt", 1.0)
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.noise_std = check_positive(noise_std, "noise_std", allow_zero=True)
         ref = self.world_model.in_mean
@@ -82,6 +106,13 @@ class Imagination(nn.Module):
     @torch.no_grad()
     def capture(self, captured: BallTrajectories, n_iter: int = 50) -> Imagination:
         """Fit the release-state mixture to ``captured`` throws by EM (Gaussian if K = 1)."""
+        if not isinstance(captured, BallTrajectories):
+            raise TypeError(f"captured: expected tm.BallTrajectories, got "
+                            f"{type(captured).__name__}")
+        check_int(n_iter, "n_iter")
+        if bool((captured.lengths < 2).any()):
+            raise ValueError(f"captured: every throw needs at least 2 observed samples, got "
+                             f"{int(captured.lengths.min())} (empty capture?)")
         x = self.release_states(captured).to(self.means)
         if not bool(torch.isfinite(x).all()):
             raise FitError("captured: the world model gives non-finite release states for "
@@ -117,15 +148,16 @@ class Imagination(nn.Module):
     def sample_release(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` release states ``(n, D)`` from the widened mixture."""
         check_int(n, "n")
+        check_generator(generator)
         if not bool(self.captured):
-            raise RuntimeError("Imagination: nothing captured yet; pass captured throws to the "
+            raise NotFittedError("Imagination: nothing captured yet; pass captured throws to the "
                                "constructor or call capture(throws) first")
         gdev = generator.device if generator is not None else self.means.device
         k = torch.multinomial(self.weights.to(gdev), n, replacement=True, generator=generator)
         z = torch.randn(n, self.means.shape[-1], generator=generator, dtype=self.means.dtype,
                         device=gdev)
         k, z = k.to(self.means.device), z.to(self.means.device)
-        L = torch.linalg.cholesky(self.covs)
+        L = _cholesky(self.covs)
         return self.means[k] + self.widen * (L[k] @ z[..., None])[..., 0]
 
     @torch.no_grad()

@@ -9,7 +9,19 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
+from .._validation import (
+    as_tensor,
+    check_choice,
+    check_finite,
+    check_generator,
+    check_int,
+    check_last_dim,
+    check_mask,
+    check_ndim,
+    check_positive,
+    check_seconds,
+)
+from ..errors import NotFittedError, ShapeError
 from ..history import FitHistory
 from ._integrate import hermite, rk4
 from .regression import BallRegression, _times_like
@@ -60,18 +72,21 @@ class WorldModel(nn.Module):
             :meth:`fit` from the residual), which weighs the spin prior against the data.
     """
 
+    #: longest flight (seconds) that predict/rollout integrate: a ball flight lasts seconds, so a
+    #: longer horizon is a unit mistake (milliseconds) and would otherwise run for minutes
+    MAX_HORIZON = 60.0
+
     def __init__(self, kind: str = "graybox", dt: float = 0.05, hidden: int = 32,
                  n_members: int = 5, gravity: float = 9.81, drag: float = 0.01,
                  residual_scale: float = 0.5, seed: int = 0, spin: bool = True,
                  magnus: float = 0.1, noise_std: float = 0.001) -> None:
         super().__init__()
         self.seed = check_int(seed, "seed", minimum=0)
-        if kind not in _KINDS:
-            raise ValueError(f"kind: expected one of {_KINDS}, got {kind!r}")
-        self.kind = kind
-        self.dt = check_positive(dt, "dt")
+        self.kind = check_choice(kind, "kind", _KINDS)
+        self.dt = check_seconds(dt, "dt", 1.0)
         self.hidden = check_int(hidden, "hidden")
         self.n_members = check_int(n_members, "n_members") if kind == "ensemble" else 1
+        check_int(n_members, "n_members")
         self.gravity0 = check_positive(gravity, "gravity", allow_zero=True)
         self.drag0 = check_positive(drag, "drag", allow_zero=True)
         self.residual_scale = check_positive(residual_scale, "residual_scale", allow_zero=True)
@@ -221,6 +236,15 @@ class WorldModel(nn.Module):
         and member ``e`` is applied to slice ``e``; otherwise the ensemble mean is returned.
         ``w``: the graybox's latent spin ``(..., 3)`` (default 0, i.e. the mean Magnus vector).
         """
+        p = check_finite(as_tensor(p, "p"), "p")
+        v = check_finite(as_tensor(v, "v", dtype=p.dtype, device=p.device), "v")
+        check_last_dim(p, "p", 3, "x, y, z")
+        check_last_dim(v, "v", 3, "x, y, z")
+        if p.shape != v.shape:
+            raise ShapeError(f"v: expected the shape of p {tuple(p.shape)}, got {tuple(v.shape)}")
+        if w is not None:
+            w = check_finite(as_tensor(w, "w", dtype=p.dtype, device=p.device), "w")
+            check_last_dim(w, "w", 3, "x, y, z")
         x = self._full_state(torch.cat([p, v], -1) if w is None else torch.cat([p, v, w], -1))
         return self._deriv_fn(members, self._magnus_of(x))(x[..., :6])[..., 3:]
 
@@ -252,6 +276,11 @@ class WorldModel(nn.Module):
         state0 = self._full_state(check_finite(as_tensor(state0, "state0"), "state0"))
         check_int(n_steps, "n_steps")
         dt = self.dt if dt is None else check_positive(dt, "dt")
+        if (n_steps - 1) * dt > self.MAX_HORIZON:
+            raise ValueError(f"n_steps: {n_steps} steps of {dt:g} s fly "
+                             f"{(n_steps - 1) * dt:.4g} s; "
+                             f"a WorldModel flies balls for at most MAX_HORIZON = "
+                             f"{self.MAX_HORIZON:g} s")
         members = members and self.kind == "ensemble"
         if members:
             state0 = state0.expand(self.n_members, *state0.shape)
@@ -269,8 +298,9 @@ class WorldModel(nn.Module):
         Zero for the single-model kinds.
         """
         if self.kind != "ensemble":
-            state0 = as_tensor(state0, "state0")
-            return state0.new_zeros(*state0.shape[:-1], n_steps)
+            state0 = check_finite(as_tensor(state0, "state0"), "state0")
+            check_last_dim(state0, "state0", 6, "position, velocity")
+            return state0.new_zeros(*state0.shape[:-1], check_int(n_steps, "n_steps"))
         pos = self.rollout_states(state0, n_steps, dt, members=True)[..., :3]
         return pos.std(0).pow(2).mean(-1).sqrt()
 
@@ -321,6 +351,8 @@ class WorldModel(nn.Module):
         check_int(n_iter, "n_iter", minimum=0)
         check_int(n_physics, "n_physics", minimum=0)
         check_int(spin_rounds, "spin_rounds", minimum=0)
+        check_positive(lr, "lr")
+        check_generator(generator)
         ref = next(iter(self.buffers()))
         data = trajectories.to(dtype=ref.dtype, device=ref.device)
         mask, pos = data.mask, data.pos
@@ -644,19 +676,25 @@ class WorldModel(nn.Module):
             graybox, the latent spin ``w``; :meth:`magnus_vector` turns it into 1/s) at the first
             valid time ``t0``.
         """
+        if not bool(self.fitted):
+            raise NotFittedError("WorldModel: call fit(trajectories) before estimate_state/"
+                                 "predict (an unfitted model would return plausible numbers)")
+        check_int(n_iter, "n_iter", minimum=0)
         p_obs = check_finite(as_tensor(p_obs, "p_obs"), "p_obs")
         check_last_dim(p_obs, "p_obs", 3, "x, y, z")
+        check_ndim(p_obs, "p_obs", range(2, 64), "(..., T, 3)")
         ref = next(iter(self.buffers()))
         p_obs = p_obs.to(ref)
-        t_obs = _times_like(as_tensor(t_obs, "t_obs").to(ref), p_obs, "t_obs")
+        t_obs = check_finite(as_tensor(t_obs, "t_obs").to(ref), "t_obs")
+        t_obs = _times_like(t_obs, p_obs, "t_obs")
         batch = p_obs.shape[:-2]
         T = p_obs.shape[-2]
         t_obs, p_obs = t_obs.reshape(-1, T), p_obs.reshape(-1, T, 3)
         m = torch.ones_like(t_obs, dtype=torch.bool) if mask is None else \
-            torch.as_tensor(mask, device=p_obs.device).bool().expand(*batch, T).reshape(-1, T)
+            check_mask(mask, (*batch, T)).to(p_obs.device).reshape(-1, T)
         if bool((m.sum(-1) < 2).any()):
-            raise ValueError("p_obs: every throw needs at least 2 observed samples to estimate "
-                             f"its state, got {int(m.sum(-1).min())}")
+            raise ValueError("mask: every throw needs at least 2 observed samples of p_obs to "
+                             f"estimate its state, got {int(m.sum(-1).min())}")
         t0 = torch.where(m, t_obs, torch.full_like(t_obs, float("inf"))).amin(-1)
         tr = torch.where(m, t_obs - t0[:, None], torch.zeros_like(t_obs))
         w = m.to(p_obs.dtype)
@@ -681,7 +719,17 @@ class WorldModel(nn.Module):
         state, t0 = self.estimate_state(t_obs, p_obs, mask)
         tq = as_tensor(t_query, "t_query").to(state)
         check_finite(tq, "t_query")
-        tq = (tq.expand(*t0.shape, tq.shape[-1]) - t0[..., None]).clamp_min(0)
+        check_ndim(tq, "t_query", range(1, 64), "(Tq,) or (..., Tq)")
+        try:
+            tq = (tq.expand(*t0.shape, tq.shape[-1]) - t0[..., None]).clamp_min(0)
+        except RuntimeError:
+            raise ShapeError(f"t_query: expected (Tq,) or {(*t0.shape, 'Tq')} to match the "
+                             f"throws of p_obs, got {tuple(tq.shape)}") from None
+        horizon = float(tq.max()) if tq.numel() else 0.0
+        if horizon > self.MAX_HORIZON:
+            raise ValueError(f"t_query: reaches {horizon:.4g} s after the first observation; a "
+                             f"WorldModel flies balls for at most MAX_HORIZON = "
+                             f"{self.MAX_HORIZON:g} s (are the times in seconds?)")
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
         with torch.no_grad():
             states = self.rollout_states(state, n_steps)
