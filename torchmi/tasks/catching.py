@@ -106,7 +106,9 @@ class CatchInfo:
 
 
 def _check_policy(policy) -> None:
-    if not isinstance(policy, MoMP):
+    # a MoMP, or a wrapper that plans and explores like one (ShardedCatchingTask's preset noise)
+    if not isinstance(policy, MoMP) and not all(
+            callable(getattr(policy, m, None)) for m in ("plan", "explore", "gate", "update")):
         raise TypeError(f"policy: expected a tm.MoMP (e.g. tm.catching_momp()), got "
                         f"{type(policy).__name__}")
 
