@@ -3,12 +3,17 @@
 Depends only on torch and torchmi's shared files (never on Lightning).
 """
 
-from . import examples
+from . import examples, quaternion
 from .basis import GaussianBasis, VonMisesBasis
+from .cartesian import CartesianDMP, PoseTrajectory
+from .coupling import ObstacleAvoidance
 from .dmp import DMP, similarity
 from .phase import ExponentialPhase, SchaalPhase
 from .rhythmic import RhythmicDMP
 from .trajectory import Trajectory
 
 __all__ = ["DMP", "RhythmicDMP", "Trajectory", "ExponentialPhase", "SchaalPhase",
-           "GaussianBasis", "VonMisesBasis", "similarity"]
+           "GaussianBasis", "VonMisesBasis", "similarity",
+           "CartesianDMP",
+           "PoseTrajectory",
+           "ObstacleAvoidance"]
