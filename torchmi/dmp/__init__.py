@@ -9,6 +9,7 @@ from .cartesian import CartesianDMP, PoseTrajectory
 from .coupling import ObstacleAvoidance
 from .dmp import DMP, similarity
 from .phase import ExponentialPhase, SchaalPhase
+from .promp import ProMP, blend
 from .rhythmic import RhythmicDMP
 from .trajectory import Trajectory
 
@@ -16,4 +17,6 @@ __all__ = ["DMP", "RhythmicDMP", "Trajectory", "ExponentialPhase", "SchaalPhase"
            "GaussianBasis", "VonMisesBasis", "similarity",
            "CartesianDMP",
            "PoseTrajectory",
-           "ObstacleAvoidance"]
+           "ObstacleAvoidance",
+           "ProMP",
+           "blend"]

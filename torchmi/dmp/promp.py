@@ -1,0 +1,631 @@
+"""Probabilistic movement primitives (Paraschos et al. 2013) and their shared Gaussian machinery.
+
+A trajectory is linear in a weight vector ``theta`` plus a weight-free offset,
+
+    y_d(t) = psi(t) . theta_d + o_d(t)       (one row ``psi(t)`` (P,) per dimension d),
+
+and the weights are Gaussian, ``theta = [theta_1; ...; theta_D] ~ N(mu, Sigma)`` with a full
+``(D P, D P)`` covariance, so the dimensions are correlated. Everything a ProMP does is then
+Gaussian algebra on ``(mu, Sigma)``: the mean ``Psi(t) mu + o(t)``, the covariance
+``Psi(t) Sigma Psi(t)^T``, samples, and conditioning on observations ``y* = H theta + o + eps``
+(Bishop 2006, eq. 2.116): ``K = Sigma H^T (H Sigma H^T + R)^-1``, ``mu' = mu + K (y* - H mu - o)``,
+``Sigma' = Sigma - K H Sigma``.
+
+:class:`WeightDistribution` implements that once; :class:`ProMP` uses normalised Gaussian basis
+functions of the phase ``s = t / tau`` (no offset) and :class:`torchmi.ProDMP` the closed-form
+responses of a DMP (offset: the response to the initial state).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from .._validation import as_tensor, check_finite, check_int, check_positive
+from ..errors import FitError, ShapeError
+from ..history import FitHistory
+from .trajectory import Trajectory
+
+#: default ridge factor of the per-demo weight fits, relative to the mean diagonal of ``X^T X``
+RIDGE = 1e-9
+#: relative tolerance of the consistency check for singular (noise-free) conditioning
+CONSISTENCY_TOL = 1e-6
+
+
+def _shape(batch_shape: Sequence[int]) -> tuple[int, ...]:
+    shape = tuple(batch_shape)
+    for size in shape:
+        check_int(size, "batch_shape entries")
+    return shape
+
+
+class WeightDistribution(nn.Module):
+    """Gaussian over the weights of a trajectory model that is linear in them (module docstring).
+
+    Subclasses define ``n_params`` (P, weights per dimension) and ``features(t, tau, derivative,
+    **start)`` returning the per-dimension rows ``psi`` (..., T, P) and the offset (..., T, D).
+
+    Buffers: ``weight_mean`` (*batch, D P), ``weight_cov`` (*batch, D P, D P) (dimension-major:
+    entry ``d P + p`` is weight p of dimension d), ``noise_var`` (*batch) the observation noise
+    ``sigma_y^2`` found by EM (0 after a ridge fit), ``tau`` and ``dt`` of the demonstrations.
+    """
+
+    n_params: int
+
+    def __init__(self, n_dims: int, batch_shape: Sequence[int] = ()) -> None:
+        super().__init__()
+        self.n_dims = check_int(n_dims, "n_dims")
+        self.batch_shape = _shape(batch_shape)
+        self.history: FitHistory | None = None
+        self._allocate(self.batch_shape)
+
+    def _allocate(self, batch_shape: tuple[int, ...], like: torch.Tensor | None = None) -> None:
+        kw = {} if like is None else {"dtype": like.dtype, "device": like.device}
+        if like is None and "weight_mean" in self._buffers:
+            kw = {"dtype": self.weight_mean.dtype, "device": self.weight_mean.device}
+        n = self.n_dims * self.n_params
+        self.batch_shape = tuple(batch_shape)
+        self.register_buffer("weight_mean", torch.zeros(*batch_shape, n, **kw))
+        self.register_buffer("weight_cov", torch.eye(n, **kw).expand(*batch_shape, n, n).clone())
+        self.register_buffer("noise_var", torch.zeros(batch_shape, **kw))
+        self.register_buffer("tau", torch.ones((), **kw))
+        self.register_buffer("dt", torch.full((), 0.01, **kw))
+
+    # ------------------------------------------------------------------ the linear model
+    def features(self, t: torch.Tensor, tau: torch.Tensor, derivative: int = 0, **start
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows ``psi`` (..., T, P) and offset (..., T, D) of the ``derivative``-th time
+        derivative of the trajectory at times ``t`` (T,) seconds."""
+        raise NotImplementedError
+
+    def _times(self, t, tau) -> tuple[torch.Tensor, torch.Tensor]:
+        ref = self.weight_mean
+        tau = self.tau if tau is None else check_positive(tau, "tau") * torch.ones_like(self.tau)
+        if t is None:
+            n = int(round(float(tau) / float(self.dt))) + 1
+            t = torch.arange(n, dtype=ref.dtype, device=ref.device) * self.dt
+        else:
+            t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device).reshape(-1)
+            check_finite(t, "t")
+        return t, tau
+
+    def _blocks(self) -> torch.Tensor:
+        """``weight_mean`` as (*batch, D, P)."""
+        return self.weight_mean.unflatten(-1, (self.n_dims, self.n_params))
+
+    def mean(self, t=None, tau: float | None = None, derivative: int = 0, **start
+             ) -> torch.Tensor:
+        """Mean trajectory ``E[y^(k)(t)] = Psi(t) mu + o(t)``: (*batch, T, D).
+
+        ``t`` (T,) seconds (default the demos' clock ``k dt`` up to ``tau``); ``tau`` rescales
+        the movement in time (phase ``s = t / tau``); ``derivative`` 0/1/2 for positions,
+        velocities, accelerations.
+        """
+        t, tau = self._times(t, tau)
+        psi, off = self.features(t, tau, derivative, **start)
+        return torch.einsum("...tp,...dp->...td", psi, self._blocks()) + off
+
+    def cov(self, t=None, tau: float | None = None, derivative: int = 0, **start
+            ) -> torch.Tensor:
+        """Covariance across dimensions at each time, ``Psi(t) Sigma Psi(t)^T``: (*batch, T, D, D)
+        (plus ``noise_var`` on the diagonal for positions)."""
+        t, tau = self._times(t, tau)
+        psi = self.features(t, tau, derivative, **start)[0]
+        blocks = self.weight_cov.unflatten(-1, (self.n_dims, self.n_params)).unflatten(
+            -3, (self.n_dims, self.n_params))  # (*batch, D, P, D, P)
+        c = torch.einsum("...tp,...dpeq,...tq->...tde", psi, blocks, psi)
+        if derivative == 0:
+            eye = torch.eye(self.n_dims, dtype=c.dtype, device=c.device)
+            c = c + self.noise_var[..., None, None, None] * eye
+        return c
+
+    def std(self, t=None, tau: float | None = None, derivative: int = 0, **start
+            ) -> torch.Tensor:
+        """Standard deviation of each dimension over time: (*batch, T, D)."""
+        return self.cov(t, tau, derivative, **start).diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+
+    def sample_weights(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``n`` weight vectors ``theta ~ N(mu, Sigma)``: (n, *batch, D P).
+
+        Uses the symmetric square root of ``Sigma`` (eigendecomposition), so singular
+        (rank-deficient) covariances sample exactly; an indefinite ``Sigma`` raises.
+        """
+        n = check_int(n, "n")
+        root = self._sqrt_cov()
+        eps = torch.randn(n, *root.shape[:-1], dtype=root.dtype, device=root.device,
+                          generator=generator)
+        return self.weight_mean + (root @ eps[..., None])[..., 0]
+
+    def sample(self, n: int, t=None, tau: float | None = None,
+               generator: torch.Generator | None = None, **start) -> Trajectory:
+        """``n`` sampled movements: a :class:`Trajectory` with ``y``, ``yd``, ``ydd`` (n, *batch,
+        T, D), all from the same weight samples (no observation noise added)."""
+        theta = self.sample_weights(n, generator).unflatten(-1, (self.n_dims, self.n_params))
+        t, tau = self._times(t, tau)
+        out = []
+        for k in range(3):
+            psi, off = self.features(t, tau, k, **start)
+            out.append(torch.einsum("...tp,...dp->...td", psi, theta) + off)
+        return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
+
+    def _sqrt_cov(self) -> torch.Tensor:
+        cov = 0.5 * (self.weight_cov + self.weight_cov.transpose(-1, -2))
+        evals, evecs = torch.linalg.eigh(cov)
+        scale = evals.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
+        if bool((evals < -1e-8 * scale).any()):
+            raise FitError(f"weight_cov: not positive semi-definite (smallest eigenvalue "
+                           f"{float(evals.min()):.3g}); set a valid covariance with "
+                           f"set_distribution")
+        return evecs * evals.clamp_min(0.0).sqrt()[..., None, :]
+
+    def set_distribution(self, mean, cov) -> WeightDistribution:
+        """Set ``weight_mean`` (*batch, D P) and ``weight_cov`` (*batch, D P, D P), checked:
+        finite, matching shapes, symmetric and positive semi-definite. Returns ``self``."""
+        ref = self.weight_mean
+        n = self.n_dims * self.n_params
+        mean = as_tensor(mean, "mean", dtype=ref.dtype, device=ref.device)
+        cov = as_tensor(cov, "cov", dtype=ref.dtype, device=ref.device)
+        check_finite(mean, "mean")
+        check_finite(cov, "cov")
+        if mean.ndim == 0 or mean.shape[-1] != n or cov.shape[-2:] != (n, n):
+            raise ShapeError(f"mean/cov: expected (..., {n}) and (..., {n}, {n}) (D P = "
+                             f"{self.n_dims} x {self.n_params}), got {tuple(mean.shape)} and "
+                             f"{tuple(cov.shape)}")
+        if not torch.allclose(cov, cov.transpose(-1, -2), rtol=1e-6, atol=1e-12):
+            raise ValueError("cov: expected a symmetric matrix")
+        evals = torch.linalg.eigvalsh(cov)
+        if bool((evals < -1e-8 * evals.abs().amax(-1, keepdim=True).clamp_min(1e-300)).any()):
+            raise ValueError(f"cov: expected a positive semi-definite matrix, smallest eigenvalue "
+                             f"{float(evals.min()):.3g}")
+        shape = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        self._allocate(shape, like=ref)
+        self.weight_mean.copy_(mean.expand(*shape, n))
+        self.weight_cov.copy_(0.5 * (cov + cov.transpose(-1, -2)).expand(*shape, n, n))
+        return self
+
+    def config(self) -> dict:
+        return {"n_dims": self.n_dims, "batch_shape": list(self.batch_shape)}
+
+    # ------------------------------------------------------------------------ conditioning
+    def condition(self, t, y=None, std=0.0, *, cov=None, yd=None, yd_std=0.0, tau=None,
+                  **start) -> WeightDistribution:
+        """The ProMP conditioned on via-points (positions and/or velocities) at times ``t``.
+
+        Args:
+            t: scalar or (K,) times in seconds (phase ``t / tau``).
+            y: (..., K, D) desired positions (or (..., D) for a scalar ``t``); NaN entries are
+                not observed (e.g. condition only some dimensions). Leading dims batch the
+                conditioning: the result has ``batch_shape`` = broadcast(batch, ...).
+            std: standard deviation of the position observations, a number or broadcastable to
+                ``y``; 0 demands the exact point.
+            cov: alternatively a (..., K, D, D) covariance per via-point (cross-dimension).
+            yd, yd_std: desired velocities (units/s) and their standard deviation, as ``y``.
+            tau: the movement's duration (temporal scaling); default the demos'.
+
+        Returns a new module of the same class (``mu'``, ``Sigma'`` of the module docstring,
+        computed in one batched solve). Raises ``ValueError`` if noise-free via-points are
+        impossible (outside the support of the distribution, or contradicting each other).
+        """
+        ref = self.weight_mean
+        t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device)
+        scalar_t = t.ndim == 0
+        t = t.reshape(-1)
+        check_finite(t, "t")
+        tau_t = self._times(t, tau)[1]
+        rows, targets, noises = [], [], []
+        for k, (obs, sd, name, c) in enumerate(((y, std, "y", cov), (yd, yd_std, "yd", None))):
+            if obs is None:
+                continue
+            obs = as_tensor(obs, name, dtype=ref.dtype, device=ref.device)
+            if scalar_t:
+                obs = obs[..., None, :]
+            if obs.ndim < 2 or obs.shape[-2:] != (t.numel(), self.n_dims):
+                raise ShapeError(f"{name}: expected (..., K={t.numel()}, D={self.n_dims}) for "
+                                 f"{t.numel()} via-point time(s), got {tuple(obs.shape)}")
+            if bool(torch.isinf(obs).any()):
+                raise ValueError(f"{name}: contains Inf (use NaN for unobserved entries)")
+            psi, off = self.features(t, tau_t, k, **start)  # (..., K, P), (..., K, D)
+            seen = ~torch.isnan(obs)
+            h = _block_rows(psi, self.n_dims)  # (..., K, D, D P)
+            obs_c = torch.where(seen, obs - off, torch.zeros_like(obs))
+            h = torch.where(seen[..., None], h, torch.zeros_like(h))
+            if c is not None:
+                noise = as_tensor(c, "cov", dtype=ref.dtype, device=ref.device)
+                check_finite(noise, "cov")
+                if noise.shape[-3:] != (t.numel(), self.n_dims, self.n_dims):
+                    raise ShapeError(f"cov: expected (..., K={t.numel()}, D, D), got "
+                                     f"{tuple(noise.shape)}")
+            else:
+                sd = as_tensor(sd, f"{name}_std" if name == "yd" else "std", dtype=ref.dtype,
+                               device=ref.device)
+                check_finite(sd, "std")
+                if bool((sd < 0).any()):
+                    raise ValueError(f"std: expected standard deviations >= 0, got min "
+                                     f"{float(sd.min())}")
+                shape = torch.broadcast_shapes(sd.shape, obs.shape)
+                sd, obs, obs_c = sd.expand(shape), obs.expand(shape), obs_c.expand(shape)
+                h, seen = h.expand(*shape, h.shape[-1]), seen.expand(shape)
+                noise = torch.diag_embed(sd ** 2)
+            # an unobserved entry gets a zero row and unit noise: it carries no information
+            unseen = torch.diag_embed((~seen).to(ref.dtype))
+            noise = noise * (seen[..., :, None] & seen[..., None, :]) + unseen
+            rows.append(h.flatten(-3, -2))
+            targets.append(obs_c.flatten(-2))
+            noises.append(noise)
+        if not rows:
+            raise ValueError("condition: give y and/or yd")
+        h = torch.cat(_bcast(rows, 2), -2)  # (..., O, D P)
+        r = torch.cat(_bcast(targets, 1), -1)  # (..., O)
+        noise = _block_noise(noises)
+        mean, cov_w = _condition(self.weight_mean, self.weight_cov, h, r, noise)
+        out = type(self)(**self.config()).to(ref)
+        out._allocate(mean.shape[:-1], like=ref)
+        out.tau.copy_(self.tau)
+        out.dt.copy_(self.dt)
+        out._copy_extra(self)
+        out.weight_mean.copy_(mean)
+        out.weight_cov.copy_(cov_w)
+        out.noise_var.copy_(self.noise_var.expand(mean.shape[:-1]))
+        return out
+
+    def _copy_extra(self, other: WeightDistribution) -> None:
+        """Copy subclass buffers that conditioning keeps (e.g. a ProDMP's start state)."""
+
+    # ------------------------------------------------------------------------- fitting
+    def _fit_demos(self, demos, dt: float, method: str, regularization: float | None,
+                   n_iter: int, tol: float, min_noise: float, **start_from_demo
+                   ) -> WeightDistribution:
+        """Shared body of ``imitate``: per-demo ridge + ML, or EM with observation noise."""
+        if method not in ("ridge", "em"):
+            raise ValueError(f"method: expected 'ridge' or 'em', got {method!r}")
+        ref = self.weight_mean
+        y = _pad_demos(demos, self.n_dims, ref)  # (M, T, D), NaN = missing
+        dt = check_positive(dt, "dt")
+        seen = ~torch.isnan(y)
+        any_seen = seen.any(-1)
+        idx = torch.arange(y.shape[-2], device=y.device)
+        last = torch.where(any_seen, idx, -1).amax(-1)  # (M,) last observed sample
+        if bool((last < 2).any()):
+            raise ShapeError("demos: every demonstration needs at least 3 samples")
+        first_seen = seen[:, 0, :].all(-1)
+        if not bool(first_seen.all()) and start_from_demo:
+            raise ValueError("demos: a ProDMP needs every demo's first sample (its start)")
+        lengths = (last + 1).to(ref.dtype)
+        tau = float((lengths.mean() - 1.0) * dt)
+        # each demo on its own clock: sample k of demo m sits at phase k / (L_m - 1)
+        t_m = idx.to(ref.dtype)[None, :] / (lengths[:, None] - 1.0) * tau  # (M, T) seconds
+        y0 = y[:, 0, :]
+        yd0 = (y[:, 1, :] - y[:, 0, :]) / dt * (lengths[:, None] - 1.0) * dt / tau
+        start = {"y0": y0, "yd0": yd0} if start_from_demo else {}
+        psi, off = self._demo_features(t_m, tau, start)  # (M, T, P), (M, T, D)
+        mask = seen.to(ref.dtype)
+        target = torch.where(seen, y - off, torch.zeros_like(y))
+        # per-demo, per-dimension normal equations, all in one batch: (M, D, P, P), (M, D, P)
+        gram = torch.einsum("mtp,mtd,mtq->mdpq", psi, mask, psi)
+        rhs = torch.einsum("mtp,mtd->mdp", psi, target)
+        lam = RIDGE if regularization is None else check_positive(
+            regularization, "regularization", allow_zero=True)
+        eye = torch.eye(self.n_params, dtype=ref.dtype, device=ref.device)
+        diag = gram.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None]
+        w = torch.linalg.solve(gram + lam * diag.clamp_min(1e-300) * eye, rhs[..., None])[..., 0]
+        w = w.flatten(-2)  # (M, D P)
+        n_demo = w.shape[0]
+        mu = w.mean(0)
+        dev = w - mu
+        sigma = dev.T @ dev / max(n_demo - 1, 1)
+        hist = FitHistory(method=method)
+        clock = time.perf_counter()
+        noise = torch.zeros((), dtype=ref.dtype, device=ref.device)
+        if method == "em":
+            mu, sigma, noise = self._em(psi, mask, target, mu, sigma, n_iter, tol, min_noise,
+                                        lam, hist, clock)
+        else:
+            # keep Sigma usable (fewer demos than weights): a ridge of lam * mean variance
+            sigma = sigma + lam * sigma.diagonal().mean().clamp_min(1e-300) * torch.eye(
+                sigma.shape[-1], dtype=ref.dtype, device=ref.device)
+            hist.record(seconds=time.perf_counter() - clock)
+        self._allocate((), like=ref)
+        self.weight_mean.copy_(mu)
+        self.weight_cov.copy_(0.5 * (sigma + sigma.T))
+        self.noise_var.fill_(float(noise))
+        self.tau.fill_(tau)
+        self.dt.fill_(dt)
+        self.history = hist
+        return self
+
+    def _demo_features(self, t_m: torch.Tensor, tau: float, start: dict
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features of every demo on its own clock: (M, T, P), (M, T, D)."""
+        tau_t = torch.full((), tau, dtype=t_m.dtype, device=t_m.device)
+        psi, off = self.features(t_m, tau_t, 0, **start)
+        return psi, off
+
+    def _em(self, psi, mask, target, mu, sigma, n_iter, tol, min_noise, lam, hist, clock):
+        """EM for ``y_m = Psi_m theta_m + eps``, ``theta_m ~ N(mu, Sigma)``, ``eps ~ N(0, s2 I)``
+        on the observed entries only (Bishop 2006, section 12.2.2 / Lazaric & Ghavamzadeh 2010).
+
+        E-step: ``P_m = Sigma^-1 + G_m / s2`` (``G_m = Psi_m^T Psi_m`` on the observed entries),
+        ``m_m = P_m^-1 (Sigma^-1 mu + Psi_m^T y_m / s2)``. M-step: ``mu = mean m_m``,
+        ``Sigma = mean(P_m^-1 + (m_m - mu)(m_m - mu)^T)``, ``s2 = mean over observed entries of
+        the expected squared residual``. Records the exact marginal log-likelihood per sample.
+        """
+        n_iter = check_int(n_iter, "n_iter")
+        tol = check_positive(tol, "tol", allow_zero=True)
+        dp = sigma.shape[-1]
+        eye = torch.eye(dp, dtype=sigma.dtype, device=sigma.device)
+        gram = _block_gram(psi, mask)
+        rhs = torch.einsum("mtp,mtd->mdp", psi, target).flatten(-2)  # (M, D P)
+        n_obs = mask.sum()
+        resid0 = (target * mask - torch.einsum("mtp,dp->mtd", psi, mu.unflatten(
+            -1, (self.n_dims, self.n_params))) * mask)
+        s2 = (resid0.pow(2).sum() / n_obs).clamp_min(min_noise)
+        sigma = sigma + lam * sigma.diagonal().mean().clamp_min(1e-300) * eye
+        prev = -math.inf
+        for _ in range(n_iter):
+            prec_s = torch.linalg.inv(sigma)
+            prec = prec_s + gram / s2  # (M, DP, DP)
+            chol = torch.linalg.cholesky(prec)
+            b = (prec_s @ mu + rhs / s2)[..., None]
+            m = torch.cholesky_solve(b, chol)[..., 0]
+            s_post = torch.cholesky_inverse(chol)
+            # marginal log-likelihood of the observed entries (Woodbury / determinant lemma)
+            res = target - torch.einsum("mtp,dp->mtd", psi, mu.unflatten(-1, (self.n_dims,
+                                                                              self.n_params)))
+            res = res * mask
+            bvec = (torch.einsum("mtp,mtd->mdp", psi, res).flatten(-2) / s2)[..., None]
+            quad = res.pow(2).sum((-1, -2)) / s2 - (bvec.transpose(-1, -2)
+                                                    @ torch.cholesky_solve(bvec, chol))[..., 0, 0]
+            logdet = (2.0 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+                      + torch.linalg.slogdet(sigma)[1] + mask.sum((-1, -2)) * s2.log())
+            loglik = float(-0.5 * (quad + logdet + mask.sum((-1, -2)) * math.log(2 * math.pi))
+                           .sum() / n_obs)
+            hist.record(loglik=loglik, seconds=time.perf_counter() - clock)
+            # M-step
+            mu = m.mean(0)
+            dev = m - mu
+            sigma = (s_post + dev[:, :, None] * dev[:, None, :]).mean(0)
+            sigma = 0.5 * (sigma + sigma.T) + lam * sigma.diagonal().mean() * eye
+            fit = torch.einsum("mtp,mdp->mtd", psi, m.unflatten(-1, (self.n_dims, self.n_params)))
+            sq = ((target - fit) * mask).pow(2).sum() + (gram * s_post).sum()
+            s2 = (sq / n_obs).clamp_min(min_noise)
+            if abs(loglik - prev) <= tol * max(1.0, abs(loglik)):
+                hist.converged = True
+                break
+            prev = loglik
+        return mu, sigma, s2
+
+
+def _block_rows(psi: torch.Tensor, n_dims: int) -> torch.Tensor:
+    """Observation rows ``e_d kron psi`` (..., K, D, D P) for every time and dimension."""
+    eye = torch.eye(n_dims, dtype=psi.dtype, device=psi.device)
+    return (eye[:, :, None] * psi[..., None, None, :]).flatten(-2)
+
+
+def _block_gram(psi: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Block-diagonal ``Psi_m^T Psi_m`` on the observed entries: (M, D P, D P)."""
+    g = torch.einsum("mtp,mtd,mtq->mdpq", psi, mask, psi)  # (M, D, P, P)
+    n_dims = g.shape[-3]
+    eye = torch.eye(n_dims, dtype=g.dtype, device=g.device)
+    return torch.einsum("mdpq,de->mdpeq", g, eye).flatten(-2).flatten(-3, -2)
+
+
+def _bcast(parts: list[torch.Tensor], core: int) -> list[torch.Tensor]:
+    shape = torch.broadcast_shapes(*(p.shape[:-core] for p in parts))
+    return [p.expand(*shape, *p.shape[-core:]) for p in parts]
+
+
+def _block_noise(noises: list[torch.Tensor]) -> torch.Tensor:
+    """Block-diagonal observation covariance (..., O, O) from per-via-point (..., K, D, D)."""
+    blocks = []
+    for nz in noises:
+        k, d = nz.shape[-3], nz.shape[-1]
+        eye_k = torch.eye(k, dtype=nz.dtype, device=nz.device)
+        blocks.append(torch.einsum("...kde,kl->...kdle", nz, eye_k).reshape(
+            *nz.shape[:-3], k * d, k * d))
+    if len(blocks) == 1:
+        return blocks[0]
+    a, b = _bcast(blocks, 2)
+    za = torch.zeros(*a.shape[:-1], b.shape[-1], dtype=a.dtype, device=a.device)
+    zb = torch.zeros(*b.shape[:-1], a.shape[-1], dtype=a.dtype, device=a.device)
+    return torch.cat([torch.cat([a, za], -1), torch.cat([zb, b], -1)], -2)
+
+
+def _condition(mu, sigma, h, r, noise):
+    """Gaussian conditioning of ``N(mu, Sigma)`` on ``r = H theta - H mu + eps``, eps ~ N(0, R).
+
+    ``r`` is the centred observation ``y* - o``; returns ``(mu', Sigma')``. The innovation
+    covariance ``S = H Sigma H^T + R`` is factorised by Cholesky; if it is singular (noise-free
+    observations of directions without variance) the observations must lie in its range, else
+    ``ValueError``.
+    """
+    sh = sigma @ h.transpose(-1, -2)  # (..., DP, O)
+    s = h @ sh + noise
+    s = 0.5 * (s + s.transpose(-1, -2))
+    innov = r - (h @ mu[..., None])[..., 0]
+    scale = s.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
+    jitter = 1e-12 * scale[..., None, None] * torch.eye(s.shape[-1], dtype=s.dtype,
+                                                        device=s.device)
+    chol, info = torch.linalg.cholesky_ex(s + jitter)
+    ok = bool((info == 0).all())
+    if ok:
+        gain_t = torch.cholesky_solve(sh.transpose(-1, -2), chol)  # S^-1 H Sigma
+        v = torch.cholesky_solve(innov[..., None], chol)
+        ok = bool(torch.isfinite(v).all() and torch.isfinite(gain_t).all())
+    if not ok:
+        pinv = torch.linalg.pinv(s, hermitian=True, rtol=1e-10)
+        gain_t = pinv @ sh.transpose(-1, -2)
+        v = pinv @ innov[..., None]
+    # a singular or near-singular S: y* must be explainable (S S^+ r = r); NaN counts as failure
+    mismatch = torch.linalg.vector_norm((s @ v)[..., 0] - innov, dim=-1)
+    size = torch.linalg.vector_norm(innov, dim=-1) + scale.sqrt()
+    if not bool((mismatch <= CONSISTENCY_TOL * size).all()):
+        raise ValueError("condition: the via-points are impossible under this distribution "
+                         "(noise-free values where the trajectory has no variance, or "
+                         "contradicting via-points at the same time); give them a std > 0")
+    mean = mu + (sh @ v)[..., 0]
+    cov = sigma - sh @ gain_t
+    return mean, 0.5 * (cov + cov.transpose(-1, -2))
+
+
+def _pad_demos(demos, n_dims: int, ref: torch.Tensor) -> torch.Tensor:
+    """(M, T, D) demos, padded with NaN: a tensor (NaN = missing) or a list of (T_m, D)."""
+    if isinstance(demos, list | tuple):
+        items = [as_tensor(d, f"demos[{i}]", dtype=ref.dtype, device=ref.device)
+                 for i, d in enumerate(demos)]
+        for i, d in enumerate(items):
+            if d.ndim != 2 or d.shape[-1] != n_dims:
+                raise ShapeError(f"demos[{i}]: expected (T, {n_dims}), got {tuple(d.shape)}")
+        n_t = max(d.shape[0] for d in items)
+        y = torch.full((len(items), n_t, n_dims), math.nan, dtype=ref.dtype, device=ref.device)
+        for i, d in enumerate(items):  # copying M demos into the padded tensor
+            y[i, :d.shape[0]] = d
+    else:
+        y = as_tensor(demos, "demos", dtype=ref.dtype, device=ref.device)
+        if y.ndim == 2:
+            y = y[None]
+        if y.ndim != 3 or y.shape[-1] != n_dims:
+            raise ShapeError(f"demos: expected (M, T, {n_dims}) (NaN = missing) or a list of "
+                             f"(T_m, {n_dims}), got {tuple(y.shape)}")
+    if bool(torch.isinf(y).any()):
+        raise ValueError("demos: contains Inf (use NaN for missing samples)")
+    return y
+
+
+class ProMP(WeightDistribution):
+    """Probabilistic movement primitive (Paraschos et al. 2013) as an ``nn.Module``.
+
+    ``y_d(t) = phi(s) . theta_d`` with the normalised Gaussian basis of the phase ``s = t / tau``
+    in [0, 1], ``phi_i(s) = b_i(s) / sum_j b_j(s)``, ``b_i(s) = exp(-(s - c_i)^2 / (2 h))``,
+    centres ``c_i = i / (N - 1)`` and ``h = -1 / (8 N^2 ln(overlap))`` (the basis of
+    movement_primitives' ProMP), and ``theta ~ N(mu, Sigma)`` over all dimensions jointly.
+
+    Args:
+        n_dims: dimensions D.
+        n_basis: basis functions per dimension N.
+        overlap: basis overlap in (0, 1).
+        batch_shape: leading batch of distributions (e.g. after a batched ``condition``).
+
+    Methods: :meth:`imitate`, :meth:`mean`, :meth:`cov`, :meth:`std`, :meth:`sample`,
+    :meth:`condition`, :meth:`from_rollouts`; :func:`blend` for co-activation.
+    """
+
+    def __init__(self, n_dims: int, n_basis: int = 10, overlap: float = 0.7,
+                 batch_shape: Sequence[int] = ()) -> None:
+        self.n_basis = self.n_params = check_int(n_basis, "n_basis")
+        overlap = check_positive(overlap, "overlap")
+        if overlap >= 1.0:
+            raise ValueError(f"overlap: expected a number in (0, 1), got {overlap!r}")
+        self.overlap = overlap
+        self.width = -1.0 / (8.0 * n_basis ** 2 * math.log(overlap))
+        super().__init__(n_dims, batch_shape)
+
+    def config(self) -> dict:
+        """JSON-serialisable constructor arguments."""
+        return {**super().config(), "n_basis": self.n_basis, "overlap": self.overlap}
+
+    def basis(self, s: torch.Tensor, derivative: int = 0) -> torch.Tensor:
+        """Normalised basis ``phi(s)`` or its 1st/2nd derivative in ``s``: (...) -> (..., N).
+
+        With ``g_i = -(s - c_i) / h`` and ``gbar = sum_j phi_j g_j``:
+        ``phi_i' = phi_i (g_i - gbar)``, ``phi_i'' = phi_i' (g_i - gbar) - phi_i sum_j phi_j' g_j``.
+        """
+        c = torch.linspace(0.0, 1.0, self.n_basis, dtype=s.dtype, device=s.device)
+        if self.n_basis == 1:
+            c = torch.zeros(1, dtype=s.dtype, device=s.device)
+        g = -(s[..., None] - c) / self.width
+        phi = torch.softmax(-(s[..., None] - c) ** 2 / (2.0 * self.width), dim=-1)
+        if derivative == 0:
+            return phi
+        centred = g - (phi * g).sum(-1, keepdim=True)
+        d1 = phi * centred
+        if derivative == 1:
+            return d1
+        return d1 * centred - phi * (d1 * g).sum(-1, keepdim=True)
+
+    def features(self, t, tau, derivative=0, **start):
+        if start:
+            raise TypeError(f"ProMP takes no start state, got {sorted(start)}")
+        if derivative not in (0, 1, 2):
+            raise ValueError(f"derivative: expected 0, 1 or 2, got {derivative!r}")
+        s = t / tau
+        psi = self.basis(s, derivative) / tau ** derivative
+        off = torch.zeros(*psi.shape[:-1], self.n_dims, dtype=psi.dtype, device=psi.device)
+        return psi, off
+
+    def imitate(self, demos, dt: float, method: str = "ridge", *,
+                regularization: float | None = None, n_iter: int = 100, tol: float = 1e-8,
+                min_noise: float = 1e-12) -> ProMP:
+        """Learn the weight distribution from several demonstrations.
+
+        Args:
+            demos: (M, T, D) tensor (NaN marks missing samples: gaps, or the padding of shorter
+                demos) or a list of (T_m, D) demos of different lengths. Demo m is mapped to the
+                phase ``s = k / (L_m - 1)`` (L_m: its last observed sample + 1), so demos of
+                different durations are aligned in phase; ``tau`` becomes their mean duration.
+            dt: sampling step in seconds.
+            method: ``"ridge"``: per-demo ridge regression (``regularization`` times the mean
+                diagonal of ``Phi^T Phi``, default 1e-9), then the maximum-likelihood mean and
+                the unbiased covariance of the weights (the same small ridge keeps Sigma
+                invertible). ``"em"``: EM with observation noise (see
+                :meth:`WeightDistribution._em`), initialised from the ridge fit; ``n_iter``,
+                ``tol`` (relative change of the log-likelihood) and ``min_noise``.
+
+        Returns ``self`` (``batch_shape`` becomes ``()``); ``self.history`` holds the fit.
+        """
+        return self._fit_demos(demos, dt, method, regularization, n_iter, tol, min_noise)
+
+    @classmethod
+    def from_rollouts(cls, traj: Trajectory, n_basis: int = 10, method: str = "ridge",
+                      **kwargs) -> ProMP:
+        """A ProMP fitted to a batch of rollouts (e.g. of a :class:`torchmi.DMP` with explored
+        weights or several goals): ``traj.y`` (..., T, D), leading dims flattened into demos."""
+        y = traj.y.detach().reshape(-1, *traj.y.shape[-2:])
+        dt = float(traj.t[1] - traj.t[0])
+        promp = cls(y.shape[-1], n_basis, **kwargs).to(y)
+        return promp.imitate(y, dt, method=method)
+
+
+def blend(promps: Sequence[WeightDistribution], activations, t=None, **start
+          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Co-activation / blending of trajectory distributions (Paraschos et al. 2013, eq. 9).
+
+    At each time the blended distribution is the product of the primitives' distributions
+    raised to their activations ``a_i(t) >= 0``:
+    ``Sigma*(t) = (sum_i a_i Sigma_i(t)^-1)^-1``, ``mu*(t) = Sigma* sum_i a_i Sigma_i^-1 mu_i``.
+
+    Args:
+        promps: primitives with the same ``n_dims`` (and clock).
+        activations: (n_promps, T) or (n_promps,) constant activations.
+        t: (T,) times in seconds; default the first primitive's clock.
+
+    Returns ``mean`` (T, D) and ``cov`` (T, D, D).
+    """
+    if not promps:
+        raise ValueError("promps: expected at least one primitive")
+    t = promps[0]._times(t, None)[0]
+    act = as_tensor(activations, "activations", dtype=t.dtype, device=t.device)
+    if act.ndim == 1:
+        act = act[:, None].expand(len(promps), t.numel())
+    if act.shape != (len(promps), t.numel()):
+        raise ShapeError(f"activations: expected ({len(promps)}, {t.numel()}) or "
+                         f"({len(promps)},), got {tuple(act.shape)}")
+    check_finite(act, "activations")
+    if bool((act < 0).any()) or bool((act.sum(0) <= 0).any()):
+        raise ValueError("activations: expected >= 0 with a positive sum at every time")
+    prec_sum, info_sum = 0.0, 0.0
+    for a, p in zip(act, promps, strict=True):  # a handful of primitives
+        c = p.cov(t, **start)
+        eye = torch.eye(c.shape[-1], dtype=c.dtype, device=c.device)
+        c = c + 1e-12 * c.diagonal(dim1=-2, dim2=-1).mean() * eye
+        prec = torch.linalg.inv(c)
+        prec_sum = prec_sum + a[:, None, None] * prec
+        info_sum = info_sum + a[:, None] * (prec @ p.mean(t, **start)[..., None])[..., 0]
+    cov = torch.linalg.inv(prec_sum)
+    return (cov @ info_sum[..., None])[..., 0], cov
+
+
+__all__ = ["ProMP", "WeightDistribution", "blend"]
