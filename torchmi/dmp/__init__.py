@@ -9,6 +9,7 @@ from .cartesian import CartesianDMP, PoseTrajectory
 from .coupling import ObstacleAvoidance
 from .dmp import DMP, similarity
 from .phase import ExponentialPhase, SchaalPhase
+from .prodmp import ProDMP
 from .promp import ProMP, blend
 from .rhythmic import RhythmicDMP
 from .trajectory import Trajectory
@@ -19,4 +20,5 @@ __all__ = ["DMP", "RhythmicDMP", "Trajectory", "ExponentialPhase", "SchaalPhase"
            "PoseTrajectory",
            "ObstacleAvoidance",
            "ProMP",
+           "ProDMP",
            "blend"]

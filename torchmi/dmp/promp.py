@@ -277,30 +277,39 @@ class WeightDistribution(nn.Module):
 
     # ------------------------------------------------------------------------- fitting
     def _fit_demos(self, demos, dt: float, method: str, regularization: float | None,
-                   n_iter: int, tol: float, min_noise: float, **start_from_demo
-                   ) -> WeightDistribution:
+                   n_iter: int, tol: float, min_noise: float, start_from_demo: bool = False,
+                   yd0=None) -> WeightDistribution:
         """Shared body of ``imitate``: per-demo ridge + ML, or EM with observation noise."""
         if method not in ("ridge", "em"):
             raise ValueError(f"method: expected 'ridge' or 'em', got {method!r}")
         ref = self.weight_mean
         y = _pad_demos(demos, self.n_dims, ref)  # (M, T, D), NaN = missing
         dt = check_positive(dt, "dt")
+        self._allocate((), like=ref)
         seen = ~torch.isnan(y)
         any_seen = seen.any(-1)
         idx = torch.arange(y.shape[-2], device=y.device)
         last = torch.where(any_seen, idx, -1).amax(-1)  # (M,) last observed sample
         if bool((last < 2).any()):
             raise ShapeError("demos: every demonstration needs at least 3 samples")
-        first_seen = seen[:, 0, :].all(-1)
-        if not bool(first_seen.all()) and start_from_demo:
-            raise ValueError("demos: a ProDMP needs every demo's first sample (its start)")
+        if start_from_demo and not bool(seen[:, :3, :].all()):
+            raise ValueError("demos: a ProDMP needs every demo's first three samples (its start "
+                             "state)")
         lengths = (last + 1).to(ref.dtype)
         tau = float((lengths.mean() - 1.0) * dt)
         # each demo on its own clock: sample k of demo m sits at phase k / (L_m - 1)
         t_m = idx.to(ref.dtype)[None, :] / (lengths[:, None] - 1.0) * tau  # (M, T) seconds
-        y0 = y[:, 0, :]
-        yd0 = (y[:, 1, :] - y[:, 0, :]) / dt * (lengths[:, None] - 1.0) * dt / tau
-        start = {"y0": y0, "yd0": yd0} if start_from_demo else {}
+        start = {}
+        if start_from_demo:  # start velocity on the common clock (second-order difference)
+            if yd0 is None:
+                yd0 = (-3.0 * y[:, 0] + 4.0 * y[:, 1] - y[:, 2]) / (2.0 * dt)
+            else:
+                yd0 = as_tensor(yd0, "yd0", dtype=ref.dtype, device=ref.device)
+                check_finite(yd0, "yd0")
+                if yd0.shape != y[:, 0].shape:
+                    raise ShapeError(f"yd0: expected the demos' start shape "
+                                     f"{tuple(y[:, 0].shape)}, got {tuple(yd0.shape)}")
+            start = {"y0": y[:, 0], "yd0": yd0 * (lengths[:, None] - 1.0) * dt / tau}
         psi, off = self._demo_features(t_m, tau, start)  # (M, T, P), (M, T, D)
         mask = seen.to(ref.dtype)
         target = torch.where(seen, y - off, torch.zeros_like(y))
@@ -328,7 +337,6 @@ class WeightDistribution(nn.Module):
             sigma = sigma + lam * sigma.diagonal().mean().clamp_min(1e-300) * torch.eye(
                 sigma.shape[-1], dtype=ref.dtype, device=ref.device)
             hist.record(seconds=time.perf_counter() - clock)
-        self._allocate((), like=ref)
         self.weight_mean.copy_(mu)
         self.weight_cov.copy_(0.5 * (sigma + sigma.T))
         self.noise_var.fill_(float(noise))
@@ -341,8 +349,11 @@ class WeightDistribution(nn.Module):
                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Features of every demo on its own clock: (M, T, P), (M, T, D)."""
         tau_t = torch.full((), tau, dtype=t_m.dtype, device=t_m.device)
-        psi, off = self.features(t_m, tau_t, 0, **start)
-        return psi, off
+        if bool((t_m == t_m[:1]).all()):  # one clock for all demos: compute the rows once
+            psi, off = self.features(t_m[0], tau_t, 0, **start)
+            return psi.expand(t_m.shape[0], *psi.shape), off.expand(
+                t_m.shape[0], *off.shape[-2:])
+        return self.features(t_m, tau_t, 0, **start)
 
     def _em(self, psi, mask, target, mu, sigma, n_iter, tol, min_noise, lam, hist, clock):
         """EM for ``y_m = Psi_m theta_m + eps``, ``theta_m ~ N(mu, Sigma)``, ``eps ~ N(0, s2 I)``
