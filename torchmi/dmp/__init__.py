@@ -8,6 +8,7 @@ from .basis import GaussianBasis, VonMisesBasis
 from .cartesian import CartesianDMP, PoseTrajectory
 from .coupling import ObstacleAvoidance
 from .dmp import DMP, similarity
+from .final_velocity import FinalVelocityDMP
 from .phase import ExponentialPhase, SchaalPhase
 from .prodmp import ProDMP
 from .promp import ProMP, blend
@@ -21,4 +22,5 @@ __all__ = ["DMP", "RhythmicDMP", "Trajectory", "ExponentialPhase", "SchaalPhase"
            "ObstacleAvoidance",
            "ProMP",
            "ProDMP",
+           "FinalVelocityDMP",
            "blend"]

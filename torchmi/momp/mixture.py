@@ -25,12 +25,15 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 from .._validation import as_tensor, check_finite, check_last_dim, check_positive
-from ..dmp import DMP, Trajectory
+from ..dmp import DMP, FinalVelocityDMP, Trajectory
 from ..errors import ShapeError
 from ..history import FitHistory
 from ..moe import MixtureOfExperts
 from ..moe._gaussian import raw_from_cov
 from .power import PoWERMemory
+
+#: primitive classes a MoMP config may name (``"type"``; default ``"DMP"``)
+_PRIMITIVE_TYPES = {"DMP": DMP, "FinalVelocityDMP": FinalVelocityDMP}
 
 
 @dataclass
@@ -83,7 +86,12 @@ class MoMP(nn.Module):
                  gate_model: MixtureOfExperts | dict | None = None):
         super().__init__()
         if isinstance(primitives, dict):
-            primitives = DMP(**primitives)
+            cfg = dict(primitives)
+            kind = cfg.pop("type", "DMP")
+            if kind not in _PRIMITIVE_TYPES:
+                raise ValueError(f"primitives: unknown type {kind!r} in the config; expected one "
+                                 f"of {sorted(_PRIMITIVE_TYPES)}")
+            primitives = _PRIMITIVE_TYPES[kind](**cfg)
         if not isinstance(primitives, DMP):
             raise TypeError(f"primitives: expected a torchmi.DMP (batch_shape=(K,)) or its config "
                             f"dict, got {type(primitives).__name__}")
@@ -133,7 +141,10 @@ class MoMP(nn.Module):
 
     def config(self) -> dict:
         """JSON-serialisable constructor arguments (``tm.save`` / ``tm.load``)."""
-        return {"primitives": self.primitives.config(), "stimuli": self.stimuli.tolist(),
+        prim = self.primitives.config()
+        if type(self.primitives) is not DMP:  # e.g. a FinalVelocityDMP
+            prim = {**prim, "type": type(self.primitives).__name__}
+        return {"primitives": prim, "stimuli": self.stimuli.tolist(),
                 "bandwidth": self.bandwidth.tolist(), "kappa": self.kappa, "xi": self.xi,
                 "weight_std": self.weight_std, "offset_std": self.offset_std,
                 "learn_offsets": self.learn_offsets, "adapt_exploration": self.adapt_exploration,

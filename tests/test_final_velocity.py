@@ -1,0 +1,110 @@
+"""tm.FinalVelocityDMP: reaches goal and goal velocity at tau; the moving-goal ODE (scipy)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torchmi as tm
+
+F64 = torch.float64
+integrate = pytest.importorskip("scipy.integrate")
+
+
+def hitting_demo(n_t: int = 501):
+    """Starts at rest, ends moving: x accelerates to 2 m/s, z comes to rest."""
+    t = torch.linspace(0, 1, n_t, dtype=F64)
+    return torch.stack([2.0 / 3.0 * t**3, 0.5 * (1 - torch.cos(math.pi * t))], -1), 1 / (n_t - 1)
+
+
+@pytest.fixture(scope="module", params=["hoffmann", "ijspeert"])
+def fitted(request):
+    y, dt = hitting_demo()
+    return tm.FinalVelocityDMP(2, 30, formulation=request.param).double().imitate(y, dt), y
+
+
+def test_demo_final_velocity_is_read_from_the_demo(fitted):
+    dmp, y = fitted
+    assert torch.allclose(dmp.demo_goal_velocity, torch.tensor([2.0, 0.0], dtype=F64),
+                          atol=1e-6)
+    assert torch.allclose(dmp.demo_goal, y[-1])
+    assert (dmp.rollout().y - y).abs().max() < 0.02  # reproduction (exact end, 30 kernels)
+
+
+def test_reaches_any_goal_with_any_velocity_at_tau(fitted):
+    dmp, _ = fitted
+    g = torch.Generator().manual_seed(0)
+    goal = torch.randn(16, 2, dtype=F64, generator=g)
+    gd = 2.0 * torch.randn(16, 2, dtype=F64, generator=g)
+    dt = 0.001
+    tau = torch.round((0.5 + torch.rand(16, dtype=F64, generator=g)) / dt) * dt  # on the grid
+    n = int(round(float(tau.max()) / dt)) + 1
+    traj = dmp.rollout(goal=goal, goal_velocity=gd, tau=tau, n_steps=n, dt=dt)
+    at = torch.round(tau / dt).long()
+    idx = torch.arange(16)
+    assert (traj.y[idx, at] - goal).abs().max() < 1e-6 * (1 + goal.abs().max())
+    assert (traj.yd[idx, at] - gd).abs().max() < 1e-6 * (1 + gd.abs().max())
+
+
+def test_free_end_rollout_solves_the_moving_goal_system():
+    """exact_end=False: tau^2 ydd = a (b (g_m - y) + tau (gd - yd)) + F by DOP853."""
+    y, dt = hitting_demo()
+    dmp = tm.FinalVelocityDMP(2, 20, exact_end=False).double().imitate(y, dt)
+    goal, gd, tau = np.array([1.0, 0.4]), np.array([1.5, -0.5]), 1.2
+    y0 = dmp.demo_y0.numpy()
+    w = dmp.weights.detach().numpy()
+    az, bz, k = dmp.alpha_z, dmp.beta_z, dmp.alpha_z * dmp.beta_z
+    start_goal = goal - gd * tau
+
+    def rhs(t, x):
+        s = torch.tensor(t / tau, dtype=F64)
+        xs = float(dmp.phase.value(s))
+        phi = dmp.basis(torch.tensor(xs, dtype=F64)).numpy()
+        f = k * xs * (w @ phi - (start_goal - y0))  # the "hoffmann" forcing
+        g_m = goal + gd * (t - tau)
+        return np.concatenate([x[2:], (az * (bz * (g_m - x[:2]) + tau * (gd - x[2:])) + f)
+                               / tau**2])
+
+    t = np.linspace(0, 1.5, 151)
+    sol = integrate.solve_ivp(rhs, (0, 1.5), np.concatenate([y0, np.zeros(2)]), t_eval=t,
+                              rtol=1e-11, atol=1e-12, method="DOP853")
+    traj = dmp.rollout(goal=torch.as_tensor(goal), goal_velocity=torch.as_tensor(gd), tau=tau,
+                       n_steps=151, dt=0.01)
+    assert np.abs(traj.y.detach().numpy() - sol.y[:2].T).max() < 1e-6 * np.abs(sol.y[:2]).max()
+
+
+def test_zero_goal_velocity_free_end_is_the_plain_dmp():
+    y, dt = hitting_demo()
+    rest = y.clone()
+    rest[:, 0] = rest[:, 1]
+    fv = tm.FinalVelocityDMP(2, 20, exact_end=False).double().imitate(
+        rest, dt, goal_velocity=torch.zeros(2, dtype=F64))
+    plain = tm.DMP(2, 20, formulation="hoffmann").double().imitate(rest, dt)
+    assert torch.allclose(fv.rollout().y, plain.rollout().y, atol=1e-12)
+
+
+def test_inside_a_momp_and_through_save_load(tmp_path):
+    y, dt = hitting_demo(101)
+    prims = tm.FinalVelocityDMP(2, 10, batch_shape=(3,)).double()
+    prims.imitate(y.expand(3, -1, -1).contiguous(), dt)
+    momp = tm.MoMP(prims, torch.arange(3, dtype=F64)[:, None], bandwidth=1.0)
+    plan = momp.plan(torch.tensor([[0.5]], dtype=F64), y[0][None], y[-1][None],
+                     torch.ones(1, dtype=F64))
+    assert torch.allclose(plan.movement.yd[0, -1], prims.demo_goal_velocity[0], atol=1e-6)
+    back = tm.load(tm.save(momp, tmp_path / "momp_fv.pt"))
+    assert isinstance(back.primitives, tm.FinalVelocityDMP)
+    back.double()
+    assert torch.allclose(back.plan(torch.tensor([[0.5]], dtype=F64), y[0][None], y[-1][None],
+                                    torch.ones(1, dtype=F64)).movement.y, plan.movement.y,
+                          atol=1e-5)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="feature_scaling"):
+        tm.FinalVelocityDMP(2, 5, feature_scaling=True)
+    dmp = tm.FinalVelocityDMP(2, 5)
+    with pytest.raises(ValueError, match="goal_velocity"):
+        dmp.rollout(goal_velocity=torch.zeros(3))
