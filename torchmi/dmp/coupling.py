@@ -57,6 +57,29 @@ def forcing_on_grid(primitive, weights: torch.Tensor, coef: torch.Tensor, tau: t
     return learned @ a_t + u[..., n:] * b[..., None, :]
 
 
+def coupled_rollout(primitive, y0, yd0, goal, tau, n_steps: int | None, dt: float | None,
+                    coupling: Coupling) -> Trajectory:
+    """``DMP.rollout(..., coupling=)``: the rollout's defaults and checks, then
+    :func:`integrate`."""
+    if not callable(coupling):
+        raise TypeError(f"coupling: expected a callable C(t, y, yd), got "
+                        f"{type(coupling).__name__}")
+    y0 = primitive._as_vec(y0, "y0", primitive.demo_y0)
+    yd0 = primitive._as_vec(yd0, "yd0", torch.zeros_like(primitive.demo_y0))
+    goal = primitive._as_vec(goal, "goal", primitive.demo_goal)
+    tau = primitive._as_tau(tau)
+    dt = float(primitive.dt) if dt is None else check_positive(dt, "dt")
+    if n_steps is None:
+        n_steps = int(round(float(tau.detach().max()) / dt)) + 1
+    n_steps = check_int(n_steps, "n_steps", minimum=2)
+    shape = torch.broadcast_shapes(y0.shape, yd0.shape, goal.shape,
+                                   (*tau.shape, y0.shape[-1]),
+                                   (*primitive.batch_shape, primitive.n_dims))
+    y0, yd0, goal = (v.expand(shape) for v in (y0, yd0, goal))
+    return integrate(primitive, y0, yd0, goal, tau.expand(shape[:-1]), n_steps, dt,
+                     coupling=coupling)
+
+
 def integrate(primitive, y0: torch.Tensor, yd0: torch.Tensor, goal: torch.Tensor,
               tau: torch.Tensor, n_steps: int, dt: float, coupling: Coupling | None = None,
               new_goal: torch.Tensor | None = None, switch_time: float | None = None,
@@ -230,4 +253,5 @@ class ObstacleAvoidance:
         return self.gain * (rot * mag[..., None]).sum(-2)
 
 
-__all__ = ["Coupling", "ObstacleAvoidance", "distance_gradient", "integrate", "rk4"]
+__all__ = ["Coupling", "ObstacleAvoidance", "coupled_rollout", "distance_gradient", "integrate",
+           "rk4"]

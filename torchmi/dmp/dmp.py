@@ -199,7 +199,7 @@ class DMP(LinearPrimitive):
         return self
 
     def rollout(self, y0=None, yd0=None, goal=None, tau=None, n_steps: int | None = None,
-                dt: float | None = None) -> Trajectory:
+                dt: float | None = None, coupling=None) -> Trajectory:
         """Integrate the primitive exactly (no time stepping; see :mod:`torchmi.dmp._response`).
 
         Args:
@@ -209,12 +209,18 @@ class DMP(LinearPrimitive):
             tau: duration in seconds, a number or (...,) tensor; default the demo's.
             n_steps: number of samples, ``t_k = k dt``; default ``round(max(tau) / dt) + 1``.
             dt: sampling step in seconds; default the demo's.
+            coupling: optional coupling term ``C(t, y, yd) -> (..., D)``, an acceleration added
+                to the transformation system (e.g. :class:`torchmi.ObstacleAvoidance`); the
+                rollout is then integrated numerically (:func:`torchmi.dmp.coupling.integrate`).
 
         All of ``y0``, ``yd0``, ``goal``, ``tau`` broadcast against each other and against
         ``batch_shape``; the result is a :class:`Trajectory` with ``y``, ``yd``, ``ydd`` of shape
         ``(*broadcast, T, D)``, differentiable w.r.t. the weights, ``y0``, ``yd0``, ``goal`` and
         ``tau``.
         """
+        if coupling is not None:
+            from .coupling import coupled_rollout
+            return coupled_rollout(self, y0, yd0, goal, tau, n_steps, dt, coupling)
         return self._rollout(y0, yd0, goal, tau, n_steps, dt)
 
 

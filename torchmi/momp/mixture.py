@@ -262,7 +262,7 @@ class MoMP(nn.Module):
 
     # ------------------------------------------------------------------------ rollout
     def rollouts(self, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
-                 eps: Tensor | None = None) -> Trajectory:
+                 eps: Tensor | None = None, coupling=None) -> Trajectory:
         """Every primitive rolled out from ``y0`` to ``goal + delta_i`` in time ``tau``.
 
         Args:
@@ -271,6 +271,8 @@ class MoMP(nn.Module):
             tau: ``(...)`` movement durations in seconds.
             eps: optional ``(..., P)`` exploration (from :meth:`explore`) added to every
                 primitive's parameters.
+            coupling: optional coupling term ``C(t, y, yd)`` (e.g. obstacle avoidance) for every
+                primitive's rollout (see :meth:`torchmi.DMP.rollout`).
 
         Returns:
             :class:`Trajectory` with ``y``, ``yd``, ``ydd`` of shape ``(..., K, T, D)``.
@@ -290,28 +292,31 @@ class MoMP(nn.Module):
         check_last_dim(goal, "goal", self.n_dims, "the primitives' n_dims")
         tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
         goals = goal[..., None, :] + theta[..., DN:]
-        return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt)
+        return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt,
+                                  coupling)
 
     def _rollout_with(self, weights: Tensor, y0: Tensor, goal: Tensor, tau: Tensor,
-                      n_steps: int | None, dt: float | None) -> Trajectory:
+                      n_steps: int | None, dt: float | None, coupling=None) -> Trajectory:
         """``primitives.rollout`` with the weights replaced by ``weights (..., K, D, N)``."""
-        return functional_call(self._rollout, {"dmp.weights": weights},
-                               kwargs={"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps,
-                                       "dt": dt})
+        kwargs = {"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps, "dt": dt}
+        if coupling is not None:
+            kwargs["coupling"] = coupling
+        return functional_call(self._rollout, {"dmp.weights": weights}, kwargs=kwargs)
 
     def plan(self, x, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
-             eps: Tensor | None = None) -> MoMPPlan:
+             eps: Tensor | None = None, coupling=None) -> MoMPPlan:
         """Gated movement for stimuli ``x`` (eq. 2.56).
 
         Args:
-            x: ``(..., S)`` stimuli; y0, goal ``(..., D)``; tau ``(...)``; eps ``(..., P)``.
+            x: ``(..., S)`` stimuli; y0, goal ``(..., D)``; tau ``(...)``; eps ``(..., P)``;
+            coupling: optional coupling term for every primitive (:meth:`rollouts`).
 
         Returns:
             :class:`MoMPPlan` with the executed movement ``(..., T, D)``, the K primitives'
             trajectories ``(..., K, T, D)`` and the gate ``(..., K)``.
         """
         g = self.gate(x)
-        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps)
+        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps, coupling=coupling)
         w = g[..., :, None, None]
 
         def mix(v: Tensor) -> Tensor:

@@ -119,6 +119,9 @@ class CatchingTask:
             5.15); one is used only when no primitive reaches the exact goal freely.
         link_radius: thickness of the links for the collision check.
         elbow: IK branch used to execute the movement.
+        coupling: optional coupling term ``C(s, y, yd)`` added to every primitive's planned
+            movement (e.g. ``tm.ObstacleAvoidance(obstacles)``); the plan runs in the
+            movement's normalised time ``s``, so its accelerations are per ``s^2``.
     """
 
     def __init__(self, arm: PlanarArm, world, obstacles: Obstacle | Sequence[Obstacle] = (),
@@ -128,7 +131,7 @@ class CatchingTask:
                  phase_step: float = 0.02, plan_span: float = 2.0,
                  min_duration: float = 0.1, preselect: bool = False, goal_variations: int = 0,
                  variation_radius: float = 0.03, link_radius: float = 0.0,
-                 elbow: str = "down"):
+                 elbow: str = "down", coupling=None):
         if not hasattr(world, "throw"):
             raise TypeError(f"world: expected an object with throw(n, generator=), got "
                             f"{type(world).__name__}")
@@ -153,6 +156,10 @@ class CatchingTask:
         self.variation_radius = check_positive(variation_radius, "variation_radius")
         self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
         self.elbow = elbow
+        if coupling is not None and not callable(coupling):
+            raise TypeError(f"coupling: expected a callable C(t, y, yd), got "
+                            f"{type(coupling).__name__}")
+        self.coupling = coupling
 
     # ----------------------------------------------------------------------- perception
     def predict_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
@@ -240,7 +247,8 @@ class CatchingTask:
         V = offsets.shape[0]
         goals = goal[:, None, :] + offsets                               # (n, V, 2)
         plan = policy.plan(goal[:, None, :].expand(n, V, 2), rest, goals, one, n_steps=n_steps,
-                           dt=self.phase_step, eps=None if eps is None else eps[:, None, :])
+                           dt=self.phase_step, eps=None if eps is None else eps[:, None, :],
+                           coupling=self.coupling)
         movement, shares = plan.movement.y[:, 0], plan.gate[:, 0]       # the exact goal
         chosen = variation = None
         if self.preselect:
