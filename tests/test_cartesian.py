@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -60,53 +61,81 @@ def test_converges_to_any_goal_orientation_and_stays_unit(fitted):
     goals[1] = Q.multiply(Q.exp(torch.tensor([0.0, 0.0, 0.5 * (math.pi - 1e-3)], dtype=F64)),
                           dmp.demo_q0)  # nearly half a turn away
     goal = torch.cat([torch.randn(64, 3, dtype=F64), goals], -1)
-    traj = dmp.rollout(goal=goal, n_steps=401)  # 2 tau
+    traj = dmp.rollout(goal=goal, n_steps=601)  # 3 tau: the gate is down to 1e-6
     err = Q.rotation_error(goals, traj.q[:, -1]).norm(dim=-1)
-    assert err.max() < 1e-4
-    assert (traj.y[:, -1] - goal[:, :3]).abs().max() < 1e-3
+    assert err.max() < 1e-5
+    assert (traj.y[:, -1] - goal[:, :3]).abs().max() < 1e-5
     assert (traj.q.norm(dim=-1) - 1).abs().max() < 1e-9
 
 
 def test_orientation_matches_the_analytic_single_axis_solution():
-    """Zero forcing, start and goal about one axis: the angle obeys the scalar critically damped
-    system, whose solution is the closed-form transition matrix."""
+    """Weights that cancel the forcing (phi . w = g - y0 in the log chart): the log error decays
+    as the critically damped spring, whose solution is the closed-form transition matrix."""
     dmp = tm.CartesianDMP(n_basis=10).double()
     axis = torch.tensor([1.0, 2.0, 2.0], dtype=F64) / 3.0
     theta_g = 2.0
     q0 = torch.tensor([1.0, 0, 0, 0], dtype=F64)
-    goal = torch.cat([torch.zeros(3, dtype=F64), Q.exp(0.5 * theta_g * axis)])
+    qg = Q.exp(0.5 * theta_g * axis)
+    xi0 = Q.rotation_error(qg, q0)
+    with torch.no_grad():
+        dmp.orientation.weights.copy_((-xi0)[:, None].expand(3, 10))
+    goal = torch.cat([torch.zeros(3, dtype=F64), qg])
     start = torch.cat([torch.zeros(3, dtype=F64), q0])
     traj = dmp.rollout(y0=start, goal=goal, tau=1.0, dt=0.01, n_steps=101)
     phi = transition(dmp.alpha_z, dmp.beta_z, traj.t)
-    theta = theta_g + phi[:, 0, 0] * (0.0 - theta_g)
-    got = 2.0 * Q.log(traj.q) @ axis
-    assert (got - theta).abs().max() < 1e-5 * theta_g  # RK4 with h = tau / 300
+    theta = theta_g + phi[:, 0, 0] * (0.0 - theta_g)  # angle travelled from q0 towards qg
+    got = 2.0 * Q.log(Q.multiply(traj.q, Q.conjugate(q0))) @ axis
+    assert (got - theta).abs().max() < 1e-9 * theta_g
 
 
-def test_orientation_matches_a_fine_quaternion_euler_integration():
-    """Random forcing weights (rotation about changing axes): the RK4 rollout in the goal's chart
-    equals a fine first-order integration written out on the sphere, q <- exp(h omega / 2) q."""
-    g = torch.Generator().manual_seed(7)
-    dmp = tm.CartesianDMP(n_basis=8).double()
-    with torch.no_grad():
-        dmp.weights.copy_(30.0 * torch.randn(3, 8, dtype=F64, generator=g))
-    q0, qg = random_quaternions(2, 8)
-    start = torch.cat([torch.zeros(3, dtype=F64), q0])
-    goal = torch.cat([torch.zeros(3, dtype=F64), qg])
-    traj = dmp.rollout(y0=start, goal=goal, tau=1.0, dt=0.01, n_steps=101)
-    h, sub = 1e-4, 100
-    q, eta = q0.clone(), torch.zeros(3, dtype=F64)
-    ref = [q]
-    for k in range(100 * sub):
-        x = math.exp(-dmp.position.phase.alpha_x * k * h)
-        f = dmp.position.basis(torch.tensor(x, dtype=F64)) * x @ dmp.weights.detach().T
-        err = Q.rotation_error(qg, q)
-        eta = eta + h * (dmp.alpha_z * (dmp.beta_z * err - eta) + f)
-        q = Q.multiply(Q.exp(0.5 * h * eta), q)
-        if (k + 1) % sub == 0:
-            ref.append(q)
-    ref = torch.stack(ref)
-    assert Q.rotation_error(ref, traj.q).norm(dim=-1).max() < 2e-3  # Euler's own O(h) error
+def test_log_error_solves_the_orientation_dmp(fitted):
+    """xi = 2 log(g q^*) of the returned quaternions obeys tau^2 xidd = alpha (beta (0 - xi) -
+    tau xid) + K x (phi . w + xi0) (the "hoffmann" forcing, written out), by DOP853."""
+    integrate = pytest.importorskip("scipy.integrate")
+    dmp, _, _ = fitted
+    o = dmp.orientation
+    qg = random_quaternions(1, 9)[0]
+    goal = torch.cat([torch.ones(3, dtype=F64), qg])
+    traj = dmp.rollout(goal=goal, tau=1.3, dt=0.01, n_steps=131)
+    xi0 = Q.rotation_error(qg, dmp.demo_q0).numpy()
+    w = o.weights.detach().numpy()
+    az, bz, k, ax = o.alpha_z, o.beta_z, o.alpha_z * o.beta_z, o.phase.alpha_x
+
+    def rhs(t, x):
+        phase = math.exp(-ax * t / 1.3)
+        phi = o.basis(torch.tensor(phase, dtype=F64)).numpy()
+        f = k * phase * (w @ phi + xi0)
+        return np.concatenate([x[3:], (az * (bz * (0 - x[:3]) - 1.3 * x[3:]) + f) / 1.3**2])
+
+    sol = integrate.solve_ivp(rhs, (0, 1.3), np.concatenate([xi0, np.zeros(3)]),
+                              t_eval=traj.t.numpy(), rtol=1e-11, atol=1e-12, method="DOP853")
+    xi = Q.rotation_error(qg, traj.q).detach().numpy()
+    assert np.abs(xi - sol.y[:3].T).max() < 1e-6 * np.abs(xi0).max()
+
+
+def test_angular_velocity_and_acceleration_are_the_derivatives_of_q(fitted):
+    dmp, _, _ = fitted
+    goal = torch.cat([torch.zeros(3, dtype=F64), random_quaternions(1, 10)[0]])
+    traj = dmp.rollout(goal=goal, dt=1e-4, n_steps=10001)
+    h = 1e-4
+    fd = Q.rotation_error(traj.q[2:], traj.q[:-2]) / (2 * h)  # world-frame angular velocity
+    assert (fd - traj.omega[1:-1]).abs().max() < 1e-5 * traj.omega.abs().max()
+    fdd = (traj.omega[2:] - traj.omega[:-2]) / (2 * h)
+    assert (fdd - traj.omegad[1:-1]).abs().max() < 1e-4 * traj.omegad.abs().max()
+
+
+def test_closed_form_equals_the_dmp_rollout(fitted):
+    from torchmi.dmp.cartesian import _closed_form
+    dmp, _, _ = fitted
+    p = dmp.position
+    goals = torch.randn(4, 3, dtype=F64, generator=torch.Generator().manual_seed(11))
+    tau = torch.tensor([0.7, 1.0, 1.2, 2.0], dtype=F64)
+    yd0 = torch.tensor([0.3, -0.2, 0.1], dtype=F64)
+    ref = p.rollout(goal=goals, tau=tau, yd0=yd0, n_steps=150)
+    got = _closed_form(p, p._grid(tau, 150, float(p.dt)), p.demo_y0, yd0, goals, tau,
+                       float(p.dt))
+    for a, b in ((got.y, ref.y), (got.yd, ref.yd), (got.ydd, ref.ydd)):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-10)
 
 
 def test_batched_goals_equal_single_rollouts(fitted):
@@ -141,7 +170,8 @@ def test_gradients_reach_goal_and_weights(fitted):
     traj = dmp.rollout(goal=goal, n_steps=50)
     (traj.q.sum() + traj.y.sum()).backward()
     assert torch.isfinite(goal.grad).all() and goal.grad.abs().sum() > 0
-    assert dmp.weights.grad is not None and dmp.weights.grad.abs().sum() > 0
+    for part in (dmp.position, dmp.orientation):
+        assert part.weights.grad is not None and part.weights.grad.abs().sum() > 0
     dmp.zero_grad()
 
 

@@ -1,25 +1,29 @@
-"""Cartesian DMP: position plus unit-quaternion orientation (Ude et al. 2014).
+"""Cartesian DMP: position plus unit-quaternion orientation.
 
-Position: a 3-D :class:`torchmi.DMP` (closed-form rollout; stepped only for coupling or goal
-switching). Orientation, with ``eta = tau omega`` (``omega`` the angular velocity, rad/s):
+Position: a 3-D :class:`torchmi.DMP`. Orientation: the quaternion-logarithm error to the goal,
 
-    tau d(eta)/dt = alpha_z (beta_z 2 log(g_q * conj(q)) - eta) + f(x),
-    tau dq/dt     = 1/2 eta * q,
-    f(x)          = gate(x) phi(x) . w_q                                     (Ude et al. 2014)
+    xi(t) = 2 log(g_q * conj(q(t)))   (the rotation vector from q to the goal g_q),
 
-``2 log(g_q * conj(q))`` is the rotation vector from ``q`` to the goal orientation (the quaternion
-logarithm error); the forcing is not scaled by the start-goal rotation, so the orientation part is
-defined for any goal and converges to it once the gate has decayed. The rollout integrates the
-orientation with a 4th-order geometric Runge-Kutta scheme (Munthe-Kaas): each step moves ``q``
-by ``q <- exp(sigma / 2) * q``, so ``q`` never leaves the unit sphere (renormalised each step
-against round-off).
+follows a second 3-D DMP with goal ``xi = 0`` (Koutras & Doulgeri 2020, "A correct formulation
+for the orientation dynamic movement primitives"; the log error of Ude et al. 2014), and the
+orientation is read back on the unit sphere, ``q(t) = exp(-xi(t) / 2) * g_q``: unit by
+construction, equal to the goal when ``xi = 0``. Both parts are linear, so both use the exact
+closed-form rollout of :mod:`torchmi.dmp._response` (one matrix product for any number of goals);
+the angular velocity is ``omega = -J_r(xi) dxi/dt`` with the right Jacobian of SO(3) (from
+``d/dt (g q^*) = -1/2 (g q^*) omega``), its derivative in closed form as well.
+
+Goal switching to ``g2`` at ``t_s`` keeps the chart of ``g_q``: the orientation DMP's goal jumps
+from 0 to ``2 log(g_q * conj(g2))``, whose point on the sphere is ``g2``; the state (and hence
+``q`` and ``omega``) stays continuous. Switching and coupling terms step the linear systems with
+:func:`torchmi.dmp.coupling.integrate`. Rotations between a demo sample and the demo's final
+orientation must stay below pi (the logarithm takes the short way).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from math import ceil as math_ceil
+from functools import cached_property
 
 import torch
 from torch import nn
@@ -27,33 +31,61 @@ from torch import nn
 from .._validation import as_tensor, check_finite, check_int, check_positive
 from ..errors import ShapeError
 from . import quaternion as quat
-from .coupling import Coupling, integrate, rk4, substeps
-from .dmp import DMP, REST_WEIGHT
+from .coupling import Coupling, integrate
+from .dmp import DMP
+from .trajectory import Trajectory
 
 
-@dataclass(frozen=True)
+@dataclass
 class PoseTrajectory:
     """A sampled Cartesian movement.
 
     Attributes:
         t: (T,) sample times in seconds.
         y, yd, ydd: (..., T, 3) positions, velocities, accelerations.
-        q: (..., T, 4) unit quaternions ``(w, x, y, z)``.
-        omega, omegad: (..., T, 3) angular velocities (rad/s) and accelerations.
+        xi, xid, xidd: (..., T, 3) the orientation's log error ``2 log(goal_q q^*)`` to the goal
+            orientation ``goal_q`` (..., 4) and its time derivatives (the orientation DMP's
+            state).
+        q: (..., T, 4) unit quaternions ``(w, x, y, z)``, ``exp(-xi / 2) * goal_q``.
+        omega, omegad: (..., T, 3) angular velocities (rad/s) and accelerations (rad/s^2),
+            ``omega = -J_r(xi) xid``.
+
+    ``q``, ``omega`` and ``omegad`` are computed on first access (then cached).
     """
 
     t: torch.Tensor
     y: torch.Tensor
     yd: torch.Tensor
     ydd: torch.Tensor
-    q: torch.Tensor
-    omega: torch.Tensor
-    omegad: torch.Tensor
+    xi: torch.Tensor
+    xid: torch.Tensor
+    xidd: torch.Tensor
+    goal_q: torch.Tensor
+
+    def _full(self, v: torch.Tensor) -> torch.Tensor:
+        shape = torch.broadcast_shapes(self.y.shape[:-1], self.xi.shape[:-1])
+        return v.expand(*shape, v.shape[-1])
+
+    @cached_property
+    def q(self) -> torch.Tensor:
+        """(..., T, 4) unit quaternions."""
+        return self._full(quat.multiply(quat.exp(-0.5 * self.xi), self.goal_q[..., None, :]))
+
+    @cached_property
+    def omega(self) -> torch.Tensor:
+        """(..., T, 3) angular velocity in rad/s (world frame)."""
+        return self._full(-quat.right_jacobian(self.xi, self.xid))
+
+    @cached_property
+    def omegad(self) -> torch.Tensor:
+        """(..., T, 3) angular acceleration in rad/s^2."""
+        return self._full(-quat.right_jacobian_rate(self.xi, self.xid, self.xidd))
 
     @property
     def pose(self) -> torch.Tensor:
         """(..., T, 7) positions and quaternions, ``[x, y, z, qw, qx, qy, qz]``."""
-        return torch.cat([self.y, self.q], dim=-1)
+        q = self.q
+        return torch.cat([self.y.expand(*q.shape[:-1], 3), q], dim=-1)
 
 
 def _split_pose(value, name: str, ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,28 +115,28 @@ class CartesianDMP(nn.Module):
         alpha_z, beta_z, alpha_x, phase, overlap: as :class:`torchmi.DMP` (shared by both parts).
         batch_shape: leading batch of primitives, e.g. ``(K,)`` for a mixture's K primitives.
 
-    Parameters: ``position.weights`` (*batch, 3, N) (a 3-D :class:`torchmi.DMP` with the
-    ``"hoffmann"`` forcing, which is defined for any start-goal pair), ``weights`` (*batch, 3, N)
-    of the orientation forcing. Buffers ``demo_q0`` / ``demo_qgoal`` (*batch, 4).
+    Submodules: ``position`` and ``orientation``, two 3-D :class:`torchmi.DMP` with the
+    ``"hoffmann"`` forcing (defined for any start-goal pair, also ``g = y0``); weights
+    (*batch, 3, N) each. Buffers ``demo_q0`` / ``demo_qgoal`` (*batch, 4).
     """
 
     def __init__(self, n_basis: int = 50, alpha_z: float = 25.0, beta_z: float | None = None,
                  alpha_x: float | None = None, phase: str = "exponential",
                  batch_shape: Sequence[int] = (), overlap: float = 0.5) -> None:
         super().__init__()
-        self.position = DMP(3, n_basis, alpha_z, beta_z, alpha_x, phase=phase,
-                            formulation="hoffmann", batch_shape=batch_shape, overlap=overlap)
+        kw = {"alpha_x": alpha_x, "phase": phase, "formulation": "hoffmann",
+              "batch_shape": batch_shape, "overlap": overlap}
+        self.position = DMP(3, n_basis, alpha_z, beta_z, **kw)
+        self.orientation = DMP(3, n_basis, alpha_z, beta_z, **kw)
         self.n_basis = self.position.n_basis
         self.alpha_z, self.beta_z = self.position.alpha_z, self.position.beta_z
         self._allocate(self.position.batch_shape)
 
     def _allocate(self, batch_shape: tuple[int, ...]) -> None:
         ref = self.position.weights
-        kw = {"dtype": ref.dtype, "device": ref.device}
-        self.batch_shape = tuple(batch_shape)
-        self.weights = nn.Parameter(torch.zeros(*batch_shape, 3, self.n_basis, **kw))
-        unit = torch.zeros(*batch_shape, 4, **kw)
+        unit = torch.zeros(*batch_shape, 4, dtype=ref.dtype, device=ref.device)
         unit[..., 0] = 1.0
+        self.batch_shape = tuple(batch_shape)
         self.register_buffer("demo_q0", unit.clone())
         self.register_buffer("demo_qgoal", unit.clone())
 
@@ -126,9 +158,9 @@ class CartesianDMP(nn.Module):
         return self.position.dt
 
     # --------------------------------------------------------------------------- imitation
-    def imitate(self, demo, dt: float, *, regularization: float | None = None,
-                rest: float = 0.25) -> CartesianDMP:
-        """Learn position and orientation forcing from pose demonstrations.
+    def imitate(self, demo, dt: float, method: str = "lstsq", *,
+                regularization: float | None = None, rest: float = 0.25) -> CartesianDMP:
+        """Learn position and orientation from pose demonstrations.
 
         Args:
             demo: (T, 7) or (*batch, T, 7) poses ``[x, y, z, qw, qx, qy, qz]`` sampled every
@@ -136,48 +168,23 @@ class CartesianDMP(nn.Module):
                 4))``. Quaternions must be unit (within 1e-6); sign flips between samples are
                 allowed (``q`` and ``-q`` are one rotation).
             dt: sampling step in seconds.
-            regularization: ridge factor (relative to the mean diagonal of ``X^T X``); default
-                plain least squares.
-            rest: as :meth:`torchmi.DMP.imitate`: a resting tail of ``rest * tau`` pins the
-                last kernels' weights.
+            method, regularization, rest: as :meth:`torchmi.DMP.imitate`, for both parts.
 
-        The orientation target is ``f = tau^2 domega/dt - alpha_z (beta_z 2 log(g q^*) -
-        tau omega)`` with ``omega_k = 2 log(q_{k+1} q_{k-1}^*) / (2 dt)`` (central differences on
-        the sphere), solved by least squares in one batched solve. Returns ``self``.
+        The orientation DMP imitates ``xi(t) = 2 log(g_q q(t)^*)`` (module docstring), which
+        ends at 0. Returns ``self``.
         """
-        ref = self.weights
-        pos, q = _split_pose(demo, "demo", ref)
+        pos, q = _split_pose(demo, "demo", self.position.weights)
         if pos.ndim < 2 or pos.shape[-2] < 3:
             raise ShapeError(f"demo: expected (T, 7) or (*batch, T, 7) with T >= 3, got "
                              f"positions of shape {tuple(pos.shape)}")
-        dt = check_positive(dt, "dt")
-        method = "lstsq" if regularization is None else "ridge"
-        self.position.imitate(pos, dt, method=method, regularization=regularization, rest=rest)
+        kw = {"method": method, "regularization": regularization, "rest": rest}
+        self.position.imitate(pos, dt, **kw)
+        goal = q[..., -1, :]
+        xi = quat.rotation_error(goal[..., None, :], q)
+        self.orientation.imitate(xi, dt, **kw)
         if tuple(pos.shape[:-2]) != self.batch_shape:
             self._allocate(tuple(pos.shape[:-2]))
         with torch.no_grad():
-            n_t = q.shape[-2]
-            tau = (n_t - 1) * dt
-            # central differences on the sphere: omega = 2 log(q_{k+1} q_{k-1}^*) / (2 dt)
-            pad = torch.cat([q[..., :1, :], q, q[..., -1:, :]], dim=-2)
-            steps = torch.full((n_t,), 2.0 * dt, dtype=q.dtype, device=q.device)
-            steps[0] = steps[-1] = dt
-            omega = quat.rotation_error(pad[..., 2:, :], pad[..., :-2, :]) / steps[:, None]
-            omegad = torch.gradient(omega, spacing=dt, dim=-2, edge_order=2)[0]
-            goal = q[..., -1, :]
-            err = quat.rotation_error(goal[..., None, :], q)
-            target = tau ** 2 * omegad - self.alpha_z * (self.beta_z * err - tau * omega)
-            n_rest = int(round(rest * (n_t - 1)))
-            s = torch.arange(n_t + n_rest, dtype=q.dtype, device=q.device) / (n_t - 1)
-            design = self.position._forcing(s)[..., :-1]  # gate * phi, (T + rest, N)
-            target = torch.cat([target, torch.zeros_like(target[..., :1, :]).expand(
-                *target.shape[:-2], n_rest, 3)], dim=-2)
-            row = torch.ones_like(s)
-            row[n_t:] = REST_WEIGHT
-            w = self.position._solve(design, design, torch.ones_like(s), target,
-                                     torch.ones_like(goal[..., :3]), method, regularization,
-                                     row)
-            self.weights.copy_(w)
             self.demo_q0.copy_(q[..., 0, :])
             self.demo_qgoal.copy_(goal)
         return self
@@ -202,108 +209,90 @@ class CartesianDMP(nn.Module):
             coupling: additive acceleration ``C(t, y, yd)`` of the *position* (see
                 :mod:`torchmi.dmp.coupling`).
 
-        Returns a :class:`PoseTrajectory` ``(..., T, ·)``; quaternions unit to round-off.
+        Returns a :class:`PoseTrajectory` ``(..., T, ·)``; quaternions unit to round-off (the
+        leading dims of positions and orientations broadcast; ``q``/``omega`` have the full
+        batch shape).
         Differentiable w.r.t. both weight sets, start, goal and ``tau``.
         """
-        ref = self.weights
-        p_dmp = self.position
-        if y0 is None:
-            p0, q0 = p_dmp.demo_y0, self.demo_q0
-        else:
-            p0, q0 = _split_pose(y0, "y0", ref)
-        if goal is None:
-            pg, qg = p_dmp.demo_goal, self.demo_qgoal
-        else:
-            pg, qg = _split_pose(goal, "goal", ref)
+        ref = self.position.weights
+        p_dmp, o_dmp = self.position, self.orientation
+        p0, q0 = ((p_dmp.demo_y0, self.demo_q0) if y0 is None else _split_pose(y0, "y0", ref))
+        pg, qg = ((p_dmp.demo_goal, self.demo_qgoal) if goal is None
+                  else _split_pose(goal, "goal", ref))
         tau = p_dmp._as_tau(tau)
         dt = float(p_dmp.dt) if dt is None else check_positive(dt, "dt")
         if n_steps is None:
             n_steps = int(round(float(tau.detach().max()) / dt)) + 1
         n_steps = check_int(n_steps, "n_steps", minimum=2)
         yd0 = torch.zeros_like(p0) if yd0 is None else p_dmp._as_vec(yd0, "yd0", None)
-        omega0 = torch.zeros_like(p0) if omega0 is None else p_dmp._as_vec(omega0, "omega0",
-                                                                           None)
-        pg2 = qg2 = None
-        if new_goal is not None:
-            if switch_time is None:
-                raise ValueError("switch_time: required (seconds) when new_goal is given")
-            switch_time = check_positive(switch_time, "switch_time", allow_zero=True)
-            pg2, qg2 = _split_pose(new_goal, "new_goal", ref)
-        if coupling is None and new_goal is None:
-            lin = p_dmp.rollout(y0=p0, yd0=yd0, goal=pg, tau=tau, n_steps=n_steps, dt=dt)
+        omega0 = (torch.zeros_like(p0) if omega0 is None
+                  else p_dmp._as_vec(omega0, "omega0", None))
+        xi0 = quat.rotation_error(qg, q0)
+        xid0 = -quat.right_jacobian_inv(xi0, omega0)
+        zero = torch.zeros_like(xi0)
+        if new_goal is None and coupling is None:
+            grid = p_dmp._grid(tau, n_steps, dt)  # both parts share gains, basis and clock
+            lin = _closed_form(p_dmp, grid, p0, yd0, pg, tau, dt)
+            ang = _closed_form(o_dmp, grid, xi0, xid0, zero, tau, dt)
         else:
-            lin = integrate(p_dmp, *torch.broadcast_tensors(p0, yd0, pg), tau, n_steps, dt,
-                            coupling=coupling, new_goal=pg2, switch_time=switch_time)
-        q, omega, omegad = self._orientation(q0, omega0, qg, tau, n_steps, dt, qg2, switch_time)
-        shape = torch.broadcast_shapes(lin.y.shape[:-1], q.shape[:-1])
-        return PoseTrajectory(t=lin.t, y=lin.y.expand(*shape, 3), yd=lin.yd.expand(*shape, 3),
-                              ydd=lin.ydd.expand(*shape, 3), q=q.expand(*shape, 4),
-                              omega=omega.expand(*shape, 3), omegad=omegad.expand(*shape, 3))
+            pg2 = xig2 = None
+            if new_goal is not None:
+                if switch_time is None:
+                    raise ValueError("switch_time: required (seconds) when new_goal is given")
+                switch_time = check_positive(switch_time, "switch_time", allow_zero=True)
+                pg2, qg2 = _split_pose(new_goal, "new_goal", ref)
+                xig2 = quat.rotation_error(qg, qg2)  # g2 in the chart of g: exp(-xi/2) g = g2
+            lin = _stepped(p_dmp, p0, yd0, pg, tau, n_steps, dt, coupling, pg2, switch_time)
+            ang = _stepped(o_dmp, xi0, xid0, zero, tau, n_steps, dt, None, xig2, switch_time)
+        return PoseTrajectory(t=lin.t, y=lin.y, yd=lin.yd, ydd=lin.ydd, xi=ang.y, xid=ang.yd,
+                              xidd=ang.ydd, goal_q=qg)
 
     def forward(self, *args, **kwargs) -> PoseTrajectory:
         """Calling the module runs :meth:`rollout`."""
         return self.rollout(*args, **kwargs)
 
-    def _orientation(self, q0: torch.Tensor, omega0: torch.Tensor, qg: torch.Tensor,
-                     tau: torch.Tensor, n_steps: int, dt: float, qg2: torch.Tensor | None,
-                     switch_time: float | None
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """RK4 of the orientation system in the goal's chart ``xi = 2 log(g * conj(q))``.
 
-        With ``E = g q^* = exp(xi / 2)``, ``dE/dt = -1/2 E omega``, so ``xi`` obeys
-        ``dxi/dt = -J_r^-1(xi) omega`` with the inverse right Jacobian of SO(3)
-        ``J_r^-1(xi) = I + [xi]x / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta))
-        [xi]x^2`` (``theta = |xi| < 2 pi``). The state ``(xi, eta)`` lives in R^6, so the
-        classical RK4 applies unchanged; ``q = exp(-xi / 2) * g`` is unit by construction.
-        A goal switch re-charts ``xi`` at the switch (the orientation itself is continuous).
-        """
-        az, bz = self.alpha_z, self.beta_z
-        r = substeps(dt, tau, self.n_basis, self.alpha_z)
-        h = dt / r
-        n_half = 2 * r * (n_steps - 1) + 1
-        t_fine = torch.arange(n_half, dtype=q0.dtype, device=q0.device) * (0.5 * h)
-        design = self.position._forcing(t_fine / tau[..., None])[..., :-1]
-        force = design @ self.weights.transpose(-1, -2)  # (..., M, 3)
-        tau_ = tau[..., None]
-        shape = torch.broadcast_shapes(q0.shape[:-1], omega0.shape[:-1], qg.shape[:-1],
-                                       force.shape[:-2], tau.shape)
+def _closed_form(dmp: DMP, grid, y0, yd0, goal, tau, dt) -> Trajectory:
+    """Exact rollout of a ``"hoffmann"`` DMP from its response grid, as rank-one updates.
 
-        def deriv(j: int, state: tuple[torch.Tensor, torch.Tensor]):
-            xi, eta = state
-            omega = eta / tau_
-            theta2 = (xi * xi).sum(-1, keepdim=True)
-            theta = theta2.sqrt()
-            small = theta < 1e-4
-            safe = torch.where(small, torch.ones_like(theta), theta)
-            coef = torch.where(small, 1.0 / 12.0 + theta2 / 720.0,
-                               1.0 / safe ** 2 - (1.0 + torch.cos(safe))
-                               / (2.0 * safe * torch.sin(safe)))
-            c1 = torch.linalg.cross(xi, omega, dim=-1)
-            dxi = -(omega + 0.5 * c1 + coef * torch.linalg.cross(xi, c1, dim=-1))
-            return dxi, (az * (bz * xi - eta) + force[..., j, :]) / tau_
+    With ``F = K gate (phi . w - (g - y0))`` the solution of :mod:`torchmi.dmp._response` is
+    ``e = (y0 - g) (Phi_ee + K G_e^gate) + tau yd0 Phi_ez + K G_e^phi w``, and ``z``, ``F``
+    likewise: every output is ``(y0 - g) A(t) + tau yd0 B(t) + C(t)`` with ``C`` independent of
+    start and goal. A batch of B goals then costs O(B T D) instead of the O(B T D (D + 4)) of
+    the general :meth:`torchmi.DMP.rollout` (same numbers, checked in the tests).
+    """
+    phi, ge, gz, u = grid
+    n, k, az = dmp.n_basis, dmp.alpha_z * dmp.beta_z, dmp.alpha_z
+    wt = dmp.weights.transpose(-1, -2)
+    tau_ = tau[..., None, None]
+    a_e = phi[..., 0, 0, None] + k * ge[..., n:]
+    a_z = phi[..., 1, 0, None] + k * gz[..., n:]
+    b_e, b_z = phi[..., 0, 1, None], phi[..., 1, 1, None]
+    c_e, c_z = k * (ge[..., :n] @ wt), k * (gz[..., :n] @ wt)
+    # tau^2 ydd = F - K e - alpha_z z
+    a_f = k * u[..., n:] - k * a_e - az * a_z
+    b_f = -k * b_e - az * b_z
+    c_f = k * (u[..., :n] @ wt) - k * c_e - az * c_z
+    amp = (y0 - goal)[..., None, :]
+    z0 = (tau[..., None] * yd0)[..., None, :]
+    y = goal[..., None, :] + amp * a_e + z0 * b_e + c_e
+    yd = (amp * a_z + z0 * b_z + c_z) / tau_
+    ydd = (amp * a_f + z0 * b_f + c_f) / tau_ ** 2
+    t = torch.arange(y.shape[-2], dtype=y.dtype, device=y.device) * dt
+    return Trajectory(t=t, y=y, yd=yd, ydd=ydd)
 
-        def run(q_start, eta_start, goal, j0: int, steps: int):
-            xi = quat.rotation_error(goal, q_start).expand(*shape, 3)
-            sub = lambda j, x: deriv(j + j0, x)  # noqa: E731 - the grid offset of this segment
-            (xi, eta), (_, deta) = rk4(sub, (xi, eta_start.expand(*shape, 3)), steps, r, h)
-            q = quat.multiply(quat.exp(-0.5 * xi), goal[..., None, :])
-            return q, eta, deta
 
-        eta0 = tau_ * omega0
-        if qg2 is None:
-            q, eta, deta = run(q0, eta0, qg, 0, n_steps)
-        else:
-            k_sw = min(max(int(math_ceil(switch_time / dt)), 0), n_steps - 1)
-            parts = []
-            if k_sw > 0:
-                parts.append(run(q0, eta0, qg, 0, k_sw + 1))
-                q_sw, eta_sw = parts[0][0][..., -1, :], parts[0][1][..., -1, :]
-                parts[0] = tuple(p[..., :-1, :] for p in parts[0])
-            else:
-                q_sw, eta_sw = q0, eta0
-            parts.append(run(q_sw, eta_sw, qg2, 2 * r * k_sw, n_steps - k_sw))
-            q, eta, deta = (torch.cat([p[i] for p in parts], -2) for i in range(3))
-        return q, eta / tau_[..., None], deta / tau_[..., None]
+def _stepped(dmp: DMP, y0, yd0, goal, tau, n_steps, dt, coupling, new_goal, switch_time
+             ) -> Trajectory:
+    """Numerical rollout of one linear part (coupling and/or goal switch)."""
+    shape = torch.broadcast_shapes(y0.shape, yd0.shape, goal.shape, (*tau.shape, 3),
+                                   (*dmp.batch_shape, 3))
+    if new_goal is not None:
+        shape = torch.broadcast_shapes(shape, new_goal.shape)
+        new_goal = new_goal.expand(shape)
+    y0, yd0, goal = (v.expand(shape) for v in (y0, yd0, goal))
+    return integrate(dmp, y0, yd0, goal, tau.expand(shape[:-1]), n_steps, dt,
+                     coupling=coupling, new_goal=new_goal, switch_time=switch_time)
 
 
 __all__ = ["CartesianDMP", "PoseTrajectory"]

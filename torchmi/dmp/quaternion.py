@@ -30,13 +30,21 @@ def check_unit(q, name: str, *, dtype=None, device=None, tol: float = UNIT_TOL) 
     return q / norm[..., None]
 
 
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product along the last dim, broadcasting (written out: faster than linalg.cross
+    on large batches of 3-vectors)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=-1)
+
+
 def multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     """Hamilton product ``p * q``: (..., 4), (..., 4) -> (..., 4)."""
     p, q = torch.broadcast_tensors(p, q)
     pw, pv = p[..., :1], p[..., 1:]
     qw, qv = q[..., :1], q[..., 1:]
     w = pw * qw - (pv * qv).sum(-1, keepdim=True)
-    v = pw * qv + qw * pv + torch.linalg.cross(pv, qv, dim=-1)
+    v = pw * qv + qw * pv + _cross(pv, qv)
     return torch.cat([w, v], dim=-1)
 
 
@@ -75,4 +83,56 @@ def rotation_error(goal: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     return 2.0 * log(multiply(goal, conjugate(q)))
 
 
-__all__ = ["check_unit", "conjugate", "exp", "log", "multiply", "rotation_error"]
+def _jacobian_coefficients(xi: torch.Tensor):
+    """``a = (1 - cos t) / t^2``, ``b = (t - sin t) / t^3`` of the SO(3) right Jacobian at the
+    rotation vectors ``xi`` (..., 3), with ``da/dt``, ``db/dt`` and ``t = |xi|`` (series below
+    1e-3 rad). Each returned as (..., 1)."""
+    t2 = (xi * xi).sum(-1, keepdim=True)
+    t = t2.sqrt()
+    small = t < 1e-3
+    ts = torch.where(small, torch.ones_like(t), t)
+    a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(ts)) / ts ** 2)
+    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - torch.sin(ts)) / ts ** 3)
+    da = torch.where(small, -t / 12.0, (ts * torch.sin(ts) - 2.0 * (1.0 - torch.cos(ts)))
+                     / ts ** 3)
+    db = torch.where(small, -t / 60.0, (3.0 * torch.sin(ts) - 2.0 * ts - ts * torch.cos(ts))
+                     / ts ** 4)
+    return t, a, b, da, db
+
+
+def right_jacobian(xi: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``J_r(xi) v = v - a xi x v + b xi x (xi x v)``: (..., 3), (..., 3) -> (..., 3).
+
+    The right Jacobian of SO(3): ``d/dt exp(xi) = exp(xi) [J_r(xi) dxi/dt]^`` (rotation vector
+    ``xi``, ``a``, ``b`` as :func:`_jacobian_coefficients`)."""
+    _, a, b, _, _ = _jacobian_coefficients(xi)
+    c = _cross(xi, v)
+    return v - a * c + b * _cross(xi, c)
+
+
+def right_jacobian_rate(xi: torch.Tensor, xid: torch.Tensor, xidd: torch.Tensor
+                        ) -> torch.Tensor:
+    """``d/dt [J_r(xi) xid]`` for trajectories with ``xi``, ``xid``, ``xidd`` (..., 3)."""
+    t, a, b, da, db = _jacobian_coefficients(xi)
+    t_dot = (xi * xid).sum(-1, keepdim=True) / t.clamp_min(1e-12)
+    c1 = _cross(xi, xid)
+    c2 = _cross(xi, xidd)
+    return (xidd - da * t_dot * c1 - a * c2 + db * t_dot * _cross(xi, c1)
+            + b * (_cross(xid, c1) + _cross(xi, c2)))
+
+
+def right_jacobian_inv(xi: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``J_r(xi)^-1 v = v + xi x v / 2 + (1/t^2 - (1 + cos t) / (2 t sin t)) xi x (xi x v)``
+    (``t = |xi| < 2 pi``; series below 1e-3 rad): (..., 3), (..., 3) -> (..., 3)."""
+    t2 = (xi * xi).sum(-1, keepdim=True)
+    t = t2.sqrt()
+    small = t < 1e-3
+    ts = torch.where(small, torch.ones_like(t), t)
+    k = torch.where(small, 1.0 / 12.0 + t2 / 720.0,
+                    1.0 / ts ** 2 - (1.0 + torch.cos(ts)) / (2.0 * ts * torch.sin(ts)))
+    c = _cross(xi, v)
+    return v + 0.5 * c + k * _cross(xi, c)
+
+
+__all__ = ["check_unit", "conjugate", "exp", "log", "multiply", "right_jacobian",
+           "right_jacobian_inv", "right_jacobian_rate", "rotation_error"]
