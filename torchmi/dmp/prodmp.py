@@ -119,6 +119,11 @@ class ProDMP(WeightDistribution):
         acceleration (2) at times ``t`` seconds, for a movement through ``(t0, y0, yd0)``."""
         if derivative not in (0, 1, 2):
             raise ValueError(f"derivative: expected 0, 1 or 2, got {derivative!r}")
+        return self.all_features(t, tau, y0=y0, yd0=yd0, t0=t0)[derivative]
+
+    def all_features(self, t, tau, *, y0=None, yd0=None, t0: float = 0.0):
+        """``[(rows, offset)]`` of positions, velocities and accelerations from one set of
+        basis responses (see :meth:`features`)."""
         ref = self.weight_mean
         y0 = self.demo_y0 if y0 is None else _vec(y0, "y0", self.n_dims, ref)
         yd0 = torch.zeros_like(y0) if yd0 is None else _vec(yd0, "yd0", self.n_dims, ref)
@@ -140,16 +145,13 @@ class ProDMP(WeightDistribution):
         z0 = tau * yd0
         e_off = phi[..., 0, 0, None] * y0[..., None, :] + phi[..., 0, 1, None] * z0[..., None, :]
         z_off = phi[..., 1, 0, None] * y0[..., None, :] + phi[..., 1, 1, None] * z0[..., None, :]
-        if derivative == 0:
-            goal = torch.zeros_like(e_rows)
-            goal[..., -1] = 1.0
-            return e_rows + goal, e_off
-        if derivative == 1:
-            return z_rows / tau, z_off / tau
+        goal = torch.zeros_like(e_rows)
+        goal[..., -1] = 1.0
         f_rows = torch.cat([u, torch.zeros_like(u[..., :1])], -1)
         az, k = self.alpha_z, self.alpha_z * self.beta_z
-        return ((f_rows - k * e_rows - az * z_rows) / tau ** 2,
-                (-k * e_off - az * z_off) / tau ** 2)
+        return [(e_rows + goal, e_off), (z_rows / tau, z_off / tau),
+                ((f_rows - k * e_rows - az * z_rows) / tau ** 2,
+                 (-k * e_off - az * z_off) / tau ** 2)]
 
     # ------------------------------------------------------------------------- fitting
     def imitate(self, demos, dt: float, method: str = "ridge", *,
@@ -179,10 +181,8 @@ class ProDMP(WeightDistribution):
                              f"{tuple(theta.shape)}")
         w = theta.unflatten(-1, (self.n_dims, self.n_params))
         t, tau = self._times(t, tau)
-        out = []
-        for k in range(3):
-            psi, off = self.features(t, tau, k, y0=y0, yd0=yd0, t0=t0)
-            out.append(torch.einsum("...tp,...dp->...td", psi, w) + off)
+        out = [torch.einsum("...tp,...dp->...td", psi, w) + off
+               for psi, off in self.all_features(t, tau, y0=y0, yd0=yd0, t0=t0)]
         return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
 
     def _demo_features(self, t_m, tau, start):

@@ -82,6 +82,10 @@ class WeightDistribution(nn.Module):
         derivative of the trajectory at times ``t`` (T,) seconds."""
         raise NotImplementedError
 
+    def all_features(self, t, tau, **start) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """:meth:`features` of derivatives 0, 1, 2 (subclasses may share work between them)."""
+        return [self.features(t, tau, k, **start) for k in range(3)]
+
     def _times(self, t, tau) -> tuple[torch.Tensor, torch.Tensor]:
         ref = self.weight_mean
         tau = self.tau if tau is None else check_positive(tau, "tau") * torch.ones_like(self.tau)
@@ -146,10 +150,8 @@ class WeightDistribution(nn.Module):
         T, D), all from the same weight samples (no observation noise added)."""
         theta = self.sample_weights(n, generator).unflatten(-1, (self.n_dims, self.n_params))
         t, tau = self._times(t, tau)
-        out = []
-        for k in range(3):
-            psi, off = self.features(t, tau, k, **start)
-            out.append(torch.einsum("...tp,...dp->...td", psi, theta) + off)
+        out = [torch.einsum("...tp,...dp->...td", psi, theta) + off
+               for psi, off in self.all_features(t, tau, **start)]
         return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
 
     def _sqrt_cov(self) -> torch.Tensor:
