@@ -103,8 +103,8 @@ def test_distribution_is_conditioned_on_the_start_and_on_via_points():
     assert torch.allclose(cond.mean(torch.tensor([0.6], dtype=F64), tau=1.0, y0=y0[0]),
                           torch.tensor([[0.5, 0.5]], dtype=F64), atol=1e-6)
     samples = cond.sample(500, t=t, tau=1.0, y0=y0[0], generator=g)
-    assert samples.y.shape == (500, 101, 2)
-    assert (samples.y[:, 60] - 0.5).abs().max() < 1e-5
+    assert samples.shape == (500, 101, 2)
+    assert (samples[:, 60] - 0.5).abs().max() < 1e-5
 
 
 def test_errors_and_round_trip(tmp_path):

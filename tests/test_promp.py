@@ -115,15 +115,17 @@ def test_bad_covariances_and_inputs_are_refused():
 
 
 def test_samples_have_the_model_mean_and_covariance(promp):
-    traj = promp.sample(20000, generator=torch.Generator().manual_seed(1))
-    t = traj.t
-    assert traj.y.shape == (20000, t.numel(), 2)
-    assert (traj.y.mean(0) - promp.mean()).abs().max() < 5 * promp.std().max() / math.sqrt(20000)
-    emp = torch.einsum("ntd,nte->tde", traj.y - traj.y.mean(0), traj.y - traj.y.mean(0)) / 19999
+    y = promp.sample(20000, generator=torch.Generator().manual_seed(1))
+    assert y.shape == (20000, promp.mean().shape[0], 2)
+    assert (y.mean(0) - promp.mean()).abs().max() < 5 * promp.std().max() / math.sqrt(20000)
+    emp = torch.einsum("ntd,nte->tde", y - y.mean(0), y - y.mean(0)) / 19999
     assert (emp - promp.cov()).abs().max() < 0.05 * promp.cov().abs().max()
-    # velocities and accelerations are the time derivatives of the sampled positions
-    fine = promp.sample(3, t=torch.linspace(0, 1, 4001, dtype=F64) * promp.tau,
-                        generator=torch.Generator().manual_seed(2))
+    yd = promp.sample(20000, generator=torch.Generator().manual_seed(1), derivative=1)
+    assert (yd.mean(0) - promp.mean(derivative=1)).abs().max() < 5 * promp.std(
+        derivative=1).max() / math.sqrt(20000)
+    # velocities and accelerations of a rollout are the time derivatives of its positions
+    theta = promp.sample_weights(3, generator=torch.Generator().manual_seed(2))
+    fine = promp.rollout(theta, t=torch.linspace(0, 1, 4001, dtype=F64) * promp.tau)
     dt = float(fine.t[1])
     fd = torch.gradient(fine.y, spacing=dt, dim=-2)[0]
     assert (fd - fine.yd)[:, 2:-2].abs().max() < 1e-5 * fine.yd.abs().max()

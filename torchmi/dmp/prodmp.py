@@ -30,7 +30,6 @@ from ._response import QUAD_FRACTION, oversampling, responses, transition
 from .basis import GaussianBasis
 from .phase import ExponentialPhase
 from .promp import WeightDistribution
-from .trajectory import Trajectory
 
 
 class ProDMP(WeightDistribution):
@@ -48,7 +47,8 @@ class ProDMP(WeightDistribution):
     positions themselves (they are linear in ``theta``), then the Gaussian over them (or EM).
     ``mean``/``cov``/``std``/``sample``/``condition`` take the start state as keywords
     ``y0=`` (..., D) (default the demos' mean start), ``yd0=`` (..., D) (default 0) and the
-    replanning time ``t0=`` seconds (default 0); :meth:`rollout` maps given weights to movements.
+    replanning time ``t0=`` seconds (default 0); ``rollout(theta, t, tau, y0=, yd0=, t0=)`` maps
+    given weights (..., D (N + 1)) to movements (a :class:`torchmi.Trajectory`).
     """
 
     def __init__(self, n_dims: int, n_basis: int = 10, alpha_z: float = 25.0,
@@ -164,26 +164,6 @@ class ProDMP(WeightDistribution):
         self._fit_demos(demos, dt, method, regularization, n_iter, tol, min_noise,
                         start_from_demo=True, yd0=yd0)
         return self
-
-    def rollout(self, theta=None, t=None, tau: float | None = None, *, y0=None, yd0=None,
-                t0: float = 0.0) -> Trajectory:
-        """Movements for given weights: ``theta`` (..., D (N + 1)) (default the mean).
-
-        ``y``, ``yd``, ``ydd`` (..., T, D) at ``t`` (default the demos' clock); ``t0``, ``y0``,
-        ``yd0``: the state to start (or replan) from. Batch dims of ``theta`` and ``y0`` broadcast.
-        """
-        ref = self.weight_mean
-        theta = ref if theta is None else as_tensor(theta, "theta", dtype=ref.dtype,
-                                                    device=ref.device)
-        check_finite(theta, "theta")
-        if theta.ndim == 0 or theta.shape[-1] != self.n_dims * self.n_params:
-            raise ShapeError(f"theta: expected (..., {self.n_dims * self.n_params}), got "
-                             f"{tuple(theta.shape)}")
-        w = theta.unflatten(-1, (self.n_dims, self.n_params))
-        t, tau = self._times(t, tau)
-        out = [torch.einsum("...tp,...dp->...td", psi, w) + off
-               for psi, off in self.all_features(t, tau, y0=y0, yd0=yd0, t0=t0)]
-        return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
 
     def _demo_features(self, t_m, tau, start):
         self.demo_y0.copy_(start["y0"].mean(0))

@@ -47,7 +47,8 @@ class WeightDistribution(nn.Module):
     """Gaussian over the weights of a trajectory model that is linear in them (module docstring).
 
     Subclasses define ``n_params`` (P, weights per dimension) and ``features(t, tau, derivative,
-    **start)`` returning the per-dimension rows ``psi`` (..., T, P) and the offset (..., T, D).
+    **start)`` returning the per-dimension rows ``psi`` (..., T, P) and the offset (..., T, D)
+    (``None`` for none).
 
     Buffers: ``weight_mean`` (*batch, D P), ``weight_cov`` (*batch, D P, D P) (dimension-major:
     entry ``d P + p`` is weight p of dimension d), ``noise_var`` (*batch) the observation noise
@@ -111,7 +112,7 @@ class WeightDistribution(nn.Module):
         """
         t, tau = self._times(t, tau)
         psi, off = self.features(t, tau, derivative, **start)
-        return torch.einsum("...tp,...dp->...td", psi, self._blocks()) + off
+        return _plus(apply_rows(psi, self._blocks()), off)
 
     def cov(self, t=None, tau: float | None = None, derivative: int = 0, **start
             ) -> torch.Tensor:
@@ -145,13 +146,30 @@ class WeightDistribution(nn.Module):
         return self.weight_mean + (root @ eps[..., None])[..., 0]
 
     def sample(self, n: int, t=None, tau: float | None = None,
-               generator: torch.Generator | None = None, **start) -> Trajectory:
-        """``n`` sampled movements: a :class:`Trajectory` with ``y``, ``yd``, ``ydd`` (n, *batch,
-        T, D), all from the same weight samples (no observation noise added)."""
+               generator: torch.Generator | None = None, derivative: int = 0, **start
+               ) -> torch.Tensor:
+        """``n`` sampled movements ``y^(k)(t)`` (n, *batch, T, D) (no observation noise added);
+        ``derivative`` 0/1/2 as :meth:`mean`. For positions, velocities and accelerations of the
+        same samples use ``rollout(sample_weights(n))``."""
         theta = self.sample_weights(n, generator).unflatten(-1, (self.n_dims, self.n_params))
         t, tau = self._times(t, tau)
-        out = [torch.einsum("...tp,...dp->...td", psi, theta) + off
-               for psi, off in self.all_features(t, tau, **start)]
+        psi, off = self.features(t, tau, derivative, **start)
+        return _plus(apply_rows(psi, theta), off)
+
+    def rollout(self, theta=None, t=None, tau: float | None = None, **start) -> Trajectory:
+        """Movements for given weights ``theta`` (..., D P) (default the mean): a
+        :class:`Trajectory` with ``y``, ``yd``, ``ydd`` (..., T, D) at ``t`` (default the demos'
+        clock); ``start`` as :meth:`features` (a ProDMP's ``y0``, ``yd0``, ``t0``)."""
+        ref = self.weight_mean
+        theta = ref if theta is None else as_tensor(theta, "theta", dtype=ref.dtype,
+                                                    device=ref.device)
+        check_finite(theta, "theta")
+        if theta.ndim == 0 or theta.shape[-1] != self.n_dims * self.n_params:
+            raise ShapeError(f"theta: expected (..., {self.n_dims * self.n_params}), got "
+                             f"{tuple(theta.shape)}")
+        w = theta.unflatten(-1, (self.n_dims, self.n_params))
+        t, tau = self._times(t, tau)
+        out = [_plus(apply_rows(psi, w), off) for psi, off in self.all_features(t, tau, **start)]
         return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
 
     def _sqrt_cov(self) -> torch.Tensor:
@@ -233,7 +251,7 @@ class WeightDistribution(nn.Module):
             psi, off = self.features(t, tau_t, k, **start)  # (..., K, P), (..., K, D)
             seen = ~torch.isnan(obs)
             h = _block_rows(psi, self.n_dims)  # (..., K, D, D P)
-            obs_c = torch.where(seen, obs - off, torch.zeros_like(obs))
+            obs_c = torch.where(seen, _plus(obs, off, -1.0), torch.zeros_like(obs))
             h = torch.where(seen[..., None], h, torch.zeros_like(h))
             if c is not None:
                 noise = as_tensor(c, "cov", dtype=ref.dtype, device=ref.device)
@@ -312,18 +330,28 @@ class WeightDistribution(nn.Module):
                     raise ShapeError(f"yd0: expected the demos' start shape "
                                      f"{tuple(y[:, 0].shape)}, got {tuple(yd0.shape)}")
             start = {"y0": y[:, 0], "yd0": yd0 * (lengths[:, None] - 1.0) * dt / tau}
-        psi, off = self._demo_features(t_m, tau, start)  # (M, T, P), (M, T, D)
+        psi, off = self._demo_features(t_m, tau, start)  # (T, P) shared or (M, T, P)
         mask = seen.to(ref.dtype)
-        target = torch.where(seen, y - off, torch.zeros_like(y))
-        # per-demo, per-dimension normal equations, all in one batch: (M, D, P, P), (M, D, P)
-        gram = torch.einsum("mtp,mtd,mtq->mdpq", psi, mask, psi)
-        rhs = torch.einsum("mtp,mtd->mdp", psi, target)
+        target = torch.where(seen, _plus(y, off, -1.0), torch.zeros_like(y))
         lam = RIDGE if regularization is None else check_positive(
             regularization, "regularization", allow_zero=True)
         eye = torch.eye(self.n_params, dtype=ref.dtype, device=ref.device)
-        diag = gram.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None]
-        w = torch.linalg.solve(gram + lam * diag.clamp_min(1e-300) * eye, rhs[..., None])[..., 0]
-        w = w.flatten(-2)  # (M, D P)
+        if psi.ndim == 2 and bool(seen.all()):
+            # one clock, nothing missing: one Gram matrix, all demos and dims as right-hand sides
+            gram = psi.T @ psi
+            rhs = target.transpose(-1, -2) @ psi  # (M, D, P)
+            diag = gram.diagonal().mean()
+            w = torch.linalg.solve(gram + lam * diag.clamp_min(1e-300) * eye,
+                                   rhs.reshape(-1, self.n_params).T).T
+        else:
+            psi = psi.expand(y.shape[0], *psi.shape[-2:])
+            # per-demo, per-dimension normal equations in one batch: (M, D, P, P), (M, D, P)
+            gram = torch.einsum("mtp,mtd,mtq->mdpq", psi, mask, psi)
+            rhs = torch.einsum("mtp,mtd->mdp", psi, target)
+            diag = gram.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None]
+            w = torch.linalg.solve(gram + lam * diag.clamp_min(1e-300) * eye,
+                                   rhs[..., None])[..., 0]
+        w = w.reshape(y.shape[0], -1)  # (M, D P)
         n_demo = w.shape[0]
         mu = w.mean(0)
         dev = w - mu
@@ -332,6 +360,7 @@ class WeightDistribution(nn.Module):
         clock = time.perf_counter()
         noise = torch.zeros((), dtype=ref.dtype, device=ref.device)
         if method == "em":
+            psi = psi.expand(y.shape[0], *psi.shape[-2:])
             mu, sigma, noise = self._em(psi, mask, target, mu, sigma, n_iter, tol, min_noise,
                                         lam, hist, clock)
         else:
@@ -349,12 +378,11 @@ class WeightDistribution(nn.Module):
 
     def _demo_features(self, t_m: torch.Tensor, tau: float, start: dict
                        ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Features of every demo on its own clock: (M, T, P), (M, T, D)."""
+        """Features of every demo on its own clock: rows (T, P) when all demos share one clock,
+        else (M, T, P); offsets (M, T, D) or None."""
         tau_t = torch.full((), tau, dtype=t_m.dtype, device=t_m.device)
         if bool((t_m == t_m[:1]).all()):  # one clock for all demos: compute the rows once
-            psi, off = self.features(t_m[0], tau_t, 0, **start)
-            return psi.expand(t_m.shape[0], *psi.shape), off.expand(
-                t_m.shape[0], *off.shape[-2:])
+            return self.features(t_m[0], tau_t, 0, **start)
         return self.features(t_m, tau_t, 0, **start)
 
     def _em(self, psi, mask, target, mu, sigma, n_iter, tol, min_noise, lam, hist, clock):
@@ -410,6 +438,19 @@ class WeightDistribution(nn.Module):
                 break
             prev = loglik
         return mu, sigma, s2
+
+
+def _plus(y: torch.Tensor, off: torch.Tensor | None, sign: float = 1.0) -> torch.Tensor:
+    """``y + sign * off``, where ``off = None`` stands for a zero offset (no copy)."""
+    return y if off is None else y + sign * off
+
+
+def apply_rows(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``y[..., t, d] = psi[..., t, :] . w[..., d, :]``: rows (..., T, P), weights (..., D, P)
+    -> (..., T, D); one matrix product when the rows are shared by the batch."""
+    if psi.ndim == 2:
+        return (w @ psi.T).transpose(-1, -2)
+    return torch.einsum("...tp,...dp->...td", psi, w)
 
 
 def _block_rows(psi: torch.Tensor, n_dims: int) -> torch.Tensor:
@@ -564,10 +605,7 @@ class ProMP(WeightDistribution):
             raise TypeError(f"ProMP takes no start state, got {sorted(start)}")
         if derivative not in (0, 1, 2):
             raise ValueError(f"derivative: expected 0, 1 or 2, got {derivative!r}")
-        s = t / tau
-        psi = self.basis(s, derivative) / tau ** derivative
-        off = torch.zeros(*psi.shape[:-1], self.n_dims, dtype=psi.dtype, device=psi.device)
-        return psi, off
+        return self.basis(t / tau, derivative) / tau ** derivative, None
 
     def imitate(self, demos, dt: float, method: str = "ridge", *,
                 regularization: float | None = None, n_iter: int = 100, tol: float = 1e-8,
