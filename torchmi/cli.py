@@ -29,7 +29,13 @@ from lightning.pytorch.loggers import CSVLogger, Logger
 from lightning.pytorch.plugins.io import CheckpointIO
 
 from .training import lightning as _runs  # noqa: F401 - registers the LightningModules for --model
-from .training.data import DemoData, RecordedThrowsData, SimulatedThrowsData, SineData  # noqa: F401
+from .training.data import (  # noqa: F401
+    DemoData,
+    DemoSetData,
+    RecordedThrowsData,
+    SimulatedThrowsData,
+    SineData,
+)
 from .training.lightning import AtomicCheckpointIO
 
 CONFIGS = Path(__file__).resolve().parent / "configs"

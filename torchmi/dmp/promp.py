@@ -404,12 +404,19 @@ class WeightDistribution(nn.Module):
         resid0 = (target * mask - torch.einsum("mtp,dp->mtd", psi, mu.unflatten(
             -1, (self.n_dims, self.n_params))) * mask)
         s2 = (resid0.pow(2).sum() / n_obs).clamp_min(min_noise)
+        # EM inverts Sigma: keep it well conditioned in the working precision (fewer demos than
+        # weights make the ML covariance singular)
+        lam = max(lam, math.sqrt(torch.finfo(sigma.dtype).eps))
         sigma = sigma + lam * sigma.diagonal().mean().clamp_min(1e-300) * eye
         prev = -math.inf
         for _ in range(n_iter):
             prec_s = torch.linalg.inv(sigma)
             prec = prec_s + gram / s2  # (M, DP, DP)
-            chol = torch.linalg.cholesky(prec)
+            chol, info = torch.linalg.cholesky_ex(0.5 * (prec + prec.transpose(-1, -2)))
+            if bool((info != 0).any()):
+                raise FitError(f"imitate: EM posterior precision is not positive definite "
+                               f"(noise variance {float(s2):.3g}); use method='ridge', a larger "
+                               f"regularization, float64 or more demonstrations")
             b = (prec_s @ mu + rhs / s2)[..., None]
             m = torch.cholesky_solve(b, chol)[..., 0]
             s_post = torch.cholesky_inverse(chol)

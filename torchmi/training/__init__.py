@@ -18,11 +18,13 @@ __all__ = ["CycleRecord", "MentalHistory", "MentalTraining", "concat_throws"]
 _LAZY = {
     "MoERun": "lightning",
     "DMPRun": "lightning",
+    "PrimitiveRun": "lightning",
     "WorldModelRun": "lightning",
     "MentalTrainingRun": "lightning",
     "AtomicCheckpointIO": "lightning",
     "SineData": "data",
     "DemoData": "data",
+    "DemoSetData": "data",
     "SimulatedThrowsData": "data",
     "RecordedThrowsData": "data",
 }

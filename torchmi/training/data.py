@@ -161,6 +161,57 @@ class DemoData(L.LightningDataModule):
     predict_dataloader = val_dataloader
 
 
+class DemoSetData(L.LightningDataModule):
+    """Several demonstrations of one movement (for ProMP / ProDMP), or one pose demonstration
+    (for the Cartesian DMP), built in.
+
+    Batches are dicts ``{"y": (M, T, D) or (T, 7), "dt": ()}``; every split is the same data.
+
+    Args:
+        n_demos: number of demonstrations M; demo m is the built-in ``shape`` (see
+            :func:`synthetic_demo`) scaled by ``1 + spread a_m`` and tilted by ``spread b_m s``
+            (``a_m, b_m`` standard normal from ``seed``).
+        shape, n_steps, n_dims, duration: the built-in demonstration.
+        poses: one pose demonstration ``[x, y, z, qw, qx, qy, qz]`` instead: the 3-D ``shape``
+            and a rest-to-rest rotation about a fixed axis by ``1.2 (10 s^3 - 15 s^4 + 6 s^5)``
+            rad (``n_demos``, ``n_dims`` unused).
+    """
+
+    def __init__(self, n_demos: int = 20, shape: str = "min_jerk_sine", n_steps: int = 201,
+                 n_dims: int = 2, duration: float = 1.0, spread: float = 0.1, seed: int = 0,
+                 poses: bool = False) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.dt = duration / (n_steps - 1)
+        if poses:
+            from ..dmp import quaternion
+
+            pos = synthetic_demo(shape, n_steps, 3, duration)
+            s = torch.linspace(0.0, 1.0, n_steps)[:, None]
+            angle = 1.2 * (10 * s**3 - 15 * s**4 + 6 * s**5)
+            axis = torch.tensor([0.0, 0.6, 0.8])
+            self.y = torch.cat([pos, quaternion.exp(0.5 * angle * axis)], dim=-1)
+        else:
+            g = torch.Generator().manual_seed(seed)
+            base = synthetic_demo(shape, n_steps, n_dims, duration)
+            a, b = torch.randn(2, n_demos, 1, 1, generator=g)
+            s = torch.linspace(0.0, 1.0, n_steps)[:, None]
+            self.y = base * (1 + spread * a) + spread * b * s
+        self.y = self.y.to(torch.get_default_dtype())
+
+    def _batch(self) -> dict[str, torch.Tensor]:
+        return {"y": self.y, "dt": torch.tensor(self.dt, dtype=self.y.dtype)}
+
+    def train_dataloader(self) -> DataLoader:
+        return _loader(self._batch())
+
+    def val_dataloader(self) -> DataLoader:
+        return _loader(self._batch())
+
+    test_dataloader = val_dataloader
+    predict_dataloader = val_dataloader
+
+
 def throws_batch(balls) -> dict[str, torch.Tensor]:
     """A :class:`~torchmi.BallTrajectories` as a dict of tensors ``t, pos, mask`` for batching."""
     return {"t": balls.t, "pos": balls.pos, "mask": balls.mask}

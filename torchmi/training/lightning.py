@@ -261,6 +261,74 @@ class DMPRun(_Run):
         return torch.optim.Adam(self.model.parameters(), lr=self.lr)
 
 
+class PrimitiveRun(_Run):
+    """Closed-form imitation of a :class:`~torchmi.ProMP`, :class:`~torchmi.ProDMP`,
+    :class:`~torchmi.CartesianDMP` or :class:`~torchmi.FinalVelocityDMP` (one step).
+
+    Batches are ``{"y": demos, "dt": ()}`` (:class:`DemoSetData`); ``method`` is passed to the
+    model's ``imitate`` (e.g. ``"ridge"`` / ``"em"`` for the ProMP family; None: its default).
+    Logs ``train/rmse`` (and ``val/``, ``test/``): the RMSE of the reproduction against the
+    demonstrations (for the ProMP family their mean against the demos' mean; for the Cartesian
+    DMP the positions) and, for the Cartesian DMP, ``rot_rmse`` (rad).
+    """
+
+    def __init__(self, model: nn.Module, method: str | None = None) -> None:
+        super().__init__(model)
+        self.save_hyperparameters(ignore=["model"])
+        self._save_model_hparams()
+        self.method = method
+        self.automatic_optimization = False
+
+    def forward(self) -> torch.Tensor:
+        """The reproduced (mean) trajectory (..., T, D)."""
+        from ..dmp.promp import WeightDistribution
+
+        if isinstance(self.model, WeightDistribution):
+            return self.model.mean()
+        return self.model.rollout().y
+
+    @torch.no_grad()
+    def _log_metrics(self, stage: str, batch) -> None:
+        from ..dmp import CartesianDMP, quaternion
+        from ..dmp.promp import WeightDistribution
+
+        y = batch["y"]
+        out = {}
+        if isinstance(self.model, WeightDistribution):
+            mean = self.model.mean(torch.arange(y.shape[-2], dtype=y.dtype, device=y.device)
+                                   * float(batch["dt"]))
+            out["rmse"] = (mean - y.mean(0)).square().mean().sqrt()
+        elif isinstance(self.model, CartesianDMP):
+            traj = self.model.rollout(n_steps=y.shape[-2])
+            out["rmse"] = (traj.y - y[..., :3]).square().mean().sqrt()
+            err = quaternion.rotation_error(y[..., 3:], traj.q).norm(dim=-1)
+            out["rot_rmse"] = err.square().mean().sqrt()
+        else:
+            rep = self.model.rollout(n_steps=y.shape[-2]).y
+            out["rmse"] = (rep - y).square().mean().sqrt()
+        on_step = stage == "train"
+        self.log_dict({f"{stage}/{k}": v for k, v in out.items()}, on_step=on_step,
+                      on_epoch=not on_step, prog_bar=True, batch_size=1)
+
+    def training_step(self, batch, batch_idx: int) -> None:
+        kwargs = {} if self.method is None else {"method": self.method}
+        self.model.imitate(batch["y"], float(batch["dt"]), **kwargs)
+        self._count_step()
+        self._log_metrics("train", batch)
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        self._log_metrics("val", batch)
+
+    def test_step(self, batch, batch_idx: int) -> None:
+        self._log_metrics("test", batch)
+
+    def predict_step(self, batch, batch_idx: int) -> torch.Tensor:
+        return self.forward()
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return self._noop_optimizer()
+
+
 class WorldModelRun(_Run):
     """A :class:`~torchmi.WorldModel` fitted to observed throws.
 
