@@ -136,14 +136,18 @@ class WeightDistribution(nn.Module):
     def sample_weights(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` weight vectors ``theta ~ N(mu, Sigma)``: (n, *batch, D P).
 
-        Uses the symmetric square root of ``Sigma`` (eigendecomposition), so singular
-        (rank-deficient) covariances sample exactly; an indefinite ``Sigma`` raises.
+        Uses the Cholesky factor of ``Sigma``, or for a singular (rank-deficient) ``Sigma`` its
+        square root from the eigendecomposition, so such covariances sample exactly; an
+        indefinite ``Sigma`` raises.
         """
         n = check_int(n, "n")
         root = self._sqrt_cov()
         eps = torch.randn(n, *root.shape[:-1], dtype=root.dtype, device=root.device,
                           generator=generator)
-        return self.weight_mean + (root @ eps[..., None])[..., 0]
+        # theta = mu + R eps, as one matrix product (eps @ R^T) when unbatched
+        if root.ndim == 2:
+            return self.weight_mean + eps @ root.T
+        return self.weight_mean + (eps[..., None, :] @ root.transpose(-1, -2))[..., 0, :]
 
     def sample(self, n: int, t=None, tau: float | None = None,
                generator: torch.Generator | None = None, derivative: int = 0, **start
@@ -174,6 +178,9 @@ class WeightDistribution(nn.Module):
 
     def _sqrt_cov(self) -> torch.Tensor:
         cov = 0.5 * (self.weight_cov + self.weight_cov.transpose(-1, -2))
+        chol, info = torch.linalg.cholesky_ex(cov)
+        if bool((info == 0).all()):  # positive definite: the Cholesky factor is a square root
+            return chol
         evals, evecs = torch.linalg.eigh(cov)
         scale = evals.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
         if bool((evals < -1e-8 * scale).any()):
@@ -456,7 +463,8 @@ def apply_rows(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``y[..., t, d] = psi[..., t, :] . w[..., d, :]``: rows (..., T, P), weights (..., D, P)
     -> (..., T, D); one matrix product when the rows are shared by the batch."""
     if psi.ndim == 2:
-        return (w @ psi.T).transpose(-1, -2)
+        flat = w.reshape(-1, w.shape[-1]) @ psi.T.contiguous()  # one GEMM (batch*D, T)
+        return flat.reshape(*w.shape[:-1], psi.shape[0]).transpose(-1, -2)
     return torch.einsum("...tp,...dp->...td", psi, w)
 
 
