@@ -32,7 +32,8 @@ from .trajectory import Trajectory
 
 #: default ridge factor of the per-demo weight fits, relative to the mean diagonal of ``X^T X``
 RIDGE = 1e-9
-#: relative tolerance of the consistency check for singular (noise-free) conditioning
+#: relative tolerance of the consistency check for singular (noise-free) conditioning (float64;
+#: at least 1e4 machine epsilons in lower precision)
 CONSISTENCY_TOL = 1e-6
 
 
@@ -183,7 +184,7 @@ class WeightDistribution(nn.Module):
             return chol
         evals, evecs = torch.linalg.eigh(cov)
         scale = evals.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
-        if bool((evals < -1e-8 * scale).any()):
+        if bool((evals < -_psd_tol(cov.dtype) * scale).any()):
             raise FitError(f"weight_cov: not positive semi-definite (smallest eigenvalue "
                            f"{float(evals.min()):.3g}); set a valid covariance with "
                            f"set_distribution")
@@ -205,7 +206,8 @@ class WeightDistribution(nn.Module):
         if not torch.allclose(cov, cov.transpose(-1, -2), rtol=1e-6, atol=1e-12):
             raise ValueError("cov: expected a symmetric matrix")
         evals = torch.linalg.eigvalsh(cov)
-        if bool((evals < -1e-8 * evals.abs().amax(-1, keepdim=True).clamp_min(1e-300)).any()):
+        scale = evals.abs().amax(-1, keepdim=True).clamp_min(1e-300)
+        if bool((evals < -_psd_tol(cov.dtype) * scale).any()):
             raise ValueError(f"cov: expected a positive semi-definite matrix, smallest eigenvalue "
                              f"{float(evals.min()):.3g}")
         shape = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
@@ -454,6 +456,12 @@ class WeightDistribution(nn.Module):
         return mu, sigma, s2
 
 
+def _psd_tol(dtype: torch.dtype) -> float:
+    """Relative size of negative eigenvalues still accepted as round-off: ``sqrt(eps)``
+    (1.5e-8 in float64, 3.5e-4 in float32, where a conditioned covariance loses digits)."""
+    return math.sqrt(torch.finfo(dtype).eps)
+
+
 def _plus(y: torch.Tensor, off: torch.Tensor | None, sign: float = 1.0) -> torch.Tensor:
     """``y + sign * off``, where ``off = None`` stands for a zero offset (no copy)."""
     return y if off is None else y + sign * off
@@ -531,7 +539,8 @@ def _condition(mu, sigma, h, r, noise):
     # a singular or near-singular S: y* must be explainable (S S^+ r = r); NaN counts as failure
     mismatch = torch.linalg.vector_norm((s @ v)[..., 0] - innov, dim=-1)
     size = torch.linalg.vector_norm(innov, dim=-1) + scale.sqrt()
-    if not bool((mismatch <= CONSISTENCY_TOL * size).all()):
+    tol = max(CONSISTENCY_TOL, 1e4 * torch.finfo(s.dtype).eps)  # float32: 1.2e-3
+    if not bool((mismatch <= tol * size).all()):
         raise ValueError("condition: the via-points are impossible under this distribution "
                          "(noise-free values where the trajectory has no variance, or "
                          "contradicting via-points at the same time); give them a std > 0")
