@@ -5,15 +5,17 @@ Run: ``python benchmarks/bench_primitives.py [--quick]``. One process, one threa
 machine, wall time is printed beside it. Everything in float64 except mp_pytorch (float32, its
 default; its float64 path is not supported by every generator).
 
-(a) ProMP: 50 demos of a 2-D movement, T = 200, 10 basis functions per dimension; fit (per-demo
+(a) ProMP: 50 demos of a 2-D movement, T = 200 (and 200 demos, T = 1000), 10 basis functions
+    per dimension; fit (per-demo
     ridge regression, ML mean, unbiased covariance), condition on a via-point (t = 0.6 s, std
     0.01), draw 1,000 trajectories. movement_primitives uses the same basis (checked): mean and
     covariance of the fit and of the conditioned distribution are compared entry by entry.
     mp_pytorch has no conditioning; there the Gaussian update is written out in torch (the code a
     user would write).
-(b) ProDMP: 1,000 rollouts (positions and velocities) of 1,000 weight vectors, T = 500,
-    10 basis functions, 2-D; and the extra peak memory (RSS, forked child). torchmi's accuracy
-    against a DOP853 integration (rtol 1e-12) of the same ODE.
+(b) ProDMP: 1,000 rollouts (positions and velocities; torchmi also returns accelerations) of
+    1,000 weight vectors, T = 500, 10 basis functions, 2-D, both in float32; and the extra peak
+    memory (RSS, forked child). torchmi's accuracy (float64) against a DOP853 integration
+    (rtol 1e-12) of the same ODE.
 (c) Cartesian DMP: imitate one pose demo (T = 1001, dt = 1 ms, 50 basis functions), reproduction
     error (position RMSE, orientation RMSE in rad), and 1,000 rollouts to 1,000 goal poses
     (movement_primitives has no batch: a loop, timed on a subset and scaled).
@@ -80,21 +82,22 @@ def row(name: str, cpu: float, wall: float, ref: float | None = None, extra: str
 
 
 # ------------------------------------------------------------------------------- (a) ProMP
-N_DEMOS, T_PROMP, N_BASIS_PROMP, T_VIA = 50, 200, 10, 0.6
+N_BASIS_PROMP, T_VIA = 10, 0.6
 
 
-def promp_demos() -> tuple[np.ndarray, np.ndarray]:
+def promp_demos(n_demos: int = 50, n_t: int = 200) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(0)
-    t = np.linspace(0, 1, T_PROMP)
-    a, b = rng.normal(size=(N_DEMOS, 1)), rng.normal(size=(N_DEMOS, 1))
+    t = np.linspace(0, 1, n_t)
+    a, b = rng.normal(size=(n_demos, 1)), rng.normal(size=(n_demos, 1))
     y = np.stack([np.sin(2 * t) * (1 + 0.2 * a) + 0.1 * b,
                   t * (1 + 0.3 * b) - 0.2 * a * t**2], -1)
     return t, y + 0.01 * rng.normal(size=y.shape)
 
 
-def bench_promp(repeat: int) -> None:
-    print("(a) ProMP: fit 50 demos + condition on a via-point + 1,000 samples (T = 200, 2-D)")
-    t, y = promp_demos()
+def bench_promp(repeat: int, n_demos: int, n_t: int) -> None:
+    print(f"(a) ProMP: fit {n_demos} demos + condition on a via-point + 1,000 samples "
+          f"(T = {n_t}, 2-D)")
+    t, y = promp_demos(n_demos, n_t)
     dt = float(t[1] - t[0])
     y_via, std = np.array([0.6, 0.5]), 0.01
     g = torch.Generator().manual_seed(0)
@@ -109,7 +112,7 @@ def bench_promp(repeat: int) -> None:
 
     def movement_primitives():
         mp = MPProMP(n_dims=2, n_weights_per_dim=N_BASIS_PROMP)
-        w = np.stack([mp.weights(t.copy(), y[m], lmbda=1e-12) for m in range(N_DEMOS)])
+        w = np.stack([mp.weights(t.copy(), y[m], lmbda=1e-12) for m in range(n_demos)])
         mp.from_weight_distribution(w.mean(0), np.cov(w, rowvar=False))
         c = mp.condition_position(y_via, y_cov=std**2 * np.eye(2), t=T_VIA, t_max=1.0)
         return mp, c, c.sample_trajectories(t.copy(), 1000, np.random.RandomState(0))
@@ -122,7 +125,7 @@ def bench_promp(repeat: int) -> None:
 
     def mp_pytorch():
         mp = MPFactory.init_mp(mp_type="promp", mp_args=args, num_dof=2, tau=1.0, dtype=F64)
-        times = torch.as_tensor(t).expand(N_DEMOS, -1)
+        times = torch.as_tensor(t).expand(n_demos, -1)
         w = mp.learn_mp_params_from_trajs(times, yt, reg=1e-12)["params"]
         mean, cov = w.mean(0), torch.cov(w.T)
         # conditioning written out (mp_pytorch has none): H = e_d kron phi(t_via)
@@ -180,9 +183,11 @@ def bench_prodmp(repeat: int) -> None:
     tau = float(t[-1])
     y0 = torch.tensor([0.3, -0.2], dtype=F64)
 
+    p32, theta32, t32, y032 = p.float(), theta.float(), t.float(), y0.float()
+
     def ours():
         with torch.no_grad():
-            return p.rollout(theta, t=t, tau=tau, y0=y0)
+            return p32.rollout(theta32, t=t32, tau=tau, y0=y032)
 
     from mp_pytorch.mp import MPFactory
     args = dict(num_basis=N_BASIS_PRODMP, basis_bandwidth_factor=2, num_basis_outside=0,
@@ -201,7 +206,7 @@ def bench_prodmp(repeat: int) -> None:
     cpu, wall = best_of(ours, repeat)
     c2, w2 = best_of(theirs, repeat)
     m1, m2 = extra_memory_mb(ours), extra_memory_mb(theirs)
-    row("torchmi ProDMP (float64, + ydd)", cpu, wall, extra=f"extra RSS {m1:7.1f} MB")
+    row("torchmi ProDMP (float32, + ydd)", cpu, wall, extra=f"extra RSS {m1:7.1f} MB")
     print(f"  {'mp_pytorch ProDMP (float32)':34s} cpu {c2 * 1e3:10.2f} ms  wall "
           f"{w2 * 1e3:10.2f} ms {c2 / cpu:10.1f}x slower extra RSS {m2:7.1f} MB")
     # accuracy of one rollout against DOP853
@@ -219,7 +224,10 @@ def bench_prodmp(repeat: int) -> None:
 
     sol = solve_ivp(rhs, (0, tau), np.concatenate([y0.numpy(), np.zeros(2)]), t_eval=t.numpy(),
                     rtol=1e-12, atol=1e-13, method="DOP853")
-    err = np.abs(ours().y[0].numpy() - sol.y[:2].T).max() / np.abs(sol.y[:2]).max()
+    p = p.double()
+    with torch.no_grad():
+        y64 = p.rollout(theta[:1], t=t, tau=tau, y0=y0).y[0].numpy()
+    err = np.abs(y64 - sol.y[:2].T).max() / np.abs(sol.y[:2]).max()
     print(f"  torchmi ProDMP positions vs DOP853 (rtol 1e-12): max relative error {err:.1e}")
 
 
@@ -328,7 +336,8 @@ def main() -> None:
     args = parser.parse_args()
     repeat = 1 if args.quick else 3
     print(f"torch {torch.__version__}, 1 thread; times: best of {repeat} after a warm-up\n")
-    bench_promp(repeat)
+    bench_promp(repeat, 50, 200)
+    bench_promp(repeat, 200, 1000)
     bench_prodmp(repeat)
     bench_cartesian(5 if args.quick else 20, repeat)
     bench_coupling(100 if args.quick else 500)

@@ -171,10 +171,12 @@ class ProDMP(WeightDistribution):
 
 
 def _uniform_from_zero(s: torch.Tensor) -> bool:
+    """``s_k = k ds`` up to the round-off of computing it (a few eps of ``max s``)."""
     if float(s[0]) != 0.0:
         return False
     diff = s[1:] - s[:-1]
-    return bool(float(diff[0]) > 0 and (diff - diff[0]).abs().max() <= 1e-9 * float(diff[0]))
+    tol = 8.0 * torch.finfo(s.dtype).eps * float(s.abs().max())
+    return bool(float(diff[0]) > 0 and (diff - diff[0]).abs().max() <= tol)
 
 
 def _vec(value, name: str, n_dims: int, ref: torch.Tensor) -> torch.Tensor:

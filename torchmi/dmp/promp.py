@@ -113,7 +113,7 @@ class WeightDistribution(nn.Module):
         """
         t, tau = self._times(t, tau)
         psi, off = self.features(t, tau, derivative, **start)
-        return _plus(apply_rows(psi, self._blocks()), off)
+        return _offset(apply_rows(psi, self._blocks()), off)
 
     def cov(self, t=None, tau: float | None = None, derivative: int = 0, **start
             ) -> torch.Tensor:
@@ -159,7 +159,7 @@ class WeightDistribution(nn.Module):
         theta = self.sample_weights(n, generator).unflatten(-1, (self.n_dims, self.n_params))
         t, tau = self._times(t, tau)
         psi, off = self.features(t, tau, derivative, **start)
-        return _plus(apply_rows(psi, theta), off)
+        return _offset(apply_rows(psi, theta), off)
 
     def rollout(self, theta=None, t=None, tau: float | None = None, **start) -> Trajectory:
         """Movements for given weights ``theta`` (..., D P) (default the mean): a
@@ -174,7 +174,7 @@ class WeightDistribution(nn.Module):
                              f"{tuple(theta.shape)}")
         w = theta.unflatten(-1, (self.n_dims, self.n_params))
         t, tau = self._times(t, tau)
-        out = [_plus(apply_rows(psi, w), off) for psi, off in self.all_features(t, tau, **start)]
+        out = [_offset(apply_rows(psi, w), off) for psi, off in self.all_features(t, tau, **start)]
         return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
 
     def _sqrt_cov(self) -> torch.Tensor:
@@ -465,6 +465,16 @@ def _psd_tol(dtype: torch.dtype) -> float:
 def _plus(y: torch.Tensor, off: torch.Tensor | None, sign: float = 1.0) -> torch.Tensor:
     """``y + sign * off``, where ``off = None`` stands for a zero offset (no copy)."""
     return y if off is None else y + sign * off
+
+
+def _offset(product: torch.Tensor, off: torch.Tensor | None) -> torch.Tensor:
+    """``product + off`` for a freshly computed ``product`` (added in place when the shapes
+    allow: one output-sized buffer fewer)."""
+    if off is None:
+        return product
+    if torch.broadcast_shapes(off.shape, product.shape) != product.shape:
+        return product + off
+    return product.add_(off)
 
 
 def apply_rows(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
