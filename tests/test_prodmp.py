@@ -116,3 +116,12 @@ def test_errors_and_round_trip(tmp_path):
     p.set_distribution(torch.ones(10, dtype=F64), torch.eye(10, dtype=F64))
     back = tm.load(tm.save(p, tmp_path / "prodmp.pt")).double()
     assert torch.allclose(back.mean(), p.mean(), atol=1e-6)
+
+
+def test_rollout_is_differentiable_in_weights_and_start():
+    p = tm.ProDMP(2, 5).double()
+    t = torch.linspace(0, 1, 7, dtype=F64)
+    theta = torch.randn(2, 12, dtype=F64, requires_grad=True)
+    y0 = torch.randn(2, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: p.rollout(a, t=t, tau=1.0, y0=b).yd,
+                                    (theta, y0))
