@@ -108,3 +108,19 @@ def test_bad_arguments():
     dmp = tm.FinalVelocityDMP(2, 5)
     with pytest.raises(ValueError, match="goal_velocity"):
         dmp.rollout(goal_velocity=torch.zeros(3))
+
+
+def test_runs_the_catching_task():
+    """A MoMP of final-velocity primitives (demos ending in motion) plans and executes catches."""
+    rest = torch.tensor(tm.tasks.scene.REST, dtype=F64)
+    goals = tm.tasks.scene.catch_stimuli().double()  # (3, 2)
+    s = torch.linspace(0, 1, 101, dtype=F64)[:, None]
+    # reach each catch point, arriving with 0.5 m/s along the last direction of travel
+    demos = rest + (goals - rest)[:, None, :] * (s**2 * (3 - 2 * s) + 0.25 * s**2 * (s - 1))
+    prims = tm.FinalVelocityDMP(2, 15, batch_shape=(3,)).double().imitate(demos, dt=0.01)
+    assert (prims.demo_goal_velocity.norm(dim=-1) > 0.1).all()
+    momp = tm.MoMP(prims, goals, bandwidth=0.4)
+    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics(dtype=F64))
+    reward, info = task.run(momp, 20, generator=torch.Generator().manual_seed(0))
+    assert reward.shape == (20,) and torch.isfinite(reward).all()
+    assert info.movement.shape[0] == 20 and torch.isfinite(info.movement).all()
