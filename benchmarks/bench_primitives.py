@@ -21,7 +21,8 @@ default; its float64 path is not supported by every generator).
     (movement_primitives has no batch: a loop, timed on a subset and scaled).
 (d) Coupling terms in the catching task's obstacle scene: success rate and path length of the
     executed hand path without help, with the imagined pre-selection, and with the obstacle
-    avoidance coupling (potential field / steering angle), on held-out throws.
+    avoidance couplings (hand: potential field / steering angle; links: ArmObstacleAvoidance),
+    on held-out throws (seeds 11, 12; the arm coupling's gain was chosen on seed 21).
 """
 
 from __future__ import annotations
@@ -315,6 +316,10 @@ def bench_coupling(n_eval: int) -> None:
         avoid = tm.ObstacleAvoidance(obstacles, kind=kind)
         rows.append((f"{kind} coupling", {"coupling": avoid}))
         rows.append((f"{kind} coupling + pre-selection", {"coupling": avoid, "preselect": True}))
+    # the links' repulsion through the IK (gain tuned on throws of seed 21, not used here)
+    arm_avoid = tm.ArmObstacleAvoidance(arm, obstacles)
+    rows.append(("arm-link coupling", {"coupling": arm_avoid}))
+    rows.append(("arm-link coupling + pre-selection", {"coupling": arm_avoid, "preselect": True}))
     for seed in (11, 12):
         balls = world.throw(n_eval, generator=torch.Generator().manual_seed(seed))
         print(f"  throws seed {seed}")

@@ -77,3 +77,30 @@ def test_bad_coupling_arguments(reach):
         tm.ObstacleAvoidance([], kind="magnetic")
     with pytest.raises(TypeError, match="obstacles"):
         tm.ObstacleAvoidance(["not an obstacle"])
+
+
+def test_arm_obstacle_avoidance_is_minus_the_gradient_of_the_link_potential():
+    """C(y) = -grad U(y), U = sum over links of gain/2 (1/d - 1/d0)^2, by central differences
+    of U written out here (IK, joint positions, segment distances)."""
+    arm = tm.default_arm().double()
+    circle = tm.Circle(torch.tensor([0.6, 0.9], dtype=F64), 0.1)
+    gain, d0 = 0.01, 0.3
+    avoid = tm.ArmObstacleAvoidance(arm, [circle], gain=gain, distance=d0, max_accel=1e9)
+
+    def potential(y):
+        joints = arm.joint_positions(arm.ik(y))
+        d = circle.segment_distance(joints[..., :-1, :], joints[..., 1:, :])
+        return torch.where(d < d0, 0.5 * gain * (1 / d - 1 / d0) ** 2, 0.0).sum((-1, -2))
+
+    y = torch.tensor([[-0.5, 0.94], [-0.25, 1.31], [-0.25, 0.39]], dtype=F64)
+    d = arm.joint_positions(arm.ik(y))
+    dist = circle.segment_distance(d[..., :-1, :], d[..., 1:, :])
+    assert bool((dist > 0).all()) and bool((dist.amin((-1, -2)) < d0).all())  # near, not touching
+    h = 1e-6
+    fd = torch.stack([(potential(y + h * e) - potential(y - h * e)) / (2 * h)
+                      for e in torch.eye(2, dtype=F64)], -1)
+    got = avoid(torch.zeros(()), y, torch.zeros_like(y))
+    assert torch.allclose(got, -fd, rtol=1e-5, atol=1e-8)
+    assert got.abs().max() > 0
+    capped = tm.ArmObstacleAvoidance(arm, [circle], gain=gain, distance=d0, max_accel=0.01)
+    assert capped(torch.zeros(()), y, torch.zeros_like(y)).norm(dim=-1).max() <= 0.01

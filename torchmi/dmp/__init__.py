@@ -6,7 +6,7 @@ Depends only on torch and torchmi's shared files (never on Lightning).
 from . import examples, quaternion
 from .basis import GaussianBasis, VonMisesBasis
 from .cartesian import CartesianDMP, PoseTrajectory
-from .coupling import ObstacleAvoidance
+from .coupling import ArmObstacleAvoidance, ObstacleAvoidance
 from .dmp import DMP, similarity
 from .final_velocity import FinalVelocityDMP
 from .phase import ExponentialPhase, SchaalPhase
@@ -20,6 +20,7 @@ __all__ = ["DMP", "RhythmicDMP", "Trajectory", "ExponentialPhase", "SchaalPhase"
            "CartesianDMP",
            "PoseTrajectory",
            "ObstacleAvoidance",
+           "ArmObstacleAvoidance",
            "ProMP",
            "ProDMP",
            "FinalVelocityDMP",

@@ -253,5 +253,59 @@ class ObstacleAvoidance:
         return self.gain * (rot * mag[..., None]).sum(-2)
 
 
-__all__ = ["Coupling", "ObstacleAvoidance", "coupled_rollout", "distance_gradient", "integrate",
-           "rk4"]
+class ArmObstacleAvoidance:
+    """Coupling term that keeps a planar arm's *links* off obstacles while its hand follows a DMP.
+
+    The hand target ``y`` (the DMP's state, arm-plane coordinates) is mapped to joint angles by
+    the arm's inverse kinematics (``elbow`` branch; points outside the reachable annulus are first
+    projected radially into it), the links' segment distances ``d_lk`` to every obstacle shape
+    are evaluated, and the hand is pushed down the gradient of the repulsive potential
+    ``U(y) = sum_{l,k} gain / 2 (1 / d_lk - 1 / d0)^2`` (``d_lk < d0``), ``C = -grad_y U``, by
+    automatic differentiation through IK and kinematics (Khatib 1986, with the arm in the loop).
+
+    Args:
+        arm: a two-link :class:`torchmi.PlanarArm` (closed-form, differentiable IK).
+        obstacles: sequence of ``tm.Circle`` / ``tm.Box``.
+        gain, distance: ``eta`` and ``d0`` of the potential.
+        elbow: the IK branch the movement is executed with.
+        max_accel: the push saturates smoothly at this magnitude (``a tanh(|g| / a) g / |g|``).
+
+    The returned acceleration is detached (the rollout is not differentiated through it).
+    """
+
+    def __init__(self, arm, obstacles: Sequence, gain: float = 0.005, distance: float = 0.2,
+                 elbow: str = "down", max_accel: float = 20.0) -> None:
+        self.arm = arm
+        self.max_accel = check_positive(max_accel, "max_accel")
+        self.obstacles = list(obstacles)
+        self.gain = check_positive(gain, "gain")
+        self.distance = check_positive(distance, "distance")
+        self.elbow = elbow
+
+    def __call__(self, t: torch.Tensor, y: torch.Tensor, yd: torch.Tensor) -> torch.Tensor:
+        with torch.enable_grad():
+            p = y.detach().requires_grad_(True)
+            base = self.arm.base.to(p)
+            d = p - base
+            r = torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-12)
+            r_min, r_max = self.arm.reach
+            margin = 1e-6 * max(r_max, 1.0)
+            inside = base + d / r * r.clamp(r_min + margin, r_max - margin)
+            joints = self.arm.joint_positions(self.arm.ik(inside, elbow=self.elbow))
+            a, b = joints[..., :-1, :], joints[..., 1:, :]
+            energy = torch.zeros((), dtype=p.dtype, device=p.device)
+            for ob in self.obstacles:  # a handful of obstacles
+                dist = ob.segment_distance(a, b).clamp_min(1e-3)  # (..., links, K)
+                u = torch.where(dist < self.distance,
+                                0.5 * self.gain * (1.0 / dist - 1.0 / self.distance) ** 2,
+                                torch.zeros_like(dist))
+                energy = energy + u.sum()
+            grad = torch.autograd.grad(energy, p)[0]
+        # saturate smoothly at max_accel: near contact the potential's gradient is unbounded
+        norm = torch.linalg.vector_norm(grad, dim=-1, keepdim=True)
+        scale = self.max_accel * torch.tanh(norm / self.max_accel) / norm.clamp_min(1e-12)
+        return -grad * scale
+
+
+__all__ = ["ArmObstacleAvoidance", "Coupling", "ObstacleAvoidance", "coupled_rollout",
+           "distance_gradient", "integrate", "rk4"]
