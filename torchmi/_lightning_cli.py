@@ -18,7 +18,13 @@ from lightning.pytorch.plugins.io import CheckpointIO
 
 from .cli import build, checkpoint_spec, default_loggers, quiet_lightning
 from .training import lightning as _runs  # noqa: F401 - registers the LightningModules for --model
-from .training.data import DemoData, RecordedThrowsData, SimulatedThrowsData, SineData  # noqa: F401
+from .training.data import (  # noqa: F401
+    DemoData,
+    DemoSetData,
+    RecordedThrowsData,
+    SimulatedThrowsData,
+    SineData,
+)
 from .training.lightning import AtomicCheckpointIO
 
 

@@ -31,12 +31,15 @@ from .._validation import (
     check_last_dim,
     check_positive,
 )
-from ..dmp import DMP, Trajectory
+from ..dmp import DMP, FinalVelocityDMP, Trajectory
 from ..errors import ShapeError
 from ..history import FitHistory
 from ..moe import MixtureOfExperts
 from ..moe._gaussian import raw_from_cov
 from .power import PoWERMemory
+
+#: primitive classes a MoMP config may name (``"type"``; default ``"DMP"``)
+_PRIMITIVE_TYPES = {"DMP": DMP, "FinalVelocityDMP": FinalVelocityDMP}
 
 
 @dataclass
@@ -89,7 +92,12 @@ class MoMP(nn.Module):
                  gate_model: MixtureOfExperts | dict | None = None):
         super().__init__()
         if isinstance(primitives, dict):
-            primitives = DMP(**primitives)
+            cfg = dict(primitives)
+            kind = cfg.pop("type", "DMP")
+            if kind not in _PRIMITIVE_TYPES:
+                raise ValueError(f"primitives: unknown type {kind!r} in the config; expected one "
+                                 f"of {sorted(_PRIMITIVE_TYPES)}")
+            primitives = _PRIMITIVE_TYPES[kind](**cfg)
         if not isinstance(primitives, DMP):
             raise TypeError(f"primitives: expected a torchmi.DMP (batch_shape=(K,)) or its config "
                             f"dict, got {type(primitives).__name__}")
@@ -142,7 +150,10 @@ class MoMP(nn.Module):
 
     def config(self) -> dict:
         """JSON-serialisable constructor arguments (``tm.save`` / ``tm.load``)."""
-        return {"primitives": self.primitives.config(), "stimuli": self.stimuli.tolist(),
+        prim = self.primitives.config()
+        if type(self.primitives) is not DMP:  # e.g. a FinalVelocityDMP
+            prim = {**prim, "type": type(self.primitives).__name__}
+        return {"primitives": prim, "stimuli": self.stimuli.tolist(),
                 "bandwidth": self.bandwidth.tolist(), "kappa": self.kappa, "xi": self.xi,
                 "weight_std": self.weight_std, "offset_std": self.offset_std,
                 "learn_offsets": self.learn_offsets, "adapt_exploration": self.adapt_exploration,
@@ -272,7 +283,7 @@ class MoMP(nn.Module):
 
     # ------------------------------------------------------------------------ rollout
     def rollouts(self, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
-                 eps: Tensor | None = None) -> Trajectory:
+                 eps: Tensor | None = None, coupling=None) -> Trajectory:
         """Every primitive rolled out from ``y0`` to ``goal + delta_i`` in time ``tau``.
 
         Args:
@@ -281,6 +292,8 @@ class MoMP(nn.Module):
             tau: ``(...)`` movement durations in seconds.
             eps: optional ``(..., P)`` exploration (from :meth:`explore`) added to every
                 primitive's parameters.
+            coupling: optional coupling term ``C(t, y, yd)`` (e.g. obstacle avoidance) for every
+                primitive's rollout (see :meth:`torchmi.DMP.rollout`).
 
         Returns:
             :class:`Trajectory` with ``y``, ``yd``, ``ydd`` of shape ``(..., K, T, D)``.
@@ -300,28 +313,31 @@ class MoMP(nn.Module):
         check_last_dim(goal, "goal", self.n_dims, "the primitives' n_dims")
         tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
         goals = goal[..., None, :] + theta[..., DN:]
-        return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt)
+        return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt,
+                                  coupling)
 
     def _rollout_with(self, weights: Tensor, y0: Tensor, goal: Tensor, tau: Tensor,
-                      n_steps: int | None, dt: float | None) -> Trajectory:
+                      n_steps: int | None, dt: float | None, coupling=None) -> Trajectory:
         """``primitives.rollout`` with the weights replaced by ``weights (..., K, D, N)``."""
-        return functional_call(self._rollout, {"dmp.weights": weights},
-                               kwargs={"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps,
-                                       "dt": dt})
+        kwargs = {"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps, "dt": dt}
+        if coupling is not None:
+            kwargs["coupling"] = coupling
+        return functional_call(self._rollout, {"dmp.weights": weights}, kwargs=kwargs)
 
     def plan(self, x, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
-             eps: Tensor | None = None) -> MoMPPlan:
+             eps: Tensor | None = None, coupling=None) -> MoMPPlan:
         """Gated movement for stimuli ``x`` (eq. 2.56).
 
         Args:
-            x: ``(..., S)`` stimuli; y0, goal ``(..., D)``; tau ``(...)``; eps ``(..., P)``.
+            x: ``(..., S)`` stimuli; y0, goal ``(..., D)``; tau ``(...)``; eps ``(..., P)``;
+            coupling: optional coupling term for every primitive (:meth:`rollouts`).
 
         Returns:
             :class:`MoMPPlan` with the executed movement ``(..., T, D)``, the K primitives'
             trajectories ``(..., K, T, D)`` and the gate ``(..., K)``.
         """
         g = self.gate(x)
-        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps)
+        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps, coupling=coupling)
         w = g[..., :, None, None]
 
         def mix(v: Tensor) -> Tensor:

@@ -18,12 +18,14 @@ __all__ = ["CycleRecord", "MentalHistory", "MentalTraining", "concat_throws"]
 _LAZY = {
     "MoERun": "lightning",
     "DMPRun": "lightning",
+    "PrimitiveRun": "lightning",
     "WorldModelRun": "lightning",
     "MentalTrainingRun": "lightning",
     "AtomicCheckpointIO": "lightning",
     "SineData": "data",
     "NpyData": "data",
     "DemoData": "data",
+    "DemoSetData": "data",
     "SimulatedThrowsData": "data",
     "RecordedThrowsData": "data",
 }
