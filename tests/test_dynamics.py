@@ -1,0 +1,172 @@
+"""Arm dynamics and the joint servo against independent truths."""
+
+import math
+
+import pytest
+import torch
+
+import torchmi as tm
+
+D = torch.float64
+
+
+def body64(**kw) -> tm.ArmDynamics:
+    return tm.ArmDynamics(tm.PlanarArm((1.0, 0.8)).to(D), **kw)
+
+
+def test_mass_matrix_closed_form_two_link():
+    """Spong et al. eq. 7.87: the 2-link planar arm's inertia matrix."""
+    m1, m2, l1, c1, c2, i1, i2 = 3.0, 1.5, 1.0, 0.4, 0.3, 0.2, 0.07
+    body = body64(masses=(m1, m2), com=(c1, c2), inertias=(i1, i2))
+    q = torch.randn(20, 2, dtype=D, generator=torch.Generator().manual_seed(0)) * 2
+    c = torch.cos(q[:, 1])
+    m11 = m1 * c1**2 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * c) + i1 + i2
+    m12 = m2 * (c2**2 + l1 * c2 * c) + i2
+    m22 = torch.full_like(c, m2 * c2**2 + i2)
+    expected = torch.stack([torch.stack([m11, m12], -1), torch.stack([m12, m22], -1)], -2)
+    torch.testing.assert_close(body.mass_matrix(q), expected, rtol=1e-10, atol=1e-10)
+
+
+def test_gravity_torque_closed_form_two_link():
+    body = body64(masses=(3.0, 1.5), com=(0.4, 0.3))
+    q = torch.randn(10, 2, dtype=D, generator=torch.Generator().manual_seed(1))
+    g2 = 9.81 * 1.5 * 0.3 * torch.cos(q.sum(-1))
+    g1 = 9.81 * (3.0 * 0.4 + 1.5 * 1.0) * torch.cos(q[:, 0]) + g2
+    torch.testing.assert_close(body.gravity_torque(q), torch.stack([g1, g2], -1))
+
+
+def test_forward_inverts_inverse_dynamics_three_links():
+    body = tm.ArmDynamics(tm.PlanarArm((0.5, 0.4, 0.3)), masses=(2.0, 1.0, 0.5),
+                          servo=tm.JointServo(3, kp=100.0, kd=10.0, torque_limit=50.0)).to(D)
+    g = torch.Generator().manual_seed(2)
+    q, qd, qdd = (torch.randn(7, 3, dtype=D, generator=g) for _ in range(3))
+    tau = body.inverse_dynamics(q, qd, qdd)
+    torch.testing.assert_close(body.forward_dynamics(q, qd, tau), qdd)
+    # M is the Hessian of the kinetic energy in qd
+    m = body.mass_matrix(q)
+    torch.testing.assert_close(m, m.mT)
+    assert bool((torch.linalg.eigvalsh(m) > 0).all())
+
+
+def test_energy_conserved_without_friction_and_torque():
+    """RK4 on forward_dynamics with tau = 0 and no friction: total energy stays constant."""
+    body = body64(viscous=0.0, coulomb=0.0)
+    q = torch.tensor([[0.3, 1.2], [-1.0, 0.5]], dtype=D)
+    qd = torch.tensor([[1.0, -2.0], [0.0, 3.0]], dtype=D)
+    zero = torch.zeros_like(q)
+    e0 = body.energy(q, qd)
+
+    def f(state):
+        return state[1], body.forward_dynamics(state[0], state[1], zero)
+
+    h = 1e-3
+    for _ in range(1000):  # 1 s of free swinging
+        k1 = f((q, qd))
+        k2 = f((q + h / 2 * k1[0], qd + h / 2 * k1[1]))
+        k3 = f((q + h / 2 * k2[0], qd + h / 2 * k2[1]))
+        k4 = f((q + h * k3[0], qd + h * k3[1]))
+        q = q + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        qd = qd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    assert float((body.energy(q, qd) - e0).abs().max()) < 1e-7 * float(e0.abs().max())
+
+
+def test_power_balance_with_torque_and_friction():
+    """dE/dt = q'^T (tau - f(q')) along forward_dynamics (work-energy theorem)."""
+    body = body64(viscous=(0.7, 0.3), coulomb=(0.4, 0.2))
+    g = torch.Generator().manual_seed(3)
+    q = torch.randn(6, 2, dtype=D, generator=g).requires_grad_(True)
+    qd = torch.randn(6, 2, dtype=D, generator=g).requires_grad_(True)
+    tau = torch.randn(6, 2, dtype=D, generator=g) * 10
+    de_dq, de_dqd = torch.autograd.grad(body.energy(q, qd).sum(), (q, qd))
+    qdd = body.forward_dynamics(q, qd, tau)
+    power = (de_dq * qd + de_dqd * qdd).sum(-1)
+    torch.testing.assert_close(power, (qd * (tau - body.friction(qd))).sum(-1))
+
+
+def test_slow_reference_tracked_closely():
+    """A 4 s minimum-jerk reach (peak hand speed 1.2 m/s): the hand stays within 2 cm of the
+    plan and ends within 1 mm of its goal."""
+    arm = tm.PlanarArm((1.0, 0.8))
+    body = tm.ArmDynamics(arm)
+    s = torch.linspace(0, 1, 201)
+    blend = 10 * s**3 - 15 * s**4 + 6 * s**5
+    q_ref = torch.tensor([0.2, 0.6]) + blend[:, None] * torch.tensor([1.2, 0.8])
+    q, qd = body.simulate(q_ref, 0.02)
+    err = (arm.fk(q) - arm.fk(q_ref)).norm(dim=-1)
+    assert float(err.max()) < 0.02 and float(err[-1]) < 0.001
+    assert q.shape == qd.shape == q_ref.shape
+
+
+def test_fast_reference_lags_and_saturates():
+    arm = tm.PlanarArm((1.0, 0.8))
+    body = tm.ArmDynamics(arm)
+    s = torch.linspace(0, 1, 51)
+    blend = 10 * s**3 - 15 * s**4 + 6 * s**5
+    q_ref = torch.tensor([0.2, 0.6]) + blend[:, None] * torch.tensor([1.5, 1.0])
+    q, qd = body.simulate(q_ref, 0.006)  # 0.3 s
+    assert float((arm.fk(q[-1]) - arm.fk(q_ref[-1])).norm()) > 0.03
+    assert float(qd.abs().max()) <= 12.0 * 1.2  # the set-point speed limit bounds the motion
+
+
+def test_per_trajectory_sample_intervals_match_single_runs():
+    body = tm.ArmDynamics(tm.PlanarArm((1.0, 0.8))).to(D)
+    s = torch.linspace(0, 1, 31, dtype=D)
+    q_ref = torch.stack([s * 0.5, 0.4 + s * 0.6], -1).expand(3, 31, 2)
+    dt = torch.tensor([0.01, 0.02, 0.015], dtype=D)
+    q, _ = body.simulate(q_ref, dt)
+    # one substep count for all: a lone run with the same count agrees
+    m = body.servo.substeps(dt)
+    for i in range(3):
+        servo = body.servo
+        old = servo.control_dt
+        servo.control_dt = float(dt[i]) / m * (1 + 1e-12)
+        qi, _ = body.simulate(q_ref[i], float(dt[i]))
+        servo.control_dt = old
+        torch.testing.assert_close(q[i], qi)
+
+
+def test_gradcheck_simulate_wrt_reference_and_parameters():
+    arm = tm.PlanarArm((1.0, 0.8))
+    body = tm.ArmDynamics(arm, learn=("masses", "friction", "gains", "delay"),
+                          servo={"delay": 0.013}).to(D)
+    s = torch.linspace(0, 1, 6, dtype=D)
+    q_ref = torch.stack([0.1 * s, 0.5 + 0.1 * s], -1).requires_grad_(True)
+    names = ["log_masses", "log_viscous", "servo.log_kp", "servo.log_delay"]
+    values = [body.get_parameter(n).detach().clone().requires_grad_(True) for n in names]
+
+    def g(q_ref, *p):
+        return torch.func.functional_call(body, dict(zip(names, p, strict=True)),
+                                          (q_ref, 0.01))
+
+    assert torch.autograd.gradcheck(g, (q_ref, *values), eps=1e-6, atol=1e-5)
+
+
+def test_parameters_positive_by_construction():
+    body = tm.ArmDynamics(tm.PlanarArm((1.0, 0.8)), learn=("masses", "friction", "delay"),
+                          coulomb=0.0)
+    names = {n for n, _ in body.named_parameters()}
+    assert {"log_masses", "log_viscous", "log_coulomb", "servo.log_delay"} <= names
+    with torch.no_grad():
+        for p in body.parameters():
+            p.fill_(-50.0)
+    assert bool((body.masses > 0).all()) and float(body.servo.delay.detach()) > 0
+
+
+def test_clear_errors():
+    arm = tm.PlanarArm((1.0, 0.8))
+    with pytest.raises(ValueError, match="masses"):
+        tm.ArmDynamics(arm, masses=(-1.0, 2.0))
+    with pytest.raises(ValueError, match="kp.*NaN"):
+        tm.ArmDynamics(arm, servo={"kp": (math.nan, 1.0)})
+    with pytest.raises(ValueError, match="q_ref.*2"):
+        tm.ArmDynamics(arm).simulate(torch.zeros(10, 3), 0.01)
+    with pytest.raises(ValueError, match="dt"):
+        tm.ArmDynamics(arm).simulate(torch.zeros(10, 2), -0.01)
+    with pytest.raises(ValueError, match="dt"):
+        tm.ArmDynamics(arm).simulate(torch.zeros(4, 10, 2), torch.full((3,), 0.01))
+    with pytest.raises(ValueError, match="learn"):
+        tm.ArmDynamics(arm, learn=("mass",))
+    with pytest.raises(ValueError, match="q_ref.*NaN"):
+        tm.ArmDynamics(arm).simulate(torch.full((10, 2), math.nan), 0.01)
+    with pytest.raises(ValueError, match="servo"):
+        tm.ArmDynamics(arm, servo=tm.JointServo(3, kp=1.0, kd=1.0, torque_limit=1.0))
