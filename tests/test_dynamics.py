@@ -170,3 +170,40 @@ def test_clear_errors():
         tm.ArmDynamics(arm).simulate(torch.full((10, 2), math.nan), 0.01)
     with pytest.raises(ValueError, match="servo"):
         tm.ArmDynamics(arm, servo=tm.JointServo(3, kp=1.0, kd=1.0, torque_limit=1.0))
+
+
+# ----------------------------------------------------------------------- the task with a body
+def _episodes(body, n=300):
+    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics(), body=body)
+    balls = task.world.throw(n, generator=torch.Generator().manual_seed(7))
+    return task, task.run(tm.catching_momp(), n, balls=balls)
+
+
+def test_task_without_body_is_kinematic():
+    task, (reward, info) = _episodes(None)
+    assert info.q is info.q_ref
+    expected, _ = tm.catch_reward(info.hand, info.true_point, info.catchable & ~info.unreachable,
+                                  task.reward_sigma, info.catchable)
+    torch.testing.assert_close(reward, expected, rtol=0, atol=0)
+
+
+def test_task_executes_through_the_body():
+    arm = tm.default_arm()
+    body = tm.ArmDynamics(arm)
+    task, (reward, info) = _episodes(body)
+    _, (_, kin) = _episodes(None)
+    torch.testing.assert_close(info.q_ref, kin.q_ref)          # the same plan and reference
+    q, _ = body.simulate(info.q_ref, task.phase_step * info.tau)
+    torch.testing.assert_close(info.q, q)
+    torch.testing.assert_close(info.movement, arm.fk(q))
+    # the skill is real: the executed hand misses the planned one by >= 3 cm at the catch time
+    # on at least a third of the catchable throws (issue #13)
+    c = info.catchable
+    miss = (info.hand - kin.hand).norm(dim=-1)[c]
+    assert float((miss >= 0.03).float().mean()) >= 1 / 3
+    assert info.success_rate() < kin.success_rate()
+
+
+def test_task_rejects_a_body_without_simulate():
+    with pytest.raises(TypeError, match="body"):
+        tm.CatchingTask(tm.default_arm(), tm.BallPhysics(), body=object())

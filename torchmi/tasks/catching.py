@@ -14,10 +14,13 @@ One episode, batched over ``n`` throws:
 4. with ``preselect=True`` every primitive is first rolled out "in the mind" through the arm's
    kinematics; those that collide or leave the reachable set are discarded and the shortest
    remaining one is executed (seed §5.4.2, Fig. 5.15);
-5. the movement is converted to joint space with the arm's IK and checked for collisions;
-6. reward ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the end effector and the
-   ball at the true crossing time; 0 on a collision or an unreachable plan. Arriving late is a
-   miss by construction: at the crossing time a late arm is still on its way.
+5. the movement is converted to joint space with the arm's IK; with a ``body`` (e.g.
+   :class:`torchmi.ArmDynamics`) that joint reference is executed by the body's servo and
+   dynamics, and everything after uses the *executed* joint trajectory; it is checked for
+   collisions;
+6. reward :func:`catch_reward` ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the
+   end effector and the ball at the true crossing time; 0 on a collision or an unreachable plan.
+   Arriving late is a miss by construction: at the crossing time a late arm is still on its way.
 
 Throws whose true flight never crosses the reachable part of the plane (after the observation
 window) are reported in ``info.catchable`` and get reward 0; they are not the policy's failures,
@@ -36,6 +39,7 @@ from torch import Tensor
 from .._validation import check_int, check_positive
 from ..momp import MoMP
 from ..robot import Obstacle, PlanarArm, collides, path_length
+from ..robot.dynamics import check_body
 from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
 
 
@@ -64,7 +68,9 @@ class CatchInfo:
             point; ``v > 0``: goal variation ``v``), None without pre-selection.
         movement: ``(n, T, 2)`` the executed task-space movement at normalised times
             ``s_k = k * phase_step`` (world time ``observe_time + s_k * tau``);
-            ``q``: ``(n, T, n_joints)`` the joint trajectory.
+            ``q``: ``(n, T, n_joints)`` the executed joint trajectory.
+        q_ref: ``(n, T, n_joints)`` the joint reference sent to the body (the same tensor as
+            ``q`` without a body).
     """
 
     balls: BallTrajectories
@@ -86,6 +92,7 @@ class CatchInfo:
     variation: Tensor | None
     movement: Tensor
     q: Tensor
+    q_ref: Tensor
 
     def success_rate(self) -> float:
         """Share of the catchable throws that were caught (NaN if none was catchable)."""
@@ -119,6 +126,10 @@ class CatchingTask:
             5.15); one is used only when no primitive reaches the exact goal freely.
         link_radius: thickness of the links for the collision check.
         elbow: IK branch used to execute the movement.
+        body: what executes the joint reference: anything with ``simulate(q_ref, dt) ->
+            (q, qd)`` (:class:`torchmi.ArmDynamics`), or None: the world's ``body`` if it has
+            one (:class:`torchmi.MujocoWorld`), else pure kinematics (the hand follows the plan
+            exactly, on time).
     """
 
     def __init__(self, arm: PlanarArm, world, obstacles: Obstacle | Sequence[Obstacle] = (),
@@ -128,7 +139,7 @@ class CatchingTask:
                  phase_step: float = 0.02, plan_span: float = 2.0,
                  min_duration: float = 0.1, preselect: bool = False, goal_variations: int = 0,
                  variation_radius: float = 0.03, link_radius: float = 0.0,
-                 elbow: str = "down"):
+                 elbow: str = "down", body=None):
         if not hasattr(world, "throw"):
             raise TypeError(f"world: expected an object with throw(n, generator=), got "
                             f"{type(world).__name__}")
@@ -153,6 +164,9 @@ class CatchingTask:
         self.variation_radius = check_positive(variation_radius, "variation_radius")
         self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
         self.elbow = elbow
+        self.body = getattr(world, "body", None) if body is None else body
+        if self.body is not None:
+            check_body(self.body)
 
     # ----------------------------------------------------------------------- perception
     def predict_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
@@ -247,22 +261,22 @@ class CatchingTask:
             cand = plan.primitives.y.flatten(1, 2)                       # (n, V*K, T, 2)
             movement, shares, chosen, variation = self._preselect(cand, movement, shares, V)
         unreachable = ~pred_ok | ~self.arm.reachable(movement).all(-1)
-        q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
+        q_ref = q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
+        if self.body is not None:
+            q, _ = self.body.simulate(q_ref, self.phase_step * tau)
+            movement = self.arm.fk(q)
         collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
             if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)
         s_catch = ((t_end - t0) / tau).clamp(0, self.plan_span)
         hand = _sample_at(movement, s_catch / self.phase_step)
-        distance = torch.where(catchable, (hand - p_true).norm(dim=-1),
-                               torch.full_like(t_true, float("inf")))
-        reward = torch.exp(-0.5 * (distance / self.reward_sigma).square())
-        reward = torch.where(catchable & ~collided & ~unreachable, reward,
-                             torch.zeros_like(reward))
+        reward, distance = catch_reward(hand, p_true, catchable & ~collided & ~unreachable,
+                                        self.reward_sigma, catchable)
         info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=p_pred,
                          predicted_time=t_pred, true_point=p_true, true_time=t_true, hand=hand,
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
                          shares=shares, chosen=chosen, variation=variation, movement=movement,
-                         q=q)
+                         q=q, q_ref=q_ref)
         return reward, info
 
     def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
@@ -344,6 +358,25 @@ class CatchingTask:
         chosen = torch.where(any_free, best % K, torch.full_like(best, -1))
         variation = torch.where(any_free, best // K, torch.zeros_like(best))
         return movement, shares, chosen, variation
+
+
+def catch_reward(hand: Tensor, ball: Tensor, valid: Tensor, sigma: float,
+                 catchable: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The catching reward, one definition for every learner (PoWER's episodes, gradients).
+
+    ``r = exp(-d^2 / (2 sigma^2))`` with ``d = |hand - ball|`` (hand and ball ``(n, 2)`` at the
+    crossing time), and ``r = 0`` where ``valid`` (``(n,)``: catchable, free, reachable) is
+    False. Differentiable w.r.t. ``hand`` where valid.
+
+    Returns:
+        ``reward (n,)`` and ``distance (n,)`` (``inf`` where ``catchable`` is False; default
+        ``valid``).
+    """
+    catchable = valid if catchable is None else catchable
+    distance = torch.where(catchable, (hand - ball).norm(dim=-1),
+                           torch.full_like(hand[..., 0], float("inf")))
+    reward = torch.exp(-0.5 * (distance / sigma).square())
+    return torch.where(valid, reward, torch.zeros_like(reward)), distance
 
 
 def _sample_at(y: Tensor, index: Tensor) -> Tensor:
