@@ -207,3 +207,62 @@ def test_task_executes_through_the_body():
 def test_task_rejects_a_body_without_simulate():
     with pytest.raises(TypeError, match="body"):
         tm.CatchingTask(tm.default_arm(), tm.BallPhysics(), body=object())
+
+
+# ------------------------------------------------------------------------ the learned self-model
+def test_self_model_fitted_on_20_executions_predicts_held_out_hand_within_a_centimetre():
+    arm = tm.default_arm()
+    task = tm.CatchingTask(arm, tm.BallPhysics(), body=tm.ArmDynamics(arm))
+    momp, g = tm.catching_momp(), torch.Generator().manual_seed(0)
+    _, seen = task.run(momp, 20, generator=g, explore=True)
+    _, held = task.run(momp, 100, generator=g, explore=True)
+    model = tm.nominal_body(arm)
+
+    def hand_error():
+        with torch.no_grad():
+            q, _ = model.simulate(held.q_ref, task.phase_step * held.tau)
+        return (arm.fk(q) - arm.fk(held.q)).norm(dim=-1)[:, :61].median()
+
+    before = float(hand_error())
+    hist = model.fit(seen.q_ref[:, :61], seen.q[:, :61], task.phase_step * seen.tau, n_iter=10)
+    after = float(hand_error())
+    assert after < 0.01 and after < before / 2
+    assert hist.loss[-1] <= hist.loss[0]
+    assert abs(float(model.servo.delay) - 0.01) < 0.006  # latency: truth 10 ms, guess 20 ms
+
+
+def test_mental_training_imagines_through_the_frozen_body_model():
+    arm = tm.default_arm()
+    task = tm.CatchingTask(arm, tm.BallPhysics(), body=tm.ArmDynamics(arm))
+    mt = tm.MentalTraining(task, tm.catching_momp(), eta=10, chi=10, cycles=1, n_eval=20,
+                           body_fit_iter=2)
+    seen = []
+    original = tm.CatchingTask.practice
+
+    def spy(self, *args, **kwargs):
+        seen.append(self.body)
+        return original(self, *args, **kwargs)
+
+    tm.CatchingTask.practice = spy
+    try:
+        rec = mt.run(seed=0).cycles[0]
+    finally:
+        tm.CatchingTask.practice = original
+    assert seen == [task.body, mt.body_model] and mt.body_model is not task.body
+    assert len(mt.executions) == 1 and mt.executions[0][0].shape == (10, 101, 2)
+    assert math.isfinite(rec.body_model_error)
+    assert not any(p.requires_grad for p in mt.body_model.parameters())
+
+
+def test_mental_training_body_model_options():
+    arm = tm.default_arm()
+    task = tm.CatchingTask(arm, tm.BallPhysics(), body=tm.ArmDynamics(arm))
+    wrong = tm.ArmDynamics(arm, masses=(6.0, 3.75), servo={"delay": 0.0})
+    mt = tm.MentalTraining(task, tm.catching_momp(), body_model=wrong, n_eval=5)
+    assert mt.body_model is wrong and math.isnan(mt.capture_body())
+    assert tm.MentalTraining(task, tm.catching_momp(), body_model="truth",
+                             n_eval=5).body_model is task.body
+    kin = tm.CatchingTask(arm, tm.BallPhysics())
+    assert tm.MentalTraining(kin, tm.catching_momp(), n_eval=5).body_model is None
+    with pytest.raises(ValueError, match="body_model"):
+        tm.MentalTraining(task, tm.catching_momp(), body_model="perfect", n_eval=5)

@@ -2,7 +2,7 @@
 
 from .collision import clearance, collides, collision_penalty, path_length
 from .control import JointServo, track
-from .dynamics import ArmDynamics
+from .dynamics import ArmDynamics, nominal_body
 from .obstacles import Box, Circle, Obstacle
 from .planar import PlanarArm
 from .serial import SerialArm
@@ -11,4 +11,5 @@ __all__ = ["Box", "Circle", "Obstacle", "PlanarArm", "SerialArm", "clearance", "
            "collision_penalty", "path_length",
            "ArmDynamics",
            "JointServo",
-           "track"]
+           "track",
+           "nominal_body"]

@@ -16,12 +16,15 @@ friction ``f(q') = b q' + f_c tanh(q' / v_c)`` (viscous and smoothed Coulomb).
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
 
-from .._validation import as_tensor, check_last_dim, check_positive
+from .._validation import as_tensor, check_int, check_last_dim, check_positive
+from ..history import FitHistory
 from ._checks import finite
 from .control import JointServo, _positive, register_positive, track
 from .planar import PlanarArm
@@ -220,6 +223,69 @@ class ArmDynamics(nn.Module):
     forward = simulate
 
 
+    def fit(self, q_ref: Tensor, q: Tensor, dt: float | Tensor, n_iter: int = 20,
+            lr: float = 1.0) -> FitHistory:
+        """Fit the learnable parameters to observed executions (the self-model's capture).
+
+        Minimises the mean squared joint error ``mean |simulate(q_ref, dt) - q|^2`` over the
+        stored executions by L-BFGS (strong Wolfe line search) on the log-parameters. A step
+        that makes the loss non-finite restores the best iterate.
+
+        Args:
+            q_ref: ``(N, T, n)`` joint references that were sent; ``q``: ``(N, T, n)`` what was
+                executed (from the same initial state at rest); ``dt`` as in :meth:`simulate`.
+            n_iter: L-BFGS iterations; lr: its step size.
+
+        Returns:
+            a :class:`FitHistory` with ``loss`` (mean squared joint error, rad^2) and ``rmse``
+            (its root) per function evaluation; also kept as ``self.history``.
+        """
+        check_int(n_iter, "n_iter", minimum=0)
+        q_ref, q = as_tensor(q_ref, "q_ref"), as_tensor(q, "q")
+        if q.shape != q_ref.shape:
+            raise ValueError(f"q: expected the shape of q_ref {tuple(q_ref.shape)}, "
+                             f"got {tuple(q.shape)}")
+        params = [p for p in self.parameters() if p.requires_grad]
+        hist = FitHistory(method="lbfgs")
+        self.history = hist
+        if not params or n_iter == 0:
+            return hist
+        start = time.perf_counter()
+        best = {"loss": math.inf, "state": [p.detach().clone() for p in params]}
+
+        def closure():
+            opt.zero_grad()
+            with torch.enable_grad():
+                loss = (self.simulate(q_ref, dt, q0=q[..., 0, :])[0] - q).square().mean()
+                if torch.isfinite(loss):
+                    loss.backward()
+            value = float(loss.detach())
+            hist.record(loss=value, rmse=math.sqrt(value) if value >= 0 else math.nan,
+                        seconds=time.perf_counter() - start)
+            if value < best["loss"]:
+                best["loss"], best["state"] = value, [p.detach().clone() for p in params]
+            return loss
+
+        opt = torch.optim.LBFGS(params, lr=lr, max_iter=n_iter, history_size=20,
+                                line_search_fn="strong_wolfe")
+        opt.step(closure)
+        with torch.no_grad():  # the best iterate (L-BFGS may end on a worse trial point)
+            for p, v in zip(params, best["state"], strict=True):
+                p.copy_(v)
+        return hist
+
+
+def nominal_body(arm: PlanarArm, learn: Sequence[str] = ("masses", "inertias", "friction",
+                                                         "delay"), **kwargs) -> ArmDynamics:
+    """The robot's first guess of its own body, before any execution was observed: 2 kg
+    links, uniform-rod inertias, light friction, 20 ms latency; the servo's gains and limits
+    are the robot's own settings (:class:`JointServo` defaults). ``learn`` names what
+    :meth:`ArmDynamics.fit` may change; ``kwargs`` override the guesses."""
+    guess = {"masses": (2.0, 2.0), "viscous": 0.3, "coulomb": 0.1,
+             "servo": {"delay": 0.02}} | kwargs
+    return ArmDynamics(arm, learn=learn, **guess)
+
+
 def _upper_sum(x: Tensor) -> Tensor:
     """``S^T x``: ``y_i = sum_{j >= i} x_j``."""
     return x.flip(-1).cumsum(-1).flip(-1)
@@ -246,4 +312,4 @@ def check_body(body) -> None:
                         f"{type(body).__name__}")
 
 
-__all__ = ["ArmDynamics", "check_body"]
+__all__ = ["ArmDynamics", "check_body", "nominal_body"]

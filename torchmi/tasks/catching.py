@@ -290,7 +290,9 @@ class CatchingTask:
         Returns:
             one dict per batch: ``trials`` (run), ``catchable``, ``reward`` (mean over the
             catchable ones), ``success`` (their success rate), ``rewards`` (the catchable trials'
-            rewards, a tensor) and ``balls`` (the batch's throws).
+            rewards, a tensor), ``balls`` (the batch's throws) and the executions: ``q_ref``
+            and ``q`` ``(n, T, n_joints)`` (joint reference and executed joints) and ``dt``
+            ``(n,)`` (their sample intervals).
         """
         check_int(n_trials, "n_trials")
         check_int(batch_size, "batch_size")
@@ -306,7 +308,8 @@ class CatchingTask:
             stats.append({"trials": n, "catchable": int(c.sum()),
                           "reward": float(reward[c].mean()) if bool(c.any()) else float("nan"),
                           "success": info.success_rate(), "rewards": reward[c],
-                          "balls": info.balls})
+                          "balls": info.balls, "q_ref": info.q_ref, "q": info.q,
+                          "dt": self.phase_step * info.tau})
         return stats
 
     def _into_reach(self, y: Tensor) -> Tensor:

@@ -9,6 +9,12 @@ One cycle::
             └── validate ◄── chi imagined throws (the same task, world = tm.Imagination; only
                               the MoMP learns, the world model is frozen and checked unchanged)
 
+With a body (``task.body``, e.g. :class:`torchmi.ArmDynamics` or the MuJoCo arm), every
+physical trial also stores its (joint reference, executed joints) pair; capture then fits the
+robot's model of its own body (``body_model``, by default :func:`torchmi.nominal_body` with
+learnable masses, inertias, friction and latency) to them, and imagined trials execute through
+that self-model, frozen and checked unchanged like the world model.
+
 Physical and imagined trials update the MoMP with PoWER in the same way; an imagined trial's
 return is weighted by ``imagined_reward_weight``. Validation compares the mean reward of the
 previous cycle's imagined trials with this cycle's physical trials (which show what the mental
@@ -32,6 +38,8 @@ import torch
 
 from .._validation import check_int, check_positive
 from ..momp import MoMP
+from ..robot import ArmDynamics
+from ..robot.dynamics import check_body, nominal_body
 from ..tasks import CatchingTask
 from ..world import BallTrajectories, Imagination, WorldModel
 
@@ -52,6 +60,7 @@ class CycleRecord:
     eval_success: float
     gap: float
     diverged: bool
+    body_model_error: float = float("nan")
 
 
 @dataclass
@@ -132,6 +141,16 @@ class MentalTraining:
             imagines noise-free observations; None estimates the real capture noise from the world
             model's fit residual (``rmse / sqrt(3)``). Measured: noise-free imagination learns
             faster (``torchmi experiment ratio --imagined-noise estimate``).
+        body_model: the body imagined trials execute through, when the physical task has a body:
+            ``"learned"`` (default: a fresh :func:`torchmi.nominal_body`, fitted at every
+            capture), ``"truth"`` (the physical body itself: a perfect self-model), an
+            :class:`torchmi.ArmDynamics` (fitted at capture if it has learnable parameters,
+            else used as it is, e.g. a mis-specified model), or None (imagine kinematically).
+            Ignored without a physical body (imagination is then kinematic, like the task).
+        body_fit_iter: L-BFGS iterations of each body-model fit.
+        body_fit_trials: the body model is fitted to the most recent this many executions.
+        body_fit_samples: ... over their first this many samples (the catch happens near
+            normalised time 1, sample ``1 / phase_step``; later samples only settle).
     """
 
     def __init__(self, task: CatchingTask, momp: MoMP,
@@ -140,7 +159,9 @@ class MentalTraining:
                  batch_size: int = 10, n_eval: int = 300, eval_seed: int = 12345,
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
-                 imagined_noise: float | None = 0.0):
+                 imagined_noise: float | None = 0.0, body_model: ArmDynamics | str | None
+                 = "learned", body_fit_iter: int = 10, body_fit_trials: int = 20,
+                 body_fit_samples: int = 61):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
         if not isinstance(momp, MoMP):
@@ -168,11 +189,30 @@ class MentalTraining:
         self.widen = check_positive(widen, "widen", allow_zero=True)
         self.imagined_noise = None if imagined_noise is None else check_positive(
             imagined_noise, "imagined_noise", allow_zero=True)
+        self.body_fit_iter = check_int(body_fit_iter, "body_fit_iter", minimum=0)
+        self.body_fit_trials = check_int(body_fit_trials, "body_fit_trials")
+        self.body_fit_samples = check_int(body_fit_samples, "body_fit_samples", minimum=2)
+        self.body_model = self._body_model(body_model)
         ref = momp.stimuli
         g = torch.Generator(device=ref.device).manual_seed(self.eval_seed)
         self.eval_balls = task.world.throw(self.n_eval, generator=g)
         self.flights: list[BallTrajectories] = []
+        # (joint reference, executed joints, sample intervals) of every physical trial
+        self.executions: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
         self.reset()
+
+    def _body_model(self, body_model):
+        if self.task.body is None or body_model is None:
+            return None
+        if body_model == "learned":
+            return nominal_body(self.task.arm).to(self.momp.stimuli)
+        if body_model == "truth":
+            return self.task.body
+        if isinstance(body_model, str):
+            raise ValueError(f"body_model: expected 'learned', 'truth', an ArmDynamics or None, "
+                             f"got {body_model!r}")
+        check_body(body_model)
+        return body_model
 
     # ------------------------------------------------------------------------ phases
     def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
@@ -186,6 +226,8 @@ class MentalTraining:
         batches = task.practice(self.momp, n, self.batch_size, generator, weight)
         if store:
             self.flights.extend(b["balls"] for b in batches)
+            if task.body is not None:
+                self.executions.extend((b["q_ref"], b["q"], b["dt"]) for b in batches)
         rewards = [b["rewards"] for b in batches if b["catchable"]]
         if not rewards:
             return float("nan"), float("nan")
@@ -216,6 +258,28 @@ class MentalTraining:
         mind = Imagination(wm, flights, widen=self.widen, duration=duration, dt=dt,
                            noise_std=noise)
         return mind, float(rmse)
+
+    def capture_body(self) -> float:
+        """Fit the learnable body model to the most recent ``body_fit_trials`` executions.
+
+        Returns:
+            the fitted model's RMSE over them (executed joints, rad; NaN when nothing is
+            fitted: no body, a fixed body model, or no execution yet).
+        """
+        body = self.body_model
+        if body is None or not self.executions or not isinstance(body, torch.nn.Module):
+            return float("nan")
+        params = [p for p in body.parameters()]
+        if not params or body is self.task.body:
+            return float("nan")
+        for p in params:
+            p.requires_grad_(True)
+        q_ref = torch.cat([e[0] for e in self.executions])[-self.body_fit_trials:]
+        q = torch.cat([e[1] for e in self.executions])[-self.body_fit_trials:]
+        dt = torch.cat([e[2] for e in self.executions])[-self.body_fit_trials:]
+        T = self.body_fit_samples
+        body.fit(q_ref[:, :T], q[:, :T], dt, n_iter=self.body_fit_iter)
+        return body.history.final("rmse") if body.history.n_iter else float("nan")
 
     def evaluate(self) -> float:
         """Catch success on the fixed held-out physical throws (no exploration, no learning)."""
@@ -256,12 +320,13 @@ class MentalTraining:
             if self.adapt_ratio:
                 self.current_chi //= 2
         chi = self.current_chi
-        r_imag, wm_err = float("nan"), float("nan")
+        r_imag, wm_err, body_err = float("nan"), float("nan"), float("nan")
         if chi > 0:
             if not self.flights and self.imagined_world is None:
                 raise ValueError("eta: imagined practice needs physical flights to capture; "
                                  "got eta=0 and no imagined_world")
             mind, wm_err = self.capture(generator)
+            body_err = self.capture_body()
             r_imag, self.last_imagined_se = self._imagine(mind, chi, generator)
             self.imagined_throws += chi
             self.last_imagined = r_imag
@@ -269,7 +334,7 @@ class MentalTraining:
             cycle=cycle, physical_throws=self.physical_throws,
             imagined_throws=self.imagined_throws, chi=chi, world_model_error=wm_err,
             physical_reward=r_phys, imagined_reward=r_imag, eval_success=self.evaluate(),
-            gap=gap, diverged=diverged)
+            gap=gap, diverged=diverged, body_model_error=body_err)
         self.cycle += 1
         log.info("cycle %d: %s", cycle, record)
         return record
@@ -291,21 +356,26 @@ class MentalTraining:
         return MentalHistory([self.step_cycle(generator) for _ in range(self.cycles)])
 
     def _imagine(self, mind, chi: int, generator: torch.Generator) -> tuple[float, float]:
-        """``chi`` imagined trials with the world model frozen (checked bit-identical).
+        """``chi`` imagined trials with the world model and the body model frozen (checked
+        bit-identical): the balls come from ``mind``, the arm executes through the body model.
 
         Returns the imagined trials' mean reward and its standard error."""
-        wm = mind.world_model if isinstance(mind, Imagination) else None
-        before = None
-        if wm is not None:
-            for p in wm.parameters():
-                p.requires_grad_(False)
-            before = _state_fingerprint(mind)
+        frozen = {"world model": mind if isinstance(mind, Imagination) else None,
+                  "body model": self.body_model
+                  if isinstance(self.body_model, torch.nn.Module) else None}
+        before = {}
+        for name, module in frozen.items():
+            if module is not None:
+                for p in module.parameters():
+                    p.requires_grad_(False)
+                before[name] = _state_fingerprint(module)
         task = copy.copy(self.task)
         task.world = mind
+        task.body = self.body_model
         reward = self._practice(task, chi, generator, self.imagined_reward_weight, store=False)
-        if before is not None:
-            after = mind.state_dict()
-            changed = [k for k, v in before.items() if not torch.equal(v, after[k])]
+        for name, state in before.items():
+            after = frozen[name].state_dict()
+            changed = [k for k, v in state.items() if not torch.equal(v, after[k])]
             if changed:
-                raise RuntimeError(f"mental training changed the world model: {changed}")
+                raise RuntimeError(f"mental training changed the {name}: {changed}")
         return reward
