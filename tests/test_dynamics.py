@@ -227,7 +227,7 @@ def test_self_model_fitted_on_20_executions_predicts_held_out_hand_within_a_cent
     hist = model.fit(seen.q_ref[:, :61], seen.q[:, :61], task.phase_step * seen.tau, n_iter=10)
     after = float(hand_error())
     assert after < 0.01 and after < before / 2
-    assert hist.loss[-1] <= hist.loss[0]
+    assert hist.loss[-1] == min(hist.loss) < hist.loss[0]
     assert abs(float(model.servo.delay) - 0.01) < 0.006  # latency: truth 10 ms, guess 20 ms
 
 

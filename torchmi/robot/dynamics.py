@@ -238,7 +238,8 @@ class ArmDynamics(nn.Module):
 
         Returns:
             a :class:`FitHistory` with ``loss`` (mean squared joint error, rad^2) and ``rmse``
-            (its root) per function evaluation; also kept as ``self.history``.
+            (its root) per function evaluation, the last entry being the best iterate, which
+            the module keeps; also kept as ``self.history``.
         """
         check_int(n_iter, "n_iter", minimum=0)
         q_ref, q = as_tensor(q_ref, "q_ref"), as_tensor(q, "q")
@@ -272,6 +273,8 @@ class ArmDynamics(nn.Module):
         with torch.no_grad():  # the best iterate (L-BFGS may end on a worse trial point)
             for p, v in zip(params, best["state"], strict=True):
                 p.copy_(v)
+        hist.record(loss=best["loss"], rmse=math.sqrt(best["loss"]),
+                    seconds=time.perf_counter() - start)
         return hist
 
 
