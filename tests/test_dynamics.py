@@ -266,3 +266,17 @@ def test_mental_training_body_model_options():
     assert tm.MentalTraining(kin, tm.catching_momp(), n_eval=5).body_model is None
     with pytest.raises(ValueError, match="body_model"):
         tm.MentalTraining(task, tm.catching_momp(), body_model="perfect", n_eval=5)
+
+
+# ----------------------------------------------------------------------------- experiment settings
+def test_catching_settings_and_the_wrong_body():
+    from torchmi.training.experiments import catching_setting, wrong_body
+
+    assert isinstance(catching_setting("torch", True).body, tm.ArmDynamics)
+    assert catching_setting("torch", False).body is None
+    with pytest.raises(ValueError, match="world"):
+        catching_setting("bullet", True)
+    arm = tm.default_arm()
+    wrong, truth = wrong_body(arm), tm.ArmDynamics(arm)
+    torch.testing.assert_close(wrong.masses, 1.5 * truth.masses)
+    assert float(wrong.servo.delay) == 0.0 and not list(wrong.parameters())

@@ -220,9 +220,12 @@ def mental_config(tmp_path: Path, name: str, cycles: int, **overrides) -> Path:
 
 def plain_mental_training(cycles: int) -> tm.MentalTraining:
     """The same run as mental_config, built by hand without Lightning."""
+    from torchmi.training.experiments import catching_setting
+
     wm = tm.WorldModel(kind="graybox", seed=0)
-    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
-    return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles, **MENTAL)
+    task = catching_setting("torch", body=True)             # catch_mental: the arm has a body
+    return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles,
+                             **MENTAL)
 
 
 def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
@@ -246,6 +249,8 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
     assert torch.equal(momp.gate(x), cli.model.model.gate(x))
     raw = torch.load(ckpt_dir / "last.ckpt", weights_only=True)
     assert any(k.startswith("world_model.") for k in raw["state_dict"])
+    assert any(k.startswith("body_model.") for k in raw["state_dict"])   # the fitted self-model
+    assert raw["torchmi_mental"]["executions"][0].shape == (10, 101, 2)
     assert raw["hyper_parameters"]["chi"] == 10
     # validate from the checkpoint: the restored MoMP on the same held-out throws
     val = TorchmiCLI(["validate", "--config", str(config), "--ckpt_path",

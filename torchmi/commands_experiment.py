@@ -4,7 +4,14 @@
   PoWER trials, with imagined pre-selection off and on, in the open and in the obstacle scene.
 * ``torchmi experiment ratio``: held-out catch success against physical throws for imagined
   shares 0-95% (writes ``ratio.csv``; ``torchmi plot ratio --csv ratio.csv`` draws it).
-* ``torchmi experiment misspecified``: heavy imagery in a wrong world model, validation off/on.
+* ``torchmi experiment body``: what the arm's dynamics change (lag of fast catches, slow
+  tracking), the learned self-model (prediction, parameter recovery), torch vs MuJoCo.
+* ``torchmi experiment misspecified``: heavy imagery in a wrong world (or body) model,
+  validation off/on.
+
+Every experiment runs with the arm's body (``tm.ArmDynamics``) in torchmi's world by default;
+``--world mujoco`` runs it in MuJoCo (ball and arm), ``--kinematic`` in the seed's setting (pure
+kinematics, torchmi's world).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ def _noise(text: str) -> float | None:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("which", choices=("catching", "ratio", "misspecified"))
+    p.add_argument("which", choices=("catching", "ratio", "misspecified", "body"))
     p.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
     p.add_argument("--n-eval", type=int, default=None, help="held-out physical throws")
     p.add_argument("--shares", type=float, nargs="+", default=[0.0, 0.5, 0.75, 0.9, 0.95],
@@ -43,13 +50,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=int, default=10, help="physical throws per cycle")
     p.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--world", choices=("torch", "mujoco"), default="torch",
+                   help="physical world: torchmi's simulator or MuJoCo (the mujoco extra)")
+    p.add_argument("--kinematic", action="store_true",
+                   help="the seed's setting: no body, the hand follows the plan exactly")
     p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
     return p
 
 
-@subcommand("experiment", "measured results: catching | ratio | misspecified")
+@subcommand("experiment", "measured results: catching | ratio | misspecified | body")
 def experiment(argv: list[str]) -> int:
     """Run one experiment, print its table and write its CSV under ``--out``."""
     from .training import experiments as ex
@@ -57,9 +68,14 @@ def experiment(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     seeds = tuple(range(args.seeds))
+    if args.kinematic and args.world == "mujoco":
+        raise SystemExit("torchmi experiment: --kinematic needs --world torch (MuJoCo's arm "
+                         "always has a body)")
+    setting = {"world": args.world, "body": not args.kinematic}
     start = time.perf_counter()
     if args.which == "catching":
-        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds)
+        rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds,
+                                 **setting)
         print("| scene | pre-selection | goal variations | policy | catch success |\n"
               "|---|---|---|---|---|")
         for r in rows:
@@ -68,11 +84,19 @@ def experiment(argv: list[str]) -> int:
                   f"{r['success']:.3f} ± {r['std']:.3f} |")
         ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "goal_variations",
                                                        "policy", "success", "std"))
+    elif args.which == "body":
+        import json
+
+        result = ex.body_experiment(n=1000 if args.n_eval is None else args.n_eval)
+        text = json.dumps(result, indent=1)
+        print(text)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "body.json").write_text(text)
     elif args.which == "ratio":
         noise = args.imagined_noise
         rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
                                    seeds=seeds, n_eval=300 if args.n_eval is None else args.n_eval,
-                                   imagined_noise=noise, progress=print)
+                                   imagined_noise=noise, progress=print, **setting)
         summary = ex.summarise(rows)
         print(ex.format_table(summary))
         base = [s for s in summary if s["imagery_share"] == 0.0]
@@ -88,7 +112,7 @@ def experiment(argv: list[str]) -> int:
     else:
         n_eval = 300 if args.n_eval is None else args.n_eval
         rows = ex.misspecified_experiment(seeds=seeds, n_eval=n_eval,
-                                          max_budget=args.max_budget, eta=args.eta)
+                                          max_budget=args.max_budget, eta=args.eta, **setting)
         print("| world model | validation adapts ratio | seed | success | divergence "
               "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")
         for r in rows:

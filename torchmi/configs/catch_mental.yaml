@@ -1,10 +1,12 @@
-# The main job (`torchmi catch`): a planar 2-link arm learns to catch thrown balls with a mixture
-# of 9 movement primitives (tm.catching_momp) by mental training (seed §4.2): per cycle 10
-# physical throws, capture (a gray-box world model and the throw distribution fitted to every
-# flight so far), then 30 imagined throws in the learned world model; 4 cycles, one per epoch.
+# The main job (`torchmi catch`): a planar 2-link arm with a body (tm.ArmDynamics: masses,
+# friction, a torque- and speed-limited servo with 10 ms latency) learns to catch thrown balls
+# with a mixture of 9 movement primitives (tm.catching_momp) by mental training (seed §4.2): per
+# cycle 10 physical throws, capture (a gray-box world model and the throw distribution fitted to
+# every flight so far, and a self-model of the body fitted to every executed movement), then 30
+# imagined throws in the learned world model, executed by the self-model; 4 cycles, one per epoch.
 # train/eval_success: catch success on 300 fixed held-out physical throws after each cycle.
 # Made the shipped checkpoint torchmi/checkpoints/catch_mental.ckpt (tm.load("catch_mental")).
-# Run: torchmi catch   (or torchmi fit --config configs/catch_mental.yaml; ~15 s on a CPU)
+# Run: torchmi catch   (or torchmi fit --config configs/catch_mental.yaml; ~30 s on a CPU)
 name: catch_mental
 seed_everything: 0
 trainer:
@@ -26,3 +28,7 @@ model:
     obstacles: false
     preselect: false
     seed: 0
+    world: torch
+    body: true
+    body_model: learned
+    body_fit_iter: 5

@@ -1,5 +1,6 @@
 # Catching with physical practice only (chi = 0): the baseline of catch_mental.yaml, the same
-# arm, primitives, 10 physical throws per cycle and held-out evaluation, no imagined throws.
+# arm and body, primitives, 10 physical throws per cycle and held-out evaluation, no imagined
+# throws.
 # Run: torchmi fit --config configs/catch_physical.yaml   (a few seconds on a CPU)
 name: catch_physical
 seed_everything: 0
@@ -22,3 +23,5 @@ model:
     obstacles: false
     preselect: false
     seed: 0
+    world: torch
+    body: true

@@ -4,7 +4,13 @@
 catch success on held-out physical throws after every cycle, so one run per (share, seed) gives
 the whole curve of success against the number of physical throws. ``misspecified_experiment``
 shows the failure mode the seed names as future work: a wrong world model (no drag, gravity 10%
-off) makes heavy imagery hurt, and the validation step notices.
+off) makes heavy imagery hurt, and the validation step notices; with a body, a wrong body model
+(masses 50 % off, no latency) too.
+
+Every experiment runs in a *setting* (:func:`catching_setting`): the physical world
+(``"torch"``: :class:`BallPhysics`; ``"mujoco"``: :class:`torchmi.MujocoWorld`) and whether the
+arm has a body (``body=True``: :class:`torchmi.ArmDynamics` executes the joint reference;
+``False``: the seed's pure kinematics; MuJoCo always has a body).
 """
 
 from __future__ import annotations
@@ -16,9 +22,39 @@ from pathlib import Path
 
 import torch
 
+from ..robot import ArmDynamics
 from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
 from ..world import BallPhysics, WorldModel
 from .mental import MentalTraining
+
+
+def catching_setting(world: str = "torch", body: bool = True, physics: dict | None = None,
+                     obstacles: bool = False, **task_kwargs) -> CatchingTask:
+    """The catching task in a physical world: ``world`` ``"torch"`` (:class:`BallPhysics` with
+    ``physics`` kwargs) or ``"mujoco"`` (:class:`torchmi.MujocoWorld`, ball and arm in
+    MuJoCo); ``body``: execute through :class:`torchmi.ArmDynamics` (its defaults) rather than
+    pure kinematics (MuJoCo's arm is always a body). ``task_kwargs`` go to
+    :class:`CatchingTask`."""
+    arm = default_arm()
+    scene = obstacle_scene() if obstacles else ()
+    if world == "mujoco":
+        from ..engines import MujocoWorld
+
+        return CatchingTask(arm, MujocoWorld(arm, **(physics or {})), obstacles=scene,
+                            **task_kwargs)
+    if world != "torch":
+        raise ValueError(f"world: expected 'torch' or 'mujoco', got {world!r}")
+    return CatchingTask(arm, BallPhysics(**(physics or {})), obstacles=scene,
+                        body=ArmDynamics(arm) if body else None, **task_kwargs)
+
+
+def wrong_body(arm, scale: float = 1.5) -> ArmDynamics:
+    """A mis-specified, fixed body model: link masses (and inertias) ``scale`` times the true
+    ones and no latency; it is not fitted (no learnable parameters)."""
+    truth = ArmDynamics(arm)
+    return ArmDynamics(arm, masses=(truth.masses * scale).tolist(),
+                       inertias=(truth.inertias * scale).tolist(),
+                       servo={"delay": 0.0})
 
 RATIO_COLUMNS = ("imagery_share", "physical_budget", "seed", "success", "imagined_throws",
                  "diverged")
@@ -35,15 +71,17 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
                      max_budget: int = 40, eta: int = 10, seeds: Sequence[int] = (0, 1, 2),
                      world_model: str = "graybox", obstacles: bool = False,
                      n_eval: int = 300, fit_iter: int = 30, imagined_reward_weight: float = 1.0,
-                     imagined_noise: float | None = 0.0,
+                     imagined_noise: float | None = 0.0, world: str = "torch",
+                     body: bool = True,
                      progress: Callable[[str], None] | None = None) -> list[dict]:
     """Catch success on held-out physical throws against physical throws, per imagery share.
 
     For every share ``s`` and seed, one :class:`MentalTraining` run of ``max_budget // eta``
     cycles with ``eta`` physical and ``chi = eta s / (1 - s)`` imagined throws per cycle; the
     held-out success after cycle ``c`` is the point at ``physical_budget = eta (c + 1)``. The
-    world model is learned from the physical flights (``world_model`` kind); the physical world
-    is :class:`BallPhysics` with its defaults (drag, capture noise).
+    world model is learned from the physical flights (``world_model`` kind), the body model
+    from the executions; the physical world is the setting ``world``/``body``
+    (:func:`catching_setting`, defaults: drag, capture noise, default dynamics).
 
     Returns:
         rows with the keys of :data:`RATIO_COLUMNS`.
@@ -54,7 +92,7 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
             mt = _mental_run(share, max_budget, eta,
                              lambda seed: WorldModel(kind=world_model, seed=seed),
                              obstacles, n_eval, fit_iter, imagined_reward_weight, seed,
-                             imagined_noise=imagined_noise)
+                             imagined_noise=imagined_noise, world=world, body=body)
             hist = mt.run(seed=seed)
             for rec in hist.cycles:
                 rows.append({"imagery_share": share, "physical_budget": rec.physical_throws,
@@ -68,15 +106,17 @@ def ratio_experiment(shares: Sequence[float] = (0.0, 0.5, 0.75, 0.9, 0.95),
 
 def _mental_run(share, max_budget, eta, make_world_model, obstacles, n_eval, fit_iter,
                 imagined_reward_weight, seed, adapt_ratio=True,
-                imagined_noise: float | None = 0.0) -> MentalTraining:
-    task = CatchingTask(default_arm(), BallPhysics(),
-                        obstacles=obstacle_scene() if obstacles else ())
+                imagined_noise: float | None = 0.0, world: str = "torch", body: bool = True,
+                body_model="learned") -> MentalTraining:
+    task = catching_setting(world, body, obstacles=obstacles)
     wm = make_world_model(seed)
+    if callable(body_model):
+        body_model = body_model(task.arm)
     return MentalTraining(task, catching_momp(), world_model=wm, eta=eta,
                           chi=chi_for_share(eta, share), cycles=max(1, max_budget // eta),
                           imagined_reward_weight=imagined_reward_weight, n_eval=n_eval,
                           fit_iter=fit_iter, adapt_ratio=adapt_ratio,
-                          imagined_noise=imagined_noise)
+                          imagined_noise=imagined_noise, body_model=body_model)
 
 
 def summarise(rows: Sequence[dict]) -> list[dict]:
@@ -127,28 +167,38 @@ def write_csv(rows: Sequence[dict], path: str | Path, columns: Sequence[str] = R
 
 
 def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int = 10,
-                            seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300) -> list[dict]:
-    """Heavy imagery in a wrong world model: learned vs mis-specified, validation on and off.
+                            seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300,
+                            world: str = "torch", body: bool = True) -> list[dict]:
+    """Heavy imagery in a wrong world or body model: learned vs mis-specified, validation on/off.
 
-    Two mis-specified models, fixed ballistic physics in which nothing can learn: no drag and
-    gravity 10% too strong (``WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0)``: the
-    parabola then predicts imagined balls perfectly, so imagery teaches nothing about the real
-    drag), and three times the real drag (``drag=0.06``: imagery teaches a wrong correction).
+    Two mis-specified world models, fixed ballistic physics in which nothing can learn: no drag
+    and gravity 10% too strong (``WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0)``:
+    the parabola then predicts imagined balls perfectly, so imagery teaches nothing about the
+    real drag), and three times the real drag (``drag=0.06``: imagery teaches a wrong
+    correction). With a body, also a mis-specified body model (:func:`wrong_body`: masses 50 %
+    too heavy, no latency; the world model learned) and, for reference, the body without
+    imagery of its lag (the learned world model, imagined arm = the true body).
 
     Returns:
         one row per (model, adapt_ratio, seed): final held-out success, the cycles whose
         validation detected a divergence, and the imagined throws actually practised.
     """
     rows = []
-    for label, make in (("learned graybox", lambda seed: WorldModel(kind="graybox", seed=seed)),
-                        ("wrong: g +10%, no drag",
-                         lambda seed: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0)),
-                        ("wrong: drag x3",
-                         lambda seed: WorldModel(kind="ballistic", gravity=9.81, drag=0.06))):
+    learned = lambda seed: WorldModel(kind="graybox", seed=seed)  # noqa: E731
+    models = [("learned graybox", learned, "learned"),
+              ("wrong: g +10%, no drag",
+               lambda seed: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0),
+               "learned"),
+              ("wrong: drag x3",
+               lambda seed: WorldModel(kind="ballistic", gravity=9.81, drag=0.06), "learned")]
+    if body or world == "mujoco":
+        models.append(("wrong body: masses +50%, no delay", learned, wrong_body))
+    for label, make, body_model in models:
         for adapt in (False, True):
             for seed in seeds:
                 mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,
-                                 adapt_ratio=adapt)
+                                 adapt_ratio=adapt, world=world, body=body,
+                                 body_model=body_model)
                 hist = mt.run(seed=seed)
                 rows.append({"model": label, "adapt_ratio": adapt, "seed": seed,
                              "success": hist.final_success,
@@ -158,26 +208,28 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
 
 
 def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int] = (0, 1, 2),
-                   eval_seed: int = 2024) -> list[dict]:
+                   eval_seed: int = 2024, world: str = "torch", body: bool = True) -> list[dict]:
     """Catch success on ``n_eval`` held-out simulated throws (issue: MoMP and catching).
 
     For the open workspace and the obstacle scene, with imagined pre-selection off and on (and,
     in the obstacle scene, pre-selection with 8 goal variations 3 cm around the catch point): an
     untrained :func:`catching_momp`, and the same MoMP after ``n_trials`` physical PoWER trials
-    (mean over ``seeds``). Success: reward above the task's threshold 0.5, i.e. the hand within
+    (mean over ``seeds``), in the setting ``world``/``body`` (:func:`catching_setting`).
+    Success: reward above the task's threshold 0.5, i.e. the hand within
     ``1.18 * reward_sigma`` = 5.9 cm of the ball at the crossing time.
 
     Returns:
         rows ``{"scene", "preselect", "goal_variations", "policy", "success", "std"}``.
     """
-    world = BallPhysics()
-    held_out = world.throw(n_eval, generator=torch.Generator().manual_seed(eval_seed))
+    base = catching_setting(world, body)
+    held_out = base.world.throw(n_eval, generator=torch.Generator().manual_seed(eval_seed))
     rows = []
     settings = [("open", False, 0), ("open", True, 0), ("obstacle", False, 0),
                 ("obstacle", True, 0), ("obstacle", True, 8)]
     for scene, pre, variations in settings:
-        task = CatchingTask(default_arm(), world, preselect=pre, goal_variations=variations,
-                            obstacles=obstacle_scene() if scene == "obstacle" else ())
+        task = CatchingTask(base.arm, base.world, preselect=pre, goal_variations=variations,
+                            obstacles=obstacle_scene() if scene == "obstacle" else (),
+                            body=base.body)
         untrained = task.run(catching_momp(), n_eval, balls=held_out)[1].success_rate()
         rows.append({"scene": scene, "preselect": pre, "goal_variations": variations,
                      "policy": "untrained", "success": untrained, "std": 0.0})
@@ -192,3 +244,93 @@ def catching_table(n_eval: int = 1000, n_trials: int = 100, seeds: Sequence[int]
                      "policy": f"after {n_trials} physical trials", "success": mean,
                      "std": std})
     return rows
+
+
+def _quantiles(x: torch.Tensor, levels=(0.1, 0.25, 0.5, 0.75, 0.9)) -> dict[str, float]:
+    values = x.quantile(torch.tensor(levels, dtype=x.dtype)).tolist()
+    return {f"q{round(100 * q)}": v for q, v in zip(levels, values, strict=True)}
+
+
+def body_experiment(n: int = 1000, n_fit: int = 20, fit_iter: int = 20, eval_seed: int = 2024,
+                    seed: int = 0) -> dict:
+    """What the body changes, and how well the robot learns it (issue #13), in numbers.
+
+    * ``lag``: the untrained :func:`catching_momp` on ``n`` default throws: distance (m) at the
+      catch time between the hand executed by the default :class:`~torchmi.ArmDynamics` and the
+      planned hand (quantiles, share >= 3 cm), and catch success kinematic vs with the body;
+    * ``slow``: the same joint references three times slower: executed vs planned hand at the
+      end of the movement (normalised time 1);
+    * ``self_model``: :func:`~torchmi.nominal_body` fitted (``fit_iter`` L-BFGS iterations) to
+      ``n_fit`` explored executions, then the executed hand on 200 held-out explored executions
+      predicted before/after (median over every sample up to normalised time 1.2, and at the
+      catch time), and its parameters against the truth (the identifiable inertia combinations
+      ``D11, D12, D22`` of the mass matrix, friction, latency);
+    * ``mujoco`` (when the extra is installed): torch dynamics vs MuJoCo on the ``n`` task
+      references, hand distance over the whole movement (quantiles of the per-movement max).
+    """
+    from ..robot.dynamics import nominal_body
+    from ..tasks.catching import _sample_at
+
+    arm = default_arm()
+    truth = ArmDynamics(arm)
+    kin = CatchingTask(arm, BallPhysics())
+    task = CatchingTask(arm, kin.world, body=truth)
+    balls = kin.world.throw(n, generator=torch.Generator().manual_seed(eval_seed))
+    momp = catching_momp()
+    _, plan = kin.run(momp, n, balls=balls)
+    _, done = task.run(momp, n, balls=balls)
+    c = plan.catchable
+    miss = (done.hand - plan.hand).norm(dim=-1)[c]
+    out = {"lag": {"n_catchable": int(c.sum()),
+                   "miss_quantiles_m": _quantiles(miss),
+                   "share_miss_ge_3cm": float((miss >= 0.03).float().mean()),
+                   "success_kinematic": plan.success_rate(),
+                   "success_body": done.success_rate()}}
+    dt = task.phase_step * plan.tau
+    with torch.no_grad():
+        q_slow, _ = truth.simulate(plan.q_ref, 3 * dt)
+    end = int(round(1 / task.phase_step))
+    slow = (arm.fk(q_slow[:, end]) - arm.fk(plan.q_ref[:, end])).norm(dim=-1)[c]
+    out["slow"] = {"end_error_quantiles_m": _quantiles(slow)}
+    g = torch.Generator().manual_seed(seed)
+    _, seen = task.run(momp, n_fit, generator=g, explore=True)
+    _, held = task.run(momp, 200, generator=g, explore=True)
+    model = nominal_body(arm)
+    T = int(round(1.2 / task.phase_step)) + 1
+
+    def errors() -> tuple[float, float]:
+        with torch.no_grad():
+            q, _ = model.simulate(held.q_ref, task.phase_step * held.tau)
+        whole = (arm.fk(q) - arm.fk(held.q)).norm(dim=-1)[:, :T].median()
+        s = ((held.true_time - task.observe_time) / held.tau).clamp(0, task.plan_span)
+        at = (_sample_at(arm.fk(q), s / task.phase_step) - held.hand).norm(dim=-1)
+        return float(whole), float(at[held.catchable].median())
+
+    before = errors()
+    model.fit(seen.q_ref[:, :T], seen.q[:, :T], task.phase_step * seen.tau, n_iter=fit_iter)
+    after = errors()
+
+    def params(b: ArmDynamics) -> dict:
+        d, _ = b._coefficients(torch.zeros((), dtype=torch.float64))
+        return {"D11": float(d[0, 0]), "D12": float(d[0, 1]), "D22": float(d[1, 1]),
+                "viscous": b.viscous.tolist(), "coulomb": b.coulomb.tolist(),
+                "delay": float(b.servo.delay)}
+
+    out["self_model"] = {"executions": n_fit, "median_hand_error_m_before": before[0],
+                         "median_hand_error_m_after": after[0],
+                         "median_catch_error_m_before": before[1],
+                         "median_catch_error_m_after": after[1],
+                         "truth": params(truth), "guess": params(nominal_body(arm)),
+                         "fitted": params(model)}
+    try:
+        from ..engines import MujocoWorld
+
+        mj = MujocoWorld(arm, dynamics=truth)
+    except ImportError:
+        return out
+    q_mj, _ = mj.body.simulate(plan.q_ref, dt)
+    with torch.no_grad():
+        q_t, _ = truth.simulate(plan.q_ref, dt)
+    gap = (arm.fk(q_mj) - arm.fk(q_t)).norm(dim=-1).amax(-1)
+    out["mujoco"] = {"max_hand_gap_quantiles_m": _quantiles(gap)}
+    return out

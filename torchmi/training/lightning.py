@@ -29,9 +29,10 @@ from ..dmp import DMP
 from ..io import atomic_save, model_record
 from ..moe import MixtureOfExperts
 from ..momp import MoMP
-from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
-from ..world import BallPhysics, BallTrajectories, WorldModel
+from ..tasks import catching_momp
+from ..world import BallTrajectories, WorldModel
 from .data import _loader, batch_throws
+from .experiments import catching_setting
 from .mental import CycleRecord, MentalTraining, concat_throws
 
 __all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "WorldModelRun"]
@@ -382,7 +383,14 @@ class MentalTrainingRun(_Run):
             ``"ensemble"``, ``"ballistic"``).
         obstacles: put :func:`~torchmi.obstacle_scene` in the arm's way.
         preselect: imagined pre-selection of a free, short primitive (:class:`CatchingTask`).
-        physics: keyword arguments of the physical world :class:`~torchmi.BallPhysics`.
+        physics: keyword arguments of the physical world (:class:`~torchmi.BallPhysics`, or
+            :class:`~torchmi.MujocoWorld` with ``world="mujoco"``).
+        world: the physical world: ``"torch"`` (torchmi's ball simulator) or ``"mujoco"`` (ball
+            and arm in MuJoCo, the ``mujoco`` extra; the arm then always has a body).
+        body: execute through the arm's dynamics (:class:`~torchmi.ArmDynamics`, default
+            parameters) instead of pure kinematics.
+        body_model, body_fit_iter: as in :class:`~torchmi.MentalTraining` (the fitted self-model
+            is ``self.body_model``, saved under ``body_model.`` in the ``state_dict``).
         momp: keyword arguments of :func:`~torchmi.catching_momp` (``n_basis``,
             ``bandwidth``, ``weight_std``...).
         seed: seed of the run's generator (throws, exploration) and of the world model's
@@ -394,18 +402,24 @@ class MentalTrainingRun(_Run):
                  eval_seed: int = 12345, divergence_threshold: float = 0.25,
                  adapt_ratio: bool = True, world_model: str = "graybox", fit_iter: int = 30,
                  widen: float = 1.0, obstacles: bool = False, preselect: bool = False,
-                 physics: dict | None = None, momp: dict | None = None, seed: int = 0) -> None:
+                 physics: dict | None = None, momp: dict | None = None, seed: int = 0,
+                 world: Literal["torch", "mujoco"] = "torch", body: bool = False,
+                 body_model: Literal["learned", "truth"] | None = "learned",
+                 body_fit_iter: int = 5) -> None:
         momp_module: MoMP = catching_momp(**(momp or {}))
         super().__init__(momp_module)
         self.save_hyperparameters()
         self.world_model = WorldModel(kind=world_model, seed=seed)
-        task = CatchingTask(default_arm(), BallPhysics(**(physics or {})),
-                            obstacles=obstacle_scene() if obstacles else (), preselect=preselect)
+        task = catching_setting(world, body, physics, obstacles=obstacles, preselect=preselect)
         self.mental = MentalTraining(
             task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
             eval_seed=eval_seed, divergence_threshold=divergence_threshold,
-            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen)
+            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen, body_model=body_model,
+            body_fit_iter=body_fit_iter)
+        fitted = self.mental.body_model
+        if isinstance(fitted, nn.Module) and fitted is not task.body:
+            self.body_model = fitted
         self.cycles, self.seed = cycles, seed
         self.records: list[CycleRecord] = []
         self.automatic_optimization = False
@@ -466,6 +480,8 @@ class MentalTrainingRun(_Run):
             flights = concat_throws(mt.flights)
             state["flights"] = {"t": flights.t, "pos": flights.pos, "mask": flights.mask,
                                 "vel": flights.vel}
+        if mt.executions:
+            state["executions"] = [torch.cat([e[i] for e in mt.executions]) for i in range(3)]
         checkpoint["torchmi_mental"] = state
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -480,6 +496,8 @@ class MentalTrainingRun(_Run):
         f = state.get("flights")
         mt.flights = [] if f is None else [BallTrajectories(f["t"], f["pos"], mask=f["mask"],
                                                             vel=f["vel"])]
+        e = state.get("executions")
+        mt.executions = [] if e is None else [tuple(e)]
 
     def summary(self) -> str:
         """The run's cycles as a table: physical and imagined throws, held-out catch success."""

@@ -160,7 +160,7 @@ class MentalTraining:
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
                  imagined_noise: float | None = 0.0, body_model: ArmDynamics | str | None
-                 = "learned", body_fit_iter: int = 10, body_fit_trials: int = 20,
+                 = "learned", body_fit_iter: int = 5, body_fit_trials: int = 20,
                  body_fit_samples: int = 61):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
