@@ -312,9 +312,10 @@ def body_experiment(n: int = 1000, n_fit: int = 20, fit_iter: int = 20, eval_see
 
     def params(b: ArmDynamics) -> dict:
         d, _ = b._coefficients(torch.zeros((), dtype=torch.float64))
+        d = d.detach()
         return {"D11": float(d[0, 0]), "D12": float(d[0, 1]), "D22": float(d[1, 1]),
-                "viscous": b.viscous.tolist(), "coulomb": b.coulomb.tolist(),
-                "delay": float(b.servo.delay)}
+                "viscous": b.viscous.detach().tolist(), "coulomb": b.coulomb.detach().tolist(),
+                "delay": float(b.servo.delay.detach())}
 
     out["self_model"] = {"executions": n_fit, "median_hand_error_m_before": before[0],
                          "median_hand_error_m_after": after[0],
