@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="physical world: torchmi's simulator or MuJoCo (the mujoco extra)")
     p.add_argument("--kinematic", action="store_true",
                    help="the seed's setting: no body, the hand follows the plan exactly")
+    p.add_argument("--models", nargs="+", default=None,
+                   choices=("learned", "no-drag", "drag-x3", "wrong-body"),
+                   help="'misspecified': which models in the robot's head (default: all)")
     p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
@@ -112,7 +115,8 @@ def experiment(argv: list[str]) -> int:
     else:
         n_eval = 300 if args.n_eval is None else args.n_eval
         rows = ex.misspecified_experiment(seeds=seeds, n_eval=n_eval,
-                                          max_budget=args.max_budget, eta=args.eta, **setting)
+                                          max_budget=args.max_budget, eta=args.eta,
+                                          models=args.models, **setting)
         print("| world model | validation adapts ratio | seed | success | divergence "
               "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")
         for r in rows:

@@ -168,7 +168,8 @@ def write_csv(rows: Sequence[dict], path: str | Path, columns: Sequence[str] = R
 
 def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int = 10,
                             seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300,
-                            world: str = "torch", body: bool = True) -> list[dict]:
+                            world: str = "torch", body: bool = True,
+                            models: Sequence[str] | None = None) -> list[dict]:
     """Heavy imagery in a wrong world or body model: learned vs mis-specified, validation on/off.
 
     Two mis-specified world models, fixed ballistic physics in which nothing can learn: no drag
@@ -179,21 +180,29 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
     too heavy, no latency; the world model learned) and, for reference, the body without
     imagery of its lag (the learned world model, imagined arm = the true body).
 
+    ``models`` selects some of ``"learned"``, ``"no-drag"``, ``"drag-x3"``, ``"wrong-body"``
+    (default: all that apply).
+
     Returns:
         one row per (model, adapt_ratio, seed): final held-out success, the cycles whose
         validation detected a divergence, and the imagined throws actually practised.
     """
     rows = []
     learned = lambda seed: WorldModel(kind="graybox", seed=seed)  # noqa: E731
-    models = [("learned graybox", learned, "learned"),
-              ("wrong: g +10%, no drag",
-               lambda seed: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0),
-               "learned"),
-              ("wrong: drag x3",
-               lambda seed: WorldModel(kind="ballistic", gravity=9.81, drag=0.06), "learned")]
+    table = {"learned": ("learned graybox", learned, "learned"),
+             "no-drag": ("wrong: g +10%, no drag",
+                         lambda seed: WorldModel(kind="ballistic", gravity=1.1 * 9.81, drag=0.0),
+                         "learned"),
+             "drag-x3": ("wrong: drag x3",
+                         lambda seed: WorldModel(kind="ballistic", gravity=9.81, drag=0.06),
+                         "learned")}
     if body or world == "mujoco":
-        models.append(("wrong body: masses +50%, no delay", learned, wrong_body))
-    for label, make, body_model in models:
+        table["wrong-body"] = ("wrong body: masses +50%, no delay", learned, wrong_body)
+    unknown = set(models or ()) - set(table)
+    if unknown:
+        raise ValueError(f"models: unknown {sorted(unknown)}; expected some of {list(table)}")
+    for key in (table if models is None else models):
+        label, make, body_model = table[key]
         for adapt in (False, True):
             for seed in seeds:
                 mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,
