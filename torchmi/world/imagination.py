@@ -93,8 +93,10 @@ class Imagination(nn.Module):
             means = resp.T @ x / nk[:, None]
             d = x[None] - means[:, None]
             covs = torch.einsum("kn,kni,knj->kij", resp.T, d, d) / nk[:, None, None]
-            covs = covs + (self.reg + 1e-9 * covs.diagonal(dim1=-2, dim2=-1).mean(-1)
-                           [:, None, None]) * eye
+            # symmetric, and floored relative to its scale: in float32 a strongly correlated
+            # component (position-velocity) is otherwise not numerically positive definite
+            covs = 0.5 * (covs + covs.mT) + (self.reg + 1e-6 * covs.diagonal(
+                dim1=-2, dim2=-1).mean(-1)[:, None, None]) * eye
             weights = nk / n
             if K > 1:
                 logp = torch.distributions.MultivariateNormal(means, covs).log_prob(x[:, None])
