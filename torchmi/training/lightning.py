@@ -352,7 +352,7 @@ class WorldModelRun(_Run):
 
 
 _CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "physical_reward",
-                  "imagined_reward", "world_model_error", "gap", "diverged")
+                  "imagined_reward", "world_model_error", "gap", "diverged", "body_model_error")
 # MentalTraining's progress between cycles (set by its reset()), saved for resuming
 _COUNTERS = ("cycle", "physical_throws", "imagined_throws", "current_chi", "last_imagined",
              "last_imagined_se")
@@ -372,8 +372,9 @@ class MentalTrainingRun(_Run):
     Logged per cycle (``train/``): the :class:`~torchmi.CycleRecord` fields ``physical_throws``,
     ``imagined_throws`` (cumulative), ``chi``, ``eval_success`` (catch success on the fixed
     held-out physical throws), ``physical_reward``, ``imagined_reward``, ``world_model_error``,
-    ``gap``, ``diverged`` (NaN where a cycle has no value). ``val/eval_success`` is the same
-    held-out success; ``test/eval_success`` is measured on a second held-out set.
+    ``gap``, ``diverged``, ``body_model_error`` (NaN where a cycle has no value).
+    ``val/eval_success`` is the same held-out success; ``test/eval_success`` is measured on a
+    second held-out set.
 
     Args:
         eta, chi, cycles, imagined_reward_weight, batch_size, n_eval, eval_seed,
@@ -502,11 +503,13 @@ class MentalTrainingRun(_Run):
     def summary(self) -> str:
         """The run's cycles as a table: physical and imagined throws, held-out catch success."""
         lines = ["cycle | physical throws | imagined throws | held-out success | "
-                 "physical reward | imagined reward | world-model error (m)"]
+                 "physical reward | imagined reward | world-model error (m) | "
+                 "body-model error (rad)"]
         for r in self.records:
             cells = [f"{r.cycle:5d}", f"{r.physical_throws:15d}", f"{r.imagined_throws:15d}",
                      f"{r.eval_success:16.3f}", _fmt(r.physical_reward, 15),
-                     _fmt(r.imagined_reward, 15), _fmt(r.world_model_error, 21)]
+                     _fmt(r.imagined_reward, 15), _fmt(r.world_model_error, 21),
+                     _fmt(r.body_model_error, 22)]
             lines.append(" | ".join(cells))
         return "\n".join(lines)
 
