@@ -280,3 +280,13 @@ def test_catching_settings_and_the_wrong_body():
     wrong, truth = wrong_body(arm), tm.ArmDynamics(arm)
     torch.testing.assert_close(wrong.masses, 1.5 * truth.masses)
     assert float(wrong.servo.delay) == 0.0 and not list(wrong.parameters())
+
+
+def test_experiment_command_checks_the_setting():
+    from torchmi.commands_experiment import experiment
+    from torchmi.training.experiments import misspecified_experiment
+
+    with pytest.raises(SystemExit, match="kinematic"):
+        experiment(["ratio", "--world", "mujoco", "--kinematic"])
+    with pytest.raises(ValueError, match="models"):
+        misspecified_experiment(models=("wrong-arm",), seeds=())
