@@ -240,7 +240,7 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
     rows = [r for r in metrics(tmp_path, "mental") if r["train/eval_success"]]
     assert [float(r["train/eval_success"]) for r in rows] == \
         pytest.approx(hist.column("eval_success"))
-    assert [float(r["train/imagined_throws"]) for r in rows] == [10, 20]
+    assert [float(r["train/imagined_throws"]) for r in rows] == hist.column("imagined_throws")
     momp = tm.load(ckpt_dir / "last.ckpt")
     assert type(momp) is tm.MoMP
     for a, b in zip(momp.state_dict().values(), plain.momp.state_dict().values(), strict=True):

@@ -355,7 +355,7 @@ _CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "
                   "imagined_reward", "world_model_error", "gap", "diverged", "body_model_error")
 # MentalTraining's progress between cycles (set by its reset()), saved for resuming
 _COUNTERS = ("cycle", "physical_throws", "imagined_throws", "current_chi", "last_imagined",
-             "last_imagined_se")
+             "last_imagined_se", "model_perceives")
 
 
 class MentalTrainingRun(_Run):
@@ -396,6 +396,7 @@ class MentalTrainingRun(_Run):
             ``bandwidth``, ``weight_std``...).
         seed: seed of the run's generator (throws, exploration) and of the world model's
             initialisation.
+        perception: ``"world_model"`` or ``"regression"`` (:class:`~torchmi.MentalTraining`).
     """
 
     def __init__(self, eta: int = 10, chi: int = 30, cycles: int = 4,
@@ -404,6 +405,7 @@ class MentalTrainingRun(_Run):
                  adapt_ratio: bool = True, world_model: str = "graybox", fit_iter: int = 30,
                  widen: float = 1.0, obstacles: bool = False, preselect: bool = False,
                  physics: dict | None = None, momp: dict | None = None, seed: int = 0,
+                 perception: str = "world_model",
                  world: Literal["torch", "mujoco"] = "torch", body: bool = False,
                  body_model: Literal["learned", "truth"] | None = "learned",
                  body_fit_iter: int = 5) -> None:
@@ -416,7 +418,8 @@ class MentalTrainingRun(_Run):
             task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
             eval_seed=eval_seed, divergence_threshold=divergence_threshold,
-            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen, body_model=body_model,
+            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen, perception=perception,
+            body_model=body_model,
             body_fit_iter=body_fit_iter)
         fitted = self.mental.body_model
         if isinstance(fitted, nn.Module) and fitted is not task.body:
