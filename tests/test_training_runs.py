@@ -296,7 +296,8 @@ def test_shipped_world_model_beats_the_ballistic_fit_on_held_out_arcs():
 
 def test_shipped_momp_catches_better_than_an_untrained_one():
     physics = tm.BallPhysics()
-    task = tm.CatchingTask(tm.default_arm(), physics)
+    arm = tm.default_arm()
+    task = tm.CatchingTask(arm, physics, body=tm.ArmDynamics(arm))   # catch_mental has a body
     balls = physics.throw(200, generator=torch.Generator().manual_seed(2024))
     trained = task.run(tm.load("catch_mental"), 200, balls=balls)[1].success_rate()
     untrained = task.run(tm.catching_momp(), 200, balls=balls)[1].success_rate()

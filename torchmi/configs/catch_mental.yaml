@@ -31,4 +31,4 @@ model:
     world: torch
     body: true
     body_model: learned
-    body_fit_iter: 5
+    body_fit_iter: 3

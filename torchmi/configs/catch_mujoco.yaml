@@ -28,4 +28,4 @@ model:
     world: mujoco
     body: true
     body_model: learned
-    body_fit_iter: 5
+    body_fit_iter: 3
