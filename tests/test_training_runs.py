@@ -225,7 +225,7 @@ def plain_mental_training(cycles: int) -> tm.MentalTraining:
     wm = tm.WorldModel(kind="graybox", seed=0)
     task = catching_setting("torch", body=True)             # catch_mental: the arm has a body
     return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles,
-                             **MENTAL)
+                             body_fit_iter=3, **MENTAL)              # as in catch_mental.yaml
 
 
 def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
@@ -279,7 +279,10 @@ def test_physical_only_run_logs_no_imagery(tmp_path):
     cli = fit(mental_config(tmp_path, "physical", cycles=1, chi=0))
     rec = cli.model.records[-1]
     assert rec.imagined_throws == 0 and rec.physical_throws == 5
-    assert rec.world_model_error != rec.world_model_error      # never fitted: NaN
+    # catch_mental perceives through the world model, so it is fitted even without imagery;
+    # the self-model serves imagery only and is never fitted
+    assert rec.world_model_error == rec.world_model_error
+    assert rec.body_model_error != rec.body_model_error
 
 
 def test_shipped_world_model_beats_the_ballistic_fit_on_held_out_arcs():
