@@ -2,7 +2,9 @@
 
 Every dataset here is small and lives in memory; a batch is the whole split (EM, closed-form
 fits and rollouts over all throws are full-batch), as a tuple or dict of tensors that Lightning
-moves to the module's device.
+moves to the module's device. Under a multi-process strategy (DDP) every rank is served every
+batch (no distributed sampler splits the steps); :class:`SineData` serves each rank its own
+shard of the points instead, and :class:`NpyData` streams each rank's shard of ``.npy`` files.
 """
 
 from __future__ import annotations
@@ -12,14 +14,19 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, IterableDataset
 
-__all__ = ["DemoData", "RecordedThrowsData", "SimulatedThrowsData", "SineData",
+from .._distributed import Collective, world_group
+
+__all__ = ["DemoData", "NpyData", "RecordedThrowsData", "SimulatedThrowsData", "SineData",
            "batch_throws", "throws_batch"]
 
 
-class _Whole(Dataset):
-    """The whole split as one item, served ``repeat`` times (one batch = one full-batch step)."""
+class _Whole(IterableDataset):
+    """The whole split as one item, served ``repeat`` times (one batch = one full-batch step).
+
+    Iterable, so that Lightning never puts a distributed sampler in front of it: under DDP
+    every rank takes every step (a run that shards its data serves each rank its shard)."""
 
     def __init__(self, item, repeat: int = 1) -> None:
         self.item, self.repeat = item, repeat
@@ -27,8 +34,16 @@ class _Whole(Dataset):
     def __len__(self) -> int:
         return self.repeat
 
-    def __getitem__(self, index: int):
-        return self.item
+    def __iter__(self):
+        return (self.item for _ in range(self.repeat))
+
+
+def shard_rows(n: int) -> slice:
+    """This process's contiguous block of ``n`` rows under ``torch.distributed`` (rank ``r`` of
+    ``R`` gets rows ``[r n // R, (r + 1) n // R)``, so the shards in rank order are the data);
+    all rows in a single process."""
+    comm = Collective(world_group())
+    return slice(comm.rank * n // comm.world_size, (comm.rank + 1) * n // comm.world_size)
 
 
 def _loader(item, repeat: int = 1) -> DataLoader:
@@ -40,7 +55,9 @@ class SineData(L.LightningDataModule):
 
     Drawn by :func:`torchmi.moe.datasets.sine_data`. Batches are ``(x, t, t_true)``, each
     (N, 1): inputs, noisy targets and the noise-free ``sin(x)`` (the RMSE of eq. 5.3 is measured
-    against it). The validation/test split is drawn independently with the same size.
+    against it). The validation/test split is drawn independently with the same size. Under
+    DDP each rank gets its block of the points (:func:`shard_rows`), and :class:`MoERun` sums
+    the fit's statistics over the ranks.
 
     Args:
         n: points per split. noise: standard deviation of the additive Gaussian noise.
@@ -61,7 +78,8 @@ class SineData(L.LightningDataModule):
         from ..moe.datasets import sine_data
 
         g = torch.Generator().manual_seed(self.seed * 1000 + index)
-        return sine_data(self.n, self.noise, generator=g)
+        rows = shard_rows(self.n)
+        return tuple(v[rows] for v in sine_data(self.n, self.noise, generator=g))
 
     def train_dataloader(self) -> DataLoader:
         return _loader(self._split(0), self.steps_per_epoch)
@@ -73,6 +91,73 @@ class SineData(L.LightningDataModule):
         return _loader(self._split(2))
 
     predict_dataloader = test_dataloader
+
+
+class _Chunks(IterableDataset):
+    """The chunks of a :class:`~torchmi.moe.NpyChunks` as one pass (one epoch)."""
+
+    def __init__(self, chunks) -> None:
+        self.chunks = chunks
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def __iter__(self):
+        return iter(self.chunks)
+
+
+class NpyData(L.LightningDataModule):
+    """``(x, t)`` streamed from memory-mapped ``.npy`` files in chunks (data larger than memory).
+
+    Each training batch is one chunk ``(x (n, D), t (n, O))`` of :class:`~torchmi.moe.NpyChunks`
+    and an epoch is one pass over the file; under DDP each rank streams its own block of rows
+    (as many chunks on every rank). With ``MoERun(method="em", chunked=True)`` an epoch is one
+    exact EM iteration. ``setup`` reads this rank's rows once and checks them: a bad shard (NaN,
+    unreadable file) stops every rank with :class:`~torchmi.errors.RankError` naming the rank and
+    the file, before any step or checkpoint.
+
+    Args:
+        x_path, t_path: training arrays (N, D) and (N, O).
+        val_x_path, val_t_path: optional held-out arrays (default: no validation).
+        chunk_size: rows per chunk. dtype: ``"float64"`` or ``"float32"`` (default: torch's).
+    """
+
+    def __init__(self, x_path: str, t_path: str, val_x_path: str | None = None,
+                 val_t_path: str | None = None, chunk_size: int = 1 << 16,
+                 dtype: str | None = None) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.paths = (x_path, t_path)
+        self.val_paths = (val_x_path, val_t_path) if val_x_path and val_t_path else None
+        self.chunk_size = chunk_size
+        self.dtype = getattr(torch, dtype) if dtype else None
+        self.train = self.val = None
+
+    def _chunks(self, paths):
+        from ..moe import NpyChunks
+
+        return NpyChunks(*paths, chunk_size=self.chunk_size, dtype=self.dtype,
+                         process_group=world_group())
+
+    def setup(self, stage: str | None = None) -> None:
+        comm = Collective(world_group())
+        for attr, paths in (("train", self.paths), ("val", self.val_paths)):
+            if paths is None or getattr(self, attr) is not None:
+                continue
+
+            def check(paths=paths):
+                chunks = self._chunks(paths)
+                for _ in chunks:   # one read of this rank's rows: NpyChunks checks each chunk
+                    pass
+                return chunks
+
+            setattr(self, attr, comm.checked(check, f"reading {paths[0]}, {paths[1]}"))
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(_Chunks(self.train), batch_size=None)
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(_Chunks(self.val), batch_size=None) if self.val else []
 
 
 _SHAPES = ("min_jerk_sine", "min_jerk", "parabola")

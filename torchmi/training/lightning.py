@@ -25,17 +25,19 @@ from lightning.fabric.utilities.cloud_io import get_filesystem
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from torch import nn
 
+from .._distributed import Collective, world_group
 from ..dmp import DMP
 from ..io import atomic_save, model_record
 from ..moe import MixtureOfExperts
 from ..momp import MoMP
-from ..tasks import catching_momp
+from ..tasks import CatchingTask, catching_momp
 from ..world import BallTrajectories, WorldModel
 from .data import _loader, batch_throws
 from .experiments import catching_setting
 from .mental import CycleRecord, MentalTraining, concat_throws
 
-__all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "WorldModelRun"]
+__all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "ShardedCatchingTask",
+           "WorldModelRun"]
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -102,6 +104,13 @@ class MoERun(_Run):
     against ``t_true`` when the batch carries it) after the update, and the same under ``val/``
     and ``test/``.
 
+    Under DDP (``--trainer.strategy ddp --trainer.devices R``) each rank's batch is its shard
+    of the data (:class:`SineData`, :class:`NpyData`): an EM step sums the E-step statistics
+    over the ranks (``process_group`` of :meth:`~torchmi.MixtureOfExperts.fit_em`), a gradient
+    step's loss is scaled so that DDP's averaged gradient is the full-batch one, the
+    initialiser runs on the union of the shards, and the logged metrics are those of the union.
+    Every rank ends with the same model, equal to the single-process run's up to round-off.
+
     Args:
         model: the mixture to train.
         method: ``"em"`` or ``"gradient"``.
@@ -110,12 +119,17 @@ class MoERun(_Run):
         seed: seed of the initialiser's generator.
         optimizer: ``"adam"`` or ``"lbfgs"`` (gradient method). lr: its learning rate.
         reg_covar: covariance regularisation of the EM M-step.
+        chunked: EM on streamed chunks (:class:`NpyData`): each batch of an epoch adds its
+            E-step statistics, the epoch's last batch sums them over the ranks and takes the
+            M-step, so one epoch is one exact EM iteration and one step (Gaussian gate; see
+            :meth:`~torchmi.MixtureOfExperts.fit_em_stream`). The initialiser runs on the first
+            chunk (of every rank).
     """
 
     def __init__(self, model: MixtureOfExperts, method: Literal["em", "gradient"] = "em",
                  init: Literal["sections", "kmeans", "random"] | None = "sections", seed: int = 0,
                  optimizer: Literal["adam", "lbfgs"] = "adam", lr: float = 1e-2,
-                 reg_covar: float = 1e-6) -> None:
+                 reg_covar: float = 1e-6, chunked: bool = False) -> None:
         super().__init__(model)
         if method not in ("em", "gradient"):
             raise ValueError(f"method: expected 'em' or 'gradient', got {method!r}")
@@ -123,8 +137,13 @@ class MoERun(_Run):
         self._save_model_hparams()
         self.method, self.init, self.seed = method, init, seed
         self.optimizer_name, self.lr, self.reg_covar = optimizer, lr, reg_covar
+        if chunked and (method != "em" or model.gate_type != "gaussian"):
+            raise ValueError("chunked: streamed EM needs method='em' and a Gaussian gate, got "
+                             f"method={method!r}, gate={model.gate_type!r}")
         self.automatic_optimization = method == "gradient"
+        self.chunked = chunked
         self._needs_init = init is not None
+        self._pass: list[torch.Tensor] | None = None   # chunked EM: statistics of this epoch
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self._needs_init = False  # resuming: the checkpoint holds the fitted parameters
@@ -134,40 +153,78 @@ class MoERun(_Run):
         return self.model.predict(x)
 
     def _objective(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The objective per point (N,): joint for the Gaussian gate, else conditional."""
         if self.model.gate_type == "gaussian":
-            return self.model.joint_log_prob(x, t).mean()
-        return self.model.log_prob(x, t).mean()
+            return self.model.joint_log_prob(x, t)
+        return self.model.log_prob(x, t)
 
     @torch.no_grad()
     def _log_metrics(self, stage: str, batch) -> None:
         x, t = batch[0], batch[1]
         t_true = batch[2] if len(batch) > 2 else t
-        metrics = {
-            "loglik": self._objective(x, t),
-            "cond_loglik": self.model.log_prob(x, t).mean(),
-            "rmse": (self.model.predict(x) - t_true).square().mean().sqrt(),
-        }
+        sums = torch.stack([self._objective(x, t).sum(), self.model.log_prob(x, t).sum(),
+                            (self.model.predict(x) - t_true).square().sum(),
+                            x.new_tensor(float(x.shape[0]))])
+        total = Collective(world_group()).sum1(sums)   # the union of the ranks' shards
+        n = total[3]
+        metrics = {"loglik": total[0] / n, "cond_loglik": total[1] / n,
+                   "rmse": (total[2] / (n * t.shape[1])).sqrt()}
         on_step = stage == "train"
         self.log_dict({f"{stage}/{k}": v for k, v in metrics.items()}, on_step=on_step,
                       on_epoch=not on_step, prog_bar=True, batch_size=x.shape[0])
 
     def training_step(self, batch, batch_idx: int) -> torch.Tensor | None:
         x, t = batch[0], batch[1]
+        group = world_group()
         if self._needs_init:
             self.model.initialize(x, t, self.init, self._generator(self.seed, x.device),
-                                  self.reg_covar)
+                                  self.reg_covar, process_group=group)
             self._needs_init = False
+        if self.chunked:
+            self._chunk_step(x, t, batch_idx, group)
+            return None
         if self.method == "em":
-            loss = -torch.tensor(self.model.em_step(x, t, reg_covar=self.reg_covar))
+            loss = -torch.tensor(self.model.em_step(x, t, reg_covar=self.reg_covar,
+                                                    process_group=group))
             self._count_step()
+            step_loss = None
         else:
-            loss = -self._objective(x, t)
+            comm = Collective(group)
+            ll = self._objective(x, t)
+            total, n = comm.sum1(torch.stack([ll.sum().detach(), ll.new_tensor(x.shape[0])]))
+            loss = -total / n
+            # DDP averages the ranks' gradients: this rank's share of the union's mean, times R
+            step_loss = -ll.sum() * (comm.world_size / n)
         # train/loss: the negative objective at the parameters before this step's update
         self.log("train/loss", loss.detach(), on_step=True, on_epoch=False, batch_size=x.shape[0])
         if self.method == "em":
             self._log_metrics("train", batch)
-            return None
-        return loss
+        return step_loss
+
+    @torch.no_grad()
+    def _chunk_step(self, x: torch.Tensor, t: torch.Tensor, batch_idx: int, group) -> None:
+        """Chunked EM: add this chunk's E-step statistics; after the epoch's last chunk, sum
+        them over the ranks and take the M-step (one exact EM iteration per epoch)."""
+        packed, sums = self.model._chunk_stats(x, t)[:2]
+        if batch_idx == 0 or self._pass is None:
+            self._pass = [packed, sums]
+        else:
+            self._pass[0].add_(packed)
+            self._pass[1].add_(sums)
+        if batch_idx + 1 < self.trainer.num_training_batches:
+            return
+        comm = Collective(group)
+        packed, sums = comm.sum(*self._pass)
+        self._pass = None
+        self.model._m_step(packed, x, None, self.reg_covar, self.model.fixed_variance is not None,
+                           0, comm)
+        self._count_step()
+        n = sums[3]
+        # the pass's metrics are those of the parameters before this epoch's M-step
+        self.log_dict({"train/loss": -sums[0] / n, "train/loglik": sums[0] / n,
+                       "train/cond_loglik": sums[1] / n,
+                       "train/rmse": (sums[2] / (n * t.shape[1])).sqrt()},
+                      on_step=True, on_epoch=False, prog_bar=True, batch_size=x.shape[0])
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         if self.method == "gradient":
@@ -351,6 +408,65 @@ class WorldModelRun(_Run):
         return self._noop_optimizer()
 
 
+class _PresetExploration:
+    """A MoMP whose exploration uses given standard-normal draws (rows of a whole batch's)."""
+
+    def __init__(self, policy: MoMP, noise: torch.Tensor) -> None:
+        self._policy, self._noise = policy, noise
+
+    def __getattr__(self, name: str):
+        return getattr(self._policy, name)
+
+    def explore(self, x, generator=None) -> torch.Tensor:
+        return self._policy.explore(x, noise=self._noise)
+
+
+class ShardedCatchingTask(CatchingTask):
+    """A :class:`~torchmi.CatchingTask` whose practice splits each batch across DDP ranks.
+
+    Under ``torch.distributed`` (more than one process), every rank draws a batch's throws and
+    exploration noise from the same generator, in the order one process would, runs the
+    episodes (planning, execution, reward) of its own block of trials only, and the ranks
+    gather every trial's reward, stimulus, exploration and shares (one all-gather per batch),
+    so all ranks take the same PoWER update: the run equals the single-process one for the same
+    seed. In one process it is :class:`~torchmi.CatchingTask` itself. (The throws themselves,
+    physical or imagined, are drawn on every rank: only the episodes are split.)
+    """
+
+    def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
+                 generator: torch.Generator | None = None, weight: float = 1.0) -> list[dict]:
+        comm = Collective(world_group())
+        if not comm.active:
+            return super().practice(policy, n_trials, batch_size, generator, weight)
+        ref = policy.stimuli
+        k, p = policy.n_primitives, policy.n_params
+        stats = []
+        for start in range(0, n_trials, batch_size):  # sequential by nature: learn, then act
+            n = min(batch_size, n_trials - start)
+            balls = self.world.throw(n, generator=generator)
+            noise = torch.randn((n, p), generator=generator, dtype=ref.dtype, device=ref.device)
+            rows = slice(comm.rank * n // comm.world_size, (comm.rank + 1) * n // comm.world_size)
+            mine = ref.new_zeros(0, 5 + k + p)
+            if rows.stop > rows.start:
+                reward, info = self.run(_PresetExploration(policy, noise[rows]),
+                                        rows.stop - rows.start, balls=balls[rows], explore=True)
+                mine = torch.cat([reward[:, None], info.catchable[:, None].to(ref),
+                                  info.success[:, None].to(ref), info.stimulus, info.shares,
+                                  info.eps], 1)
+            trials = comm.cat(mine)                                   # (n, 5 + K + P)
+            reward, c, success = trials[:, 0], trials[:, 1] > 0, trials[:, 2] > 0
+            stimulus, shares, eps = trials[:, 3:5], trials[:, 5:5 + k], trials[:, 5 + k:]
+            if bool(c.any()) and weight > 0:
+                policy.update(stimulus[c], eps[c], reward[c], shares=shares[c],
+                              weight=torch.full_like(reward[c], weight))
+            n_c = int(c.sum())
+            stats.append({"trials": n, "catchable": n_c,
+                          "reward": float(reward[c].mean()) if n_c else float("nan"),
+                          "success": int(success[c].sum()) / n_c if n_c else float("nan"),
+                          "rewards": reward[c], "balls": balls})
+        return stats
+
+
 _CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "physical_reward",
                   "imagined_reward", "world_model_error", "gap", "diverged", "body_model_error")
 # MentalTraining's progress between cycles (set by its reset()), saved for resuming
@@ -363,7 +479,10 @@ class MentalTrainingRun(_Run):
 
     Each epoch is one :meth:`~torchmi.MentalTraining.step_cycle` (``eta`` physical throws,
     capture, ``chi`` imagined throws, held-out evaluation), counted as one step (manual
-    optimisation). Training stops after ``cycles`` cycles (or the trainer's own limits).
+    optimisation). Under DDP every rank runs the cycle and each batch of trials (physical and
+    imagined) is split across the ranks (:class:`ShardedCatchingTask`), so all ranks hold the
+    same MoMP, equal to the single-process run for the same seed. Training stops after
+    ``cycles`` cycles (or the trainer's own limits).
     ``self.model`` is the :class:`~torchmi.MoMP`, so ``tm.load(ckpt)`` returns the trained MoMP;
     the world model is ``self.world_model`` (in the checkpoint's ``state_dict`` under
     ``world_model.``). Checkpoints also hold what resuming needs: the stored flights, the cycle
@@ -413,7 +532,8 @@ class MentalTrainingRun(_Run):
         super().__init__(momp_module)
         self.save_hyperparameters()
         self.world_model = WorldModel(kind=world_model, seed=seed)
-        task = catching_setting(world, body, physics, obstacles=obstacles, preselect=preselect)
+        task = catching_setting(world, body, physics, obstacles=obstacles, preselect=preselect,
+                                task_class=ShardedCatchingTask)
         self.mental = MentalTraining(
             task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,

@@ -242,8 +242,9 @@ class MentalTraining:
         batches = task.practice(self.momp, n, self.batch_size, generator, weight)
         if store:
             self.flights.extend(b["balls"] for b in batches)
-            if task.body is not None:
-                self.executions.extend((b["q_ref"], b["q"], b["dt"]) for b in batches)
+            if task.body is not None:  # (a distributed practice may not return executions)
+                self.executions.extend((b["q_ref"], b["q"], b["dt"]) for b in batches
+                                       if "q_ref" in b)
         rewards = [b["rewards"] for b in batches if b["catchable"]]
         if not rewards:
             return float("nan"), float("nan")
