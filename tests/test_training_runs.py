@@ -222,10 +222,12 @@ def mental_config(tmp_path: Path, name: str, cycles: int, **overrides) -> Path:
 
 def plain_mental_training(cycles: int) -> tm.MentalTraining:
     """The same run as mental_config, built by hand without Lightning."""
+    from torchmi.training.experiments import catching_setting
+
     wm = tm.WorldModel(kind="graybox", seed=0)
-    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
+    task = catching_setting("torch", body=True)             # catch_mental: the arm has a body
     return tm.MentalTraining(task, tm.catching_momp(), world_model=wm, cycles=cycles,
-                             perception="regression", **MENTAL)   # as in catch_mental.yaml
+                             body_fit_iter=3, **MENTAL)              # as in catch_mental.yaml
 
 
 def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
@@ -250,6 +252,8 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
     assert torch.equal(momp.gate(x), cli.model.model.gate(x))
     raw = torch.load(ckpt_dir / "last.ckpt", weights_only=True)
     assert any(k.startswith("world_model.") for k in raw["state_dict"])
+    assert any(k.startswith("body_model.") for k in raw["state_dict"])   # the fitted self-model
+    assert raw["torchmi_mental"]["executions"][0].shape == (10, 101, 2)
     assert raw["hyper_parameters"]["chi"] == 10
     # validate from the checkpoint: the restored MoMP on the same held-out throws
     val = TorchmiCLI(["validate", "--config", str(config), "--ckpt_path",
@@ -278,7 +282,10 @@ def test_physical_only_run_logs_no_imagery(tmp_path):
     cli = fit(mental_config(tmp_path, "physical", cycles=1, chi=0))
     rec = cli.model.records[-1]
     assert rec.imagined_throws == 0 and rec.physical_throws == 5
-    assert rec.world_model_error != rec.world_model_error      # never fitted: NaN
+    # catch_mental perceives through the world model, so it is fitted even without imagery;
+    # the self-model serves imagery only and is never fitted
+    assert rec.world_model_error == rec.world_model_error
+    assert rec.body_model_error != rec.body_model_error
 
 
 def test_shipped_world_model_beats_the_ballistic_fit_on_held_out_arcs():
@@ -295,7 +302,8 @@ def test_shipped_world_model_beats_the_ballistic_fit_on_held_out_arcs():
 
 def test_shipped_momp_catches_better_than_an_untrained_one():
     physics = tm.BallPhysics()
-    task = tm.CatchingTask(tm.default_arm(), physics)
+    arm = tm.default_arm()
+    task = tm.CatchingTask(arm, physics, body=tm.ArmDynamics(arm))   # catch_mental has a body
     balls = physics.throw(200, generator=torch.Generator().manual_seed(2024))
     trained = task.run(tm.load("catch_mental"), 200, balls=balls)[1].success_rate()
     untrained = task.run(tm.catching_momp(), 200, balls=balls)[1].success_rate()

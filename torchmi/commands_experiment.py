@@ -4,12 +4,19 @@
   PoWER trials, with imagined pre-selection off and on, in the open and in the obstacle scene.
 * ``torchmi experiment ratio``: held-out catch success against physical throws for imagined
   shares 0-95% (writes ``ratio.csv``; ``torchmi plot ratio --csv ratio.csv`` draws it).
-* ``torchmi experiment misspecified``: heavy imagery in a wrong world model, validation off/on.
+* ``torchmi experiment body``: what the arm's dynamics change (lag of fast catches, slow
+  tracking), the learned self-model (prediction, parameter recovery), torch vs MuJoCo.
+* ``torchmi experiment misspecified``: heavy imagery in a wrong world (or body) model,
+  validation off/on.
 * ``torchmi experiment perception``: catch-point error and untrained catch success across a
   family of physics (drag, per-throw spin, capture noise) for the regression, the gray-box world
   model fitted on 10 and 40 flights and the true model; spin recovery.
   ``torchmi experiment catching --perception world_model``: the catching table perceiving through
   a gray box fitted on 40 physical flights.
+
+Every experiment runs with the arm's body (``tm.ArmDynamics``) in torchmi's world by default;
+``--world mujoco`` runs it in MuJoCo (ball and arm), ``--kinematic`` in the seed's setting (pure
+kinematics, torchmi's world).
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ def _noise(text: str) -> float | None:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("which", choices=("catching", "ratio", "misspecified", "perception"))
+    p.add_argument("which", choices=("catching", "ratio", "misspecified", "perception", "body"))
     p.add_argument("--seeds", type=int, default=None,
                    help="number of seeds, run as seeds 0, 1, ... (default: 3; 'perception': 2)")
     p.add_argument("--perception", choices=("regression", "world_model"), default="regression",
@@ -62,6 +69,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="folder the CSV is written to, created if missing (default: "
                         "./experiments/, git-ignored)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--world", choices=("torch", "mujoco"), default="torch",
+                   help="physical world: torchmi's simulator or MuJoCo (the mujoco extra)")
+    p.add_argument("--kinematic", action="store_true",
+                   help="the seed's setting: no body, the hand follows the plan exactly")
+    p.add_argument("--models", nargs="+", default=None,
+                   choices=("learned", "no-drag", "drag-x3", "wrong-body"),
+                   help="'misspecified': which models in the robot's head (default: all)")
     p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
@@ -73,7 +87,7 @@ def _progress(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-@subcommand("experiment", "measured results: catching | ratio | misspecified | perception")
+@subcommand("experiment", "measured results: catching | ratio | misspecified | perception | body")
 def experiment(argv: list[str]) -> int:
     """Run one experiment, print its table and write its CSV under ``--out``."""
     from .training import experiments as ex
@@ -84,12 +98,16 @@ def experiment(argv: list[str]) -> int:
                         else 2 if args.which == "perception" else 3))
     _progress(f"torchmi experiment {args.which}: {len(seeds)} seed(s); progress below, the "
               f"table on stdout at the end")
+    if args.kinematic and args.world == "mujoco":
+        raise SystemExit("torchmi experiment: --kinematic needs --world torch (MuJoCo's arm "
+                         "always has a body)")
+    setting = {"world": args.world, "body": not args.kinematic}
     start = time.perf_counter()
     if args.which == "perception":
         _perception(ex, seeds, 400 if args.n_eval is None else args.n_eval, args.out)
     elif args.which == "catching":
         rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds,
-                                 perception=args.perception, progress=_progress)
+                                 perception=args.perception, progress=_progress, **setting)
         print(f"perception: {args.perception}")
         print("| scene | pre-selection | goal variations | policy | catch success |\n"
               "|---|---|---|---|---|")
@@ -99,11 +117,19 @@ def experiment(argv: list[str]) -> int:
                   f"{r['success']:.3f} ± {r['std']:.3f} |")
         ex.write_csv(rows, args.out / "catching.csv", ("scene", "preselect", "goal_variations",
                                                        "policy", "success", "std"))
+    elif args.which == "body":
+        import json
+
+        result = ex.body_experiment(n=1000 if args.n_eval is None else args.n_eval)
+        text = json.dumps(result, indent=1)
+        print(text)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "body.json").write_text(text)
     elif args.which == "ratio":
         noise = args.imagined_noise
         rows = ex.ratio_experiment(shares=args.shares, max_budget=args.max_budget, eta=args.eta,
                                    seeds=seeds, n_eval=300 if args.n_eval is None else args.n_eval,
-                                   imagined_noise=noise, progress=_progress)
+                                   imagined_noise=noise, progress=_progress, **setting)
         summary = ex.summarise(rows)
         print(ex.format_table(summary))
         base = [s for s in summary if s["imagery_share"] == 0.0]
@@ -120,7 +146,7 @@ def experiment(argv: list[str]) -> int:
         n_eval = 300 if args.n_eval is None else args.n_eval
         rows = ex.misspecified_experiment(seeds=seeds, n_eval=n_eval,
                                           max_budget=args.max_budget, eta=args.eta,
-                                          progress=_progress)
+                                          progress=_progress, models=args.models, **setting)
         print("| world model | validation adapts ratio | seed | success | divergence "
               "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")
         for r in rows:

@@ -30,9 +30,10 @@ from ..dmp import DMP
 from ..io import atomic_save, model_record
 from ..moe import MixtureOfExperts
 from ..momp import MoMP
-from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
-from ..world import BallPhysics, BallTrajectories, WorldModel
+from ..tasks import CatchingTask, catching_momp
+from ..world import BallTrajectories, WorldModel
 from .data import _loader, batch_throws
+from .experiments import catching_setting
 from .mental import CycleRecord, MentalTraining, concat_throws
 
 __all__ = ["AtomicCheckpointIO", "DMPRun", "MentalTrainingRun", "MoERun", "ShardedCatchingTask",
@@ -537,7 +538,7 @@ class ShardedCatchingTask(CatchingTask):
 
 
 _CYCLE_METRICS = ("physical_throws", "imagined_throws", "chi", "eval_success", "physical_reward",
-                  "imagined_reward", "world_model_error", "gap", "diverged")
+                  "imagined_reward", "world_model_error", "gap", "diverged", "body_model_error")
 # MentalTraining's progress between cycles (set by its reset()), saved for resuming
 _COUNTERS = ("cycle", "physical_throws", "imagined_throws", "current_chi", "last_imagined",
              "last_imagined_se", "model_perceives")
@@ -560,8 +561,9 @@ class MentalTrainingRun(_Run):
     Logged per cycle (``train/``): the :class:`~torchmi.CycleRecord` fields ``physical_throws``,
     ``imagined_throws`` (cumulative), ``chi``, ``eval_success`` (catch success on the fixed
     held-out physical throws), ``physical_reward``, ``imagined_reward``, ``world_model_error``,
-    ``gap``, ``diverged`` (NaN where a cycle has no value). ``val/eval_success`` is the same
-    held-out success; ``test/eval_success`` is measured on a second held-out set.
+    ``gap``, ``diverged``, ``body_model_error`` (NaN where a cycle has no value).
+    ``val/eval_success`` is the same held-out success; ``test/eval_success`` is measured on a
+    second held-out set.
 
     Args:
         eta, chi, cycles, imagined_reward_weight, batch_size, n_eval, eval_seed,
@@ -571,7 +573,14 @@ class MentalTrainingRun(_Run):
             ``"ensemble"``, ``"ballistic"``).
         obstacles: put :func:`~torchmi.obstacle_scene` in the arm's way.
         preselect: imagined pre-selection of a free, short primitive (:class:`CatchingTask`).
-        physics: keyword arguments of the physical world :class:`~torchmi.BallPhysics`.
+        physics: keyword arguments of the physical world (:class:`~torchmi.BallPhysics`, or
+            :class:`~torchmi.MujocoWorld` with ``world="mujoco"``).
+        world: the physical world: ``"torch"`` (torchmi's ball simulator) or ``"mujoco"`` (ball
+            and arm in MuJoCo, the ``mujoco`` extra; the arm then always has a body).
+        body: execute through the arm's dynamics (:class:`~torchmi.ArmDynamics`, default
+            parameters) instead of pure kinematics.
+        body_model, body_fit_iter: as in :class:`~torchmi.MentalTraining` (the fitted self-model
+            is ``self.body_model``, saved under ``body_model.`` in the ``state_dict``).
         momp: keyword arguments of :func:`~torchmi.catching_momp` (``n_basis``,
             ``bandwidth``, ``weight_std``...).
         seed: seed of the run's generator (throws, exploration) and of the world model's
@@ -585,19 +594,26 @@ class MentalTrainingRun(_Run):
                  adapt_ratio: bool = True, world_model: str = "graybox", fit_iter: int = 30,
                  widen: float = 1.0, obstacles: bool = False, preselect: bool = False,
                  physics: dict | None = None, momp: dict | None = None, seed: int = 0,
-                 perception: str = "world_model") -> None:
+                 perception: str = "world_model",
+                 world: Literal["torch", "mujoco"] = "torch", body: bool = False,
+                 body_model: Literal["learned", "truth"] | None = "learned",
+                 body_fit_iter: int = 5) -> None:
         momp_module: MoMP = catching_momp(**(momp or {}))
         super().__init__(momp_module)
         self.save_hyperparameters()
         self.world_model = WorldModel(kind=world_model, seed=seed)
-        task = ShardedCatchingTask(default_arm(), BallPhysics(**(physics or {})),
-                                   obstacles=obstacle_scene() if obstacles else (),
-                                   preselect=preselect)
+        task = catching_setting(world, body, physics, obstacles=obstacles, preselect=preselect,
+                                task_class=ShardedCatchingTask)
         self.mental = MentalTraining(
             task, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
             eval_seed=eval_seed, divergence_threshold=divergence_threshold,
-            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen, perception=perception)
+            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen, perception=perception,
+            body_model=body_model,
+            body_fit_iter=body_fit_iter)
+        fitted = self.mental.body_model
+        if isinstance(fitted, nn.Module) and fitted is not task.body:
+            self.body_model = fitted
         self.cycles, self.seed = cycles, seed
         self.records: list[CycleRecord] = []
         self.automatic_optimization = False
@@ -658,6 +674,8 @@ class MentalTrainingRun(_Run):
             flights = concat_throws(mt.flights)
             state["flights"] = {"t": flights.t, "pos": flights.pos, "mask": flights.mask,
                                 "vel": flights.vel}
+        if mt.executions:
+            state["executions"] = [torch.cat([e[i] for e in mt.executions]) for i in range(3)]
         checkpoint["torchmi_mental"] = state
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -672,15 +690,19 @@ class MentalTrainingRun(_Run):
         f = state.get("flights")
         mt.flights = [] if f is None else [BallTrajectories(f["t"], f["pos"], mask=f["mask"],
                                                             vel=f["vel"])]
+        e = state.get("executions")
+        mt.executions = [] if e is None else [tuple(e)]
 
     def summary(self) -> str:
         """The run's cycles as a table: physical and imagined throws, held-out catch success."""
         lines = ["cycle | physical throws | imagined throws | held-out success | "
-                 "physical reward | imagined reward | world-model error (m)"]
+                 "physical reward | imagined reward | world-model error (m) | "
+                 "body-model error (rad)"]
         for r in self.records:
             cells = [f"{r.cycle:5d}", f"{r.physical_throws:15d}", f"{r.imagined_throws:15d}",
                      f"{r.eval_success:16.3f}", _fmt(r.physical_reward, 15),
-                     _fmt(r.imagined_reward, 15), _fmt(r.world_model_error, 21)]
+                     _fmt(r.imagined_reward, 15), _fmt(r.world_model_error, 21),
+                     _fmt(r.body_model_error, 22)]
             lines.append(" | ".join(cells))
         return "\n".join(lines)
 
