@@ -1,9 +1,13 @@
-"""torchmi.robot: arms, inverse kinematics, obstacles, collision checking and path length."""
+"""torchmi.robot: arms (planar, any URDF chain), inverse kinematics, obstacles, collision checking
+and path length."""
 
 from .collision import clearance, collides, collision_penalty, path_length
+from .ik import dls_ik
 from .obstacles import Box, Circle, Obstacle
+from .obstacles3d import Cuboid, Sphere
 from .planar import PlanarArm
-from .serial import SerialArm
+from .serial import SerialArm, robot_path
 
 __all__ = ["Box", "Circle", "Obstacle", "PlanarArm", "SerialArm", "clearance", "collides",
-           "collision_penalty", "path_length"]
+           "collision_penalty", "path_length",
+           "Sphere", "Cuboid", "dls_ik", "robot_path"]

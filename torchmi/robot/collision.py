@@ -1,7 +1,9 @@
-"""Whole-arm collision checking against planar obstacles, a differentiable penalty, path length.
+"""Whole-arm collision checking against obstacles, a differentiable penalty, path length.
 
 Every link is the segment between consecutive joint positions, optionally thickened into a
-capsule of radius ``link_radius``. All checks are tensor ops over
+capsule of radius ``link_radius`` (one for all links, or one per link). A planar arm meets planar
+obstacles (:class:`Circle`, :class:`Box`), a 3-D :class:`SerialArm` meets 3-D ones
+(:class:`Sphere`, :class:`Cuboid`). All checks are tensor ops over
 (trajectories x steps x links x obstacles); nothing loops over samples.
 """
 
@@ -22,41 +24,63 @@ def _obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
     items = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
     for i, o in enumerate(items):
         if not isinstance(o, Obstacle):
-            raise TypeError(f"obstacles[{i}]: expected a tm.Circle or tm.Box, "
-                            f"got {type(o).__name__}")
+            raise TypeError(f"obstacles[{i}]: expected a tm.Circle, tm.Box, tm.Sphere or "
+                            f"tm.Cuboid, got {type(o).__name__}")
     return items
 
 
-def _links(arm: nn.Module, q_traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Start and end points ``(..., T, n, 2)`` of every link at every step."""
+def _links(arm: nn.Module, q_traj: torch.Tensor, items: list[Obstacle]
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start and end points ``(..., T, n_links, D)`` of every link at every step."""
     q_traj = as_tensor(q_traj, "q_traj")
     if q_traj.ndim < 2:
         raise ShapeError(f"q_traj: expected shape (..., T, n_joints), got {tuple(q_traj.shape)}")
     finite(q_traj, "q_traj")
     pos = arm.joint_positions(q_traj)
-    if pos.shape[-1] != 2:
-        raise ShapeError(f"arm: collision checks work in the arm plane, but its joint positions "
-                         f"have {pos.shape[-1]} coordinates (expected 2)")
+    for i, o in enumerate(items):
+        if o.dim != pos.shape[-1]:
+            where = "in the arm plane" if o.dim == 2 else "in 3-D"
+            raise ShapeError(f"obstacles[{i}]: a {type(o).__name__} lives {where} ({o.dim} "
+                             f"coordinates), but the arm's joint positions have "
+                             f"{pos.shape[-1]}; planar arms meet Circle/Box, 3-D arms "
+                             f"Sphere/Cuboid")
     return pos[..., :-1, :], pos[..., 1:, :]
 
 
+def _radii(link_radius, a: torch.Tensor) -> torch.Tensor | float:
+    """``link_radius`` as a float (one for all links) or a ``(n_links, 1)`` tensor."""
+    if isinstance(link_radius, (int, float)) and not isinstance(link_radius, bool):
+        return check_positive(link_radius, "link_radius", allow_zero=True)
+    r = as_tensor(link_radius, "link_radius", dtype=a.dtype, device=a.device)
+    n_links = a.shape[-2]
+    if r.shape != (n_links,):
+        raise ShapeError(f"link_radius: expected a number or one radius per link ({n_links},), "
+                         f"got shape {tuple(r.shape)}")
+    check_finite(r, "link_radius")
+    if bool((r < 0).any()):
+        raise ValueError(f"link_radius: expected radii >= 0, got {r.tolist()}")
+    return r[:, None]
+
+
 def clearance(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequence[Obstacle],
-              link_radius: float = 0.0) -> torch.Tensor:
+              link_radius: float | Sequence[float] | torch.Tensor = 0.0) -> torch.Tensor:
     """Signed gap between every link and every obstacle at every step.
 
     Args:
-        arm: a planar arm (``joint_positions(q) -> (..., n + 1, 2)``), e.g. :class:`PlanarArm`.
+        arm: a planar arm (``joint_positions(q) -> (..., L + 1, 2)``, e.g. :class:`PlanarArm`)
+            with planar obstacles, or a 3-D arm (``(..., L + 1, 3)``, :class:`SerialArm`) with
+            3-D obstacles.
         q_traj: ``(..., T, n)`` joint trajectories.
         obstacles: one obstacle (batch) or a sequence of them; ``K`` shapes in total.
-        link_radius: capsule radius of the links (>= 0).
+        link_radius: capsule radius (>= 0) of all links, or ``(L,)`` one per link.
 
     Returns:
-        ``(..., T, n, K)``: ``segment_distance - link_radius``; <= 0 where a link touches or
+        ``(..., T, L, K)``: ``segment_distance - link_radius``; <= 0 where a link touches or
         penetrates an obstacle. Differentiable w.r.t. ``q_traj`` (and arm/obstacle tensors).
     """
-    radius = check_positive(link_radius, "link_radius", allow_zero=True)
-    a, b = _links(arm, q_traj)
     items = _obstacle_list(obstacles)
+    a, b = _links(arm, q_traj, items)
+    radius = _radii(link_radius, a)
     if not items:
         return a.new_zeros((*a.shape[:-1], 0))
     gaps = [o.segment_distance(a, b) for o in items]
@@ -64,24 +88,29 @@ def clearance(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequen
 
 
 def collides(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequence[Obstacle],
-             link_radius: float = 0.0) -> torch.Tensor:
+             link_radius: float | Sequence[float] | torch.Tensor = 0.0) -> torch.Tensor:
     """Does any link touch any obstacle at any step? ``(..., T, n)`` -> bool ``(...,)``.
 
     Touching (zero gap) counts as a collision; the answer equals ``clearance(...) <= 0``
     (see :func:`clearance` for the arguments) but uses each obstacle's cheaper boolean test
     ``segment_hits``.
     """
-    radius = check_positive(link_radius, "link_radius", allow_zero=True)
-    a, b = _links(arm, q_traj)
     items = _obstacle_list(obstacles)
+    a, b = _links(arm, q_traj, items)
+    radius = _radii(link_radius, a)
     if not items:
         return torch.zeros(a.shape[:-3], dtype=torch.bool, device=a.device)
+    if isinstance(radius, torch.Tensor):     # per-link radii: the exact gaps, without a graph
+        with torch.no_grad():
+            gaps = torch.cat([o.segment_distance(a, b) for o in items], dim=-1) - radius
+        return (gaps <= 0).flatten(-3).any(-1)
     hits = [o.segment_hits(a, b, radius).flatten(-3).any(-1) for o in items]
     return torch.stack(hits, dim=-1).any(-1)
 
 
 def collision_penalty(arm: nn.Module, q_traj: torch.Tensor,
-                      obstacles: Obstacle | Sequence[Obstacle], link_radius: float = 0.0,
+                      obstacles: Obstacle | Sequence[Obstacle],
+                      link_radius: float | Sequence[float] | torch.Tensor = 0.0,
                       margin: float = 0.0) -> torch.Tensor:
     """Differentiable penalty: summed violations ``sum relu(margin - clearance)`` -> ``(...,)``.
 

@@ -16,10 +16,12 @@ from .._validation import as_tensor, check_finite, check_last_dim
 from ..errors import ShapeError
 from ._checks import finite
 
+_COORDS = {2: "(world x, world z)", 3: "world (x, y, z)"}
 
-def _points(p: torch.Tensor, name: str) -> torch.Tensor:
+
+def _points(p: torch.Tensor, name: str, dim: int = 2) -> torch.Tensor:
     p = as_tensor(p, name)
-    check_last_dim(p, name, 2, "(world x, world z)")
+    check_last_dim(p, name, dim, _COORDS[dim])
     return finite(p, name)
 
 
@@ -47,7 +49,10 @@ def _point_segment_distance(c: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -
 
 
 class Obstacle(nn.Module, ABC):
-    """Base class: ``K`` planar shapes with signed distances to points and segments."""
+    """Base class: ``K`` shapes with signed distances to points and segments (``dim`` = 2: the
+    arm plane's coordinates; 3-D shapes in :mod:`torchmi.robot.obstacles3d`)."""
+
+    dim: int = 2
 
     @abstractmethod
     def __len__(self) -> int:
@@ -87,15 +92,16 @@ class Circle(Obstacle):
         super().__init__()
         c = as_tensor(center, "center")
         r = as_tensor(radius, "radius", dtype=c.dtype, device=c.device)
-        check_last_dim(c, "center", 2, "(world x, world z)")
+        d = self.dim
+        check_last_dim(c, "center", d, _COORDS[d])
         if c.ndim > 2 or r.ndim > 1:
-            raise ShapeError(f"center/radius: expected (K, 2) and (K,) (or (2,) and a scalar), "
+            raise ShapeError(f"center/radius: expected (K, {d}) and (K,) (or ({d},) and a scalar), "
                              f"got {tuple(c.shape)} and {tuple(r.shape)}")
         check_finite(c, "center")
         check_finite(r, "radius")
         if bool((r <= 0).any()):
             raise ValueError(f"radius: expected values > 0, got {r.tolist()}")
-        c, r = torch.broadcast_tensors(c.reshape(-1, 2), r.reshape(-1, 1))
+        c, r = torch.broadcast_tensors(c.reshape(-1, d), r.reshape(-1, 1))
         self.register_buffer("center", c)
         self.register_buffer("radius", r[:, 0])
 
@@ -110,17 +116,16 @@ class Circle(Obstacle):
                 self.radius.to(dtype=p.dtype, device=p.device))
 
     def sdf(self, p: torch.Tensor) -> torch.Tensor:
-        """``|p - center| - radius``: ``(..., 2)`` -> ``(..., K)``."""
-        p = _points(p, "p")
+        """``|p - center| - radius``: ``(..., dim)`` -> ``(..., K)``."""
+        p = _points(p, "p", self.dim)
         c, r = self._like(p)
         return torch.linalg.vector_norm(p[..., None, :] - c, dim=-1) - r
 
     def segment_distance(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        """Distance of each centre to the segment minus the radius: ``(..., 2)`` -> ``(..., K)``.
-
-        Exact: the closest segment point to the centre is also the deepest one.
+        """Distance of each centre to the segment minus the radius: ``(..., dim)`` ->
+        ``(..., K)``. Exact: the closest segment point to the centre is also the deepest one.
         """
-        a, b = _points(a, "a"), _points(b, "b")
+        a, b = _points(a, "a", self.dim), _points(b, "b", self.dim)
         c, r = self._like(a)
         return _point_segment_distance(c, a[..., None, :], b[..., None, :]) - r
 
@@ -151,14 +156,15 @@ class Box(Obstacle):
         super().__init__()
         lo = as_tensor(low, "low")
         hi = as_tensor(high, "high", dtype=lo.dtype, device=lo.device)
-        check_last_dim(lo, "low", 2, "(world x, world z)")
-        check_last_dim(hi, "high", 2, "(world x, world z)")
+        d = self.dim
+        check_last_dim(lo, "low", d, _COORDS[d])
+        check_last_dim(hi, "high", d, _COORDS[d])
         if lo.ndim > 2 or hi.ndim > 2:
-            raise ShapeError(f"low/high: expected (K, 2) or (2,), got {tuple(lo.shape)} and "
+            raise ShapeError(f"low/high: expected (K, {d}) or ({d},), got {tuple(lo.shape)} and "
                              f"{tuple(hi.shape)}")
         check_finite(lo, "low")
         check_finite(hi, "high")
-        lo, hi = torch.broadcast_tensors(lo.reshape(-1, 2), hi.reshape(-1, 2))
+        lo, hi = torch.broadcast_tensors(lo.reshape(-1, d), hi.reshape(-1, d))
         if bool((hi <= lo).any()):
             raise ValueError(f"high: expected high > low componentwise, got low={lo.tolist()}, "
                              f"high={hi.tolist()}")
@@ -177,8 +183,8 @@ class Box(Obstacle):
         return (lo + hi) / 2, (hi - lo) / 2
 
     def sdf(self, p: torch.Tensor) -> torch.Tensor:
-        """Exact box signed distance (Quilez): ``(..., 2)`` -> ``(..., K)``."""
-        p = _points(p, "p")
+        """Exact box signed distance (Quilez): ``(..., dim)`` -> ``(..., K)``."""
+        p = _points(p, "p", self.dim)
         centre, half = self._like(p)
         return self._sdf_local(p[..., None, :] - centre, half)
 

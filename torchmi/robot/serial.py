@@ -1,8 +1,15 @@
-"""Any serial URDF arm in 3-D via pytorch-kinematics, with PlanarArm's fk/jacobian interface."""
+"""Any serial URDF arm in 3-D via pytorch-kinematics: flange pose, Jacobians, IK, limits.
+
+The chain (``arm.chain``) is pytorch-kinematics' ``SerialChain``; torchmi adds the joint, velocity
+and effort limits as tensors, batched damped-least-squares IK with a null-space posture term
+(:mod:`torchmi.robot.ik`) and the shipped KUKA LBR iiwa (:meth:`SerialArm.iiwa`).
+"""
 
 from __future__ import annotations
 
+import math
 import os
+from importlib import resources
 from pathlib import Path
 
 import pytorch_kinematics as pk
@@ -10,10 +17,30 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_finite, check_last_dim
+from ..errors import ShapeError
+from ._checks import finite
+
+IIWA_FLANGE = "lbr_iiwa_link_7"
+# elbow and wrist bent (the zero posture is the stretched, singular one), flange ~0.5 m forward
+IIWA_HOME = (0.0, 0.6, 0.0, -1.4, 0.0, 1.0, 0.0)
+
+
+def robot_path(name: str = "kuka_iiwa.urdf") -> Path:
+    """Path of a shipped robot description: ``kuka_iiwa.urdf`` or the mesh-free ``kuka_iiwa.xml``
+    (MJCF); their BSD/MIT notices are in the files and in ``data/robots/README.md``."""
+    path = Path(str(resources.files("torchmi") / "data" / "robots" / name))
+    if not path.is_file():
+        raise FileNotFoundError(f"name: no shipped robot file {name!r} (have kuka_iiwa.urdf, "
+                                f"kuka_iiwa.xml)")
+    return path
+
+
+def _limits(pair: tuple[list, list]) -> torch.Tensor:
+    return torch.tensor(pair, dtype=torch.float64).t().contiguous()
 
 
 class SerialArm(nn.Module):
-    """A serial kinematic chain from URDF text, ending at link ``end_link``.
+    """A serial kinematic chain from URDF text, ending at link ``end_link`` (the flange).
 
     Positions are 3-D world coordinates (metres). The chain follows the dtype/device of the
     joint angles it is given (pytorch-kinematics builds its joint origins in float32, so
@@ -21,10 +48,18 @@ class SerialArm(nn.Module):
 
     Args:
         urdf: URDF XML text.
-        end_link: name of the end-effector link.
+        end_link: name of the end-effector (flange) link.
+        home: ``(n,)`` rest posture: IK's default start and null-space posture (default: the
+            middle of each joint's limits, 0 where a joint has none).
+
+    Attributes:
+        joint_limits: ``(n, 2)`` lower/upper joint positions (``-inf, inf`` where the URDF has
+            none), in the URDF's joint order.
+        velocity_limits, effort_limits: ``(n,)`` (``inf`` where the URDF has none).
     """
 
-    def __init__(self, urdf: str, end_link: str) -> None:
+    def __init__(self, urdf: str, end_link: str,
+                 home: torch.Tensor | list | tuple | None = None) -> None:
         super().__init__()
         if not isinstance(urdf, str) or not urdf.lstrip().startswith("<"):
             raise TypeError("urdf: expected URDF XML text (use SerialArm.from_urdf for a path)")
@@ -40,6 +75,26 @@ class SerialArm(nn.Module):
         names = chain.get_frame_names(exclude_fixed=False)
         movable = set(chain.get_joint_parent_frame_names()) | {end_link}
         self.frame_names = [n for n in names if n in movable or n == names[0]]
+        self.register_buffer("joint_limits", _limits(chain.get_joint_limits()))
+        vel = _limits(chain.get_joint_velocity_limits())[:, 1]
+        eff = _limits(chain.get_joint_effort_limits())[:, 1]
+        # pytorch-kinematics reports 0 for an absent <limit velocity/effort>: no limit
+        self.register_buffer("velocity_limits", torch.where(vel > 0, vel, math.inf))
+        self.register_buffer("effort_limits", torch.where(eff > 0, eff, math.inf))
+        mid = self.joint_limits.mean(-1)
+        if home is None:
+            home_t = torch.where(torch.isfinite(mid), mid, 0.0)
+        else:
+            home_t = as_tensor(home, "home", dtype=torch.float64).detach().clone()
+            if home_t.shape != (chain.n_joints,):
+                raise ShapeError(f"home: expected shape ({chain.n_joints},), got "
+                                 f"{tuple(home_t.shape)}")
+            check_finite(home_t, "home")
+            lo, hi = self.joint_limits.unbind(-1)
+            if bool(((home_t < lo) | (home_t > hi)).any()):
+                raise ValueError(f"home: expected a posture within the joint limits, got "
+                                 f"{home_t.tolist()}")
+        self.register_buffer("home", home_t)
 
     @classmethod
     def from_urdf(cls, urdf_or_path: str | os.PathLike, end_link: str) -> SerialArm:
@@ -51,8 +106,14 @@ class SerialArm(nn.Module):
             raise FileNotFoundError(f"urdf_or_path: {str(path)!r} is neither URDF text nor a file")
         return cls(path.read_text(), end_link)
 
+    @classmethod
+    def iiwa(cls) -> SerialArm:
+        """The shipped 7-DoF KUKA LBR iiwa (``robot_path("kuka_iiwa.urdf")``), flange
+        ``lbr_iiwa_link_7``; base at the world origin, joint 1 about world z."""
+        return cls(robot_path("kuka_iiwa.urdf").read_text(), IIWA_FLANGE, home=IIWA_HOME)
+
     def config(self) -> dict:
-        return {"urdf": self.urdf, "end_link": self.end_link}
+        return {"urdf": self.urdf, "end_link": self.end_link, "home": self.home.tolist()}
 
     @property
     def n_joints(self) -> int:
@@ -61,27 +122,45 @@ class SerialArm(nn.Module):
     def _flat(self, q: torch.Tensor) -> torch.Tensor:
         q = as_tensor(q, "q")
         check_last_dim(q, "q", self.n_joints, "one value per joint")
-        check_finite(q, "q")
+        finite(q, "q")
         if self.chain.dtype != q.dtype or str(self.chain.device) != str(q.device):
             self.chain = self.chain.to(dtype=q.dtype, device=q.device)
         return q.reshape(-1, self.n_joints)
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
-        """End-link position: ``(..., n)`` -> ``(..., 3)``. Differentiable w.r.t. ``q``."""
+        """Flange position: ``(..., n)`` -> ``(..., 3)``. Differentiable w.r.t. ``q``."""
+        return self.pose(q)[..., :3, 3]
+
+    def pose(self, q: torch.Tensor) -> torch.Tensor:
+        """Flange pose ``T = [[R, p], [0, 1]]`` in the base frame: ``(..., n)`` -> ``(..., 4, 4)``.
+
+        ``R``'s columns are the flange's x, y, z axes in world coordinates.
+        """
         flat = self._flat(q)
-        pos = self.chain.forward_kinematics(flat).get_matrix()[:, :3, 3]
-        return pos.reshape(*q.shape[:-1], 3)
+        mat = self.chain.forward_kinematics(flat).get_matrix()
+        return mat.reshape(*q.shape[:-1], 4, 4)
 
     def joint_positions(self, q: torch.Tensor) -> torch.Tensor:
         """Positions of the root, every joint frame and the end link: ``(..., n + 2, 3)``
-        (``n + 1`` when the end link is itself a joint frame)."""
+        (``n + 1`` when the end link is itself a joint frame). Consecutive points are the
+        links' segments for collision checks."""
         flat = self._flat(q)
         frames = self.chain.forward_kinematics(flat, end_only=False)
         pos = torch.stack([frames[n].get_matrix()[:, :3, 3] for n in self.frame_names], dim=-2)
         return pos.reshape(*q.shape[:-1], len(self.frame_names), 3)
 
-    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
-        """Positional geometric Jacobian of the end link: ``(..., n)`` -> ``(..., 3, n)``."""
+    def jacobian(self, q: torch.Tensor, angular: bool = False) -> torch.Tensor:
+        """Geometric Jacobian of the flange in the base frame: ``(..., n)`` -> ``(..., 3, n)``
+        (``v = J qd``), or with ``angular=True`` ``(..., 6, n)`` (rows ``v``, then ``omega``)."""
         flat = self._flat(q)
-        jac = self.chain.jacobian(flat)[:, :3, :]
-        return jac.reshape(*q.shape[:-1], 3, self.n_joints)
+        jac = self.chain.jacobian(flat)
+        rows = 6 if angular else 3
+        return jac[:, :rows, :].reshape(*q.shape[:-1], rows, self.n_joints)
+
+    def ik(self, p: torch.Tensor, axis: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
+        """Joint angles that put the flange at ``p`` ``(..., 3)`` (and its z axis along
+        ``axis`` ``(..., 3)`` if given): batched damped least squares within the joint limits,
+        redundancy resolved towards a posture. See :func:`torchmi.robot.ik.dls_ik` for the
+        keyword arguments; returns ``q (..., n)`` (or ``(q, error)`` with ``return_error``)."""
+        from .ik import dls_ik
+        return dls_ik(self, p, axis=axis, **kwargs)

@@ -1,0 +1,189 @@
+"""Batched inverse kinematics of a serial arm: damped least squares with a null-space posture.
+
+One iteration for all targets at once (Nakamura 1991; Chiaverini 1997; Buss 2004):
+
+    dq = J^T (J J^T + lambda^2 I)^-1 e  +  (I - J^+ J) k (q_rest - q),      q <- clip(q + dq)
+
+``e`` stacks the flange position error ``p - x(q)`` (3 rows) and, when an approach axis ``a`` is
+given, the rotation that turns the flange z axis onto ``a`` expressed on the flange's x and y axes
+(2 rows, so ``J`` keeps full row rank). The first term is the damped (Levenberg-Marquardt) task
+step, stable through singularities; the second moves the redundant joints towards the posture
+``q_rest`` without disturbing the task. Its projector uses the exact pseudo-inverse, so a fixed
+point satisfies ``e = 0`` *and* ``(I - J^+ J)(q_rest - q) = 0``: the solution closest to the
+posture (the KKT point of ``min |q - q_rest|^2 s.t. x(q) = p``), independent of the damping.
+``clip`` keeps every iterate inside the joint limits.
+
+The iterations are plain tensor ops, so the solution is differentiable w.r.t. ``p``, ``axis`` and
+the posture by backpropagation through them (gradients of the computed iterate, exact; for a
+converged solve they approach the implicit-function derivative).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .._validation import as_tensor, check_int, check_last_dim, check_positive
+from ..errors import ShapeError, UnreachableError
+from ._checks import finite
+
+
+def _axis_error(rot: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Rotation vector that turns the flange z axis onto ``a``, on the flange x/y axes: ``(B, 2)``.
+
+    ``r = angle * (z x a) / |z x a|`` with ``angle = atan2(|z x a|, z . a)``; ``r`` is
+    perpendicular to ``z``, so its x/y components carry all of it.
+    """
+    z = rot[..., :, 2]
+    s = torch.linalg.cross(z, a, dim=-1)
+    sn = torch.linalg.vector_norm(s, dim=-1, keepdim=True)
+    angle = torch.atan2(sn, (z * a).sum(-1, keepdim=True))
+    tiny = torch.finfo(a.dtype).eps
+    scale = torch.where(sn > tiny, angle / sn.clamp_min(tiny), torch.ones_like(sn))
+    r = s * scale
+    return torch.einsum("bij,bi->bj", rot[..., :, :2], r)
+
+
+def _uniform_start(low: torch.Tensor, high: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Uniform joint angles in the limits (in ``[-pi, pi]`` where a joint has none)."""
+    lo = torch.where(torch.isfinite(low), low, -torch.pi)
+    hi = torch.where(torch.isfinite(high), high, torch.pi)
+    return lo + (hi - lo) * u
+
+
+def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked):
+    """:func:`dls_ik`'s iterations on flat ``(B, .)`` tensors -> ``q (B, n)``, error ``(B,)``."""
+    like = {"dtype": q.dtype, "device": q.device}
+    m = 3 if a is None else 5
+    eye_m = torch.eye(m, **like)
+    eye_n = torch.eye(q.shape[-1], **like)
+    eps = 1e3 * torch.finfo(q.dtype).eps
+    done = max(1e-9, 1e2 * torch.finfo(q.dtype).eps)
+    for _ in range(n_iter):
+        jac, pose = arm.chain.jacobian(q, ret_eef_pose=True)
+        err = target - pose[:, :3, 3]
+        jt = jac[:, :3]
+        if a is not None:
+            rot = pose[:, :3, :3]
+            err = torch.cat((err, _axis_error(rot, a)), dim=-1)
+            jt = torch.cat((jt, rot[:, :, :2].transpose(-1, -2) @ jac[:, 3:]), dim=-2)
+        jjt = jt @ jt.transpose(-1, -2)
+        task = jt.transpose(-1, -2) @ torch.linalg.solve(jjt + lam * lam * eye_m, err[..., None])
+        proj = eye_n - jt.transpose(-1, -2) @ torch.linalg.solve(jjt + eps * eye_m, jt)
+        dq = task[..., 0] + gain * (proj @ (rest - q)[..., None])[..., 0]
+        big = dq.abs().amax(-1, keepdim=True)
+        dq = dq * (step / big.clamp_min(step))
+        q = torch.minimum(torch.maximum(q + dq, low), high)
+        if not tracked and bool(big.amax() < done):
+            break                                   # converged: task and posture steps ~ 0
+    with torch.no_grad():
+        pose = arm.chain.forward_kinematics(q).get_matrix()
+        error = torch.linalg.vector_norm(target - pose[:, :3, 3], dim=-1)
+        if a is not None:
+            error = torch.maximum(error, torch.linalg.vector_norm(
+                _axis_error(pose[:, :3, :3], a), dim=-1))
+    return q, error
+
+
+def dls_ik(arm, p: torch.Tensor, axis: torch.Tensor | None = None, q0: torch.Tensor | None = None,
+           posture: torch.Tensor | None = None, posture_gain: float = 0.1,
+           damping: float = 0.01, n_iter: int = 200, max_step: float = 0.5,
+           tol: float = 1e-4, restarts: int = 0, generator: torch.Generator | None = None,
+           return_error: bool = False):
+    """Batched damped-least-squares IK of a :class:`~torchmi.SerialArm` (module docstring).
+
+    Args:
+        arm: the serial arm (``arm.chain``, ``arm.joint_limits``, ``arm.home``).
+        p: ``(..., 3)`` flange target positions (world, metres).
+        axis: ``None`` or ``(..., 3)`` directions for the flange z axis (normalised here),
+            broadcast against ``p``.
+        q0: ``(..., n)`` or ``(n,)`` initial joint angles (default: the posture).
+        posture: ``(..., n)`` or ``(n,)`` rest posture ``q_rest`` of the null-space term
+            (default ``arm.home``).
+        posture_gain: ``k`` in ``[0, 1]``: fraction of the posture error removed per iteration.
+        damping: ``lambda`` > 0 of the damped task step.
+        n_iter: iterations (at most; a solve that no gradient tracks stops once converged).
+        max_step: largest joint change per iteration (radians); bigger steps are scaled down.
+        tol: largest accepted position error (m) (axis error: radians) of the result.
+        restarts: rounds of re-solving the targets still missed from uniform random joint
+            angles (drawn with ``generator``); each keeps the better of old and new solution.
+        generator: random source of the restarts.
+        return_error: return ``(q, error)`` with the per-target error ``(...,)`` (max of position
+            and axis error) instead of raising :class:`~torchmi.errors.UnreachableError`.
+
+    Returns:
+        ``q (..., n)`` within ``arm.joint_limits``.
+    """
+    n = arm.n_joints
+    p = as_tensor(p, "p")
+    check_last_dim(p, "p", 3, "flange position (x, y, z)")
+    finite(p, "p")
+    gain = check_positive(posture_gain, "posture_gain", allow_zero=True)
+    if gain > 1:
+        raise ValueError(f"posture_gain: expected a number in [0, 1], got {posture_gain!r}")
+    lam = check_positive(damping, "damping")
+    step = check_positive(max_step, "max_step")
+    tol = check_positive(tol, "tol")
+    check_int(n_iter, "n_iter")
+    check_int(restarts, "restarts", minimum=0)
+    like = {"dtype": p.dtype, "device": p.device}
+    batch = p.shape[:-1]
+    parts = [p]
+    if axis is not None:
+        axis = as_tensor(axis, "axis", **like)
+        check_last_dim(axis, "axis", 3, "flange z-axis direction")
+        finite(axis, "axis")
+        norm = torch.linalg.vector_norm(axis, dim=-1, keepdim=True)
+        if bool((norm == 0).any()):
+            raise ValueError("axis: expected non-zero direction vectors")
+        axis = axis / norm
+        parts.append(axis)
+    rest = arm.home.to(**like) if posture is None else as_tensor(posture, "posture", **like)
+    check_last_dim(rest, "posture", n, "one angle per joint")
+    finite(rest, "posture")
+    parts.append(rest)
+    if q0 is not None:
+        q0 = as_tensor(q0, "q0", **like)
+        check_last_dim(q0, "q0", n, "one angle per joint")
+        finite(q0, "q0")
+        parts.append(q0)
+    try:
+        batch = torch.broadcast_shapes(*(t.shape[:-1] for t in parts))
+    except RuntimeError as exc:
+        raise ShapeError(f"p/axis/posture/q0: batch shapes {[tuple(t.shape) for t in parts]} "
+                         f"do not broadcast") from exc
+
+    def flat(t: torch.Tensor) -> torch.Tensor:
+        return t.expand(*batch, t.shape[-1]).reshape(-1, t.shape[-1])
+
+    target, rest_f = flat(p), flat(rest)
+    a = flat(axis) if axis is not None else None
+    q = flat(q0) if q0 is not None else rest_f
+    lim = arm.joint_limits.to(**like)
+    low, high = lim[:, 0], lim[:, 1]
+    q = torch.minimum(torch.maximum(q, low), high)
+    arm._flat(q[:1].detach())                         # chain on p's dtype/device
+    tracked = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (p, axis, rest, q0))
+    q, error = _solve(arm, target, a, rest_f, q, low, high, gain, lam, step, n_iter, tracked)
+    for _ in range(restarts):
+        bad = (error > tol).nonzero()[:, 0]
+        if bad.numel() == 0:
+            break
+        u = torch.rand(bad.numel(), n, generator=generator, dtype=p.dtype, device=p.device)
+        start = _uniform_start(low, high, u)
+        q_b, e_b = _solve(arm, target[bad], None if a is None else a[bad], rest_f[bad], start,
+                          low, high, gain, lam, step, n_iter, tracked)
+        better = e_b < error[bad]
+        q = q.index_put((bad,), torch.where(better[:, None], q_b, q[bad]))
+        error = error.index_put((bad,), torch.where(better, e_b, error[bad]))
+    q = q.reshape(*batch, n)
+    error = error.reshape(batch)
+    if return_error:
+        return q, error
+    bad = error > tol
+    if bool(bad.any()):
+        raise UnreachableError(
+            f"p: {int(bad.sum())} of {bad.numel()} target(s) not reached within tol={tol} "
+            f"(largest error {float(error.max()):.3g}); out of the workspace or the joint "
+            f"limits (return_error=True returns the errors instead)")
+    return q
