@@ -2,12 +2,19 @@
 and path length."""
 
 from .collision import clearance, collides, collision_penalty, path_length
+from .control import JointServo, track
 from .ik import dls_ik
 from .obstacles import Box, Circle, Obstacle
 from .obstacles3d import Cuboid, Sphere
 from .planar import PlanarArm
 from .serial import SerialArm, robot_path
+from .serial_dynamics import IIWA_ARMATURE, SerialDynamics, iiwa_servo
 
 __all__ = ["Box", "Circle", "Obstacle", "PlanarArm", "SerialArm", "clearance", "collides",
            "collision_penalty", "path_length",
-           "Sphere", "Cuboid", "dls_ik", "robot_path"]
+           "Sphere", "Cuboid", "dls_ik", "robot_path",
+           "JointServo",
+           "track",
+           "SerialDynamics",
+           "iiwa_servo",
+           "IIWA_ARMATURE"]

@@ -1,0 +1,176 @@
+"""Dynamics of a URDF arm (recursive Newton-Euler, composite-body mass matrix) against MuJoCo on
+the shipped iiwa and on a URDF with fixed joints; gradcheck; the servo-driven body."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import torchmi as tm
+from torchmi.errors import ShapeError
+
+F64 = torch.float64
+mujoco = pytest.importorskip("mujoco")
+
+
+def gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def states(n_joints: int, batch: int, seed: int):
+    g = gen(seed)
+    q = (2 * torch.rand(batch, n_joints, generator=g, dtype=F64) - 1) * 1.5
+    qd = (2 * torch.rand(batch, n_joints, generator=g, dtype=F64) - 1) * 3.0
+    qdd = (2 * torch.rand(batch, n_joints, generator=g, dtype=F64) - 1) * 10.0
+    return q, qd, qdd
+
+
+@pytest.fixture(scope="module")
+def body() -> tm.SerialDynamics:
+    return tm.SerialDynamics(tm.SerialArm.iiwa())          # URDF inertials, no armature
+
+
+def mujoco_reference(model, q, qd, qdd, tau):
+    """mj_inverse torques, mj_fullM inertia and mj_forward accelerations, one state at a time."""
+    data = mujoco.MjData(model)
+    nv = model.nv
+    inv, mass, acc = [], [], []
+    for i in range(q.shape[0]):
+        data.qpos[:], data.qvel[:] = q[i].numpy(), qd[i].numpy()
+        data.qfrc_applied[:] = tau[i].numpy()
+        mujoco.mj_forward(model, data)
+        acc.append(data.qacc.copy())
+        full = np.zeros((nv, nv))
+        mujoco.mj_fullM(model, data, full)
+        mass.append(full)
+        data.qacc[:] = qdd[i].numpy()
+        mujoco.mj_inverse(model, data)
+        inv.append(data.qfrc_inverse.copy())
+    return (torch.from_numpy(np.stack(inv)), torch.from_numpy(np.stack(mass)),
+            torch.from_numpy(np.stack(acc)))
+
+
+def test_iiwa_dynamics_match_mujoco(body):
+    """Same arm, two descriptions (the URDF for torchmi, the shipped MJCF for MuJoCo 4.0.1):
+    inverse dynamics within 1e-8 N m, the inertia matrix within 1e-9 kg m^2, forward dynamics
+    within 1e-8 relative. Damping 0.5 N m s/rad is in both."""
+    model = mujoco.MjModel.from_xml_path(str(tm.robot_path("kuka_iiwa.xml")))
+    q, qd, qdd = states(7, 40, seed=1)
+    tau = (2 * torch.rand(40, 7, generator=gen(2), dtype=F64) - 1) * 30.0
+    inv, mass, acc = mujoco_reference(model, q, qd, qdd, tau)
+    torch.testing.assert_close(body.inverse_dynamics(q, qd, qdd), inv, atol=1e-8, rtol=0)
+    torch.testing.assert_close(body.mass_matrix(q), mass, atol=1e-9, rtol=0)
+    got = body.forward_dynamics(q, qd, tau)
+    assert float(((got - acc).abs().amax(-1) / acc.abs().amax(-1)).max()) < 1e-8
+    # gravity torque = inverse dynamics at rest without friction
+    zero = torch.zeros_like(q)
+    torch.testing.assert_close(body.gravity_torque(q), body.inverse_dynamics(q, zero, zero))
+
+
+FIXED_URDF = """<robot name="two_with_tool">
+  <link name="base"/>
+  <link name="upper"><inertial><origin xyz="0.1 0 0.2" rpy="0.3 0 0"/><mass value="2.0"/>
+    <inertia ixx="0.02" ixy="0.001" ixz="0" iyy="0.025" iyz="0" izz="0.01"/></inertial></link>
+  <link name="mount"/>
+  <link name="fore"><inertial><origin xyz="0 0 0.15"/><mass value="1.0"/>
+    <inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.002"/></inertial></link>
+  <link name="tool"><inertial><origin xyz="0.02 0 0.05"/><mass value="0.5"/>
+    <inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/></inertial></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="upper"/>
+    <origin xyz="0 0 0.3"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="100" velocity="5"/><dynamics damping="0.2"/></joint>
+  <joint name="offset" type="fixed"><parent link="upper"/><child link="mount"/>
+    <origin xyz="0 0 0.4" rpy="0 0.5 0"/></joint>
+  <joint name="j2" type="revolute"><parent link="mount"/><child link="fore"/>
+    <origin xyz="0 0.05 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="100" velocity="5"/><dynamics damping="0.2"/></joint>
+  <joint name="flange" type="fixed"><parent link="fore"/><child link="tool"/>
+    <origin xyz="0 0 0.3" rpy="0 0 0.7"/></joint>
+</robot>"""
+
+
+def test_fixed_joints_fold_like_mujoco():
+    """A chain with a fixed joint between the moving ones and a massive tool on a fixed flange:
+    torchmi merges them; MuJoCo builds the same URDF with its own compiler."""
+    arm = tm.SerialArm(FIXED_URDF, "tool")
+    dyn = tm.SerialDynamics(arm, servo={"kp": 100.0, "kd": 10.0})
+    model = mujoco.MjModel.from_xml_string(FIXED_URDF)
+    assert model.nv == 2
+    q, qd, qdd = states(2, 20, seed=3)
+    tau = torch.zeros_like(q)
+    inv, mass, _ = mujoco_reference(model, q, qd, qdd, tau)
+    torch.testing.assert_close(dyn.inverse_dynamics(q, qd, qdd), inv, atol=1e-8, rtol=0)
+    torch.testing.assert_close(dyn.mass_matrix(q), mass, atol=1e-9, rtol=0)
+    with pytest.raises(ValueError, match="servo"):
+        tm.SerialDynamics(arm)
+
+
+def test_gradcheck_dynamics(body):
+    q, qd, qdd = (x[:2].clone().requires_grad_(True) for x in states(7, 2, seed=4))
+    assert torch.autograd.gradcheck(body.inverse_dynamics, (q, qd, qdd))
+    tau = torch.randn(2, 7, generator=gen(5), dtype=F64).requires_grad_(True)
+    # with the drives' armature: without it the wrist's 1e-3 kg m^2 make accelerations of
+    # ~1e3 rad/s^2 whose finite differences lose gradcheck's 1e-5 absolute tolerance to
+    # round-off (the analytic Jacobian agrees with central differences to 5e-8 relative)
+    assert torch.autograd.gradcheck(tm.SerialDynamics.iiwa().forward_dynamics, (q, qd, tau))
+    learn = tm.SerialDynamics(tm.SerialArm.iiwa(), learn=("masses", "com", "inertias"))
+    names = [n for n, p in learn.named_parameters() if p.requires_grad]
+    assert sorted(names) == ["com", "inertia_factor", "log_masses"]
+    params = [p for p in learn.parameters() if p.requires_grad]
+
+    def tau_of(*ps):
+        for p, v in zip(params, ps, strict=True):
+            p.data = v.detach()
+        return learn.inverse_dynamics(q.detach(), qd.detach(), qdd.detach())
+
+    out = tau_of(*params).sum()
+    grads = torch.autograd.grad(out, params)
+    assert all(bool(g.abs().sum() > 0) for g in grads)
+    # the learnable inertia is positive definite by construction and starts at the URDF's
+    torch.testing.assert_close(learn.inertias, body.inertias, atol=1e-10, rtol=0)
+
+
+def test_servo_body_holds_tracks_and_limits():
+    body = tm.SerialDynamics.iiwa()
+    arm = body.arm
+    dt, T = 0.01, 61
+    hold = arm.home.expand(3, T, 7)
+    q, qd = body.simulate(hold, dt)
+    assert q.shape == qd.shape == (3, T, 7)
+    torch.testing.assert_close(q, hold, atol=1e-9, rtol=0)      # gravity-compensated: still
+    t = torch.arange(T, dtype=F64) * dt
+    s = ((1 - torch.cos(torch.pi * t / t[-1])) / 2)[:, None]
+    amp = (2 * torch.rand(4, 1, 7, generator=gen(6), dtype=F64) - 1) * 0.6
+    q_ref = arm.home + amp * s
+    q, qd = body.simulate(q_ref, dt)
+    hand = (arm.fk(q) - arm.fk(q_ref)).norm(dim=-1)
+    assert float(hand.max()) < 0.03                              # tracks within 3 cm
+    assert float(hand.max()) > 1e-4                              # ... but not perfectly (delay)
+    assert bool((qd.abs() <= arm.velocity_limits * 1.2).all())
+    # a fast step is speed-limited by the servo's set-point slew (10 rad/s)
+    step = arm.home.repeat(T, 1)
+    step[5:, 0] += 1.0
+    q, qd = body.simulate(step, dt)
+    assert float(qd[..., 0].abs().max()) < 10.0 * 1.3
+    assert float((q[-1, 0] - step[-1, 0]).abs()) < 0.02
+    with pytest.raises(ShapeError, match="q_ref"):
+        body.simulate(torch.zeros(5, 3, dtype=F64), dt)
+
+
+def test_simulate_gradient_matches_finite_differences():
+    body = tm.SerialDynamics.iiwa(servo=tm.iiwa_servo(control_dt=0.005))
+    dt, T = 0.02, 6
+    q_ref = (body.arm.home + 0.1 * torch.rand(T, 7, generator=gen(7), dtype=F64))
+    q_ref = q_ref[None].clone().requires_grad_(True)
+    weight = torch.randn(1, T, 7, generator=gen(8), dtype=F64)
+
+    def loss(x):
+        return (body.simulate(x, dt)[0] * weight).sum()
+
+    (grad,) = torch.autograd.grad(loss(q_ref), q_ref)
+    for idx in [(0, 2, 1), (0, 3, 4), (0, 1, 6)]:
+        e = torch.zeros_like(q_ref)
+        e[idx] = 1e-6
+        fd = (loss(q_ref.detach() + e) - loss(q_ref.detach() - e)) / 2e-6
+        assert abs(float(grad[idx]) - float(fd)) < 1e-5 * max(1.0, abs(float(fd)))

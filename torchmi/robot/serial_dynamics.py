@@ -1,0 +1,266 @@
+"""The body of a serial URDF arm: rigid-body dynamics from the URDF inertials, joint friction,
+drive inertia, and the joint servo of :mod:`torchmi.robot.control` executing joint references.
+
+Equations of motion ``tau = (M(q) + diag(armature)) q'' + c(q, q') + g(q) + f(q')`` with the rigid
+terms from recursive Newton-Euler (:func:`torchmi.robot.rnea.rnea`), the reflected rotor inertia
+of the drives ``armature`` and joint friction ``f(q') = b q' + f_c tanh(q' / v_c)`` (viscous from
+the URDF's ``<dynamics damping>``, Coulomb from its ``friction``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .._validation import as_tensor, check_finite, check_last_dim, check_positive
+from ..errors import ShapeError
+from ._checks import finite
+from .control import JointServo, _positive, register_positive, track
+from .rnea import ChainState, chain_inertials, chain_state, mass_matrix, rnea
+from .serial import SerialArm
+
+_LEARNABLE = ("masses", "com", "inertias", "friction", "armature", "gains", "delay")
+
+
+def iiwa_servo(**overrides) -> dict:
+    """Servo settings for the 7-DoF iiwa: PD gains scaled to each joint's load, the URDF's
+    effort (300 N m) and velocity (10 rad/s) limits, 10 ms latency, a 2 ms servo step."""
+    settings = {"kp": (1500.0, 1500.0, 800.0, 800.0, 300.0, 200.0, 100.0),
+                "kd": (100.0, 100.0, 50.0, 50.0, 20.0, 12.0, 6.0),
+                "torque_limit": 300.0, "velocity_limit": 10.0, "delay": 0.01,
+                "control_dt": 0.002}
+    return settings | overrides
+
+
+# reflected rotor inertia of the iiwa's drives (kg m^2): the links alone give the wrist joints
+# ~1e-3 kg m^2, far below what a geared drive adds (and what a 2 ms servo step can stabilise)
+IIWA_ARMATURE = (0.4, 0.4, 0.2, 0.2, 0.1, 0.05, 0.05)
+
+
+class SerialDynamics(nn.Module):
+    """Dynamics of a :class:`SerialArm` driven by a :class:`JointServo` (the robot's body).
+
+    Same contract as the planar :class:`ArmDynamics`: ``q, qd = body.simulate(q_ref, dt)``.
+    Every physical quantity that must be positive is stored as a logarithm (inertias as a
+    Cholesky factor with a log diagonal), so a fit can never make them unphysical.
+
+    Args:
+        arm: the kinematics (its URDF supplies the inertials); held, not copied.
+        masses: ``(n,)`` link masses (kg); default: the URDF's.
+        com: ``(n, 3)`` centres of mass in the link frames (m); default: the URDF's.
+        inertias: ``(n, 3, 3)`` inertia tensors about the COM (kg m^2); default: the URDF's.
+        viscous: ``(n,)`` viscous joint friction (N m s/rad); default: URDF ``damping``.
+        coulomb: ``(n,)`` Coulomb friction (N m); default: URDF ``friction``.
+        coulomb_velocity: velocity scale of the smoothed Coulomb friction (rad/s).
+        armature: ``(n,)`` or a number, reflected drive inertia added to ``M``'s diagonal.
+        gravity: gravitational acceleration along world -z (m/s^2), >= 0.
+        servo: a :class:`JointServo` or a dict of its keyword arguments (default for the iiwa:
+            :func:`iiwa_servo`; other arms must pass one: the planar defaults are per 2 joints).
+        learn: learnable quantities (a self-model): any of ``"masses", "com", "inertias",
+            "friction", "armature", "gains", "delay"``.
+    """
+
+    def __init__(self, arm: SerialArm, masses: Sequence[float] | Tensor | None = None,
+                 com: Sequence[Sequence[float]] | Tensor | None = None,
+                 inertias: Tensor | Sequence | None = None,
+                 viscous: float | Sequence[float] | None = None,
+                 coulomb: float | Sequence[float] | None = None,
+                 coulomb_velocity: float = 0.05, armature: float | Sequence[float] = 0.0,
+                 gravity: float = 9.81, servo: JointServo | dict | None = None,
+                 learn: Sequence[str] = ()) -> None:
+        super().__init__()
+        if not isinstance(arm, SerialArm):
+            raise TypeError(f"arm: expected a tm.SerialArm, got {type(arm).__name__}")
+        unknown = set(learn) - set(_LEARNABLE)
+        if unknown:
+            raise ValueError(f"learn: unknown quantities {sorted(unknown)}; expected some of "
+                             f"{list(_LEARNABLE)}")
+        self.arm = arm
+        urdf = chain_inertials(arm.urdf, arm.end_link)
+        n = arm.n_joints
+        if urdf["axis"].shape[0] != n:
+            raise ValueError(f"arm: its chain has {n} joints but {urdf['axis'].shape[0]} "
+                             f"revolute joints carry inertials")
+        for name in ("origin_rot", "origin_pos", "axis"):
+            self.register_buffer(name, urdf[name])
+        kw = {"n": n, "dtype": torch.float64}
+        register_positive(self, "masses", urdf["mass"] if masses is None else masses,
+                          learn="masses" in learn, allow_zero=True, **kw)
+        com_t = urdf["com"] if com is None else as_tensor(com, "com", dtype=torch.float64)
+        if com_t.shape != (n, 3):
+            raise ShapeError(f"com: expected shape ({n}, 3), got {tuple(com_t.shape)}")
+        check_finite(com_t, "com")
+        com_t = com_t.detach().clone()
+        if "com" in learn:
+            self.com = nn.Parameter(com_t)
+        else:
+            self.register_buffer("com", com_t)
+        inertia = (urdf["inertia"] if inertias is None
+                   else as_tensor(inertias, "inertias", dtype=torch.float64))
+        if inertia.shape != (n, 3, 3):
+            raise ShapeError(f"inertias: expected shape ({n}, 3, 3), got {tuple(inertia.shape)}")
+        check_finite(inertia, "inertias")
+        # Cholesky factor (jittered so that a zero inertia has a factor), log diagonal
+        eye = torch.eye(3, dtype=torch.float64)
+        try:
+            chol = torch.linalg.cholesky(inertia + 1e-12 * eye)
+        except RuntimeError as exc:
+            raise ValueError("inertias: expected symmetric positive semi-definite tensors") from exc
+        raw = torch.tril(chol, -1) + torch.diag_embed(chol.diagonal(dim1=-2, dim2=-1).log())
+        if "inertias" in learn:
+            self.inertia_factor = nn.Parameter(raw)
+        else:
+            self.register_buffer("inertia_factor", raw)
+        register_positive(self, "viscous", urdf["damping"] if viscous is None else viscous,
+                          learn="friction" in learn, allow_zero=True, **kw)
+        register_positive(self, "coulomb", urdf["friction"] if coulomb is None else coulomb,
+                          learn="friction" in learn, allow_zero=True, **kw)
+        register_positive(self, "armature", armature, learn="armature" in learn,
+                          allow_zero=True, **kw)
+        self.coulomb_velocity = check_positive(coulomb_velocity, "coulomb_velocity")
+        self.gravity = check_positive(gravity, "gravity", allow_zero=True)
+        servo_learn = [k for k in ("gains", "delay") if k in learn]
+        if servo is None and n == 7:
+            servo = iiwa_servo()
+        if servo is None:
+            raise ValueError(f"servo: pass a tm.JointServo or its keyword arguments for this "
+                             f"{n}-joint arm (the defaults are for the 7-DoF iiwa)")
+        if isinstance(servo, dict):
+            servo = JointServo(n, **{"learn": servo_learn, "dtype": torch.float64, **servo})
+        elif not isinstance(servo, JointServo):
+            raise TypeError(f"servo: expected a tm.JointServo or a dict, got "
+                            f"{type(servo).__name__}")
+        if servo.n_joints != n:
+            raise ValueError(f"servo: drives {servo.n_joints} joints, the arm has {n}")
+        self.servo = servo
+        self.learn = tuple(learn)
+        self._last: tuple[Tensor, ChainState] | None = None
+        self._simulating = False
+
+    @classmethod
+    def iiwa(cls, arm: SerialArm | None = None, **kwargs) -> SerialDynamics:
+        """The shipped iiwa's body: URDF inertials and damping, :data:`IIWA_ARMATURE`,
+        :func:`iiwa_servo`; ``kwargs`` override any constructor argument."""
+        return cls(SerialArm.iiwa() if arm is None else arm,
+                   **({"armature": IIWA_ARMATURE, "servo": iiwa_servo()} | kwargs))
+
+    masses = property(lambda self: _positive(self, "masses"), doc="``(n,)`` link masses (kg).")
+    viscous = property(lambda self: _positive(self, "viscous"), doc="``(n,)`` N m s/rad.")
+    coulomb = property(lambda self: _positive(self, "coulomb"), doc="``(n,)`` N m.")
+    armature = property(lambda self: _positive(self, "armature"), doc="``(n,)`` kg m^2.")
+
+    @property
+    def inertias(self) -> Tensor:
+        """``(n, 3, 3)`` link inertias about their COM, ``L L^T`` of the stored factor."""
+        raw = self.inertia_factor
+        chol = torch.tril(raw, -1) + torch.diag_embed(raw.diagonal(dim1=-2, dim2=-1).exp())
+        return chol @ chol.transpose(-1, -2)
+
+    @property
+    def n_joints(self) -> int:
+        return self.arm.n_joints
+
+    def config(self) -> dict:
+        """Constructor kwargs as plain numbers (current values; the arm is not included)."""
+        return {"masses": self.masses.tolist(), "com": self.com.tolist(),
+                "inertias": self.inertias.tolist(), "viscous": self.viscous.tolist(),
+                "coulomb": self.coulomb.tolist(), "coulomb_velocity": self.coulomb_velocity,
+                "armature": self.armature.tolist(), "gravity": self.gravity,
+                "servo": {k: v for k, v in self.servo.config().items() if k != "n_joints"},
+                "learn": list(self.learn)}
+
+    # ------------------------------------------------------------------------------- terms
+    def _state(self, x: Tensor, name: str) -> Tensor:
+        x = as_tensor(x, name)
+        check_last_dim(x, name, self.n_joints, "one value per joint")
+        return finite(x, name)
+
+    def _chain(self, like: Tensor) -> dict[str, Tensor]:
+        kw = {"dtype": like.dtype, "device": like.device}
+        return {"origin_rot": self.origin_rot.to(**kw), "origin_pos": self.origin_pos.to(**kw),
+                "axis": self.axis.to(**kw), "com": self.com.to(**kw),
+                "inertia": self.inertias.to(**kw)}
+
+    def _rnea(self, q: Tensor, qd: Tensor, qdd: Tensor, gravity: Tensor,
+              state: ChainState | None = None) -> Tensor:
+        return rnea(q, qd, qdd, mass=self.masses.to(q), gravity=gravity, state=state,
+                    **self._chain(q))
+
+    def _g(self, like: Tensor) -> Tensor:
+        return like.new_tensor([0.0, 0.0, -self.gravity])
+
+    def friction(self, qd: Tensor) -> Tensor:
+        """``f(q') = b q' + f_c tanh(q' / v_c)``: ``(..., n) -> (..., n)``."""
+        return (self.viscous.to(qd) * qd
+                + self.coulomb.to(qd) * torch.tanh(qd / self.coulomb_velocity))
+
+    def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
+        """``tau = (M + diag(armature)) q'' + c + g + f(q')`` (RNEA), all ``(..., n)``."""
+        q, qd, qdd = self._state(q, "q"), self._state(qd, "qd"), self._state(qdd, "qdd")
+        return (self._rnea(q, qd, qdd, self._g(q)) + self.armature.to(q) * qdd
+                + self.friction(qd))
+
+    def _kinematics(self, q: Tensor) -> ChainState:
+        """:func:`chain_state` of ``q``; inside :meth:`simulate` remembered for the same tensor
+        (the servo asks for ``g(q)`` and then ``forward_dynamics(q, ...)`` at every step of
+        :func:`track`, whose states are fresh tensors, never changed in place)."""
+        if self._last is not None and self._last[0] is q:
+            return self._last[1]
+        state = chain_state(q, **self._chain(q))
+        if self._simulating:
+            self._last = (q, state)
+        return state
+
+    def gravity_torque(self, q: Tensor) -> Tensor:
+        """``g(q)``: RNEA at rest, ``(..., n) -> (..., n)``."""
+        zero = torch.zeros_like(q)
+        return self._rnea(q, zero, zero, self._g(q), state=self._kinematics(q))
+
+    def _mass_and_bias(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor]:
+        """``M + diag(armature)`` ``(..., n, n)`` and ``c + g`` ``(..., n)`` on one forward
+        kinematics: the bias is RNEA with ``q'' = 0``, ``M`` the COM-Jacobian sum."""
+        if q.shape != qd.shape:
+            q, qd = torch.broadcast_tensors(q, qd)
+        state = self._kinematics(q)
+        bias = self._rnea(q, qd, torch.zeros_like(q), self._g(q), state=state)
+        mass = mass_matrix(state, self.masses.to(q)) + torch.diag_embed(self.armature.to(q))
+        return mass, bias
+
+    def mass_matrix(self, q: Tensor) -> Tensor:
+        """Joint-space inertia ``M(q) + diag(armature)``: ``(..., n) -> (..., n, n)``."""
+        q = self._state(q, "q")
+        state = self._kinematics(q)
+        return mass_matrix(state, self.masses.to(q)) + torch.diag_embed(self.armature.to(q))
+
+    def forward_dynamics(self, q: Tensor, qd: Tensor, tau: Tensor) -> Tensor:
+        """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))`` by Cholesky, ``(..., n)``."""
+        mass, bias = self._mass_and_bias(q, qd)
+        rhs = tau - bias - self.friction(qd)
+        return torch.cholesky_solve(rhs[..., None], torch.linalg.cholesky(mass))[..., 0]
+
+    # ---------------------------------------------------------------------------- execution
+    def simulate(self, q_ref: Tensor, dt: float | Tensor, q0: Tensor | None = None,
+                 qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Execute a joint reference through the servo and the rigid chain (:func:`track`).
+
+        Args:
+            q_ref: ``(..., T, n)`` joint reference sampled every ``dt``.
+            dt: a float, or a tensor broadcastable to ``q_ref.shape[:-2]``.
+            q0, qd0: ``(..., n)`` initial state (default: ``q_ref[..., 0, :]`` at rest).
+
+        Returns:
+            executed ``q, qd`` ``(..., T, n)`` on the same samples, differentiable w.r.t.
+            ``q_ref`` and all parameters.
+        """
+        self._simulating = True
+        try:
+            return track(self, self.servo, q_ref, dt, q0, qd0)
+        finally:
+            self._simulating, self._last = False, None
+
+    forward = simulate
+
+
+__all__ = ["IIWA_ARMATURE", "SerialDynamics", "iiwa_servo"]
