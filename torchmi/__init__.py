@@ -6,6 +6,7 @@ imported on its own (``torchmi.dmp`` never loads Lightning).
 
 from . import errors
 from .dmp import *
+from .engines import *
 from .history import FitHistory
 from .io import load, save
 from .moe import *
