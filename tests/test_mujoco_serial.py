@@ -49,7 +49,7 @@ def test_mujoco_arm_executes_like_the_torch_body(world):
     q_t, qd_t = body.simulate(q_ref, dt)
     assert q_mj.shape == qd_mj.shape == (4, T, 7)
     # same inertials, servo law, armature and limits; MuJoCo's implicitfast vs torchmi's
-    # semi-implicit Euler at the same 2 ms step
+    # semi-implicit Euler at the same 5 ms step
     assert float((q_mj - q_t).abs().max()) < 3e-3
     assert float((arm.fk(q_mj) - arm.fk(q_t)).norm(dim=-1).max()) < 3e-3
     tracking = (arm.fk(q_mj) - arm.fk(q_ref)).norm(dim=-1)

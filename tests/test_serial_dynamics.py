@@ -159,7 +159,7 @@ def test_servo_body_holds_tracks_and_limits():
 
 
 def test_simulate_gradient_matches_finite_differences():
-    body = tm.SerialDynamics.iiwa(servo=tm.iiwa_servo(control_dt=0.005))
+    body = tm.SerialDynamics.iiwa()
     dt, T = 0.02, 6
     q_ref = (body.arm.home + 0.1 * torch.rand(T, 7, generator=gen(7), dtype=F64))
     q_ref = q_ref[None].clone().requires_grad_(True)

@@ -57,7 +57,7 @@ def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked)
     eye_m = torch.eye(m, **like)
     eye_n = torch.eye(q.shape[-1], **like)
     eps = 1e3 * torch.finfo(q.dtype).eps
-    done = max(1e-9, 1e2 * torch.finfo(q.dtype).eps)
+    done = max(1e-8, 1e2 * torch.finfo(q.dtype).eps)
     for _ in range(n_iter):
         jac, pose = arm.chain.jacobian(q, ret_eef_pose=True)
         err = target - pose[:, :3, 3]

@@ -164,3 +164,29 @@ class SerialArm(nn.Module):
         keyword arguments; returns ``q (..., n)`` (or ``(q, error)`` with ``return_error``)."""
         from .ik import dls_ik
         return dls_ik(self, p, axis=axis, **kwargs)
+
+    def follow(self, path: torch.Tensor, axis: torch.Tensor | None = None,
+               q0: torch.Tensor | None = None, n_iter: int = 10, **kwargs
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Joint trajectory along a flange path: ``path (..., T, 3)`` (and ``axis (..., T, 3)``)
+        -> ``q (..., T, n)``, per-sample error ``(..., T)``.
+
+        The first sample is solved in full (:meth:`ik` from ``q0``, default the home posture);
+        every later one is warm-started from its predecessor with ``n_iter`` DLS iterations,
+        so the joint path stays on one branch and costs a few iterations per sample (time is
+        the only loop). ``kwargs`` go to :func:`~torchmi.robot.ik.dls_ik`.
+        """
+        from .ik import dls_ik
+
+        path = as_tensor(path, "path")
+        if path.ndim < 2:
+            raise ShapeError(f"path: expected shape (..., T, 3), got {tuple(path.shape)}")
+        qs, errs = [], []
+        q_prev = q0
+        for k in range(path.shape[-2]):           # warm start along the path: sequential
+            a = None if axis is None else axis[..., k, :]
+            q_prev, err = dls_ik(self, path[..., k, :], axis=a, q0=q_prev, return_error=True,
+                                 n_iter=200 if k == 0 else n_iter, **kwargs)
+            qs.append(q_prev)
+            errs.append(err)
+        return torch.stack(qs, -2), torch.stack(errs, -1)

@@ -1,0 +1,90 @@
+"""The 3-D catching task with the iiwa: interception, cup orientation, episode bookkeeping."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torchmi as tm
+from torchmi.tasks.catching3d import first_inside
+
+F64 = torch.float64
+
+
+def gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def test_first_inside_on_a_straight_flight():
+    """A ball along x at 2 m/s, 0.5 m above the centre: it enters the shell r <= 0.8 where
+    x^2 + 0.25 = 0.64, i.e. at x = -sqrt(0.39), t = (1.5 - sqrt(0.39)) / 2."""
+    t = torch.linspace(0.0, 1.5, 15001, dtype=F64)
+    pos = torch.stack([-1.5 + 2.0 * t, torch.zeros_like(t), 0.5 + torch.zeros_like(t)], -1)
+    pos = torch.stack([pos, pos + torch.tensor([0.0, 5.0, 0.0], dtype=F64)])   # 2nd: misses
+    valid = torch.ones(2, t.numel(), dtype=torch.bool)
+    point, time, vel, ok = first_inside(t, pos, valid, torch.zeros(3, dtype=F64), 0.3, 0.8, 0.0)
+    assert ok.tolist() == [True, False]
+    assert abs(float(time[0]) - (1.5 - 0.39 ** 0.5) / 2) < 1e-4
+    torch.testing.assert_close(vel[0], torch.tensor([2.0, 0.0, 0.0], dtype=F64))
+    assert abs(float(point[0].norm()) - 0.8) < 1e-3
+
+
+@pytest.fixture(scope="module")
+def setup():
+    world = tm.BallPhysics(drag=0.0, noise_std=0.0, release=tm.iiwa_release(), dtype=F64)
+    arm = tm.SerialArm.iiwa()
+    task = tm.SerialCatchingTask(arm, world)
+    momp = tm.serial_catching_momp(task, world.throw(8, generator=gen(1)))
+    return world, arm, task, momp
+
+
+def test_episode_bookkeeping_and_cup_orientation(setup):
+    world, arm, task, momp = setup
+    balls = world.throw(12, generator=gen(2))
+    point, t_pred, axis, ok = task.predict_catch(balls)
+    true_point, t_true, catchable = task.true_catch(balls)
+    assert bool(ok.all()) and bool(catchable.all())
+    # drag-free, noise-free: the regression's prediction is the flight, on a 10 ms grid
+    assert float((point - true_point).norm(dim=-1).max()) < 0.05
+    assert float((t_pred - t_true).abs().max()) <= 0.0100001
+    reward, info = task.run(momp, 12, balls=balls)
+    assert reward.shape == (12,) and info.q.shape[-1] == 7 and info.movement.shape[-1] == 3
+    k = int(round(1.0 / task.phase_step))
+    torch.testing.assert_close(info.hand, arm.fk(info.q[:, k]))
+    torch.testing.assert_close(info.true_time, t_pred.clamp_min(task.observe_time +
+                                                                task.min_duration))
+    # the reward is the Gaussian of the hand-to-ball distance at the interception time, 0 for a
+    # plan the IK cannot follow within 1 mm
+    gauss = torch.exp(-0.5 * (info.distance / 0.05) ** 2)
+    torch.testing.assert_close(reward, torch.where(info.unreachable, 0.0, gauss))
+    assert int(info.unreachable.sum()) <= 2
+    # the cup faces the incoming ball at the interception (kinematic execution: the IK path)
+    cup = arm.pose(info.q[:, k])[:, :3, 2]
+    assert float((cup - axis).norm(dim=-1)[~info.unreachable].max()) < 1e-3
+    idx = (t_pred / 0.01).round().long()
+    v_true = balls.vel[torch.arange(12), idx]
+    torch.testing.assert_close(axis, -v_true / v_true.norm(dim=-1, keepdim=True), atol=1e-6,
+                               rtol=0)
+    # the hand starts at rest and the movement ends at the planned interception point
+    torch.testing.assert_close(info.movement[:, 0], task.rest.expand(12, 3))
+    lo, hi = arm.joint_limits.unbind(-1)
+    assert bool(((info.q >= lo) & (info.q <= hi)).all())
+
+
+def test_practice_updates_and_bodies(setup):
+    world, arm, task, momp = setup
+    before = momp.theta().clone()
+    stats = task.practice(momp, 10, batch_size=5, generator=gen(3))
+    assert len(stats) == 2 and all(s["trials"] == 5 for s in stats)
+    assert not torch.equal(before, momp.theta())              # PoWER moved the primitives
+    # executing through the torch body: the hand lags the kinematic plan by the servo's delay
+    embodied = tm.SerialCatchingTask(arm, world, body=tm.SerialDynamics.iiwa(arm))
+    balls = world.throw(4, generator=gen(4))
+    _, kin = task.run(momp, 4, balls=balls)
+    _, dyn = embodied.run(momp, 4, balls=balls)
+    gap = (kin.hand - dyn.hand).norm(dim=-1)
+    assert 1e-4 < float(gap.max()) < 0.1
+    with pytest.raises(TypeError, match="arm"):
+        tm.SerialCatchingTask(tm.PlanarArm(), world)
+    with pytest.raises(ValueError, match="r_max"):
+        tm.SerialCatchingTask(arm, world, r_min=0.5, r_max=0.4)

@@ -1,0 +1,246 @@
+"""Ball catching in 3-D with any serial arm (a :class:`SerialArm`, e.g. the 7-DoF iiwa).
+
+Where the planar task catches the ball where its flight crosses the arm's plane, here the hand (a
+cup at the flange, its opening along the flange z axis) may intercept the ball anywhere along the
+predicted 3-D flight. One episode, batched over ``n`` throws:
+
+1. ``world.throw(n)`` (MuJoCo, the ground-truth simulator, recorded throws or the imagination);
+2. the robot sees the samples with ``t <= observe_time``, predicts the flight
+   (:class:`BallRegression` or a fitted :class:`WorldModel`) and chooses the interception: the
+   earliest predicted point at least ``min_duration`` after the observation that lies in the
+   dexterous workspace (a shell ``r_min <= |p - shoulder| <= r_max`` above ``z_min``);
+   the hand's axis there faces the incoming ball, ``a = -v / |v|``;
+3. the MoMP (primitives in task space: 3-D position DMPs) plans the hand's path from its rest
+   position to the interception point, lasting until the interception time (stimulus = the
+   interception point), the cup axis turning from its rest direction to ``a`` on the way;
+4. the path becomes a joint reference by warm-started DLS IK (:meth:`SerialArm.follow`: limits,
+   null-space posture) and is executed by the body: ``world.body`` (MuJoCo) when the world has
+   one, else the task's ``body`` (e.g. a learned :class:`SerialDynamics` self-model in imagined
+   trials), else kinematically;
+5. reward ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the executed hand and the
+   ball at the interception time; 0 on a collision (whole-arm capsules against 3-D obstacles) or
+   an unreachable plan. Throws whose true flight never enters the dexterous workspace after
+   ``observe_time + min_duration`` are not catchable (reported, reward 0, not learned from).
+
+:class:`SerialCatchingTask` is a :class:`CatchingTask`: ``run`` and ``practice`` are the planar
+task's, so :class:`MentalTraining` drives it unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from .._validation import check_positive
+from ..momp import MoMP
+from ..robot import Obstacle, SerialArm, collides
+from ..world import BallRegression, BallTrajectories, WorldModel
+from .catching import CatchInfo, CatchingTask
+
+
+def first_inside(t: Tensor, pos: Tensor, valid: Tensor, centre: Tensor, r_min: float,
+                 r_max: float, z_min: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Earliest sample of each flight inside the shell ``r_min <= |p - centre| <= r_max``,
+    ``z >= z_min``.
+
+    Args:
+        t: ``(T,)`` or ``(n, T)`` sample times; pos ``(n, T, 3)``; valid ``(n, T)`` usable
+            samples (e.g. after the earliest reachable time).
+
+    Returns:
+        ``point (n, 3)``, ``time (n,)``, ``velocity (n, 3)`` (central differences) and
+        ``ok (n,)`` (such a sample exists; the others get the last sample).
+    """
+    d = (pos - centre).norm(dim=-1)
+    inside = valid & (d >= r_min) & (d <= r_max) & (pos[..., 2] >= z_min)
+    ok = inside.any(-1)
+    T = pos.shape[-2]
+    idx = torch.where(ok, inside.to(torch.int8).argmax(-1), torch.full_like(ok, T - 1,
+                                                                        dtype=torch.long))
+    rows = torch.arange(pos.shape[0], device=pos.device)
+    times = t.expand(pos.shape[:-1])
+    lo, hi = (idx - 1).clamp(min=0), (idx + 1).clamp(max=T - 1)
+    vel = (pos[rows, hi] - pos[rows, lo]) / (times[rows, hi] - times[rows, lo]).clamp_min(
+        1e-9)[:, None]
+    return pos[rows, idx], times[rows, idx], vel, ok
+
+
+def _true_at(balls: BallTrajectories, time: Tensor) -> Tensor:
+    """The flights' positions at ``time (n,)`` (linear interpolation): ``(n, 3)``."""
+    times = balls.times
+    T = times.shape[-1]
+    after = (times <= time[:, None]).sum(-1).clamp(1, T - 1)
+    rows = torch.arange(len(balls), device=time.device)
+    t0, t1 = times[rows, after - 1], times[rows, after]
+    frac = ((time - t0) / (t1 - t0).clamp_min(1e-12)).clamp(0, 1)[:, None]
+    return balls.pos[rows, after - 1] * (1 - frac) + balls.pos[rows, after] * frac
+
+
+class SerialCatchingTask(CatchingTask):
+    """Catch balls in 3-D with a :class:`SerialArm` and a MoMP of 3-D position primitives.
+
+    Args:
+        arm: the serial arm (its flange carries the cup).
+        world: anything with ``throw(n, generator=)``; its ``body`` (if any) executes.
+        body: executes the joint references when the world has no ``body`` (a
+            :class:`SerialDynamics`, e.g. the learned self-model); None: kinematic execution.
+        obstacles: 3-D obstacles (:class:`Sphere`, :class:`Cuboid`) for the whole-arm check.
+        observe_time, predictor, reward_sigma, success_threshold, control_dt, phase_step,
+            plan_span, min_duration: as in :class:`CatchingTask`.
+        rest: ``(n,)`` rest posture (default ``arm.home``); the hand starts at its flange.
+        shoulder, r_min, r_max, z_min: the dexterous workspace (default: the second joint's
+            origin at ``arm.home``, 0.35-0.8 m, above 0.15 m).
+        link_radius: capsule radius of the links for the collision check.
+        ik_error: largest accepted IK error along the path (m), else the plan is unreachable.
+    """
+
+    def __init__(self, arm: SerialArm, world, body=None,
+                 obstacles: Obstacle | Sequence[Obstacle] = (), observe_time: float = 0.25,
+                 predictor: str | WorldModel = "regression", rest: Tensor | None = None,
+                 shoulder: Sequence[float] | None = None, r_min: float = 0.35,
+                 r_max: float = 0.8, z_min: float = 0.15, reward_sigma: float = 0.05,
+                 success_threshold: float = 0.5, control_dt: float = 0.01,
+                 phase_step: float = 0.04, plan_span: float = 1.2, min_duration: float = 0.3,
+                 link_radius: float = 0.06, ik_error: float = 1e-3) -> None:
+        if not isinstance(arm, SerialArm):
+            raise TypeError(f"arm: expected a tm.SerialArm, got {type(arm).__name__}")
+        if not hasattr(world, "throw"):
+            raise TypeError(f"world: expected an object with throw(n, generator=), got "
+                            f"{type(world).__name__}")
+        if not (predictor == "regression" or isinstance(predictor, WorldModel)):
+            raise ValueError(f"predictor: expected 'regression' or a WorldModel, got {predictor!r}")
+        self.arm, self.world, self.body = arm, world, body
+        self.obstacles = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
+        self.observe_time = check_positive(observe_time, "observe_time")
+        self.predictor = predictor
+        self.rest_q = (arm.home if rest is None else torch.as_tensor(rest)).double()
+        with torch.no_grad():
+            pose = arm.pose(self.rest_q)
+            self.rest = pose[:3, 3]                        # the hand's start (MoMP y0)
+            self.rest_axis = pose[:3, 2]
+            sh = (arm.joint_positions(self.rest_q)[2] if shoulder is None
+                  else torch.as_tensor(shoulder, dtype=torch.float64))
+        self.shoulder = sh
+        self.r_min, self.r_max = check_positive(r_min, "r_min"), check_positive(r_max, "r_max")
+        if self.r_max <= self.r_min:
+            raise ValueError(f"r_max: expected > r_min = {r_min}, got {r_max}")
+        self.z_min = float(z_min)
+        self.reward_sigma = check_positive(reward_sigma, "reward_sigma")
+        self.success_threshold = float(success_threshold)
+        self.control_dt = check_positive(control_dt, "control_dt")
+        self.phase_step = check_positive(phase_step, "phase_step")
+        self.plan_span = check_positive(plan_span, "plan_span")
+        self.min_duration = check_positive(min_duration, "min_duration")
+        self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
+        self.ik_error = check_positive(ik_error, "ik_error")
+        self.preselect = False
+
+    # ----------------------------------------------------------------------- perception
+    def _workspace(self, like: Tensor) -> dict:
+        return {"centre": self.shoulder.to(like), "r_min": self.r_min, "r_max": self.r_max,
+                "z_min": self.z_min}
+
+    def predict_catch(self, balls: BallTrajectories
+                      ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Predicted interception from the observed part of each flight.
+
+        Returns:
+            ``point (n, 3)``, ``time (n,)``, ``axis (n, 3)`` (unit, facing the incoming ball)
+            and ``ok (n,)`` (the predicted flight enters the workspace in time).
+        """
+        times = balls.times
+        seen = balls.mask & (times <= self.observe_time + 1e-9)
+        T_obs = int(seen.any(0).nonzero().max()) + 1 if bool(seen.any()) else 1
+        t_obs, p_obs, m_obs = times[:, :T_obs], balls.pos[:, :T_obs], seen[:, :T_obs]
+        horizon = float(balls.end_times.max())
+        t_q = torch.arange(self.observe_time, horizon, self.control_dt, dtype=balls.pos.dtype,
+                           device=balls.pos.device)
+        if self.predictor == "regression":
+            pred = BallRegression().to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q)
+        else:
+            pred = self.predictor.predict(t_obs, p_obs, t_q, mask=m_obs)
+        valid = (t_q >= self.observe_time + self.min_duration).expand(pred.shape[:-1])
+        point, time, vel, ok = first_inside(t_q, pred, valid, **self._workspace(pred))
+        axis = -vel / vel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        return point, time, axis, ok
+
+    def true_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
+        """First true sample inside the workspace in time: ``point (n, 3)``, ``time (n,)``,
+        ``catchable (n,)``."""
+        valid = balls.mask & (balls.times >= self.observe_time + self.min_duration)
+        point, time, _, ok = first_inside(balls.times, balls.pos, valid,
+                                          **self._workspace(balls.pos))
+        return point, time, ok
+
+    # ------------------------------------------------------------------------- episodes
+    def _episodes(self, policy: MoMP, balls: BallTrajectories, generator, explore: bool
+                  ) -> tuple[Tensor, CatchInfo]:
+        n = len(balls)
+        ref = policy.stimuli
+        point, t_pred, axis, pred_ok = self.predict_catch(balls)
+        _, _, catchable = self.true_catch(balls)
+        t0 = self.observe_time
+        rest = self.rest.to(ref)
+        goal = torch.where(pred_ok[:, None], point, rest.expand(n, 3))
+        tau = torch.where(pred_ok, t_pred - t0, torch.full_like(t_pred, self.min_duration))
+        tau = tau.clamp_min(self.min_duration)
+        eps = policy.explore(goal, generator=generator) if explore else None
+        # one shared normalised-time grid s = (t - t0) / tau (DMPs from rest: y(t; tau) =
+        # y(t / tau; 1)); the interception is at s = 1
+        n_steps = int(round(self.plan_span / self.phase_step)) + 1
+        one = torch.ones((), dtype=tau.dtype, device=tau.device)
+        plan = policy.plan(goal, rest, goal, one, n_steps=n_steps, dt=self.phase_step, eps=eps)
+        movement, shares = plan.movement.y, plan.gate                    # (n, T, 3), (n, K)
+        s = (torch.arange(n_steps, dtype=ref.dtype, device=ref.device) * self.phase_step)
+        blend = s.clamp(max=1.0)[:, None]
+        cup = (1 - blend) * self.rest_axis.to(ref) + blend * axis[:, None, :]
+        cup = cup / cup.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        q_ref, err = self.arm.follow(movement, axis=cup, q0=self.rest_q.to(ref))
+        unreachable = ~pred_ok | (err.amax(-1) > self.ik_error)
+        body = getattr(self.world, "body", None) or self.body
+        q = q_ref if body is None else body.simulate(q_ref, self.phase_step * tau,
+                                                     q0=q_ref[:, 0])[0]
+        collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
+            if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)
+        k_catch = int(round(1.0 / self.phase_step))
+        hand = self.arm.fk(q[:, k_catch])
+        ball = _true_at(balls, t0 + tau)
+        distance = torch.where(catchable, (hand - ball).norm(dim=-1),
+                               torch.full_like(tau, float("inf")))
+        reward = torch.exp(-0.5 * (distance / self.reward_sigma).square())
+        reward = torch.where(catchable & ~collided & ~unreachable, reward,
+                             torch.zeros_like(reward))
+        info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=point,
+                         predicted_time=t_pred, true_point=ball, true_time=t0 + tau, hand=hand,
+                         distance=distance, collided=collided, unreachable=unreachable,
+                         success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
+                         shares=shares, chosen=None, variation=None, movement=movement, q=q)
+        return reward, info
+
+
+def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories, n_primitives: int = 4,
+                         n_basis: int = 10, bandwidth: float = 0.25, weight_std: float = 20.0,
+                         offset_std: float = 0.02, **momp_kwargs) -> MoMP:
+    """A MoMP of ``n_primitives`` 3-D position DMPs for ``task``, before any practice.
+
+    Each primitive imitates a minimum-jerk straight reach from the hand's rest position to one
+    stimulus; the stimuli are the predicted interception points of the first catchable throws of
+    ``balls`` (e.g. a few demonstration throws), so the gate covers where balls will be caught.
+    """
+    point, _, _, ok = task.predict_catch(balls)
+    stimuli = point[ok][:n_primitives]
+    if stimuli.shape[0] == 0:
+        raise ValueError("balls: no throw's predicted flight enters the task's workspace")
+    T = 101
+    s = torch.linspace(0.0, 1.0, T, dtype=stimuli.dtype)[:, None]
+    mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+    rest = task.rest.to(stimuli)
+    demos = rest + mj * (stimuli[:, None, :] - rest)                    # (K, T, 3)
+    from ..dmp import DMP
+
+    dmp = DMP(3, n_basis, batch_shape=(stimuli.shape[0],)).to(stimuli.dtype)
+    dmp.imitate(demos, dt=1.0 / (T - 1))
+    return MoMP(dmp, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
+                **momp_kwargs)
