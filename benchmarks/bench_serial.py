@@ -13,28 +13,14 @@ import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import math  # noqa: E402
-import time  # noqa: E402
-
 import pytorch_kinematics as pk  # noqa: E402
 import torch  # noqa: E402
+from bench_robot import best  # noqa: E402  (run as a script from the repo root)
 
 import torchmi as tm  # noqa: E402
 
 N = 1000
 F64 = torch.float64
-
-
-def best(fn, repeats: int = 3) -> tuple[float, float]:
-    """Best (cpu seconds, wall seconds) of ``repeats`` calls after one warm-up call."""
-    fn()
-    cpu, wall = math.inf, math.inf
-    for _ in range(repeats):
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn()
-        cpu = min(cpu, time.process_time() - c0)
-        wall = min(wall, time.perf_counter() - w0)
-    return cpu, wall
 
 
 def main() -> None:
@@ -109,6 +95,20 @@ def main() -> None:
     rows.append(("simulate 1 s, 5 ms servo", "MuJoCo rollout", best(
         lambda: servo_body.simulate(q_ref, 0.02), 1), best(
         lambda: world.body.simulate(q_ref, 0.02), 1)))
+
+    # the 3-D imagined episode: imagined flights (gray-box world model), prediction, MoMP plan,
+    # warm-started IK path, execution through the 7-DoF torch body; no peer, the target is 2 s
+    phys = tm.BallPhysics(release=tm.iiwa_release(), dtype=F64)
+    captured = phys.throw(50, generator=g)
+    mind = tm.Imagination(tm.WorldModel(kind="graybox").fit(captured), captured, duration=1.5)
+    task = tm.SerialCatchingTask(arm, mind, body=servo_body)
+    momp = tm.serial_catching_momp(task, captured)
+    imagined = mind.throw(N, generator=g)
+    rows.append(("1000 imagined 3-D catches", "target 2 s", best(
+        lambda: task.run(momp, N, balls=imagined), 1), (2.0, 2.0)))
+    kin = tm.SerialCatchingTask(arm, mind)
+    rows.append(("... kinematic execution", "target 2 s", best(
+        lambda: kin.run(momp, N, balls=imagined), 1), (2.0, 2.0)))
 
     print(f"torch {torch.__version__}, mujoco {mujoco.__version__}, 1 thread, batch {N}, "
           f"float64")

@@ -88,3 +88,14 @@ def test_practice_updates_and_bodies(setup):
         tm.SerialCatchingTask(tm.PlanarArm(), world)
     with pytest.raises(ValueError, match="r_max"):
         tm.SerialCatchingTask(arm, world, r_min=0.5, r_max=0.4)
+
+
+def test_mental_training_drives_the_3d_task(setup):
+    """MentalTraining's loop (physical trials, capture, imagined trials) runs on the 3-D task
+    unchanged: the imagined task flies balls through the learned world model."""
+    world, arm, task, _ = setup
+    momp = tm.serial_catching_momp(task, world.throw(8, generator=gen(5)))
+    hist = tm.MentalTraining(task, momp, eta=10, chi=10, cycles=1, n_eval=10).run()
+    rec = hist.cycles[0]
+    assert rec.physical_throws == 10 and rec.imagined_throws == 10
+    assert 0.0 <= rec.eval_success <= 1.0 and rec.world_model_error < 0.05
