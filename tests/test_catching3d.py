@@ -99,3 +99,23 @@ def test_mental_training_drives_the_3d_task(setup):
     rec = hist.cycles[0]
     assert rec.physical_throws == 10 and rec.imagined_throws == 10
     assert 0.0 <= rec.eval_success <= 1.0 and rec.world_model_error < 0.05
+
+
+def test_catch_iiwa_config_runs_and_loads(tmp_path, capsys):
+    """`torchmi catch --config catch_iiwa` (MuJoCo world) on a tiny budget; tm.load gives the
+    trained 3-D MoMP back."""
+    pytest.importorskip("mujoco")
+    from torchmi import cli
+
+    assert cli.main(["catch", "--config", "catch_iiwa", "--trainer.default_root_dir",
+                     str(tmp_path), "--trainer.enable_progress_bar", "false",
+                     "--model.init_args.cycles", "1", "--model.init_args.eta", "10",
+                     "--model.init_args.chi", "10", "--model.init_args.n_eval", "10",
+                     "--model.init_args.fit_iter", "3"]) == 0
+    out = capsys.readouterr().out
+    last = tmp_path / "checkpoints" / "catch_iiwa" / "last.ckpt"
+    assert last.is_file() and "held-out success" in out
+    row = out[out.index("cycle |"):].splitlines()[1].split("|")
+    assert int(row[1]) == 10 and int(row[2]) == 10
+    momp = tm.load(last)
+    assert isinstance(momp, tm.MoMP) and momp.stimuli.shape[-1] == 3

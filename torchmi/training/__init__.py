@@ -20,6 +20,7 @@ _LAZY = {
     "DMPRun": "lightning",
     "WorldModelRun": "lightning",
     "MentalTrainingRun": "lightning",
+    "SerialMentalTrainingRun": "lightning_serial",
     "AtomicCheckpointIO": "lightning",
     "SineData": "data",
     "DemoData": "data",
