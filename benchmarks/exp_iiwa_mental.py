@@ -12,7 +12,7 @@ throws), then either
 
 Held-out physical success (100 MuJoCo throws per seed, never practised on) before and after.
 Run: ``python benchmarks/exp_iiwa_mental.py [--seeds 0 1 2] [--eta 20] [--chi 60] [--cycles 3]
-[--conditions physical mental]``.
+[--conditions physical mental] [--figure docs/figures/iiwa_imagined_catches.png]``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,41 @@ import torch
 import torchmi as tm
 
 
-def run(seed: int, eta: int, chi: int, cycles: int, mental: bool) -> tuple[float, float, float]:
+def figure(path: str, task, mind, momp, generator: torch.Generator) -> None:
+    """Six imagined catches after practice: imagined flights, planned hand paths, and the arm
+    (its joint positions) at the interception time, in 3-D."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    imagined = tm.SerialCatchingTask(task.arm, mind, body=task.body)
+    reward, info = imagined.run(momp, 6, generator=generator)
+    k = int(round(1.0 / imagined.phase_step))
+    joints = task.arm.joint_positions(info.q[:, k])
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    for i in range(6):
+        t_end = float(info.true_time[i])
+        keep = info.balls.times[i] <= t_end
+        b = info.balls.pos[i][keep]
+        line, = ax.plot(b[:, 0], b[:, 1], b[:, 2], ":", lw=1)
+        c = line.get_color()
+        ax.plot(*info.movement[i, : k + 1].T, "-", color=c, lw=1.5)
+        ax.plot(*joints[i].T, "o-", color=c, lw=2, ms=3)
+        ax.scatter(*info.hand[i], color=c, marker="x" if reward[i] < 0.5 else "o", s=40)
+    ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)",
+           title=f"iiwa: 6 imagined catches (reward {reward.mean():.2f}); dotted: imagined "
+                 "flights,\nline: planned hand path, dots: arm at the interception")
+    ax.set(xlim=(-0.5, 1.0), ylim=(-0.5, 3.0), zlim=(0.0, 1.8))
+    ax.set_box_aspect((1.5, 3.5, 1.8))                  # metres equal on all axes
+    ax.view_init(elev=18, azim=-35)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def run(seed: int, eta: int, chi: int, cycles: int, mental: bool,
+        figure_path: str | None = None) -> tuple[float, float, float]:
     world = tm.SerialMujocoWorld(dtype=torch.float64)
     arm = world.arm
     task = tm.SerialCatchingTask(arm, world)
@@ -49,6 +83,9 @@ def run(seed: int, eta: int, chi: int, cycles: int, mental: bool) -> tuple[float
                                                                  generator=g)
     cpu = time.process_time() - cpu
     after = task.run(momp, 100, balls=held)[1].success_rate()
+    if figure_path is not None and mental:
+        task.body = body
+        figure(figure_path, task, mind, momp, torch.Generator().manual_seed(seed))
     return before, after, cpu
 
 
@@ -60,10 +97,13 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=3)
     ap.add_argument("--conditions", nargs="+", default=["physical", "mental"],
                     choices=["physical", "mental"])
+    ap.add_argument("--figure", default=None,
+                    help="PNG path: imagined catches after mental training (first seed)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     for mental in [c == "mental" for c in args.conditions]:
-        rows = [run(s, args.eta, args.chi, args.cycles, mental) for s in args.seeds]
+        rows = [run(s, args.eta, args.chi, args.cycles, mental,
+                    args.figure if s == args.seeds[0] else None) for s in args.seeds]
         after = [r[1] for r in rows]
         name = "mental" if mental else "physical"
         print(f"{name:>8}: {args.cycles * args.eta} physical"
