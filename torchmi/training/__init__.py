@@ -21,6 +21,7 @@ _LAZY = {
     "PrimitiveRun": "lightning",
     "WorldModelRun": "lightning",
     "MentalTrainingRun": "lightning",
+    "SerialMentalTrainingRun": "lightning_serial",
     "AtomicCheckpointIO": "lightning",
     "SineData": "data",
     "NpyData": "data",
