@@ -60,7 +60,8 @@ def test_converges_to_any_goal_orientation_and_stays_unit(fitted):
     goals[0] = -dmp.demo_q0  # the start itself, given with the other sign
     goals[1] = Q.multiply(Q.exp(torch.tensor([0.0, 0.0, 0.5 * (math.pi - 1e-3)], dtype=F64)),
                           dmp.demo_q0)  # nearly half a turn away
-    goal = torch.cat([torch.randn(64, 3, dtype=F64), goals], -1)
+    goal = torch.cat([torch.randn(64, 3, dtype=F64, generator=torch.Generator().manual_seed(3)),
+                      goals], -1)
     traj = dmp.rollout(goal=goal, n_steps=601)  # 3 tau: the gate is down to 1e-6
     err = Q.rotation_error(goals, traj.q[:, -1]).norm(dim=-1)
     assert err.max() < 1e-5
