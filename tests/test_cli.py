@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from torchmi import cli
+from torchmi.training import lightning as lightning_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "torchmi" / "configs").glob("*.yaml"))
@@ -79,7 +80,11 @@ def test_config_path_resolves_shipped_names():
         cli.config_path("nope")
 
 
-def test_catch_runs_the_main_job_and_reports(tmp_path, capsys):
+def test_catch_runs_the_main_job_and_reports(tmp_path, capsys, monkeypatch):
+    written = []
+    real = lightning_runs.atomic_save
+    monkeypatch.setattr(lightning_runs, "atomic_save",
+                        lambda obj, path: written.append(Path(path)) or real(obj, path))
     assert cli.main(["catch", "--trainer.default_root_dir", str(tmp_path),
                      "--trainer.enable_progress_bar", "false", "--model.init_args.cycles", "2",
                      "--model.init_args.eta", "5", "--model.init_args.chi", "10",
@@ -87,6 +92,8 @@ def test_catch_runs_the_main_job_and_reports(tmp_path, capsys):
     out = capsys.readouterr().out
     last = tmp_path / "checkpoints" / "catch_mental" / "last.ckpt"
     assert last.is_file() and f"checkpoint: {last}" in out
+    # the run's checkpoints went through torchmi's atomic writer (AtomicCheckpointIO)
+    assert last in written and all(p.parent == last.parent for p in written)
     assert "held-out success" in out and "imagined throws" in out
     table = out[out.index("cycle |"):].splitlines()[1:3]
     assert [int(row.split("|")[1]) for row in table] == [5, 10]       # physical throws

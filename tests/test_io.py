@@ -6,6 +6,8 @@ import os
 import pickle
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -95,6 +97,79 @@ def test_overwrite_is_atomic_on_failure(affine, tmp_path, monkeypatch):
         tm.save(affine, path)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["m.ckpt"]
+
+
+def test_atomic_save_stages_in_target_directory_and_fsyncs_before_rename(tmp_path, monkeypatch):
+    # The temporary file must live next to the target (os.replace is atomic only within one
+    # file system) and its data must reach the disk before the rename publishes it.
+    events: list[tuple] = []
+    real_mkstemp, real_fsync, real_replace = tempfile.mkstemp, os.fsync, os.replace
+
+    def mkstemp(*args, **kwargs):
+        fd, name = real_mkstemp(*args, **kwargs)
+        events.append(("mkstemp", fd, Path(name)))
+        return fd, name
+
+    def fsync(fd):
+        events.append(("fsync", fd, os.fstat(fd).st_size))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", Path(src), Path(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "deep" / "m.ckpt"
+    atomic_save({"w": torch.arange(10.0)}, target)  # smaller than a write buffer
+    kinds = [e[0] for e in events]
+    assert kinds[:3] == ["mkstemp", "fsync", "replace"], events
+    _, tmp_fd, tmp_name = events[0]
+    assert tmp_name.parent == target.parent
+    _, synced_fd, synced_size = events[1]
+    assert synced_fd == tmp_fd and synced_size == target.stat().st_size > 0  # all data flushed
+    assert events[2][1:] == (tmp_name, target)
+    assert kinds[3:] == ["fsync"]  # the directory entry of the rename
+    assert torch.equal(torch.load(target, weights_only=True)["w"], torch.arange(10.0))
+
+
+_KILLED_WRITER = """
+import os, sys, time, torch
+from torchmi.io import atomic_save
+real_fsync = os.fsync
+def fsync(fd):
+    real_fsync(fd)
+    open(sys.argv[2], "w").close()      # tell the parent: data written, rename not yet done
+    time.sleep(60)
+os.fsync = fsync
+atomic_save({"new": torch.zeros(200_000)}, sys.argv[1])
+"""
+
+
+def test_process_killed_mid_write_leaves_old_file_intact(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    before = path.read_bytes()
+    ready = tmp_path / "ready"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path), str(ready)],
+                            cwd=Path(__file__).resolve().parents[1],
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert ready.exists(), "the writer never reached the point between fsync and rename"
+        proc.kill()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert path.read_bytes() == before
+    torch.testing.assert_close(tm.load(path)(torch.ones(1, 3, dtype=torch.float64)),
+                               affine(torch.ones(1, 3, dtype=torch.float64)))
+    # what the killed process left is its complete temporary file, never a truncated target
+    leftovers = [p for p in tmp_path.iterdir() if p.name not in ("m.ckpt", "ready")]
+    assert len(leftovers) == 1 and leftovers[0].name.startswith(".m.ckpt.")
+    assert torch.load(leftovers[0], weights_only=True)["new"].shape == (200_000,)
 
 
 def test_missing_file(tmp_path):

@@ -75,6 +75,71 @@ def test_power_memory_update_by_hand():
     assert not bool(ok2.any()) and torch.equal(new2, theta)
 
 
+def test_power_memory_two_policies_unequal_shares_by_hand():
+    # Each policy's update weights rollout j by its own share k_ij times the return r_j, and
+    # ranks the rollouts by k_ij r_j per policy (n_best=2 of 3).
+    mem = PoWERMemory(n_policies=2, n_params=2, memory=10, n_best=2)
+    theta = torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64)
+    explored = torch.tensor([[[1.0, 0.0], [2.0, 1.0]],     # rollout 0: policy 0, policy 1
+                             [[0.0, 2.0], [1.0, 3.0]],     # rollout 1
+                             [[3.0, 1.0], [0.0, 0.0]]],    # rollout 2
+                            dtype=torch.float64)
+    share = torch.tensor([[0.8, 0.2], [0.5, 0.5], [0.1, 0.9]], dtype=torch.float64)
+    reward = torch.tensor([1.0, 0.3, 0.5], dtype=torch.float64)
+    mem.add(explored, share, reward)
+    new, var, ok = mem.update(theta)
+    # policy 0: k r = 0.8, 0.15, 0.05 -> rollouts 0 and 1 enter with weights 0.8, 0.15
+    step0 = (0.8 * torch.tensor([1.0, 0.0]) + 0.15 * torch.tensor([0.0, 2.0])) / 0.95
+    var0 = (0.8 * torch.tensor([1.0, 0.0]) + 0.15 * torch.tensor([0.0, 4.0])) / 0.95
+    # policy 1: k r = 0.2, 0.15, 0.45 -> rollouts 2 and 0 enter with weights 0.45, 0.2
+    step1 = (0.45 * torch.tensor([-1.0, -1.0]) + 0.2 * torch.tensor([1.0, 0.0])) / 0.65
+    var1 = (0.45 * torch.tensor([1.0, 1.0]) + 0.2 * torch.tensor([1.0, 0.0])) / 0.65
+    torch.testing.assert_close(new, theta + torch.stack([step0, step1]).double())
+    torch.testing.assert_close(var, torch.stack([var0, var1]).double())
+    assert bool(ok.all())
+
+
+def test_power_memory_one_hot_shares_credit_only_the_executed_policy():
+    # rollout 0 executed policy 0 only, rollout 1 policy 1 only: each policy moves to its own
+    # exploration ([1, -1]); without the shares both would average to [0, 0].
+    mem = PoWERMemory(n_policies=2, n_params=1, memory=4, n_best=4)
+    explored = torch.tensor([[[1.0], [-1.0]], [[1.0], [-1.0]]])
+    mem.add(explored, torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([1.0, 1.0]))
+    mem.add(torch.tensor([[[-1.0], [1.0]]]), torch.tensor([[0.0, 1.0]]), torch.tensor([0.0]))
+    new, _, ok = mem.update(torch.zeros(2, 1))
+    torch.testing.assert_close(new, torch.tensor([[1.0], [-1.0]]))
+    assert bool(ok.all())
+    # a policy with no share in any rewarded rollout keeps its parameters and says so
+    mem2 = PoWERMemory(n_policies=2, n_params=1)
+    mem2.add(torch.ones(1, 2, 1), torch.tensor([[1.0, 0.0]]), torch.tensor([1.0]))
+    new2, var2, ok2 = mem2.update(torch.zeros(2, 1))
+    assert ok2.tolist() == [True, False]
+    torch.testing.assert_close(new2, torch.tensor([[1.0], [0.0]]))
+    torch.testing.assert_close(var2, torch.tensor([[1.0], [0.0]]))
+
+
+def test_momp_update_credits_primitives_by_their_gate_share():
+    # MoMP.update hands the gate (or the given shares) to PoWER: with K=2 primitives and two
+    # trials at stimuli where the gate is unequal, each primitive's new parameters are the
+    # share-and-return-weighted mean of the exploration, computed here by hand.
+    m = _line_momp(K=2, n_basis=3, bandwidth=1.0, n_best=20, adapt_exploration=False)
+    theta0 = m.theta().clone()
+    x = torch.tensor([[0.0], [1.0]], dtype=torch.float64)
+    g = m.gate(x)                                               # (2 trials, 2 primitives)
+    assert abs(float(g[0, 0]) - float(g[0, 1])) > 0.2           # unequal shares
+    eps = torch.zeros(2, m.n_params, dtype=torch.float64)
+    eps[0, 0], eps[1, 0] = 2.0, -1.0
+    r = torch.tensor([0.9, 0.3], dtype=torch.float64)
+    m.update(x, eps, r, responsibilities=False)
+    kr = g * r[:, None]                                         # (J, K)
+    expected = theta0 + (kr[:, :, None] * eps[:, None, :]).sum(0) / kr.sum(0)[:, None]
+    torch.testing.assert_close(m.theta(), expected)
+    # explicit one-hot shares (a pre-selection executed one primitive per trial)
+    m2 = _line_momp(K=2, n_basis=3, bandwidth=1.0, n_best=20, adapt_exploration=False)
+    m2.update(x, eps, r, shares=torch.eye(2, dtype=torch.float64), responsibilities=False)
+    torch.testing.assert_close(m2.theta(), theta0 + eps)
+
+
 def test_power_memory_ring_buffer_keeps_latest():
     mem = PoWERMemory(1, 1, memory=3, n_best=3)
     for v in range(5):

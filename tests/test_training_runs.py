@@ -13,6 +13,7 @@ import yaml
 
 import torchmi as tm
 from torchmi.cli import TorchmiCLI
+from torchmi.training import lightning as lightning_runs
 from torchmi.training.lightning import AtomicCheckpointIO
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -114,6 +115,22 @@ def test_atomic_checkpoint_io_keeps_old_file_on_failure(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         io.save_checkpoint({"state_dict": {"w": torch.zeros(3)}}, path)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+
+
+def test_fit_installs_the_atomic_checkpoint_writer(tmp_path, monkeypatch):
+    written = []
+    real = lightning_runs.atomic_save
+    monkeypatch.setattr(lightning_runs, "atomic_save",
+                        lambda obj, path: written.append(Path(path)) or real(obj, path))
+    cli = fit(moe_config(tmp_path, "em", "em", steps=2, steps_per_epoch=2))
+    assert isinstance(cli.trainer.strategy.checkpoint_io, AtomicCheckpointIO)
+    ckpt_dir = tmp_path / "checkpoints" / "em"
+    assert set(ckpt_dir.glob("*.ckpt")) <= set(written) and ckpt_dir / "last.ckpt" in written
+    # a writer the user configures is kept (no second one is stacked on it)
+    cli = TorchmiCLI(["--config", str(moe_config(tmp_path, "own", "em", steps=1)),
+                      "--trainer.plugins", "lightning.pytorch.plugins.io.TorchCheckpointIO"],
+                     run=False)
+    assert type(cli.trainer.strategy.checkpoint_io).__name__ == "TorchCheckpointIO"
 
 
 def test_training_code_is_device_agnostic():
