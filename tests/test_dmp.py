@@ -130,7 +130,7 @@ def test_reproduces_rest_to_rest_demo(formulation):
     traj = fitted(formulation).rollout()
     assert traj.y.shape == (1000, 2) and traj.t.shape == (1000,)
     assert abs(float(traj.t[-1]) - 1.0) < 1e-12
-    assert rmse(traj.y, y) < 5e-3
+    assert rmse(traj.y, y) < 5e-5  # README: 3.0e-5
 
 
 @pytest.mark.parametrize("formulation", FORMULATIONS)
@@ -142,7 +142,7 @@ def test_reproduces_nonrest_demo_with_initial_velocity(formulation):
     assert abs(float(yd0[0]) - (2 * math.pi + 1)) < 1e-3
     traj = dmp.rollout(yd0=yd0)
     n = 900
-    assert rmse(traj.y[:n], y[:n]) < 1e-2
+    assert rmse(traj.y[:n], y[:n]) < 2e-5  # README: 9.1e-6
     assert rmse(dmp.rollout().y[:n], y[:n]) > 3e-2  # from rest it cannot follow
 
 

@@ -135,6 +135,64 @@ def test_em_recovers_piecewise_linear_model(gate):
     assert abs(boundary - 4.0) < 0.05 * 10.0, boundary
 
 
+# ---------------------------------------------------------------- softmax gate: generalised EM
+def _gate_q(x, resp, v):
+    """The gate's M-step objective, written out: Q(V) = sum_n sum_j resp_nj log softmax(V psi_n)."""
+    psi = torch.cat([torch.ones_like(x), x], 1)
+    return float((resp * torch.log_softmax(psi @ v.T, -1)).sum())
+
+
+def test_softmax_gate_m_step_never_decreases_its_objective():
+    # A start with the gate's slopes of the wrong sign: the full Newton step overshoots (Q drops,
+    # checked below with autograd's Hessian), the backtracked step of the GEM M-step must not.
+    x = torch.linspace(-3, 3, 200, dtype=F64)[:, None]
+    resp = torch.stack([torch.sigmoid(4 * x[:, 0]), torch.sigmoid(-4 * x[:, 0])], -1)
+    m = tm.MixtureOfExperts(1, 1, 2, gate="softmax").double()
+    overshoots = 0
+    for slope in (1.5, -3.0, -8.0, -20.0):
+        v0 = torch.tensor([[0.0, slope], [0.0, -slope]], dtype=F64)
+        flat = v0.reshape(-1)
+        psi = torch.cat([torch.ones_like(x), x], 1)
+
+        def q(v, psi=psi):
+            return (resp * torch.log_softmax(psi @ v.reshape(2, 2).T, -1)).sum()
+
+        hess = torch.autograd.functional.hessian(q, flat)
+        grad = torch.autograd.functional.jacobian(q, flat)
+        newton = flat + torch.linalg.lstsq(-hess, grad[:, None]).solution[:, 0]
+        overshoots += _gate_q(x, resp, newton.reshape(2, 2)) < _gate_q(x, resp, v0)
+        q_prev = _gate_q(x, resp, v0)
+        for n_steps in (1, 2, 5):
+            with torch.no_grad():
+                m.gate_weight.copy_(v0)
+                m._softmax_gate_newton(x, resp, n_steps)
+            q_new = _gate_q(x, resp, m.gate_weight.detach())
+            assert q_new >= q_prev - 1e-9 * abs(q_prev), (slope, n_steps, q_prev, q_new)
+            q_prev = q_new
+    assert overshoots >= 2  # the case really needs the backtracking
+    # enough steps reach the optimum: the gate's posterior matches the responsibilities
+    with torch.no_grad():
+        m.gate_weight.zero_()
+        m._softmax_gate_newton(x, resp, 30)
+    torch.testing.assert_close(m.gate(x), resp, atol=1e-6, rtol=0)
+
+
+def test_softmax_gate_em_steps_are_monotone_from_a_bad_gate():
+    g = gen(2)
+    x = 10.0 * torch.rand(400, 1, generator=g, dtype=F64)
+    t = torch.where(x[:, 0] < 4.0, 2.0 * x[:, 0] + 1.0, -x[:, 0] + 15.0)[:, None]
+    t = t + 0.1 * torch.randn(t.shape, generator=g, dtype=F64)
+    m = tm.MixtureOfExperts(1, 1, 2, gate="softmax").double()
+    m.fit_em(x, t, n_iter=5, init="kmeans", generator=gen(1))
+    with torch.no_grad():
+        m.gate_weight.mul_(-5.0)                   # the gate now prefers the wrong expert
+    lls = [m.em_step(x, t, newton_steps=1) for _ in range(8)]
+    with torch.no_grad():
+        lls.append(float(m.log_prob(x, t).mean()))
+    assert all(b >= a - 1e-10 * abs(a) for a, b in zip(lls[:-1], lls[1:], strict=True)), lls
+    assert lls[-1] > lls[0] + 0.1
+
+
 # ---------------------------------------------------------------- scikit-learn on the joint
 def to_joint_gmm(m):
     """Xu–Jordan–Hinton MoE with linear experts -> Gaussian mixture on z = [x, t]."""

@@ -247,7 +247,8 @@ def test_graybox_beats_dragfree_ballistic(sim):
     assert wm.history.n_iter > 0 and wm.history.rmse[-1] < wm.history.rmse[0]
     assert end_error(wm, test, 0.3) < 0.5 * end_error(base, test, 0.3)
     # the physics part identifies the true drag; predictions nearly as good as the true model
-    assert abs(float(torch.nn.functional.softplus(wm.raw_drag.detach())) - 0.1) < 0.01
+    # (README: within 1 % of the truth on 50 throws; this is 10)
+    assert abs(float(torch.nn.functional.softplus(wm.raw_drag.detach())) - 0.1) < 0.001
     truth = tm.WorldModel(kind="ballistic", drag=0.1).double()
     assert end_error(wm, test, 0.3) < 1.5 * end_error(truth, test, 0.3)
     wm2 = tm.WorldModel(**wm.config()).double()
