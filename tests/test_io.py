@@ -155,7 +155,7 @@ def test_process_killed_mid_write_leaves_old_file_intact(affine, tmp_path):
                             cwd=Path(__file__).resolve().parents[1],
                             env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 300  # generous: a loaded machine (or a mutation run)
         while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert ready.exists(), "the writer never reached the point between fsync and rename"
