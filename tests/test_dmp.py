@@ -41,18 +41,18 @@ def rk4_reference(dmp: tm.DMP, y0, yd0, goal, tau: float, dt: float, n_steps: in
     k = dmp.alpha_z * dmp.beta_z
     demo_amp = dmp.demo_goal - dmp.demo_y0
 
+    hof = dmp.hoffmann_dims  # per dimension: Hoffmann's form (True) or Ijspeert's
+
     def forcing(t: float) -> torch.Tensor:
         s = torch.tensor(t / tau, dtype=F64)
         gate = dmp.phase.gate(s)
         learned = dmp.basis(dmp.phase.value(s)) @ w.T  # (D,)
-        if dmp.feature_scaling:
-            scale = tm.similarity(demo_amp, amp)
-            learned = scale @ (demo_amp * learned if dmp.formulation == "ijspeert" else learned)
-        elif dmp.formulation == "ijspeert":
-            learned = amp * learned
-        if dmp.formulation == "ijspeert":
-            return gate * learned
-        return k * gate * (learned - amp)
+        ijspeert = gate * (demo_amp * learned if dmp.feature_scaling else amp * learned)
+        hoffmann = k * gate * (learned - (demo_amp if dmp.feature_scaling else amp))
+        out = torch.where(hof, hoffmann, ijspeert)
+        if dmp.feature_scaling:  # the demo's forcing, rotated and scaled onto the new goal
+            out = tm.similarity(demo_amp, amp) @ out
+        return out
 
     def deriv(t: float, y: torch.Tensor, z: torch.Tensor):
         dz = (dmp.alpha_z * (dmp.beta_z * (goal - y) - z) + forcing(t)) / tau
@@ -143,7 +143,12 @@ def test_reproduces_nonrest_demo_with_initial_velocity(formulation):
     traj = dmp.rollout(yd0=yd0)
     n = 900
     assert rmse(traj.y[:n], y[:n]) < 2e-5  # README: 9.1e-6
-    assert rmse(dmp.rollout().y[:n], y[:n]) > 3e-2  # from rest it cannot follow
+    # the demo started in motion: the default rollout starts from the demo's velocity ...
+    torch.testing.assert_close(dmp.demo_yd0, yd0)
+    assert rmse(dmp.rollout().y[:n], y[:n]) < 2e-5
+    # ... scaled to a new duration (units/s), and from rest it cannot follow
+    torch.testing.assert_close(dmp.rollout(tau=2.0).yd[0], yd0 / 2)
+    assert rmse(dmp.rollout(yd0=torch.zeros(2)).y[:n], y[:n]) > 3e-2
 
 
 @pytest.mark.parametrize("formulation", FORMULATIONS)
@@ -198,9 +203,15 @@ def test_tau_stretches_time():
     dict(formulation="ijspeert", feature_scaling=True),
     dict(formulation="hoffmann", feature_scaling=True, beta_z=3.0),   # over-damped
     dict(formulation="ijspeert", beta_z=12.0, alpha_z=20.0),          # under-damped
+    dict(formulation="auto", mixed=True),                             # Hoffmann in dim 0 only
+    dict(formulation="auto", mixed=True, feature_scaling=True),
 ])
 def test_exact_against_fine_rk4(config):
+    config = dict(config)
+    mixed = config.pop("mixed", False)
     dmp = fitted(T=300, **config)
+    if mixed:
+        dmp.hoffmann_dims.copy_(torch.tensor([True, False]))
     with torch.no_grad():
         dmp.weights.add_(torch.randn(dmp.weights.shape, dtype=F64,
                                      generator=torch.Generator().manual_seed(1)) * 30)
@@ -213,6 +224,52 @@ def test_exact_against_fine_rk4(config):
     for got, want in zip((traj.y, traj.yd, traj.ydd), ref, strict=True):
         assert (got - want).abs().max() < 1e-6 * want.abs().max()
     assert torch.allclose(traj.yd[0], yd0)
+
+
+def test_recording_that_starts_and_stops_mid_stroke():
+    # a recording cut mid-motion at both ends (real demos often are): reproduced from its own
+    # initial velocity, with no resting tail assumed after its moving end
+    t = torch.linspace(0, 1, 500, dtype=F64)
+    y = torch.stack([minimum_jerk(0.2 + 0.6 * t), torch.sin(2.5 * t)], -1)
+    dmp = tm.DMP(2, 50).double().imitate(y, dt=1 / 499)
+    assert rmse(dmp.rollout().y, y) < 1e-5
+    # a kink at the first sample (a pen landing): the start velocity is the first-order
+    # difference, not the second-order extrapolation of the kink
+    kinked = y.clone()
+    kinked[0, 0] -= 0.01
+    dmp = tm.DMP(2, 50).double().imitate(kinked, dt=1 / 499)
+    first = (kinked[1] - kinked[0]) * 499
+    second = (-3 * kinked[0] + 4 * kinked[1] - kinked[2]) * 499 / 2
+    torch.testing.assert_close(dmp.demo_yd0[0], first[0])   # the kinked dimension
+    torch.testing.assert_close(dmp.demo_yd0[1], second[1])  # the smooth one
+    assert rmse(dmp.rollout().y, kinked) < 5e-3
+
+
+def test_auto_formulation_per_dimension_is_saved_and_loaded(tmp_path):
+    # dim 0 returns to its start (|g - y0| = 0.02 of its extent), dim 1 reaches; one primitive
+    # of the batch moves in dim 0 too: the choice is per primitive and per dimension
+    t = torch.linspace(0, 1, 300, dtype=F64)
+    s = minimum_jerk(t)
+    loop = torch.stack([torch.sin(math.pi * s) + 0.02 * s, s], -1)
+    reach = torch.stack([s, 2 * s], -1)
+    dmp = tm.DMP(2, 30).double().imitate(torch.stack([loop, reach]), dt=1 / 299)
+    assert dmp.hoffmann_dims.tolist() == [[True, False], [False, False]]
+    # the same weights as the explicit formulation of each dimension
+    hof = tm.DMP(2, 30, formulation="hoffmann").double().imitate(loop, dt=1 / 299)
+    ijs = tm.DMP(2, 30, formulation="ijspeert").double().imitate(reach, dt=1 / 299)
+    torch.testing.assert_close(dmp.weights[0, 0], hof.weights[0])
+    torch.testing.assert_close(dmp.weights[1], ijs.weights)
+    goal = torch.tensor([[0.3, 1.2], [1.5, 1.0]], dtype=F64)
+    want = dmp.rollout(goal=goal).y
+    torch.testing.assert_close(want[0, :, 0], hof.rollout(goal=goal[0]).y[:, 0])
+    torch.testing.assert_close(want[1], ijs.rollout(goal=goal[1]).y)
+    loaded = tm.load(tm.save(dmp, tmp_path / "auto.ckpt"))
+    assert loaded.config()["formulation"] == "auto"
+    assert torch.equal(loaded.hoffmann_dims, dmp.hoffmann_dims)
+    got = loaded.rollout(goal=goal.to(loaded.weights.dtype)).y  # tm.load rebuilds in float32
+    torch.testing.assert_close(got.double(), want.detach(), atol=1e-4, rtol=0)
+    # explicit formulations keep their old checkpoints' keys (no hoffmann_dims saved)
+    assert "hoffmann_dims" not in hof.state_dict() and "hoffmann_dims" in dmp.state_dict()
 
 
 # ------------------------------------------------------------------------------ fitting
@@ -262,13 +319,18 @@ def test_hoffmann_and_ijspeert_on_degenerate_demo():
     t = torch.linspace(0, 1, 400, dtype=F64)
     y = torch.stack([torch.sin(math.pi * minimum_jerk(t)), minimum_jerk(t)], -1)  # dim 0: g=y0
     with pytest.warns(RuntimeWarning, match="regularised"):
-        ijs = tm.DMP(2, 30).double().imitate(y, dt=1 / 399)
+        ijs = tm.DMP(2, 30, formulation="ijspeert").double().imitate(y, dt=1 / 399)
     assert torch.isfinite(ijs.weights).all()
-    hof = tm.DMP(2, 30, formulation="hoffmann").double().imitate(y, dt=1 / 399)
-    assert rmse(hof.rollout().y, y) < 5e-3
+    assert rmse(ijs.rollout().y[:, 0], y[:, 0]) > 0.1  # dim 0 is lost: F = (g - y0) ... = 0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        tm.DMP(2, 30, formulation="hoffmann").double().imitate(y, dt=1 / 399)
+        hof = tm.DMP(2, 30, formulation="hoffmann").double().imitate(y, dt=1 / 399)
+        auto = tm.DMP(2, 30).double().imitate(y, dt=1 / 399)  # the default: no warning
+    assert rmse(hof.rollout().y, y) < 5e-3
+    # "auto" took Hoffmann's form for the dimension that returns to its start only
+    assert auto.hoffmann_dims.tolist() == [True, False]
+    assert rmse(auto.rollout().y, y) < 5e-3
+    torch.testing.assert_close(auto.rollout().y[:, 0], hof.rollout().y[:, 0])
 
 
 # ------------------------------------------------------------------------------ feature scaling

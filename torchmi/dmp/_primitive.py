@@ -129,13 +129,20 @@ class LinearPrimitive(nn.Module):
 
         ``design`` (T, N) is gate x normalised basis, ``kernels`` (T, N) the raw kernels, ``gate``
         (T,), ``target`` (*batch, T, D) and ``scale`` (*batch, D) (the factor ``a`` in front of
-        the learned term); ``row_weight`` (T,) optionally weights the samples' residuals.
+        the learned term); ``row_weight`` optionally weights the samples' residuals: (T,) for
+        every demo and dimension, or (*batch, T, D) per demo and dimension (then each column is
+        its own weighted problem, solved in one batched call).
         ``lwr`` is seed eq. 2.10 with ``s = gate * a``; ``lstsq`` the global least-squares fit;
         ``ridge`` adds ``regularization * mean(diag(X^T X))`` to ``X^T X``.
         """
         n_t = target.shape[-2]
         rhs = target.movedim(-2, 0).reshape(n_t, -1)  # (T, B*D): all demos/dims at once
-        if row_weight is not None:
+        if row_weight is not None and row_weight.ndim > 1:
+            # one weighted design per column: (C, T, N) with C = B*D
+            cw = row_weight.expand_as(target).movedim(-2, 0).reshape(n_t, -1).T[..., None]
+            design, kernels, rhs = design * cw, kernels * cw, (rhs.T[..., None] * cw)
+            gate = gate * torch.ones_like(cw[..., 0])
+        elif row_weight is not None:
             design, rhs = design * row_weight[:, None], rhs * row_weight[:, None]
             kernels = kernels * row_weight[:, None]
         if method == "lstsq":
@@ -146,14 +153,17 @@ class LinearPrimitive(nn.Module):
         elif method == "ridge":
             lam = 1e-6 if regularization is None else check_positive(
                 regularization, "regularization", allow_zero=True)
-            gram = design.T @ design
-            gram = gram + lam * gram.diagonal().mean() * torch.eye(
-                gram.shape[0], dtype=gram.dtype, device=gram.device)
-            sol = torch.linalg.solve(gram, design.T @ rhs)
+            dt_ = design.transpose(-1, -2)
+            gram = dt_ @ design
+            eye = torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+            gram = gram + lam * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None] * eye
+            sol = torch.linalg.solve(gram, dt_ @ rhs)
         else:  # "lwr"
-            num = (kernels * gate[:, None]).T @ rhs
-            den = (kernels * gate[:, None] ** 2).sum(0)
-            sol = num / den.clamp_min(torch.finfo(den.dtype).tiny)[:, None]
+            num = (kernels * gate[..., None]).transpose(-1, -2) @ rhs
+            den = (kernels * gate[..., None] ** 2).sum(-2)[..., None]
+            sol = num / den.clamp_min(torch.finfo(den.dtype).tiny)
+        if design.ndim == 3:  # per-column solutions (C, N, 1) -> (N, C)
+            sol = sol[..., 0].T
         w = sol.reshape(self.n_basis, *target.shape[:-2], self.n_dims).movedim(0, -1)
         return w / scale[..., None]
 
@@ -332,7 +342,19 @@ def _bcat(cols: list[torch.Tensor]) -> list[torch.Tensor]:
 
 
 def _derivative(y: torch.Tensor, dt: float, periodic: bool) -> torch.Tensor:
-    """Central differences along time (dim -2); second order at the ends, or wrapped if periodic."""
+    """Central differences along time (dim -2), wrapped if periodic.
+
+    At the ends: the second-order one-sided difference, unless it disagrees with the first-order
+    one by more than a tenth of the signal's largest interior rate of change. That happens where
+    a recording starts or stops with a kink (a pen landing on a tablet), and the second-order
+    formula then extrapolates the kink into a start velocity the demo never had.
+    """
     if periodic:
         return (torch.roll(y, -1, dims=-2) - torch.roll(y, 1, dims=-2)) / (2.0 * dt)
-    return torch.gradient(y, spacing=dt, dim=-2, edge_order=2)[0]
+    second = torch.gradient(y, spacing=dt, dim=-2, edge_order=2)[0]
+    if y.shape[-2] < 4:
+        return second
+    first = torch.gradient(y, spacing=dt, dim=-2, edge_order=1)[0]
+    scale = second[..., 1:-1, :].abs().amax(-2, keepdim=True)
+    kink = (second - first).abs() > 0.1 * scale
+    return torch.where(kink, first, second)

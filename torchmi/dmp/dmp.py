@@ -13,9 +13,12 @@ from .basis import GaussianBasis
 from .phase import make_phase
 from .trajectory import Trajectory
 
-FORMULATIONS = ("ijspeert", "hoffmann")
+FORMULATIONS = ("auto", "ijspeert", "hoffmann")
 #: weight of the resting tail's residuals in the closed-form fits (see ``DMP.imitate(rest=)``)
 REST_WEIGHT = 10.0
+#: ``formulation="auto"``: a dimension whose ``|g - y0|`` is at most this fraction of the demo's
+#: extent along it (max - min) gets Hoffmann's forcing, the others Ijspeert's (see ``DMP``)
+AUTO_RATIO = 0.25
 
 
 def similarity(u: torch.Tensor, v: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
@@ -59,6 +62,17 @@ class DMP(LinearPrimitive):
     * ``"hoffmann"`` (Hoffmann et al. 2009): ``F = K gate(x) (phi(x) . w - (g - y0))`` with
       ``K = alpha_z beta_z``; it keeps its shape when ``g ~ y0`` or when the goal moves to the
       other side of the start.
+    * ``"auto"`` (the default): chosen per primitive and dimension at :meth:`imitate`: Hoffmann's
+      form where the demo's ``|g - y0|`` is at most ``AUTO_RATIO`` (1/4) of its extent along
+      that dimension (a motion that ends near where it started: Ijspeert's ``(g - y0)`` factor
+      would vanish, or blow the shape up for a goal moved a little), Ijspeert's elsewhere. The
+      choice is the boolean buffer ``hoffmann_dims`` ``(*batch_shape, D)``, saved with the
+      state, so rollouts and ``tm.load`` use the formulation the weights were fitted for. Before
+      any imitation it is Ijspeert's everywhere.
+
+    With several formulations across dimensions the forcing is, per dimension ``d``,
+    ``F_d = gate(x) (c_d phi(x) . w_d - m_d K (g_d - y0_d))`` with ``m_d = 1`` (Hoffmann) or
+    0 (Ijspeert) and ``c_d = K`` or ``g_d - y0_d``.
 
     ``feature_scaling=True`` is the seed's feature scaling (section 5.3.1): the learned part of
     the forcing is mapped by :func:`similarity` from the demonstrated start-goal vector onto the
@@ -79,7 +93,7 @@ class DMP(LinearPrimitive):
 
     def __init__(self, n_dims: int, n_basis: int, alpha_z: float = 25.0,
                  beta_z: float | None = None, alpha_x: float | None = None,
-                 phase: str = "exponential", formulation: str = "ijspeert",
+                 phase: str = "exponential", formulation: str = "auto",
                  feature_scaling: bool = False, batch_shape: Sequence[int] = (),
                  overlap: float = 0.5) -> None:
         check_int(n_basis, "n_basis")
@@ -92,6 +106,28 @@ class DMP(LinearPrimitive):
         self.basis = GaussianBasis(n_basis, self.phase, overlap)
         self.formulation = formulation
         self.feature_scaling = feature_scaling
+        self._allocate_dims()
+
+    def _allocate(self, batch_shape: tuple[int, ...]) -> None:
+        super()._allocate(batch_shape)
+        if hasattr(self, "formulation"):  # not yet during LinearPrimitive.__init__
+            self._allocate_dims()
+
+    def _allocate_dims(self) -> None:
+        """The per-dimension formulation ``hoffmann_dims`` (*batch_shape, D): fixed by the
+        constructor for ``"ijspeert"``/``"hoffmann"`` (not saved), learned at ``imitate`` and
+        saved with the state for ``"auto"``."""
+        dims = torch.full((*self.batch_shape, self.n_dims), self.formulation == "hoffmann",
+                          dtype=torch.bool, device=self.weights.device)
+        self.register_buffer("hoffmann_dims", dims, persistent=self.formulation == "auto")
+        self.register_buffer("demo_yd0", torch.zeros_like(self.demo_y0))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints written before the demo's initial velocity was kept: a demo from rest
+        key = prefix + "demo_yd0"
+        if key not in state_dict and prefix + "demo_y0" in state_dict:
+            state_dict[key] = torch.zeros_like(state_dict[prefix + "demo_y0"])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def config(self) -> dict:
         """Constructor arguments (JSON-serialisable); see :meth:`LinearPrimitive.config`."""
@@ -102,26 +138,30 @@ class DMP(LinearPrimitive):
         gate = self.phase.gate(s)[..., None]
         return torch.cat([self.basis(self.phase.value(s)) * gate, gate], dim=-1)
 
-    def _learned_factor(self, y0: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """The matrix ``A`` (..., D, D) in front of ``phi . w`` in the forcing term."""
+    def _learned_factor(self, y0: torch.Tensor, goal: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The matrix ``A`` (..., D, D) in front of ``phi . w`` and the weight-free part ``b``
+        (..., D) of the forcing, ``F = gate (A (phi . w) + b)``.
+
+        Without feature scaling ``A = diag(c)``, ``b = -K m (g - y0)`` (``c``, ``m`` as in the
+        class docstring); with it, the learned part is mapped by ``S = similarity(g_demo -
+        y0_demo, g - y0)``: ``A = S diag(c_demo)``, ``b = -K S (m (g_demo - y0_demo))``.
+        """
         amp = goal - y0
-        eye = torch.eye(self.n_dims, dtype=amp.dtype, device=amp.device)
-        demo_amp = self.demo_goal - self.demo_y0
-        if self.formulation == "ijspeert":
-            if self.feature_scaling:
-                return similarity(demo_amp, amp) * demo_amp[..., None, :]
-            return amp[..., :, None] * eye
         k = self.alpha_z * self.beta_z
+        hof = self.hoffmann_dims
         if self.feature_scaling:
-            return k * similarity(demo_amp, amp)
-        return k * eye
+            demo_amp = self.demo_goal - self.demo_y0
+            sim = similarity(demo_amp, amp)
+            c = torch.where(hof, k, demo_amp)
+            b = -k * (sim @ torch.where(hof, demo_amp, 0.0)[..., None])[..., 0]
+            return sim * c[..., None, :], b
+        eye = torch.eye(self.n_dims, dtype=amp.dtype, device=amp.device)
+        c = torch.where(hof, k, amp)
+        return c[..., :, None] * eye, -k * torch.where(hof, amp, 0.0)
 
     def _coefficients(self, y0, yd0, goal, tau):
-        a = self._learned_factor(y0, goal)
-        if self.formulation == "hoffmann":
-            b = -self.alpha_z * self.beta_z * (goal - y0)
-        else:
-            b = torch.zeros_like(goal - y0)
+        a, b = self._learned_factor(y0, goal)
         return self._stack_coefficients(goal, y0, yd0, tau, a, b)
 
     def imitate(self, demo, dt: float, method: str = "lstsq", *, yd=None, ydd=None,
@@ -142,16 +182,16 @@ class DMP(LinearPrimitive):
                 ``self.history``).
             yd, ydd: optional velocities/accelerations of the demo (same shape); central
                 differences otherwise.
-            rest: the closed-form fits also see a tail of ``rest * tau`` after the demo's end
-                where the learned term ``phi . w`` is held at its final value (in a dimension
-                that ends at rest, ``tau |yd(T)|`` below 1 % of its range: forcing 0, the goal
-                held at rest), residuals weighted by
+            rest: in a dimension that ends at rest (``tau |yd(T)|`` below 1 % of its extent),
+                the closed-form fits also see a tail of ``rest * tau`` after the demo's end
+                where the goal is held at rest (forcing 0), residuals weighted by
                 ``REST_WEIGHT``. The last kernels are barely excited by the decayed gate and
-                their weights are otherwise ill-determined; pinning the extrapolated forcing
-                lets the primitive settle on its goal (rest-to-rest demo, 50 kernels: goal
-                error at ``1.5 tau`` 3e-5 per unit of ``g - y0`` instead of 7e-3; reproduction
-                unchanged).
-                ``rest=0`` fits the demo alone.
+                their weights are otherwise ill-determined; pinning the forcing lets the
+                primitive settle on its goal (rest-to-rest demo, 50 kernels: goal error at
+                ``1.5 tau`` 3e-5 per unit of ``g - y0`` instead of 7e-3; reproduction
+                unchanged). A dimension that ends in motion (a recording stopped mid-stroke)
+                gets no tail: any assumed continuation of its noisy end would be fitted at the
+                expense of the demo itself. ``rest=0`` fits the demo alone.
 
         Returns ``self``. All demos are fitted in one batched solve (no loop over demos or
         basis functions). With ``"ijspeert"`` a dimension whose goal equals its start cannot be
@@ -170,30 +210,35 @@ class DMP(LinearPrimitive):
             # forcing target, eq. 2.8 (z = tau * yd)
             f_target = tau ** 2 * ydd - self.alpha_z * (self.beta_z * (goal[..., None, :] - y)
                                                         - tau * yd)
-            # tail: the learned term held at its final value (F ~ gate there), or F = 0 (the
-            # goal held at rest) where the demo ends at rest, whose numerically differentiated
-            # end value is noise amplified by 1 / gate
+            # tail: F = 0 (the goal held at rest) where the demo ends at rest, none (weight 0)
+            # where it ends in motion
             span = y.amax(-2, keepdim=True) - y.amin(-2, keepdim=True)
             moving = (tau * yd[..., -1:, :]).abs() > 1e-2 * span
-            ratio = (gate[n_t:] / gate[n_t - 1])[:, None]
-            f_target = torch.cat([f_target, torch.where(moving, f_target[..., -1:, :], 0.0)
-                                  * ratio], dim=-2)
+            # a demo that starts in motion is reproduced from its own initial velocity
+            started = (tau * yd[..., :1, :]).abs() > 1e-2 * span
+            self.demo_yd0.copy_(torch.where(started, yd[..., :1, :], 0.0)[..., 0, :])
+            f_target = torch.cat([f_target, f_target.new_zeros(*f_target.shape[:-2], n_rest,
+                                                               self.n_dims)], dim=-2)
             amp = goal - y0
-            if self.formulation == "ijspeert":
-                eps = 1e-6 * span[..., 0, :].clamp_min(1.0)
-                if bool((amp.abs() < eps).any()):
-                    warnings.warn("imitate: goal == start in some dimension; the 'ijspeert' "
-                                  "forcing term scales with (g - y0), so its amplitude was "
-                                  "regularised (use formulation='hoffmann' for such demos)",
-                                  RuntimeWarning, stacklevel=2)
-                scale = torch.where(amp.abs() < eps, torch.where(amp < 0, -eps, eps), amp)
-                rhs = f_target
-            else:
-                k = self.alpha_z * self.beta_z
-                scale = torch.full_like(amp, k)
-                rhs = f_target + k * gate[:, None] * amp[..., None, :]
+            if self.formulation == "auto":
+                self.hoffmann_dims.copy_(amp.abs() <= AUTO_RATIO * span[..., 0, :])
+            hof = self.hoffmann_dims
+            eps = 1e-6 * span[..., 0, :].clamp_min(1.0)
+            if bool(((amp.abs() < eps) & ~hof).any()):
+                warnings.warn("imitate: goal == start in some dimension; the 'ijspeert' "
+                              "forcing term scales with (g - y0), so its amplitude was "
+                              "regularised and that dimension is not reproduced (use "
+                              "formulation='auto' or 'hoffmann' for such demos)",
+                              RuntimeWarning, stacklevel=2)
+            k = self.alpha_z * self.beta_z
+            scale = torch.where(hof, k, torch.where(amp.abs() < eps,
+                                                    torch.where(amp < 0, -eps, eps), amp))
+            rhs = f_target + torch.where(hof, k * amp, 0.0)[..., None, :] * gate[:, None]
             row_weight = torch.ones_like(s)
             row_weight[n_t:] = REST_WEIGHT
+            if bool(moving.any()):  # per demo and dimension: no tail where it ends in motion
+                tail = torch.arange(len(s), device=s.device)[:, None] >= n_t
+                row_weight = torch.where(tail & moving, 0.0, row_weight[:, None])
         self._fit(method, self.basis(x) * gate[:, None], self.basis.unnormalised(x), gate, rhs,
                   scale, regularization, row_weight, y, yd[..., 0, :], n_iter, lr)
         return self
@@ -204,7 +249,9 @@ class DMP(LinearPrimitive):
 
         Args:
             y0: (..., D) start; default the demo's start ``demo_y0``.
-            yd0: (..., D) initial velocity in units/s; default 0.
+            yd0: (..., D) initial velocity in units/s; default ``demo_yd0 * (demo tau / tau)``:
+                the demo's initial velocity where it started in motion (``tau |yd(0)|`` above
+                1 % of its extent along that dimension), 0 where it started at rest.
             goal: (..., D) goal; default the demo's goal ``demo_goal``.
             tau: duration in seconds, a number or (...,) tensor; default the demo's.
             n_steps: number of samples, ``t_k = k dt``; default ``round(max(tau) / dt) + 1``.
@@ -215,6 +262,9 @@ class DMP(LinearPrimitive):
         ``(*broadcast, T, D)``, differentiable w.r.t. the weights, ``y0``, ``yd0``, ``goal`` and
         ``tau``.
         """
+        if yd0 is None:
+            scale = 1.0 if tau is None else self.tau / self._as_tau(tau)
+            yd0 = self.demo_yd0 * torch.as_tensor(scale)[..., None]
         return self._rollout(y0, yd0, goal, tau, n_steps, dt)
 
 
