@@ -71,6 +71,11 @@ def test_file_is_plain_data(affine, tmp_path):
     assert raw["torchmi"]["class"] == "Affine"
     assert raw["torchmi"]["config"] == {"in_dim": 3, "out_dim": 2, "scale": 0.5}
     assert raw["torchmi"]["format"] == torchmi.io.FORMAT_VERSION
+    assert raw["torchmi"]["version"] == torchmi.__version__ and raw["torchmi"]["prefix"] == ""
+    # a record without "prefix" (the default: the state_dict holds the module's entries) loads
+    del raw["torchmi"]["prefix"]
+    torch.save(raw, path)
+    assert isinstance(tm.load(path), Affine)
     assert set(raw["state_dict"]) == {"lin.weight", "lin.bias", "offset"}
 
 
@@ -121,7 +126,7 @@ def test_atomic_save_stages_in_target_directory_and_fsyncs_before_rename(tmp_pat
     monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
     monkeypatch.setattr(os, "fsync", fsync)
     monkeypatch.setattr(os, "replace", replace)
-    target = tmp_path / "deep" / "m.ckpt"
+    target = tmp_path / "deep" / "er" / "m.ckpt"  # missing parents are created
     atomic_save({"w": torch.arange(10.0)}, target)  # smaller than a write buffer
     kinds = [e[0] for e in events]
     assert kinds[:3] == ["mkstemp", "fsync", "replace"], events
@@ -169,6 +174,7 @@ def test_process_killed_mid_write_leaves_old_file_intact(affine, tmp_path):
     # what the killed process left is its complete temporary file, never a truncated target
     leftovers = [p for p in tmp_path.iterdir() if p.name not in ("m.ckpt", "ready")]
     assert len(leftovers) == 1 and leftovers[0].name.startswith(".m.ckpt.")
+    assert leftovers[0].name.endswith(".tmp")
     assert torch.load(leftovers[0], weights_only=True)["new"].shape == (200_000,)
 
 
@@ -181,7 +187,8 @@ def test_truncated_file(affine, tmp_path):
     path = tm.save(affine, tmp_path / "m.ckpt")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+    with pytest.raises(CheckpointError, match="'.*m.ckpt' is not a readable .*truncated or "
+                                              "corrupt"):
         tm.load(path)
 
 
@@ -206,18 +213,21 @@ def test_malicious_pickle_refused_and_not_run(tmp_path, monkeypatch, writer, mes
         torch.save({"torchmi": Boom(), "state_dict": {}}, path)
     else:
         path.write_bytes(pickle.dumps({"state_dict": Boom()}, protocol=int(writer[-1])))
-    with pytest.raises(CheckpointError, match=message):
+    with pytest.raises(CheckpointError, match=message) as info:
         tm.load(path)
+    assert "evil.ckpt" in str(info.value)
     assert not (tmp_path / "pwned_by_pickle").exists()
 
 
 def test_foreign_checkpoints(tmp_path):
     torch.save({"state_dict": {"w": torch.ones(2)}, "pytorch-lightning_version": "2.6"},
                tmp_path / "pl.ckpt")
-    with pytest.raises(CheckpointError, match="Lightning checkpoint not written by"):
+    with pytest.raises(CheckpointError, match="pl.ckpt' is a Lightning checkpoint not written "
+                                              "by a torchmi LightningModule"):
         tm.load(tmp_path / "pl.ckpt")
     torch.save(torch.ones(3), tmp_path / "tensor.pt")
-    with pytest.raises(CheckpointError, match="not a torchmi checkpoint dict"):
+    with pytest.raises(CheckpointError, match="tensor.pt' holds a Tensor, not a torchmi "
+                                              "checkpoint dict"):
         tm.load(tmp_path / "tensor.pt")
     torch.save(nn.Linear(2, 2).state_dict(), tmp_path / "sd.pt")
     with pytest.raises(CheckpointError, match="not a torchmi checkpoint"):
@@ -257,12 +267,18 @@ def test_save_rejects_non_torchmi_and_bad_config(affine, tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())
 
 
-def test_shipped_checkpoints_load():
+def test_shipped_checkpoints_load(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no local files of these names
     shipped = shipped_checkpoints()
     for name, path in shipped.items():
         module = tm.load(path)
         assert isinstance(module, nn.Module), name
-        assert type(tm.load(f"checkpoints/{name}.ckpt")) is type(module)
+        for alias in (f"checkpoints/{name}.ckpt", name, f"{name}.ckpt"):
+            assert type(tm.load(alias)) is type(module), alias
+    with pytest.raises(CheckpointError, match="no checkpoint file at 'checkpoints/nope.ckpt'"):
+        tm.load("checkpoints/nope.ckpt")
+    with pytest.raises(TypeError, match="path: expected a file path .*got int 3"):
+        tm.load(3)
 
 
 def test_import_torchmi_does_not_import_lightning():
