@@ -226,6 +226,32 @@ def test_exact_against_fine_rk4(config):
     assert torch.allclose(traj.yd[0], yd0)
 
 
+@pytest.mark.parametrize("config", [dict(formulation="ijspeert"), dict(formulation="hoffmann"),
+                                    dict(feature_scaling=True)])
+def test_positions_fit_minimises_the_reproduction_error(config):
+    # the default method solves least squares on the exact rollout: at its solution the
+    # gradient of the squared reproduction error w.r.t. the weights vanishes (autograd through
+    # the rollout, an independent route), and no other fit reproduces the demo better
+    t, y = nonrest_demo(400, dtype=F64)
+    dt = float(t[1] - t[0])
+    dmp = tm.DMP(2, 30, **config).double().imitate(y, dt=dt, rest=0.0)
+
+
+    def grad_norm() -> float:
+        loss = (dmp.rollout().y - y).pow(2).sum()
+        return float(torch.autograd.grad(loss, dmp.weights)[0].norm())
+
+    at_solution = grad_norm()
+    with torch.no_grad():
+        dmp.weights.mul_(1.01)
+    assert at_solution < 1e-6 * grad_norm()
+    with torch.no_grad():
+        dmp.weights.div_(1.01)
+    for method in ("lstsq", "lwr", "ridge"):
+        other = tm.DMP(2, 30, **config).double().imitate(y, dt=dt, rest=0.0, method=method)
+        assert rmse(dmp.rollout().y, y) <= rmse(other.rollout().y, y) + 1e-12, method
+
+
 def test_recording_that_starts_and_stops_mid_stroke():
     # a recording cut mid-motion at both ends (real demos often are): reproduced from its own
     # initial velocity, with no resting tail assumed after its moving end

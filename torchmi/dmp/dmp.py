@@ -14,8 +14,10 @@ from .phase import make_phase
 from .trajectory import Trajectory
 
 FORMULATIONS = ("auto", "ijspeert", "hoffmann")
-#: weight of the resting tail's residuals in the closed-form fits (see ``DMP.imitate(rest=)``)
+#: weight of the resting tail's residuals in the forcing-target fits (see ``DMP.imitate(rest=)``)
 REST_WEIGHT = 10.0
+#: the same for ``method="positions"``, whose tail residuals are positions like the demo's
+POSITIONS_REST_WEIGHT = 1.0
 #: ``formulation="auto"``: a dimension whose ``|g - y0|`` is at most this fraction of the demo's
 #: extent along it (max - min) gets Hoffmann's forcing, the others Ijspeert's (see ``DMP``)
 AUTO_RATIO = 0.25
@@ -164,7 +166,7 @@ class DMP(LinearPrimitive):
         a, b = self._learned_factor(y0, goal)
         return self._stack_coefficients(goal, y0, yd0, tau, a, b)
 
-    def imitate(self, demo, dt: float, method: str = "lstsq", *, yd=None, ydd=None,
+    def imitate(self, demo, dt: float, method: str = "positions", *, yd=None, ydd=None,
                 regularization: float | None = None, n_iter: int = 500,
                 lr: float = 0.02, rest: float = 0.25) -> DMP:
         """Learn the weights from demonstrations (learning from demonstration, seed section 2.2.1).
@@ -174,7 +176,9 @@ class DMP(LinearPrimitive):
                 rest or not; its first/last samples become the start ``y0`` and goal ``g``, and
                 ``tau = (T - 1) dt``.
             dt: sampling step in seconds (> 0).
-            method: ``"lstsq"`` (global least squares on the forcing target of eq. 2.8),
+            method: ``"positions"`` (the default: least squares on the exact rollout's
+                positions, i.e. on the reproduction error itself; see :meth:`_fit_positions`),
+                ``"lstsq"`` (global least squares on the forcing target of eq. 2.8),
                 ``"lwr"`` (locally weighted regression, eqs. 2.9-2.10), ``"ridge"`` (least
                 squares with ``regularization`` times the mean diagonal of ``X^T X``, default
                 1e-6) or ``"gradient"`` (Adam on the rollout's squared error, ``n_iter`` steps of
@@ -184,20 +188,23 @@ class DMP(LinearPrimitive):
                 differences otherwise.
             rest: in a dimension that ends at rest (``tau |yd(T)|`` below 1 % of its extent),
                 the closed-form fits also see a tail of ``rest * tau`` after the demo's end
-                where the goal is held at rest (forcing 0), residuals weighted by
-                ``REST_WEIGHT``. The last kernels are barely excited by the decayed gate and
-                their weights are otherwise ill-determined; pinning the forcing lets the
-                primitive settle on its goal (rest-to-rest demo, 50 kernels: goal error at
-                ``1.5 tau`` 3e-5 per unit of ``g - y0`` instead of 7e-3; reproduction
-                unchanged). A dimension that ends in motion (a recording stopped mid-stroke)
-                gets no tail: any assumed continuation of its noisy end would be fitted at the
-                expense of the demo itself. ``rest=0`` fits the demo alone.
+                where the goal is held at rest (forcing 0; for ``"positions"``, ``y = g``),
+                residuals weighted by ``REST_WEIGHT`` (``POSITIONS_REST_WEIGHT``). The last
+                kernels are barely excited by the decayed gate and their weights are otherwise
+                ill-determined; pinning the tail lets the primitive settle on its goal
+                (rest-to-rest demo, 50 kernels, ``"positions"``: goal error at ``1.5 tau``
+                3e-5 per unit of ``g - y0`` instead of 4e-3 with ``rest=0``). A dimension that
+                ends in motion (a recording stopped mid-stroke) gets no tail: any assumed
+                continuation of its noisy end would be fitted at the expense of the demo
+                itself. ``rest=0`` fits the demo alone.
 
         Returns ``self``. All demos are fitted in one batched solve (no loop over demos or
         basis functions). With ``"ijspeert"`` a dimension whose goal equals its start cannot be
         scaled; its amplitude is regularised to 1e-6 of the demo's range and a warning is issued.
         """
-        y, yd, ydd, dt = self._check_demo(demo, dt, method, yd, ydd, periodic=False)
+        positions = method == "positions"
+        y, yd, ydd, dt = self._check_demo(demo, dt, "lstsq" if positions else method, yd, ydd,
+                                          periodic=False)
         rest = check_positive(rest, "rest", allow_zero=True)
         n_t = y.shape[-2]
         tau = (n_t - 1) * dt
@@ -235,13 +242,41 @@ class DMP(LinearPrimitive):
                                                     torch.where(amp < 0, -eps, eps), amp))
             rhs = f_target + torch.where(hof, k * amp, 0.0)[..., None, :] * gate[:, None]
             row_weight = torch.ones_like(s)
-            row_weight[n_t:] = REST_WEIGHT
+            row_weight[n_t:] = POSITIONS_REST_WEIGHT if positions else REST_WEIGHT
             if bool(moving.any()):  # per demo and dimension: no tail where it ends in motion
                 tail = torch.arange(len(s), device=s.device)[:, None] >= n_t
                 row_weight = torch.where(tail & moving, 0.0, row_weight[:, None])
+            if positions:
+                self.weights.copy_(self._fit_positions(y, goal, amp, scale, n_rest, row_weight))
+                self.history = None
+                return self
         self._fit(method, self.basis(x) * gate[:, None], self.basis.unnormalised(x), gate, rhs,
                   scale, regularization, row_weight, y, yd[..., 0, :], n_iter, lr)
         return self
+
+    def _fit_positions(self, y, goal, amp, scale, n_rest: int, row_weight) -> torch.Tensor:
+        """Least squares on the rollout's positions (the default ``imitate`` method).
+
+        The exact rollout from the demo's start, initial velocity and goal is linear in the
+        weights: ``y(t) = g + Phi_ee(t) e0 + Phi_ez(t) z0 + b G_n(t) + c (G(t) . w)`` with the
+        position responses ``G`` (T, N) of the gated kernels and ``G_n`` of the gate alone
+        (:mod:`._response`), so the weights that minimise the squared reproduction error solve
+        one linear least-squares problem (as ProDMP's do, Li et al. 2023); the resting tail
+        asks for ``y = g`` after the demo, where the demo ends at rest.
+        """
+        n_t, n = y.shape[-2], self.n_basis
+        phi, ge, _, _ = self._grid(self.tau, n_t + n_rest, float(self.dt))
+        k = self.alpha_z * self.beta_z
+        e0 = (self.demo_y0 - goal)[..., None, :]
+        z0 = (self.tau * self.demo_yd0)[..., None, :]
+        b = (-k * torch.where(self.hoffmann_dims, amp, 0.0))[..., None, :]
+        free = phi[:, 0, 0, None] * e0 + phi[:, 0, 1, None] * z0 + ge[:, n:n + 1] * b
+        want = torch.cat([y, goal[..., None, :].expand(*goal.shape[:-1], n_rest, self.n_dims)],
+                         dim=-2)
+        design = ge[:, :n]
+        gate = torch.ones_like(design[:, 0])
+        return self._solve(design, design, gate, want - goal[..., None, :] - free, scale,
+                           "lstsq", None, row_weight)
 
     def rollout(self, y0=None, yd0=None, goal=None, tau=None, n_steps: int | None = None,
                 dt: float | None = None) -> Trajectory:

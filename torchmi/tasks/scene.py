@@ -63,7 +63,7 @@ def catching_momp(rest: Sequence[float] = REST, stimuli: torch.Tensor | None = N
                              n_waves=n_waves)
     y = demo.repeat(len(goals), 1, 1)                                   # (G * 3, T, 2)
     dmp = DMP(2, n_basis, feature_scaling=True, batch_shape=(y.shape[0],))
-    dmp.imitate(y, dt=float(t[1] - t[0]))
+    dmp.imitate(y, dt=float(t[1] - t[0]), method="lstsq")  # the fit the catching results used
     stim = goals.repeat_interleave(len(REACHING_NAMES), dim=0).to(y)
     return MoMP(dmp, stim, bandwidth, weight_std=weight_std, offset_std=offset_std,
                 **momp_kwargs)
