@@ -260,3 +260,33 @@ def test_gate_fitted_as_a_mixture_of_experts_finds_the_region_boundary():
     assert torch.equal(m.gate(grid), m2.gate(grid))
     with pytest.raises(ValueError, match="gate_model"):
         tm.MoMP(m.primitives, m.stimuli, 0.5, gate_model=tm.MixtureOfExperts(1, 1, 3))
+
+
+def test_momp_argument_errors_name_the_argument():
+    m = _line_momp(K=2)
+    assert m.resp_n.dtype == m.gamma.dtype == torch.float64  # the primitives' dtype
+    with pytest.raises(ValueError, match="xi"):
+        _line_momp(K=2, xi=-1.0)
+    nan = torch.tensor([float("nan")], dtype=torch.float64)
+    one = torch.ones(1, dtype=torch.float64)
+    with pytest.raises(ValueError, match="x"):
+        m.gate(nan[:, None])
+    with pytest.raises(ValueError, match="y0"):
+        m.rollouts(nan, one, 1.0)
+    with pytest.raises(ValueError, match="goal"):
+        m.rollouts(one * 0, nan, 1.0)
+    with pytest.raises((TypeError, ValueError), match="tau"):
+        m.rollouts(one * 0, one, "slow")
+    x = torch.tensor([[0.0], [1.0]], dtype=torch.float64)
+    r = torch.tensor([1.0, 0.5], dtype=torch.float64)
+    with pytest.raises(ValueError, match="weight"):
+        m.update_responsibilities(x, r, weight=torch.tensor([1.0, -0.5], dtype=torch.float64))
+    # fractional trial weights (imagined trials count less): the weighted sums of eq. 2.59-2.60
+    g = m.gate(x)
+    w = torch.tensor([0.5, 0.25], dtype=torch.float64)
+    m.update_responsibilities(x, r, weight=w)
+    torch.testing.assert_close(m.resp_n, (g * w[:, None]).sum(0))
+    torch.testing.assert_close(m.resp_s, (g * (w * r)[:, None]).sum(0))
+    mem = PoWERMemory(2, 1)
+    with pytest.raises(ValueError, match=r"got \(1, 3\) and \(1,\)"):
+        mem.add(torch.zeros(1, 2, 1), torch.zeros(1, 3), torch.zeros(1))
