@@ -16,6 +16,7 @@ from torchmi.dmp.examples import (
     nonrest_demo,
     reaching_demos,
 )
+from torchmi.errors import ShapeError
 
 F64 = torch.float64
 FORMULATIONS = ("ijspeert", "hoffmann")
@@ -250,6 +251,43 @@ def test_positions_fit_minimises_the_reproduction_error(config):
     for method in ("lstsq", "lwr", "ridge"):
         other = tm.DMP(2, 30, **config).double().imitate(y, dt=dt, rest=0.0, method=method)
         assert rmse(dmp.rollout().y, y) <= rmse(other.rollout().y, y) + 1e-12, method
+
+
+def test_imitate_with_jittered_time_stamps():
+    # a demo whose samples were taken at irregular times (sensor jitter of +-30 % of a step):
+    # imitate(t=...) reproduces the underlying motion as well as a uniformly sampled demo, while
+    # treating the samples as uniform (dt) does not
+    g = torch.Generator().manual_seed(0)
+    n = 500
+    t = torch.linspace(0, 2, n, dtype=F64)
+    t[1:-1] += (torch.rand(n - 2, generator=g, dtype=F64) - 0.5) * 0.6 * (2 / (n - 1))
+
+    def motion(t):
+        return torch.stack([torch.sin(1.5 * t) + 0.3 * t**2, torch.cos(2 * t) * (1 - t / 2)], -1)
+
+    dmp = tm.DMP(2, 50).double().imitate(motion(t), t=t)
+    traj = dmp.rollout()
+    assert abs(float(traj.t[-1]) - 2.0) < 1e-12 and traj.y.shape == (n, 2)
+    assert rmse(traj.y, motion(traj.t)) < 1e-6
+    naive = tm.DMP(2, 50).double().imitate(motion(t), dt=2 / (n - 1)).rollout()
+    assert rmse(naive.y, motion(naive.t)) > 100 * rmse(traj.y, motion(traj.t))
+    with pytest.raises(TypeError, match="exactly one of dt"):
+        tm.DMP(2, 50).imitate(motion(t), dt=0.01, t=t)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        tm.DMP(2, 50).double().imitate(motion(t), t=t.flip(0))
+    with pytest.raises(ShapeError, match="t: expected"):
+        tm.DMP(2, 50).double().imitate(motion(t), t=t[:-1])
+
+
+def test_very_long_demo():
+    # 20 s at 1 kHz (20,001 samples): the fit and the exact rollout stay accurate and finite
+    n = 20_001
+    t = torch.linspace(0, 20, n, dtype=F64)
+    y = torch.stack([torch.sin(0.6 * t) * (t / 20), 1 - torch.cos(0.3 * t)], -1)
+    dmp = tm.DMP(2, 50).double().imitate(y, dt=1e-3)
+    traj = dmp.rollout()
+    assert traj.y.shape == (n, 2) and torch.isfinite(traj.y).all()
+    assert rmse(traj.y, y) < 1e-4
 
 
 def test_recording_that_starts_and_stops_mid_stroke():

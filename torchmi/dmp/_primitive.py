@@ -358,3 +358,33 @@ def _derivative(y: torch.Tensor, dt: float, periodic: bool) -> torch.Tensor:
     scale = second[..., 1:-1, :].abs().amax(-2, keepdim=True)
     kink = (second - first).abs() > 0.1 * scale
     return torch.where(kink, first, second)
+
+
+def resample_uniform(y: torch.Tensor, t) -> tuple[torch.Tensor, float]:
+    """A demo sampled at increasing times ``t`` (T,) resampled to T uniform samples on
+    ``[t_0, t_{T-1}]``: (*batch, T, D) -> ((*batch, T, D), dt).
+
+    Piecewise cubic Hermite interpolation with the three-point derivative of the non-uniform
+    grid as slopes (exact for quadratics, third-order accurate), so that jittered or irregular
+    time stamps do not turn into spurious accelerations when the demo is differentiated.
+    """
+    t = as_tensor(t, "t", dtype=y.dtype, device=y.device)
+    check_finite(t, "t")
+    if t.ndim != 1 or t.shape[0] != y.shape[-2]:
+        raise ShapeError(f"t: expected the demo's sample times, shape ({y.shape[-2]},), got "
+                         f"{tuple(t.shape)}")
+    h = t.diff()
+    if not bool((h > 0).all()):
+        raise ValueError("t: expected strictly increasing sample times")
+    dt = float(t[-1] - t[0]) / (t.shape[0] - 1)
+    slope = torch.gradient(y, spacing=(t,), dim=-2, edge_order=2)[0]
+    grid = t[0] + torch.arange(t.shape[0], dtype=t.dtype, device=t.device) * dt
+    k = (torch.searchsorted(t, grid, right=True) - 1).clamp(0, t.shape[0] - 2)
+    hk = h[k][:, None]
+    u = ((grid - t[k]) / h[k]).clamp(0.0, 1.0)[:, None]
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    out = (h00 * y[..., k, :] + h10 * hk * slope[..., k, :] + h01 * y[..., k + 1, :]
+           + h11 * hk * slope[..., k + 1, :])
+    return out, dt
+

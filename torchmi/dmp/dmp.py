@@ -7,8 +7,9 @@ from collections.abc import Sequence
 
 import torch
 
-from .._validation import check_int, check_positive
-from ._primitive import LinearPrimitive
+from .._validation import as_tensor, check_finite, check_int, check_positive
+from ..errors import ShapeError
+from ._primitive import LinearPrimitive, resample_uniform
 from .basis import GaussianBasis
 from .phase import make_phase
 from .trajectory import Trajectory
@@ -166,7 +167,8 @@ class DMP(LinearPrimitive):
         a, b = self._learned_factor(y0, goal)
         return self._stack_coefficients(goal, y0, yd0, tau, a, b)
 
-    def imitate(self, demo, dt: float, method: str = "positions", *, yd=None, ydd=None,
+    def imitate(self, demo, dt: float | None = None, method: str = "positions", *, t=None,
+                yd=None, ydd=None,
                 regularization: float | None = None, n_iter: int = 500,
                 lr: float = 0.02, rest: float = 0.25) -> DMP:
         """Learn the weights from demonstrations (learning from demonstration, seed section 2.2.1).
@@ -175,7 +177,11 @@ class DMP(LinearPrimitive):
             demo: (T, D) or (*batch_shape, T, D) positions sampled every ``dt`` seconds from
                 rest or not; its first/last samples become the start ``y0`` and goal ``g``, and
                 ``tau = (T - 1) dt``.
-            dt: sampling step in seconds (> 0).
+            dt: sampling step in seconds (> 0), for a uniformly sampled demo; or
+            t: (T,) its sample times in seconds instead (irregular or jittered time stamps):
+                the demo is then resampled to T uniform samples on ``[t_0, t_{T-1}]`` by
+                :func:`resample_uniform` (cubic Hermite) and fitted as with
+                ``dt = (t_{T-1} - t_0) / (T - 1)``; ``rollout()`` samples that uniform clock.
             method: ``"positions"`` (the default: least squares on the exact rollout's
                 positions, i.e. on the reproduction error itself; see :meth:`_fit_positions`),
                 ``"lstsq"`` (global least squares on the forcing target of eq. 2.8),
@@ -203,6 +209,19 @@ class DMP(LinearPrimitive):
         scaled; its amplitude is regularised to 1e-6 of the demo's range and a warning is issued.
         """
         positions = method == "positions"
+        if (dt is None) == (t is None):
+            raise TypeError("imitate: pass exactly one of dt (uniform sampling step) and t "
+                            "(the demo's sample times)")
+        if t is not None:
+            if yd is not None or ydd is not None:
+                raise TypeError("imitate: yd/ydd cannot be given with t (the demo is resampled)")
+            ref = self.weights
+            demo = as_tensor(demo, "demo", dtype=ref.dtype, device=ref.device)
+            if demo.ndim < 2:
+                raise ShapeError(f"demo: expected shape (T, D) or (*batch, T, D), got "
+                                 f"{tuple(demo.shape)}")
+            check_finite(demo, "demo")
+            demo, dt = resample_uniform(demo, t)
         y, yd, ydd, dt = self._check_demo(demo, dt, "lstsq" if positions else method, yd, ydd,
                                           periodic=False)
         rest = check_positive(rest, "rest", allow_zero=True)
