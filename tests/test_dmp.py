@@ -530,3 +530,12 @@ def test_example_demos():
     assert lengths[2] < lengths[1] < lengths[0]
     assert abs(float(lengths[2]) - math.sqrt(18)) < 1e-9
     assert lengths[0] > 2.5 * lengths[2]  # the sine detour is much longer (seed: 13.9 vs 4.2)
+
+
+def test_list_of_demos():
+    _, ys = reaching_demos(T=200, dtype=F64)
+    listed = tm.DMP(2, 20).double().imitate(list(ys), dt=1 / 199)
+    stacked = tm.DMP(2, 20).double().imitate(ys, dt=1 / 199)
+    assert listed.batch_shape == (3,) and torch.equal(listed.weights, stacked.weights)
+    with pytest.raises(ShapeError, match=r"different shapes \[\(150, 2\), \(200, 2\)\].*one clock"):
+        tm.DMP(2, 20).double().imitate([ys[0], ys[1, :150]], dt=1 / 199)

@@ -81,6 +81,16 @@ class LinearPrimitive(nn.Module):
         if method not in METHODS:
             raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
         ref = self.weights
+        if isinstance(demo, list | tuple) and demo and all(
+                hasattr(d, "shape") for d in demo):
+            lengths = sorted({tuple(d.shape) for d in demo})
+            if len(lengths) > 1:
+                raise ShapeError(f"demo: a list of demos of different shapes {lengths}: the "
+                                 f"primitives of one batch share one clock (tau, dt), so "
+                                 f"resample the demos to one length first, or imitate each "
+                                 f"with its own primitive")
+            demo = torch.stack([as_tensor(d, "demo", dtype=ref.dtype, device=ref.device)
+                                for d in demo])
         y = as_tensor(demo, "demo", dtype=ref.dtype, device=ref.device)
         if y.ndim < 2:
             raise ShapeError(f"demo: expected shape (T, D) or (*batch, T, D), got {tuple(y.shape)}")
