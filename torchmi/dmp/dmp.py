@@ -284,18 +284,26 @@ class DMP(LinearPrimitive):
         asks for ``y = g`` after the demo, where the demo ends at rest.
         """
         n_t, n = y.shape[-2], self.n_basis
-        phi, ge, _, _ = self._grid(self.tau, n_t + n_rest, float(self.dt))
+        # the late kernels' responses are tiny: solve in float64 where the device has it
+        work = (torch.float64 if y.device.type != "mps" and y.dtype != torch.float64
+                else y.dtype)
+        y, goal, amp, scale = (v.to(work) for v in (y, goal, amp, scale))
+        tau = self.tau.to(work)
+        phi, ge, _, _ = self._grid(tau, n_t + n_rest, float(self.dt))
         k = self.alpha_z * self.beta_z
-        e0 = (self.demo_y0 - goal)[..., None, :]
-        z0 = (self.tau * self.demo_yd0)[..., None, :]
+        e0 = (self.demo_y0.to(work) - goal)[..., None, :]
+        z0 = (tau * self.demo_yd0.to(work))[..., None, :]
         b = (-k * torch.where(self.hoffmann_dims, amp, 0.0))[..., None, :]
         free = phi[:, 0, 0, None] * e0 + phi[:, 0, 1, None] * z0 + ge[:, n:n + 1] * b
         want = torch.cat([y, goal[..., None, :].expand(*goal.shape[:-1], n_rest, self.n_dims)],
                          dim=-2)
         design = ge[:, :n]
         gate = torch.ones_like(design[:, 0])
-        return self._solve(design, design, gate, want - goal[..., None, :] - free, scale,
-                           "lstsq", None, row_weight)
+        if row_weight is not None:
+            row_weight = row_weight.to(work)
+        w = self._solve(design, design, gate, want - goal[..., None, :] - free, scale,
+                        "lstsq", None, row_weight)
+        return w.to(self.weights.dtype)
 
     def rollout(self, y0=None, yd0=None, goal=None, tau=None, n_steps: int | None = None,
                 dt: float | None = None) -> Trajectory:
