@@ -131,7 +131,7 @@ def test_reproduces_rest_to_rest_demo(formulation):
     traj = fitted(formulation).rollout()
     assert traj.y.shape == (1000, 2) and traj.t.shape == (1000,)
     assert abs(float(traj.t[-1]) - 1.0) < 1e-12
-    assert rmse(traj.y, y) < 5e-5  # README: 3.0e-5
+    assert rmse(traj.y, y) < 5e-5  # README: 1.7e-5
 
 
 @pytest.mark.parametrize("formulation", FORMULATIONS)
@@ -143,7 +143,7 @@ def test_reproduces_nonrest_demo_with_initial_velocity(formulation):
     assert abs(float(yd0[0]) - (2 * math.pi + 1)) < 1e-3
     traj = dmp.rollout(yd0=yd0)
     n = 900
-    assert rmse(traj.y[:n], y[:n]) < 2e-5  # README: 9.1e-6
+    assert rmse(traj.y[:n], y[:n]) < 2e-5  # README: 6.4e-6
     # the demo started in motion: the default rollout starts from the demo's velocity ...
     torch.testing.assert_close(dmp.demo_yd0, yd0)
     assert rmse(dmp.rollout().y[:n], y[:n]) < 2e-5
