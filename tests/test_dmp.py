@@ -539,3 +539,17 @@ def test_list_of_demos():
     assert listed.batch_shape == (3,) and torch.equal(listed.weights, stacked.weights)
     with pytest.raises(ShapeError, match=r"different shapes \[\(150, 2\), \(200, 2\)\].*one clock"):
         tm.DMP(2, 20).double().imitate([ys[0], ys[1, :150]], dt=1 / 199)
+
+
+def test_small_argument_checks_and_edge_cases():
+    assert tm.SchaalPhase(alpha_x=5.0).alpha_x == 5.0  # a given alpha_x is kept
+    with pytest.raises(ValueError, match="batch_shape entries"):
+        tm.DMP(2, 10, batch_shape=(0,))
+    _, y = minimum_jerk_demo(100, dtype=F64)
+    with pytest.raises((TypeError, ValueError), match="n_iter"):
+        tm.DMP(2, 10).double().imitate(y, dt=0.01, method="gradient", n_iter=0)
+    # 1-D similarity: v / u, with u = 0 moved to +eps (sign kept otherwise)
+    u = torch.tensor([[0.0], [-1e-12], [2.0]], dtype=F64)
+    v = torch.tensor([[1.0], [1.0], [1.0]], dtype=F64)
+    torch.testing.assert_close(tm.similarity(u, v)[..., 0, 0],
+                               torch.tensor([1e9, -1e9, 0.5], dtype=F64))
