@@ -16,6 +16,7 @@ from torchmi.dmp.examples import (
     nonrest_demo,
     reaching_demos,
 )
+from torchmi.errors import ShapeError
 
 F64 = torch.float64
 FORMULATIONS = ("ijspeert", "hoffmann")
@@ -41,18 +42,18 @@ def rk4_reference(dmp: tm.DMP, y0, yd0, goal, tau: float, dt: float, n_steps: in
     k = dmp.alpha_z * dmp.beta_z
     demo_amp = dmp.demo_goal - dmp.demo_y0
 
+    hof = dmp.hoffmann_dims  # per dimension: Hoffmann's form (True) or Ijspeert's
+
     def forcing(t: float) -> torch.Tensor:
         s = torch.tensor(t / tau, dtype=F64)
         gate = dmp.phase.gate(s)
         learned = dmp.basis(dmp.phase.value(s)) @ w.T  # (D,)
-        if dmp.feature_scaling:
-            scale = tm.similarity(demo_amp, amp)
-            learned = scale @ (demo_amp * learned if dmp.formulation == "ijspeert" else learned)
-        elif dmp.formulation == "ijspeert":
-            learned = amp * learned
-        if dmp.formulation == "ijspeert":
-            return gate * learned
-        return k * gate * (learned - amp)
+        ijspeert = gate * (demo_amp * learned if dmp.feature_scaling else amp * learned)
+        hoffmann = k * gate * (learned - (demo_amp if dmp.feature_scaling else amp))
+        out = torch.where(hof, hoffmann, ijspeert)
+        if dmp.feature_scaling:  # the demo's forcing, rotated and scaled onto the new goal
+            out = tm.similarity(demo_amp, amp) @ out
+        return out
 
     def deriv(t: float, y: torch.Tensor, z: torch.Tensor):
         dz = (dmp.alpha_z * (dmp.beta_z * (goal - y) - z) + forcing(t)) / tau
@@ -130,7 +131,7 @@ def test_reproduces_rest_to_rest_demo(formulation):
     traj = fitted(formulation).rollout()
     assert traj.y.shape == (1000, 2) and traj.t.shape == (1000,)
     assert abs(float(traj.t[-1]) - 1.0) < 1e-12
-    assert rmse(traj.y, y) < 5e-3
+    assert rmse(traj.y, y) < 5e-5  # README: 1.7e-5
 
 
 @pytest.mark.parametrize("formulation", FORMULATIONS)
@@ -142,8 +143,13 @@ def test_reproduces_nonrest_demo_with_initial_velocity(formulation):
     assert abs(float(yd0[0]) - (2 * math.pi + 1)) < 1e-3
     traj = dmp.rollout(yd0=yd0)
     n = 900
-    assert rmse(traj.y[:n], y[:n]) < 1e-2
-    assert rmse(dmp.rollout().y[:n], y[:n]) > 3e-2  # from rest it cannot follow
+    assert rmse(traj.y[:n], y[:n]) < 2e-5  # README: 6.4e-6
+    # the demo started in motion: the default rollout starts from the demo's velocity ...
+    torch.testing.assert_close(dmp.demo_yd0, yd0)
+    assert rmse(dmp.rollout().y[:n], y[:n]) < 2e-5
+    # ... scaled to a new duration (units/s), and from rest it cannot follow
+    torch.testing.assert_close(dmp.rollout(tau=2.0).yd[0], yd0 / 2)
+    assert rmse(dmp.rollout(yd0=torch.zeros(2)).y[:n], y[:n]) > 3e-2
 
 
 @pytest.mark.parametrize("formulation", FORMULATIONS)
@@ -198,9 +204,15 @@ def test_tau_stretches_time():
     dict(formulation="ijspeert", feature_scaling=True),
     dict(formulation="hoffmann", feature_scaling=True, beta_z=3.0),   # over-damped
     dict(formulation="ijspeert", beta_z=12.0, alpha_z=20.0),          # under-damped
+    dict(formulation="auto", mixed=True),                             # Hoffmann in dim 0 only
+    dict(formulation="auto", mixed=True, feature_scaling=True),
 ])
 def test_exact_against_fine_rk4(config):
+    config = dict(config)
+    mixed = config.pop("mixed", False)
     dmp = fitted(T=300, **config)
+    if mixed:
+        dmp.hoffmann_dims.copy_(torch.tensor([True, False]))
     with torch.no_grad():
         dmp.weights.add_(torch.randn(dmp.weights.shape, dtype=F64,
                                      generator=torch.Generator().manual_seed(1)) * 30)
@@ -213,6 +225,115 @@ def test_exact_against_fine_rk4(config):
     for got, want in zip((traj.y, traj.yd, traj.ydd), ref, strict=True):
         assert (got - want).abs().max() < 1e-6 * want.abs().max()
     assert torch.allclose(traj.yd[0], yd0)
+
+
+@pytest.mark.parametrize("config", [dict(formulation="ijspeert"), dict(formulation="hoffmann"),
+                                    dict(feature_scaling=True)])
+def test_positions_fit_minimises_the_reproduction_error(config):
+    # the default method solves least squares on the exact rollout: at its solution the
+    # gradient of the squared reproduction error w.r.t. the weights vanishes (autograd through
+    # the rollout, an independent route), and no other fit reproduces the demo better
+    t, y = nonrest_demo(400, dtype=F64)
+    dt = float(t[1] - t[0])
+    dmp = tm.DMP(2, 30, **config).double().imitate(y, dt=dt, rest=0.0)
+
+
+    def grad_norm() -> float:
+        loss = (dmp.rollout().y - y).pow(2).sum()
+        return float(torch.autograd.grad(loss, dmp.weights)[0].norm())
+
+    at_solution = grad_norm()
+    with torch.no_grad():
+        dmp.weights.mul_(1.01)
+    assert at_solution < 1e-6 * grad_norm()
+    with torch.no_grad():
+        dmp.weights.div_(1.01)
+    for method in ("lstsq", "lwr", "ridge"):
+        other = tm.DMP(2, 30, **config).double().imitate(y, dt=dt, rest=0.0, method=method)
+        assert rmse(dmp.rollout().y, y) <= rmse(other.rollout().y, y) + 1e-12, method
+
+
+def test_imitate_with_jittered_time_stamps():
+    # a demo whose samples were taken at irregular times (sensor jitter of +-30 % of a step):
+    # imitate(t=...) reproduces the underlying motion as well as a uniformly sampled demo, while
+    # treating the samples as uniform (dt) does not
+    g = torch.Generator().manual_seed(0)
+    n = 500
+    t = torch.linspace(0, 2, n, dtype=F64)
+    t[1:-1] += (torch.rand(n - 2, generator=g, dtype=F64) - 0.5) * 0.6 * (2 / (n - 1))
+
+    def motion(t):
+        return torch.stack([torch.sin(1.5 * t) + 0.3 * t**2, torch.cos(2 * t) * (1 - t / 2)], -1)
+
+    dmp = tm.DMP(2, 50).double().imitate(motion(t), t=t)
+    traj = dmp.rollout()
+    assert abs(float(traj.t[-1]) - 2.0) < 1e-12 and traj.y.shape == (n, 2)
+    assert rmse(traj.y, motion(traj.t)) < 1e-6
+    naive = tm.DMP(2, 50).double().imitate(motion(t), dt=2 / (n - 1)).rollout()
+    assert rmse(naive.y, motion(naive.t)) > 100 * rmse(traj.y, motion(traj.t))
+    with pytest.raises(TypeError, match="exactly one of dt"):
+        tm.DMP(2, 50).imitate(motion(t), dt=0.01, t=t)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        tm.DMP(2, 50).double().imitate(motion(t), t=t.flip(0))
+    with pytest.raises(ShapeError, match="t: expected"):
+        tm.DMP(2, 50).double().imitate(motion(t), t=t[:-1])
+
+
+def test_very_long_demo():
+    # 20 s at 1 kHz (20,001 samples): the fit and the exact rollout stay accurate and finite
+    n = 20_001
+    t = torch.linspace(0, 20, n, dtype=F64)
+    y = torch.stack([torch.sin(0.6 * t) * (t / 20), 1 - torch.cos(0.3 * t)], -1)
+    dmp = tm.DMP(2, 50).double().imitate(y, dt=1e-3)
+    traj = dmp.rollout()
+    assert traj.y.shape == (n, 2) and torch.isfinite(traj.y).all()
+    assert rmse(traj.y, y) < 1e-4
+
+
+def test_recording_that_starts_and_stops_mid_stroke():
+    # a recording cut mid-motion at both ends (real demos often are): reproduced from its own
+    # initial velocity, with no resting tail assumed after its moving end
+    t = torch.linspace(0, 1, 500, dtype=F64)
+    y = torch.stack([minimum_jerk(0.2 + 0.6 * t), torch.sin(2.5 * t)], -1)
+    dmp = tm.DMP(2, 50).double().imitate(y, dt=1 / 499)
+    assert rmse(dmp.rollout().y, y) < 1e-5
+    # a kink at the first sample (a pen landing): the start velocity is the first-order
+    # difference, not the second-order extrapolation of the kink
+    kinked = y.clone()
+    kinked[0, 0] -= 0.01
+    dmp = tm.DMP(2, 50).double().imitate(kinked, dt=1 / 499)
+    first = (kinked[1] - kinked[0]) * 499
+    second = (-3 * kinked[0] + 4 * kinked[1] - kinked[2]) * 499 / 2
+    torch.testing.assert_close(dmp.demo_yd0[0], first[0])   # the kinked dimension
+    torch.testing.assert_close(dmp.demo_yd0[1], second[1])  # the smooth one
+    assert rmse(dmp.rollout().y, kinked) < 5e-3
+
+
+def test_auto_formulation_per_dimension_is_saved_and_loaded(tmp_path):
+    # dim 0 returns to its start (|g - y0| = 0.02 of its extent), dim 1 reaches; one primitive
+    # of the batch moves in dim 0 too: the choice is per primitive and per dimension
+    t = torch.linspace(0, 1, 300, dtype=F64)
+    s = minimum_jerk(t)
+    loop = torch.stack([torch.sin(math.pi * s) + 0.02 * s, s], -1)
+    reach = torch.stack([s, 2 * s], -1)
+    dmp = tm.DMP(2, 30).double().imitate(torch.stack([loop, reach]), dt=1 / 299)
+    assert dmp.hoffmann_dims.tolist() == [[True, False], [False, False]]
+    # the same weights as the explicit formulation of each dimension
+    hof = tm.DMP(2, 30, formulation="hoffmann").double().imitate(loop, dt=1 / 299)
+    ijs = tm.DMP(2, 30, formulation="ijspeert").double().imitate(reach, dt=1 / 299)
+    torch.testing.assert_close(dmp.weights[0, 0], hof.weights[0])
+    torch.testing.assert_close(dmp.weights[1], ijs.weights)
+    goal = torch.tensor([[0.3, 1.2], [1.5, 1.0]], dtype=F64)
+    want = dmp.rollout(goal=goal).y
+    torch.testing.assert_close(want[0, :, 0], hof.rollout(goal=goal[0]).y[:, 0])
+    torch.testing.assert_close(want[1], ijs.rollout(goal=goal[1]).y)
+    loaded = tm.load(tm.save(dmp, tmp_path / "auto.ckpt"))
+    assert loaded.config()["formulation"] == "auto"
+    assert torch.equal(loaded.hoffmann_dims, dmp.hoffmann_dims)
+    got = loaded.rollout(goal=goal.to(loaded.weights.dtype)).y  # tm.load rebuilds in float32
+    torch.testing.assert_close(got.double(), want.detach(), atol=1e-4, rtol=0)
+    # explicit formulations keep their old checkpoints' keys (no hoffmann_dims saved)
+    assert "hoffmann_dims" not in hof.state_dict() and "hoffmann_dims" in dmp.state_dict()
 
 
 # ------------------------------------------------------------------------------ fitting
@@ -262,13 +383,18 @@ def test_hoffmann_and_ijspeert_on_degenerate_demo():
     t = torch.linspace(0, 1, 400, dtype=F64)
     y = torch.stack([torch.sin(math.pi * minimum_jerk(t)), minimum_jerk(t)], -1)  # dim 0: g=y0
     with pytest.warns(RuntimeWarning, match="regularised"):
-        ijs = tm.DMP(2, 30).double().imitate(y, dt=1 / 399)
+        ijs = tm.DMP(2, 30, formulation="ijspeert").double().imitate(y, dt=1 / 399)
     assert torch.isfinite(ijs.weights).all()
-    hof = tm.DMP(2, 30, formulation="hoffmann").double().imitate(y, dt=1 / 399)
-    assert rmse(hof.rollout().y, y) < 5e-3
+    assert rmse(ijs.rollout().y[:, 0], y[:, 0]) > 0.1  # dim 0 is lost: F = (g - y0) ... = 0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        tm.DMP(2, 30, formulation="hoffmann").double().imitate(y, dt=1 / 399)
+        hof = tm.DMP(2, 30, formulation="hoffmann").double().imitate(y, dt=1 / 399)
+        auto = tm.DMP(2, 30).double().imitate(y, dt=1 / 399)  # the default: no warning
+    assert rmse(hof.rollout().y, y) < 5e-3
+    # "auto" took Hoffmann's form for the dimension that returns to its start only
+    assert auto.hoffmann_dims.tolist() == [True, False]
+    assert rmse(auto.rollout().y, y) < 5e-3
+    torch.testing.assert_close(auto.rollout().y[:, 0], hof.rollout().y[:, 0])
 
 
 # ------------------------------------------------------------------------------ feature scaling
@@ -404,3 +530,26 @@ def test_example_demos():
     assert lengths[2] < lengths[1] < lengths[0]
     assert abs(float(lengths[2]) - math.sqrt(18)) < 1e-9
     assert lengths[0] > 2.5 * lengths[2]  # the sine detour is much longer (seed: 13.9 vs 4.2)
+
+
+def test_list_of_demos():
+    _, ys = reaching_demos(T=200, dtype=F64)
+    listed = tm.DMP(2, 20).double().imitate(list(ys), dt=1 / 199)
+    stacked = tm.DMP(2, 20).double().imitate(ys, dt=1 / 199)
+    assert listed.batch_shape == (3,) and torch.equal(listed.weights, stacked.weights)
+    with pytest.raises(ShapeError, match=r"different shapes \[\(150, 2\), \(200, 2\)\].*one clock"):
+        tm.DMP(2, 20).double().imitate([ys[0], ys[1, :150]], dt=1 / 199)
+
+
+def test_small_argument_checks_and_edge_cases():
+    assert tm.SchaalPhase(alpha_x=5.0).alpha_x == 5.0  # a given alpha_x is kept
+    with pytest.raises(ValueError, match="batch_shape entries"):
+        tm.DMP(2, 10, batch_shape=(0,))
+    _, y = minimum_jerk_demo(100, dtype=F64)
+    with pytest.raises((TypeError, ValueError), match="n_iter"):
+        tm.DMP(2, 10).double().imitate(y, dt=0.01, method="gradient", n_iter=0)
+    # 1-D similarity: v / u, with u = 0 moved to +eps (sign kept otherwise)
+    u = torch.tensor([[0.0], [-1e-12], [2.0]], dtype=F64)
+    v = torch.tensor([[1.0], [1.0], [1.0]], dtype=F64)
+    torch.testing.assert_close(tm.similarity(u, v)[..., 0, 0],
+                               torch.tensor([1e9, -1e9, 0.5], dtype=F64))

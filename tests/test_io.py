@@ -6,6 +6,8 @@ import os
 import pickle
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -69,6 +71,11 @@ def test_file_is_plain_data(affine, tmp_path):
     assert raw["torchmi"]["class"] == "Affine"
     assert raw["torchmi"]["config"] == {"in_dim": 3, "out_dim": 2, "scale": 0.5}
     assert raw["torchmi"]["format"] == torchmi.io.FORMAT_VERSION
+    assert raw["torchmi"]["version"] == torchmi.__version__ and raw["torchmi"]["prefix"] == ""
+    # a record without "prefix" (the default: the state_dict holds the module's entries) loads
+    del raw["torchmi"]["prefix"]
+    torch.save(raw, path)
+    assert isinstance(tm.load(path), Affine)
     assert set(raw["state_dict"]) == {"lin.weight", "lin.bias", "offset"}
 
 
@@ -97,6 +104,80 @@ def test_overwrite_is_atomic_on_failure(affine, tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["m.ckpt"]
 
 
+def test_atomic_save_stages_in_target_directory_and_fsyncs_before_rename(tmp_path, monkeypatch):
+    # The temporary file must live next to the target (os.replace is atomic only within one
+    # file system) and its data must reach the disk before the rename publishes it.
+    events: list[tuple] = []
+    real_mkstemp, real_fsync, real_replace = tempfile.mkstemp, os.fsync, os.replace
+
+    def mkstemp(*args, **kwargs):
+        fd, name = real_mkstemp(*args, **kwargs)
+        events.append(("mkstemp", fd, Path(name)))
+        return fd, name
+
+    def fsync(fd):
+        events.append(("fsync", fd, os.fstat(fd).st_size))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", Path(src), Path(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "deep" / "er" / "m.ckpt"  # missing parents are created
+    atomic_save({"w": torch.arange(10.0)}, target)  # smaller than a write buffer
+    kinds = [e[0] for e in events]
+    assert kinds[:3] == ["mkstemp", "fsync", "replace"], events
+    _, tmp_fd, tmp_name = events[0]
+    assert tmp_name.parent == target.parent
+    _, synced_fd, synced_size = events[1]
+    assert synced_fd == tmp_fd and synced_size == target.stat().st_size > 0  # all data flushed
+    assert events[2][1:] == (tmp_name, target)
+    assert kinds[3:] == ["fsync"]  # the directory entry of the rename
+    assert torch.equal(torch.load(target, weights_only=True)["w"], torch.arange(10.0))
+
+
+_KILLED_WRITER = """
+import os, sys, time, torch
+from torchmi.io import atomic_save
+real_fsync = os.fsync
+def fsync(fd):
+    real_fsync(fd)
+    open(sys.argv[2], "w").close()      # tell the parent: data written, rename not yet done
+    time.sleep(60)
+os.fsync = fsync
+atomic_save({"new": torch.zeros(200_000)}, sys.argv[1])
+"""
+
+
+def test_process_killed_mid_write_leaves_old_file_intact(affine, tmp_path):
+    path = tm.save(affine, tmp_path / "m.ckpt")
+    before = path.read_bytes()
+    ready = tmp_path / "ready"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path), str(ready)],
+                            cwd=Path(__file__).resolve().parents[1],
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    try:
+        deadline = time.monotonic() + 300  # generous: a loaded machine (or a mutation run)
+        while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert ready.exists(), "the writer never reached the point between fsync and rename"
+        proc.kill()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert path.read_bytes() == before
+    torch.testing.assert_close(tm.load(path)(torch.ones(1, 3, dtype=torch.float64)),
+                               affine(torch.ones(1, 3, dtype=torch.float64)))
+    # what the killed process left is its complete temporary file, never a truncated target
+    leftovers = [p for p in tmp_path.iterdir() if p.name not in ("m.ckpt", "ready")]
+    assert len(leftovers) == 1 and leftovers[0].name.startswith(".m.ckpt.")
+    assert leftovers[0].name.endswith(".tmp")
+    assert torch.load(leftovers[0], weights_only=True)["new"].shape == (200_000,)
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint file"):
         tm.load(tmp_path / "nope.ckpt")
@@ -106,7 +187,8 @@ def test_truncated_file(affine, tmp_path):
     path = tm.save(affine, tmp_path / "m.ckpt")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+    with pytest.raises(CheckpointError, match="'.*m.ckpt' is not a readable .*truncated or "
+                                              "corrupt"):
         tm.load(path)
 
 
@@ -131,18 +213,21 @@ def test_malicious_pickle_refused_and_not_run(tmp_path, monkeypatch, writer, mes
         torch.save({"torchmi": Boom(), "state_dict": {}}, path)
     else:
         path.write_bytes(pickle.dumps({"state_dict": Boom()}, protocol=int(writer[-1])))
-    with pytest.raises(CheckpointError, match=message):
+    with pytest.raises(CheckpointError, match=message) as info:
         tm.load(path)
+    assert "evil.ckpt" in str(info.value)
     assert not (tmp_path / "pwned_by_pickle").exists()
 
 
 def test_foreign_checkpoints(tmp_path):
     torch.save({"state_dict": {"w": torch.ones(2)}, "pytorch-lightning_version": "2.6"},
                tmp_path / "pl.ckpt")
-    with pytest.raises(CheckpointError, match="Lightning checkpoint not written by"):
+    with pytest.raises(CheckpointError, match="pl.ckpt' is a Lightning checkpoint not written "
+                                              "by a torchmi LightningModule"):
         tm.load(tmp_path / "pl.ckpt")
     torch.save(torch.ones(3), tmp_path / "tensor.pt")
-    with pytest.raises(CheckpointError, match="not a torchmi checkpoint dict"):
+    with pytest.raises(CheckpointError, match="tensor.pt' holds a Tensor, not a torchmi "
+                                              "checkpoint dict"):
         tm.load(tmp_path / "tensor.pt")
     torch.save(nn.Linear(2, 2).state_dict(), tmp_path / "sd.pt")
     with pytest.raises(CheckpointError, match="not a torchmi checkpoint"):
@@ -182,12 +267,18 @@ def test_save_rejects_non_torchmi_and_bad_config(affine, tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())
 
 
-def test_shipped_checkpoints_load():
+def test_shipped_checkpoints_load(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no local files of these names
     shipped = shipped_checkpoints()
     for name, path in shipped.items():
         module = tm.load(path)
         assert isinstance(module, nn.Module), name
-        assert type(tm.load(f"checkpoints/{name}.ckpt")) is type(module)
+        for alias in (f"checkpoints/{name}.ckpt", name, f"{name}.ckpt"):
+            assert type(tm.load(alias)) is type(module), alias
+    with pytest.raises(CheckpointError, match="no checkpoint file at 'checkpoints/nope.ckpt'"):
+        tm.load("checkpoints/nope.ckpt")
+    with pytest.raises(TypeError, match="path: expected a file path .*got int 3"):
+        tm.load(3)
 
 
 def test_import_torchmi_does_not_import_lightning():

@@ -83,6 +83,16 @@ class LinearPrimitive(nn.Module):
         if method not in METHODS:
             raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
         ref = self.weights
+        if isinstance(demo, list | tuple) and demo and all(
+                hasattr(d, "shape") for d in demo):
+            lengths = sorted({tuple(d.shape) for d in demo})
+            if len(lengths) > 1:
+                raise ShapeError(f"demo: a list of demos of different shapes {lengths}: the "
+                                 f"primitives of one batch share one clock (tau, dt), so "
+                                 f"resample the demos to one length first, or imitate each "
+                                 f"with its own primitive")
+            demo = torch.stack([as_tensor(d, "demo", dtype=ref.dtype, device=ref.device)
+                                for d in demo])
         y = as_tensor(demo, "demo", dtype=ref.dtype, device=ref.device)
         if y.ndim < 2:
             raise ShapeError(f"demo: expected shape (T, D) or (*batch, T, D), got {tuple(y.shape)}")
@@ -139,13 +149,20 @@ class LinearPrimitive(nn.Module):
 
         ``design`` (T, N) is gate x normalised basis, ``kernels`` (T, N) the raw kernels, ``gate``
         (T,), ``target`` (*batch, T, D) and ``scale`` (*batch, D) (the factor ``a`` in front of
-        the learned term); ``row_weight`` (T,) optionally weights the samples' residuals.
+        the learned term); ``row_weight`` optionally weights the samples' residuals: (T,) for
+        every demo and dimension, or (*batch, T, D) per demo and dimension (then each column is
+        its own weighted problem, solved in one batched call).
         ``lwr`` is seed eq. 2.10 with ``s = gate * a``; ``lstsq`` the global least-squares fit;
         ``ridge`` adds ``regularization * mean(diag(X^T X))`` to ``X^T X``.
         """
         n_t = target.shape[-2]
         rhs = target.movedim(-2, 0).reshape(n_t, -1)  # (T, B*D): all demos/dims at once
-        if row_weight is not None:
+        if row_weight is not None and row_weight.ndim > 1:
+            # one weighted design per column: (C, T, N) with C = B*D
+            cw = row_weight.expand_as(target).movedim(-2, 0).reshape(n_t, -1).T[..., None]
+            design, kernels, rhs = design * cw, kernels * cw, (rhs.T[..., None] * cw)
+            gate = gate * torch.ones_like(cw[..., 0])
+        elif row_weight is not None:
             design, rhs = design * row_weight[:, None], rhs * row_weight[:, None]
             kernels = kernels * row_weight[:, None]
         if method == "lstsq":
@@ -156,14 +173,17 @@ class LinearPrimitive(nn.Module):
         elif method == "ridge":
             lam = 1e-6 if regularization is None else check_positive(
                 regularization, "regularization", allow_zero=True)
-            gram = design.T @ design
-            gram = gram + lam * gram.diagonal().mean() * torch.eye(
-                gram.shape[0], dtype=gram.dtype, device=gram.device)
-            sol = torch.linalg.solve(gram, design.T @ rhs)
+            dt_ = design.transpose(-1, -2)
+            gram = dt_ @ design
+            eye = torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+            gram = gram + lam * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None] * eye
+            sol = torch.linalg.solve(gram, dt_ @ rhs)
         else:  # "lwr"
-            num = (kernels * gate[:, None]).T @ rhs
-            den = (kernels * gate[:, None] ** 2).sum(0)
-            sol = num / den.clamp_min(torch.finfo(den.dtype).tiny)[:, None]
+            num = (kernels * gate[..., None]).transpose(-1, -2) @ rhs
+            den = (kernels * gate[..., None] ** 2).sum(-2)[..., None]
+            sol = num / den.clamp_min(torch.finfo(den.dtype).tiny)
+        if design.ndim == 3:  # per-column solutions (C, N, 1) -> (N, C)
+            sol = sol[..., 0].T
         w = sol.reshape(self.n_basis, *target.shape[:-2], self.n_dims).movedim(0, -1)
         return w / scale[..., None]
 
@@ -342,7 +362,49 @@ def _bcat(cols: list[torch.Tensor]) -> list[torch.Tensor]:
 
 
 def _derivative(y: torch.Tensor, dt: float, periodic: bool) -> torch.Tensor:
-    """Central differences along time (dim -2); second order at the ends, or wrapped if periodic."""
+    """Central differences along time (dim -2), wrapped if periodic.
+
+    At the ends: the second-order one-sided difference, unless it disagrees with the first-order
+    one by more than a tenth of the signal's largest interior rate of change. That happens where
+    a recording starts or stops with a kink (a pen landing on a tablet), and the second-order
+    formula then extrapolates the kink into a start velocity the demo never had.
+    """
     if periodic:
         return (torch.roll(y, -1, dims=-2) - torch.roll(y, 1, dims=-2)) / (2.0 * dt)
-    return torch.gradient(y, spacing=dt, dim=-2, edge_order=2)[0]
+    second = torch.gradient(y, spacing=dt, dim=-2, edge_order=2)[0]
+    if y.shape[-2] < 4:
+        return second
+    first = torch.gradient(y, spacing=dt, dim=-2, edge_order=1)[0]
+    scale = second[..., 1:-1, :].abs().amax(-2, keepdim=True)
+    kink = (second - first).abs() > 0.1 * scale
+    return torch.where(kink, first, second)
+
+
+def resample_uniform(y: torch.Tensor, t) -> tuple[torch.Tensor, float]:
+    """A demo sampled at increasing times ``t`` (T,) resampled to T uniform samples on
+    ``[t_0, t_{T-1}]``: (*batch, T, D) -> ((*batch, T, D), dt).
+
+    Piecewise cubic Hermite interpolation with the three-point derivative of the non-uniform
+    grid as slopes (exact for quadratics, third-order accurate), so that jittered or irregular
+    time stamps do not turn into spurious accelerations when the demo is differentiated.
+    """
+    t = as_tensor(t, "t", dtype=y.dtype, device=y.device)
+    check_finite(t, "t")
+    if t.ndim != 1 or t.shape[0] != y.shape[-2]:
+        raise ShapeError(f"t: expected the demo's sample times, shape ({y.shape[-2]},), got "
+                         f"{tuple(t.shape)}")
+    h = t.diff()
+    if not bool((h > 0).all()):
+        raise ValueError("t: expected strictly increasing sample times")
+    dt = float(t[-1] - t[0]) / (t.shape[0] - 1)
+    slope = torch.gradient(y, spacing=(t,), dim=-2, edge_order=2)[0]
+    grid = t[0] + torch.arange(t.shape[0], dtype=t.dtype, device=t.device) * dt
+    k = (torch.searchsorted(t, grid, right=True) - 1).clamp(0, t.shape[0] - 2)
+    hk = h[k][:, None]
+    u = ((grid - t[k]) / h[k]).clamp(0.0, 1.0)[:, None]
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    out = (h00 * y[..., k, :] + h10 * hk * slope[..., k, :] + h01 * y[..., k + 1, :]
+           + h11 * hk * slope[..., k + 1, :])
+    return out, dt
+
