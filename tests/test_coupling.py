@@ -43,7 +43,7 @@ def test_constant_coupling_adds_its_analytic_response(reach):
 
 @pytest.mark.parametrize("kind", ["potential", "steering"])
 def test_obstacle_avoidance_keeps_the_path_off_the_obstacle(reach, kind):
-    circle = tm.Circle(torch.tensor([0.5, 0.12], dtype=F64), 0.08)
+    circle = tm.Circle(torch.tensor([0.5, 0.15], dtype=F64), 0.08)  # the demo peaks at z = 0.2
     free = reach.rollout(n_steps=300)
     assert float(circle.sdf(free.y.detach()).min()) < 0  # the plain movement runs through it
     avoid = tm.ObstacleAvoidance([circle], kind=kind)

@@ -82,7 +82,7 @@ def test_zero_goal_velocity_free_end_is_the_plain_dmp():
     rest[:, 0] = rest[:, 1]
     fv = tm.FinalVelocityDMP(2, 20, exact_end=False).double().imitate(
         rest, dt, goal_velocity=torch.zeros(2, dtype=F64))
-    plain = tm.DMP(2, 20, formulation="hoffmann").double().imitate(rest, dt)
+    plain = tm.DMP(2, 20, formulation="hoffmann").double().imitate(rest, dt, method="lstsq")
     assert torch.allclose(fv.rollout().y, plain.rollout().y, atol=1e-12)
 
 
