@@ -95,7 +95,8 @@ def test_mental_training_drives_the_3d_task(setup):
     unchanged: the imagined task flies balls through the learned world model."""
     world, arm, task, _ = setup
     momp = tm.serial_catching_momp(task, world.throw(8, generator=gen(5)))
-    hist = tm.MentalTraining(task, momp, eta=10, chi=10, cycles=1, n_eval=10).run()
+    hist = tm.MentalTraining(task, momp, eta=10, chi=10, cycles=1, n_eval=10,
+                             body_model="truth").run()
     rec = hist.cycles[0]
     assert rec.physical_throws == 10 and rec.imagined_throws == 10
     assert 0.0 <= rec.eval_success <= 1.0 and rec.world_model_error < 0.05

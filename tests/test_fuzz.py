@@ -325,7 +325,10 @@ for _name, _fn in [("collides", tm.collides), ("clearance", tm.clearance),
     spec(_name, lambda _fn=_fn, **kw: _fn(**kw),
          {"arm": arm(), "q_traj": _QT, "obstacles": _SCENE},
          arm=[None, "arm", 3], q_traj=tensor_bad((3, 5, 2)),
-         obstacles=[None, "circle", [3], [_SCENE[0], "x"]], link_radius="nonneg")
+         obstacles=[None, "circle", [3], [_SCENE[0], "x"]],
+         # a number >= 0 or one radius per link (2 links): a 2-vector is valid, a 3-vector not
+         link_radius=[v for v in KINDS["nonneg"]() if not (torch.is_tensor(v) and v.numel() == 2)]
+         + [torch.tensor([0.1, 0.1, 0.1]), torch.tensor([0.1, -0.1])])
 spec("collision_penalty(margin)", tm.collision_penalty,
      {"arm": arm(), "q_traj": _QT, "obstacles": _SCENE}, margin="nonneg")
 spec("path_length", tm.path_length, {"y": torch.rand(3, 5, 2)},

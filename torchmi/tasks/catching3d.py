@@ -37,7 +37,7 @@ from .._validation import check_positive
 from ..momp import MoMP
 from ..robot import Obstacle, SerialArm, collides
 from ..world import BallRegression, BallTrajectories, WorldModel
-from .catching import CatchInfo, CatchingTask
+from .catching import CatchInfo, CatchingTask, catch_reward
 
 
 def first_inside(t: Tensor, pos: Tensor, valid: Tensor, centre: Tensor, r_min: float,
@@ -207,16 +207,14 @@ class SerialCatchingTask(CatchingTask):
         k_catch = int(round(1.0 / self.phase_step))
         hand = self.arm.fk(q[:, k_catch])
         ball = _true_at(balls, t0 + tau)
-        distance = torch.where(catchable, (hand - ball).norm(dim=-1),
-                               torch.full_like(tau, float("inf")))
-        reward = torch.exp(-0.5 * (distance / self.reward_sigma).square())
-        reward = torch.where(catchable & ~collided & ~unreachable, reward,
-                             torch.zeros_like(reward))
+        reward, distance = catch_reward(hand, ball, catchable & ~collided & ~unreachable,
+                                        self.reward_sigma, catchable)
         info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=point,
                          predicted_time=t_pred, true_point=ball, true_time=t0 + tau, hand=hand,
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
-                         shares=shares, chosen=None, variation=None, movement=movement, q=q)
+                         shares=shares, chosen=None, variation=None, movement=movement, q=q,
+                         q_ref=q_ref)
         return reward, info
 
 

@@ -51,7 +51,8 @@ class SerialMentalTrainingRun(MentalTrainingRun):
             catch, momp_module, world_model=self.world_model, eta=eta, chi=chi, cycles=cycles,
             imagined_reward_weight=imagined_reward_weight, batch_size=batch_size, n_eval=n_eval,
             eval_seed=eval_seed, divergence_threshold=divergence_threshold,
-            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen)
+            adapt_ratio=adapt_ratio, fit_iter=fit_iter, widen=widen,
+            body_model="truth")  # imagined through the nominal torch body (no 7-DoF fit yet)
         self.cycles, self.seed = cycles, seed
         self.records: list[CycleRecord] = []
         self.automatic_optimization = False

@@ -38,7 +38,7 @@ import torch
 
 from .._validation import check_generator, check_int, check_positive
 from ..momp import MoMP
-from ..robot import ArmDynamics
+from ..robot import ArmDynamics, PlanarArm
 from ..robot.dynamics import check_body, nominal_body
 from ..tasks import CatchingTask
 from ..world import BallTrajectories, Imagination, WorldModel
@@ -231,6 +231,10 @@ class MentalTraining:
         if self.task.body is None or body_model is None:
             return None
         if body_model == "learned":
+            if not isinstance(self.task.arm, PlanarArm):
+                raise ValueError(f"body_model: 'learned' fits a planar tm.ArmDynamics; for a "
+                                 f"{type(self.task.arm).__name__} pass 'truth' (the task's "
+                                 f"body model) or a body model of its own")
             return nominal_body(self.task.arm).to(self.momp.stimuli)
         if body_model == "truth":
             return self.task.body
