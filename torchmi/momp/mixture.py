@@ -73,6 +73,10 @@ class MoMP(nn.Module):
         adapt_exploration: adapt the exploration scale by PoWER's reward-weighted variance.
         min_std_fraction: the adapted scale never falls below this fraction of the initial one.
         memory: rollouts kept by PoWER; n_best: how many of them enter each update.
+        learn_timing: give every primitive a learnable duration factor ``exp(log_duration_i)``
+            (``self.log_duration``, ``(K,)``, initially 0): primitive ``i`` runs in
+            ``tau * exp(log_duration_i)`` (learned by the gradient learner; PoWER leaves it).
+        timing_std: the scale of ``log_duration`` (its unit in the gradient learner).
     """
 
     def __init__(self, primitives: DMP | dict, stimuli, bandwidth: float | Sequence[float],
@@ -80,7 +84,8 @@ class MoMP(nn.Module):
                  offset_std: float = 0.03, learn_offsets: bool = True,
                  adapt_exploration: bool = True, min_std_fraction: float = 0.1,
                  memory: int = 200, n_best: int = 20,
-                 gate_model: MixtureOfExperts | dict | None = None):
+                 gate_model: MixtureOfExperts | dict | None = None,
+                 learn_timing: bool = False, timing_std: float = 0.05):
         super().__init__()
         if isinstance(primitives, dict):
             primitives = DMP(**primitives)
@@ -117,6 +122,11 @@ class MoMP(nn.Module):
         self.register_buffer("stimuli", x.clone())
         self.register_buffer("bandwidth", h)
         self.goal_offset = nn.Parameter(torch.zeros(K, D, dtype=ref.dtype, device=ref.device))
+        self.learn_timing = bool(learn_timing)
+        self.timing_std = check_positive(timing_std, "timing_std")
+        # registered only when learned, so that checkpoints without timing load unchanged
+        self.log_duration = nn.Parameter(torch.zeros(K, dtype=ref.dtype, device=ref.device)) \
+            if self.learn_timing else None
         # eqs. 2.59/2.60 accumulated over every trial seen; gamma follows from them (eq. 2.58).
         self.register_buffer("resp_n", torch.zeros(K, dtype=ref.dtype, device=ref.device))
         self.register_buffer("resp_s", torch.zeros(K, dtype=ref.dtype, device=ref.device))
@@ -138,7 +148,8 @@ class MoMP(nn.Module):
                 "weight_std": self.weight_std, "offset_std": self.offset_std,
                 "learn_offsets": self.learn_offsets, "adapt_exploration": self.adapt_exploration,
                 "min_std_fraction": self.min_std_fraction, "memory": self.power.memory,
-                "n_best": self.power.n_best,
+                "n_best": self.power.n_best, "learn_timing": self.learn_timing,
+                "timing_std": self.timing_std,
                 "gate_model": None if self.gate_model is None else self.gate_model.config()}
 
     # --------------------------------------------------------------------- parameters
@@ -252,7 +263,8 @@ class MoMP(nn.Module):
     # ------------------------------------------------------------------------ rollout
     def rollouts(self, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
                  eps: Tensor | None = None) -> Trajectory:
-        """Every primitive rolled out from ``y0`` to ``goal + delta_i`` in time ``tau``.
+        """Every primitive rolled out from ``y0`` to ``goal + delta_i`` in time ``tau``
+        (``tau * exp(log_duration_i)`` with ``learn_timing``).
 
         Args:
             y0: ``(..., D)`` start (e.g. the arm's current end-effector position).
@@ -279,7 +291,10 @@ class MoMP(nn.Module):
         check_last_dim(goal, "goal", self.n_dims, "the primitives' n_dims")
         tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
         goals = goal[..., None, :] + theta[..., DN:]
-        return self._rollout_with(weights, y0[..., None, :], goals, tau[..., None], n_steps, dt)
+        tau = tau[..., None]
+        if self.log_duration is not None:
+            tau = tau * self.log_duration.exp()                          # (..., K)
+        return self._rollout_with(weights, y0[..., None, :], goals, tau, n_steps, dt)
 
     def _rollout_with(self, weights: Tensor, y0: Tensor, goal: Tensor, tau: Tensor,
                       n_steps: int | None, dt: float | None) -> Trajectory:

@@ -15,9 +15,11 @@ One episode, batched over ``n`` throws:
    kinematics; those that collide or leave the reachable set are discarded and the shortest
    remaining one is executed (seed §5.4.2, Fig. 5.15);
 5. the movement is converted to joint space with the arm's IK and checked for collisions;
-6. reward ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the end effector and the
-   ball at the true crossing time; 0 on a collision or an unreachable plan. Arriving late is a
-   miss by construction: at the crossing time a late arm is still on its way.
+6. the joint reference is executed by the task's ``body`` (``body.simulate``) when it has one,
+   kinematically otherwise (the arm is where the reference puts it);
+7. reward :func:`catch_reward` ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the end
+   effector and the ball at the true crossing time; 0 on a collision or an unreachable plan.
+   Arriving late is a miss by construction: at the crossing time a late arm is still on its way.
 
 Throws whose true flight never crosses the reachable part of the plane (after the observation
 window) are reported in ``info.catchable`` and get reward 0; they are not the policy's failures,
@@ -35,8 +37,10 @@ from torch import Tensor
 
 from .._validation import check_int, check_positive
 from ..momp import MoMP
+from ..momp.gradient import GradientLearner
 from ..robot import Obstacle, PlanarArm, collides, path_length
 from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
+from .episode import LEARNERS, catch_reward, practice_gradient
 
 
 @dataclass
@@ -64,7 +68,9 @@ class CatchInfo:
             point; ``v > 0``: goal variation ``v``), None without pre-selection.
         movement: ``(n, T, 2)`` the executed task-space movement at normalised times
             ``s_k = k * phase_step`` (world time ``observe_time + s_k * tau``);
-            ``q``: ``(n, T, n_joints)`` the joint trajectory.
+            ``q``: ``(n, T, n_joints)`` the executed joint trajectory.
+        predicted_ok: ``(n,)`` a crossing was predicted in the reachable annulus (where not,
+            the plan aims at the rest position and scores 0 whatever the policy does).
     """
 
     balls: BallTrajectories
@@ -86,6 +92,7 @@ class CatchInfo:
     variation: Tensor | None
     movement: Tensor
     q: Tensor
+    predicted_ok: Tensor | None = None
 
     def success_rate(self) -> float:
         """Share of the catchable throws that were caught (NaN if none was catchable)."""
@@ -247,14 +254,14 @@ class CatchingTask:
             cand = plan.primitives.y.flatten(1, 2)                       # (n, V*K, T, 2)
             movement, shares, chosen, variation = self._preselect(cand, movement, shares, V)
         unreachable = ~pred_ok | ~self.arm.reachable(movement).all(-1)
-        q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
+        q, path = self._execute(movement, tau)
         collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
             if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)
         s_catch = ((t_end - t0) / tau).clamp(0, self.plan_span)
-        hand = _sample_at(movement, s_catch / self.phase_step)
+        hand = _sample_at(path, s_catch / self.phase_step)
         distance = torch.where(catchable, (hand - p_true).norm(dim=-1),
                                torch.full_like(t_true, float("inf")))
-        reward = torch.exp(-0.5 * (distance / self.reward_sigma).square())
+        reward = catch_reward(distance, self.reward_sigma)
         reward = torch.where(catchable & ~collided & ~unreachable, reward,
                              torch.zeros_like(reward))
         info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=p_pred,
@@ -262,16 +269,35 @@ class CatchingTask:
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
                          shares=shares, chosen=chosen, variation=variation, movement=movement,
-                         q=q)
+                         q=q, predicted_ok=pred_ok)
         return reward, info
 
-    def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
-                 generator: torch.Generator | None = None, weight: float = 1.0) -> list[dict]:
-        """Learn by trial and error: ``n_trials`` explored episodes, a PoWER update per batch.
+    def _execute(self, movement: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+        """Joint reference by IK, executed by the body if there is one: ``q (n, T, n_joints)``
+        and the hand's path ``(n, T, 2)`` (FK of the executed joints; kinematically the plan
+        itself, which FK(IK(.)) reproduces inside the reachable set).
 
-        Each batch of ``batch_size`` throws is run with exploration, and the catchable ones update
-        the policy (:meth:`MoMP.update`, credit by the executed shares). ``weight`` scales the
-        trials' returns in PoWER and the responsibility update (e.g. for imagined trials).
+        Samples are ``phase_step * tau`` seconds apart (``tau (n,)``)."""
+        q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
+        body = getattr(self, "body", None)
+        if body is None:
+            return q, movement
+        q, _ = body.simulate(q, self.phase_step * tau)
+        return q, self.arm.fk(q)
+
+    def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
+                 generator: torch.Generator | None = None, weight: float = 1.0,
+                 learner: str = "power", gradient: GradientLearner | None = None
+                 ) -> list[dict]:
+        """Learn by trial and error: ``n_trials`` episodes, a policy update per batch.
+
+        ``learner="power"``: each batch of ``batch_size`` throws is run with exploration, and the
+        catchable ones update the policy (:meth:`MoMP.update`, credit by the executed shares).
+        ``weight`` scales the trials' returns in PoWER and the responsibility update (e.g. for
+        imagined trials). ``"gradient"``: an ascent step of ``gradient`` (a
+        :class:`GradientLearner`; default: a fresh one, pass it to keep its settings and Adam
+        state) on the batch's differentiable return instead; ``"hybrid"``: PoWER, then that
+        step on the same throws (:func:`torchmi.tasks.episode.practice_gradient`).
 
         Returns:
             one dict per batch: ``trials`` (run), ``catchable``, ``reward`` (mean over the
@@ -281,6 +307,11 @@ class CatchingTask:
         check_int(n_trials, "n_trials")
         check_int(batch_size, "batch_size")
         check_positive(weight, "weight", allow_zero=True)
+        if learner not in LEARNERS:
+            raise ValueError(f"learner: expected one of {LEARNERS}, got {learner!r}")
+        if learner != "power":
+            return practice_gradient(self, policy, n_trials, batch_size, generator, weight,
+                                     learner == "hybrid", gradient)
         stats = []
         for start in range(0, n_trials, batch_size):  # sequential by nature: learn, then act
             n = min(batch_size, n_trials - start)
@@ -327,14 +358,15 @@ class CatchingTask:
         """
         n, C = candidates.shape[:2]
         K = C // n_goals
-        reach = self.arm.reachable(candidates).all(-1)
-        q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
-        hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
-            if self.obstacles else torch.zeros_like(reach)
+        with torch.no_grad():  # a discrete choice: no gradient flows through the screening
+            reach = self.arm.reachable(candidates).all(-1)
+            q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
+            hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
+                if self.obstacles else torch.zeros_like(reach)
         free = reach & ~hit
         goal_index = torch.arange(C, device=free.device) // K
         # lexicographic: the exact goal before any variation, then the shortest path
-        cost = path_length(candidates) + goal_index.to(candidates) * 1e6
+        cost = path_length(candidates.detach()) + goal_index.to(candidates) * 1e6
         best = torch.where(free, cost, torch.full_like(cost, float("inf"))).argmin(-1)
         any_free = free.any(-1)
         pick = candidates[torch.arange(n, device=best.device), best]

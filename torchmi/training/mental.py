@@ -9,13 +9,17 @@ One cycle::
             └── validate ◄── chi imagined throws (the same task, world = tm.Imagination; only
                               the MoMP learns, the world model is frozen and checked unchanged)
 
-Physical and imagined trials update the MoMP with PoWER in the same way; an imagined trial's
-return is weighted by ``imagined_reward_weight``. Validation compares the mean reward of the
-previous cycle's imagined trials with this cycle's physical trials (which show what the mental
-practice did in the real world): a gap above ``divergence_threshold`` is logged and, with
-``adapt_ratio``, the number of imagined throws per cycle is halved (back toward physical
-practice). Catch success on a fixed held-out set of physical throws is measured after every cycle
-(evaluation does not train).
+Physical and imagined trials update the MoMP with PoWER in the same way (``learner="power"``);
+an imagined trial's return is weighted by ``imagined_reward_weight``. With ``learner="gradient"``
+or ``"hybrid"`` imagined trials climb the differentiable imagined return instead
+(:mod:`torchmi.momp.gradient`, :func:`torchmi.tasks.episode.smooth_episode`), while physical
+trials keep PoWER (``physical_learner``): PoWER needs only the real reward, no model of the arm's
+body, so physical practice stays a model-free check of what was learned in the mind.
+Validation compares the mean reward of the previous cycle's imagined trials with this cycle's
+physical trials (which show what the mental practice did in the real world): a gap above
+``divergence_threshold`` is logged and, with ``adapt_ratio``, the number of imagined throws per
+cycle is halved (back toward physical practice). Catch success on a fixed held-out set of
+physical throws is measured after every cycle (evaluation does not train).
 
 This module is plain torch: no Lightning (the Lightning run wraps it in ``training.lightning``).
 """
@@ -31,8 +35,9 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from .._validation import check_int, check_positive
-from ..momp import MoMP
+from ..momp import GradientLearner, MoMP
 from ..tasks import CatchingTask
+from ..tasks.episode import LEARNERS
 from ..world import BallTrajectories, Imagination, WorldModel
 
 log = logging.getLogger(__name__)
@@ -132,6 +137,12 @@ class MentalTraining:
             imagines noise-free observations; None estimates the real capture noise from the world
             model's fit residual (``rmse / sqrt(3)``). Measured: noise-free imagination learns
             faster (``torchmi experiment ratio --imagined-noise estimate``).
+        learner: how imagined trials update the MoMP: ``"power"``, ``"gradient"`` or
+            ``"hybrid"`` (see :meth:`CatchingTask.practice`).
+        physical_learner: the same for physical trials (default ``"power"``).
+        gradient: the :class:`GradientLearner` of ``"gradient"``/``"hybrid"`` (or a dict of its
+            arguments: ``lr``, ``max_grad_norm``, ``steps``, penalty weights); one learner
+            serves every phase, so its Adam state persists over the cycles.
     """
 
     def __init__(self, task: CatchingTask, momp: MoMP,
@@ -140,7 +151,9 @@ class MentalTraining:
                  batch_size: int = 10, n_eval: int = 300, eval_seed: int = 12345,
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
-                 imagined_noise: float | None = 0.0):
+                 imagined_noise: float | None = 0.0,
+                 learner: str = "power", physical_learner: str = "power",
+                 gradient: GradientLearner | dict | None = None):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
         if not isinstance(momp, MoMP):
@@ -168,6 +181,19 @@ class MentalTraining:
         self.widen = check_positive(widen, "widen", allow_zero=True)
         self.imagined_noise = None if imagined_noise is None else check_positive(
             imagined_noise, "imagined_noise", allow_zero=True)
+        for name, value in (("learner", learner), ("physical_learner", physical_learner)):
+            if value not in LEARNERS:
+                raise ValueError(f"{name}: expected one of {LEARNERS}, got {value!r}")
+        self.learner, self.physical_learner = learner, physical_learner
+        if isinstance(gradient, dict):
+            gradient = GradientLearner(momp, **gradient)
+        if gradient is not None and (not isinstance(gradient, GradientLearner)
+                                     or gradient.momp is not momp):
+            raise ValueError(f"gradient: expected a tm.GradientLearner of momp or a dict of its "
+                             f"arguments, got {gradient!r}")
+        if gradient is None and {learner, physical_learner} != {"power"}:
+            gradient = GradientLearner(momp)
+        self.gradient = gradient
         ref = momp.stimuli
         g = torch.Generator(device=ref.device).manual_seed(self.eval_seed)
         self.eval_balls = task.world.throw(self.n_eval, generator=g)
@@ -177,13 +203,15 @@ class MentalTraining:
     # ------------------------------------------------------------------------ phases
     def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
                   weight: float, store: bool) -> tuple[float, float]:
-        """``n`` explored trials in batches, a PoWER update after each (via
-        :meth:`CatchingTask.practice`).
+        """``n`` trials in batches, an update after each (via :meth:`CatchingTask.practice`,
+        with ``physical_learner`` when storing the flights, ``learner`` in imagination).
 
         Returns:
             the mean reward of the catchable trials and its standard error (NaN if none).
         """
-        batches = task.practice(self.momp, n, self.batch_size, generator, weight)
+        learner = self.physical_learner if store else self.learner
+        batches = task.practice(self.momp, n, self.batch_size, generator, weight, learner,
+                                self.gradient)
         if store:
             self.flights.extend(b["balls"] for b in batches)
         rewards = [b["rewards"] for b in batches if b["catchable"]]
