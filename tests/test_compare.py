@@ -134,3 +134,22 @@ def test_bad_config_is_rejected():
         run_comparison({"task": "moe", "data": {"name": "nope"}})
     with pytest.raises(ValueError, match="config for task"):
         run_comparison({"task": "dmp", "n_basiss": 3})
+
+
+def test_compare_policy_same_start_same_budget(tmp_path):
+    assert main(["compare", "--config", "compare_policy_tiny", "--out", str(tmp_path)]) == 0
+    table = (tmp_path / "table.md").read_text()
+    for label in ("power (open)", "gradient (open)", "hybrid (obstacle)"):
+        assert f"| {label} |" in table
+    with open(tmp_path / "history.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    start = defaultdict(set)
+    for row in rows:
+        if row["iteration"] == "0":     # every learner starts from the same MoMP
+            start[row["method"].split(" ")[1]].add(row["success"])
+    assert all(len(v) == 1 for v in start.values()) and len(start) == 2
+    last = {row["method"]: float(row["trials"]) for row in rows}
+    assert set(last.values()) == {20.0}                       # the same imagined budget
+    assert_valid_png(tmp_path / "curves.png")
+    with pytest.raises(ValueError, match="methods"):
+        run_comparison({"task": "policy", "methods": ["sgd"]})

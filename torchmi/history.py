@@ -22,6 +22,8 @@ class FitHistory:
         rmse: root-mean-square error of the model's prediction against the given targets.
         loss: the loss a gradient fit minimises (e.g. mean squared error of a rollout).
         seconds: cumulative wall-clock time since the fit started, in seconds.
+        success: a policy's held-out success rate (policy learning).
+        trials: cumulative trials (episodes) used so far (policy learning).
         events: human-readable notes (e.g. ``"iter 12: component 3 collapsed, re-initialised"``).
         method: name of the fitting method (``"em"``, ``"adam"``, ``"lbfgs"``, ``"lstsq"`` ...).
         converged: whether the stopping tolerance was reached before ``n_iter``.
@@ -32,11 +34,13 @@ class FitHistory:
     rmse: list[float] = field(default_factory=list)
     loss: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
+    success: list[float] = field(default_factory=list)
+    trials: list[float] = field(default_factory=list)
     events: list[str] = field(default_factory=list)
     method: str = ""
     converged: bool = False
 
-    _COLUMNS = ("loglik", "cond_loglik", "rmse", "loss", "seconds")
+    _COLUMNS = ("loglik", "cond_loglik", "rmse", "loss", "seconds", "success", "trials")
 
     def record(self, **values: float) -> None:
         """Append one iteration's values, e.g. ``hist.record(loglik=-1.2, seconds=0.01)``."""

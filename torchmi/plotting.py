@@ -53,8 +53,9 @@ def _save(fig: Any, path: str | Path) -> Path:
 def plot_comparison(comp: Comparison, path: str | Path) -> Path:
     """The comparison's curve (log-likelihood or error) against iteration and wall time.
 
-    Left: the mean over seeds per iteration with the min-max band; right: every seed's run
-    against cumulative wall-clock seconds. Errors are drawn on a log scale.
+    Left: the mean over seeds per iteration (per trial where the histories count ``trials``)
+    with the min-max band; right: every seed's run against cumulative wall-clock seconds. Errors
+    are drawn on a log scale.
     """
     plt = pyplot()
     fig, (ax_it, ax_t) = plt.subplots(1, 2, figsize=(11, 4))
@@ -66,7 +67,8 @@ def plot_comparison(comp: Comparison, path: str | Path) -> Path:
         curves = [getattr(r.history, comp.curve) for r in runs]
         n = min(len(c) for c in curves)
         stack = torch.tensor([c[:n] for c in curves], dtype=torch.float64)
-        it = torch.arange(n)
+        trials = runs[0].history.trials
+        it = torch.tensor(trials[:n]) if trials else torch.arange(n)
         marker = "o" if n <= 3 else None
         ax_it.plot(it, stack.mean(0), color=color, marker=marker, label=method)
         if len(runs) > 1:
@@ -75,13 +77,15 @@ def plot_comparison(comp: Comparison, path: str | Path) -> Path:
             ax_t.plot(r.history.seconds, getattr(r.history, comp.curve), color=color,
                       marker=marker, lw=1, alpha=0.8, label=method if k == 0 else None)
         lows.append(float(stack[:, min(1, n - 1)].min()))
-    label = {"loglik": "mean log-likelihood (objective)", "rmse": "RMSE"}.get(comp.curve,
-                                                                                comp.curve)
-    for ax, xlabel in ((ax_it, "iteration"), (ax_t, "wall time (s)")):
+    label = {"loglik": "mean log-likelihood (objective)", "rmse": "RMSE",
+             "success": "held-out success"}.get(comp.curve, comp.curve)
+    first = "trials" if comp.runs[0].history.trials else "iteration"
+    for ax, xlabel in ((ax_it, first), (ax_t, "wall time (s)")):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        ax.set_xscale("symlog", linthresh=1.0 if ax is ax_it else 1e-3)
+        if first == "iteration" or ax is ax_t:
+            ax.set_xscale("symlog", linthresh=1.0 if ax is ax_it else 1e-3)
         if comp.higher_is_better:
             top = max(max(getattr(r.history, comp.curve)) for r in comp.runs)
             bottom = min(lows)

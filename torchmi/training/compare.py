@@ -40,7 +40,7 @@ from ..world import BallTrajectories, jugglebot_throws, load_throws
 
 #: fraction of the way from the shared start to the best final value that counts as "reached"
 REACH = 0.99
-TASKS = ("moe", "dmp", "world")
+TASKS = ("moe", "dmp", "world", "policy")
 MOE_DATA = ("sine", "multimodal")
 
 
@@ -100,7 +100,7 @@ class Comparison:
                 values = [r.metrics[key] for r in runs if math.isfinite(r.metrics[key])]
                 row[key] = statistics.fmean(values) if values else math.nan
                 row[f"{key}_std"] = statistics.pstdev(values) if len(values) > 1 else 0.0
-                if key.startswith("to99"):
+                if key.startswith(("to99", "to_", "physical_to")):
                     row[f"{key}_reached"] = float(len(values))
             rows.append(row)
         return rows
@@ -161,6 +161,14 @@ METRIC_LABELS = {
     "goal_error": "goal error",
     "train_rmse": "train RMSE (m)",
     "gravity": "|g| (m/s²)",
+    "success": "held-out success",
+    "gain": "gain over untrained",
+    "cpu_seconds": "CPU s",
+    "to_power_trials": "imagined trials to PoWER's final",
+    "to_power_seconds": "s to PoWER's final",
+    "mental_success": "mental loop: final success",
+    "physical_only_success": "physical-only success",
+    "physical_to_match": "physical throws to match",
 }
 
 
@@ -531,8 +539,11 @@ def run_comparison(config: Mapping) -> Comparison:
     """
     cfg = dict(config)
     task = cfg.pop("task", None)
+    from .compare_policy import compare_policy  # imports the tasks; the others do not need them
+
     runners: dict[str, Callable[..., Comparison]] = {"moe": compare_moe, "dmp": compare_dmp,
-                                                     "world": compare_world}
+                                                     "world": compare_world,
+                                                     "policy": compare_policy}
     if task not in runners:
         raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
     dtype = cfg.pop("dtype", "float64")
