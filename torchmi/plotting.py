@@ -80,7 +80,7 @@ def plot_comparison(comp: Comparison, path: str | Path) -> Path:
     label = {"loglik": "mean log-likelihood (objective)", "rmse": "RMSE",
              "success": "held-out success"}.get(comp.curve, comp.curve)
     first = "trials" if comp.runs[0].history.trials else "iteration"
-    for ax, xlabel in ((ax_it, first), (ax_t, "wall time (s)")):
+    for ax, xlabel in ((ax_it, first), (ax_t, comp.time_label)):
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

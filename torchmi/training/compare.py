@@ -72,6 +72,7 @@ class Comparison:
         higher_is_better: whether larger values of ``curve`` are better (log-likelihood) or
             smaller (error).
         title: a short description of the data, for tables and figures.
+        time_label: what the histories' ``seconds`` measure (for the figure).
     """
 
     task: str
@@ -79,6 +80,7 @@ class Comparison:
     curve: str
     higher_is_better: bool
     title: str = ""
+    time_label: str = "wall time (s)"
 
     @property
     def methods(self) -> list[str]:

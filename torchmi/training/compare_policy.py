@@ -81,7 +81,8 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
 
     Returns:
         :class:`Comparison` (task ``"policy"``), one method label ``"LEARNER (SCENE)"``; its
-        histories hold ``success`` against ``trials`` and ``seconds``; metrics: the final
+        histories hold ``success`` against ``trials`` and ``seconds`` (CPU time of practice,
+        without the evaluations: on a shared machine wall time is noise); metrics: the final
         ``success``, its ``gain`` over the untrained MoMP, ``seconds`` and ``cpu_seconds`` of
         practice, ``to_power_trials``/``to_power_seconds`` (first point that reaches PoWER's
         final success at the same seed and scene), and with ``mental``: ``mental_success``
@@ -133,7 +134,7 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
                     if (b + 1) % eval_every == 0 or b == n_batches - 1:
                         success = real.run(momp, n_eval, balls=held_out)[1].success_rate()
                         hist.record(success=success, trials=min(imagined, (b + 1) * batch_size),
-                                    seconds=wall)
+                                    seconds=cpu)
                 metrics = {"success": hist.success[-1], "gain": hist.success[-1] - start,
                            "seconds": wall, "cpu_seconds": cpu}
                 if mental is not None:
@@ -148,11 +149,10 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
             runs.extend(block)
     order = [f"{m} ({s})" for s in scenes for m in methods]
     runs.sort(key=lambda r: order.index(r.method))
-    comp = Comparison("policy", runs, "success", True,
+    return Comparison("policy", runs, "success", True,
                       f"{imagined} imagined trials (batches of {batch_size}) after "
                       f"{n_physical} physical flights; held-out success on {n_eval} "
-                      f"physical throws")
-    return comp
+                      f"physical throws", time_label="CPU time of practice (s, 1 thread)")
 
 
 def _loop_settings(mental: Mapping, n_eval: int, fit_iter: int, seed: int) -> dict:

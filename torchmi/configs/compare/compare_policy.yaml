@@ -10,9 +10,9 @@ seeds: [0, 1, 2]
 n_physical: 20
 imagined: 300
 batch_size: 10
-eval_every: 3
+eval_every: 5
 n_eval: 300
-fit_iter: 20
+fit_iter: 10
 learn_timing: true
 gradient: {lr: 0.05, max_grad_norm: 10.0, steps: 1}
-mental: {eta: 10, chi: 60, cycles: 4}
+mental: {eta: 10, chi: 60, cycles: 3}
