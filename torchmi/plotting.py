@@ -84,7 +84,7 @@ def plot_comparison(comp: Comparison, path: str | Path) -> Path:
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        if first == "iteration" or ax is ax_t:
+        if first == "iteration":  # fits: iterations and seconds span decades
             ax.set_xscale("symlog", linthresh=1.0 if ax is ax_it else 1e-3)
         if comp.higher_is_better:
             top = max(max(getattr(r.history, comp.curve)) for r in comp.runs)
@@ -92,7 +92,7 @@ def plot_comparison(comp: Comparison, path: str | Path) -> Path:
             ax.set_ylim(bottom - 0.05 * (top - bottom), top + 0.05 * (top - bottom))
         else:
             ax.set_yscale("log")
-    ax_it.legend()
+    ax_it.legend(fontsize="small")
     fig.suptitle(f"{comp.task}: {comp.title}  (seeds: {len({r.seed for r in comp.runs})})")
     return _save(fig, path)
 
