@@ -176,15 +176,16 @@ def test_learner_and_episode_arguments_are_checked():
 
 
 def test_mental_training_with_each_learner():
-    for learner in ("power", "gradient", "hybrid"):
-        task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
+    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics())
+    for learner in ("gradient", "hybrid"):
         mt = tm.MentalTraining(task, tm.catching_momp(), eta=10, chi=20, cycles=1, n_eval=50,
-                               fit_iter=3, learner=learner,
-                               gradient=None if learner == "power" else {"lr": 0.05})
+                               fit_iter=3, learner=learner, gradient={"lr": 0.05})
         hist = mt.run(seed=0)
         assert hist.column("imagined_throws") == [20]
-        assert (mt.gradient is None) == (learner == "power")
-        if mt.gradient is not None:
-            assert mt.gradient.n_steps == 2                  # two imagined batches of ten
+        assert mt.gradient.n_steps == 2                      # two imagined batches of ten
+    assert tm.MentalTraining(task, tm.catching_momp(), n_eval=10).gradient is None   # PoWER
     with pytest.raises(ValueError, match="physical_learner"):
         tm.MentalTraining(task, tm.catching_momp(), physical_learner="sgd")
+    with pytest.raises(ValueError, match="gradient"):
+        tm.MentalTraining(task, tm.catching_momp(), learner="gradient",
+                          gradient=tm.GradientLearner(tm.catching_momp()))
