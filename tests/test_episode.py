@@ -189,3 +189,16 @@ def test_mental_training_with_each_learner():
     with pytest.raises(ValueError, match="gradient"):
         tm.MentalTraining(task, tm.catching_momp(), learner="gradient",
                           gradient=tm.GradientLearner(tm.catching_momp()))
+
+
+def test_no_gradient_reaches_a_world_model_predictor():
+    physics = tm.BallPhysics()
+    flights = physics.throw(10, generator=torch.Generator().manual_seed(0))
+    wm = tm.WorldModel("graybox", seed=0).fit(flights, n_iter=3)
+    wm.zero_grad(set_to_none=True)                     # the fit leaves its last gradients
+    task = tm.CatchingTask(tm.default_arm(), physics, predictor=wm)
+    momp = tm.catching_momp()
+    ep = smooth_episode(task, momp, physics.throw(10, generator=torch.Generator().manual_seed(1)))
+    ep.objective.backward()
+    assert momp.goal_offset.grad is not None
+    assert all(p.grad is None for p in wm.parameters())

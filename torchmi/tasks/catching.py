@@ -239,8 +239,9 @@ class CatchingTask:
                   ) -> tuple[Tensor, CatchInfo]:
         n = len(balls)
         ref = policy.stimuli
-        p_pred, t_pred, pred_ok = self.predict_catch(balls)
-        p_true, t_true, catchable = self.true_catch(balls)
+        with torch.no_grad():  # perception is not the policy's: no gradient into the predictor
+            p_pred, t_pred, pred_ok = self.predict_catch(balls)
+            p_true, t_true, catchable = self.true_catch(balls)
         t0 = self.observe_time
         # Where no crossing is predicted, aim at the rest position (the plan is then unreachable
         # by definition and scores 0); durations are at least min_duration.
