@@ -162,9 +162,11 @@ def _loop_settings(mental: Mapping, n_eval: int, fit_iter: int, seed: int) -> di
 
 def _physical_only(real: CatchingTask, base, mental: Mapping, n_eval: int, fit_iter: int,
                    seed: int) -> float:
-    """Held-out success of physical-only PoWER practice after ``cycles * eta`` throws."""
-    mt = MentalTraining(real, copy.deepcopy(base), world_model=None, chi=0,
-                        **_loop_settings(mental, n_eval, fit_iter, seed))
+    """Held-out success of physical-only PoWER practice after ``cycles * eta`` throws (with a
+    world model too: the loop perceives through it, so both perceive alike)."""
+    mt = MentalTraining(real, copy.deepcopy(base),
+                        world_model=WorldModel("graybox", seed=seed).to(base.stimuli.dtype),
+                        chi=0, **_loop_settings(mental, n_eval, fit_iter, seed))
     return mt.run(seed=seed).final_success
 
 
