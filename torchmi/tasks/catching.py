@@ -50,9 +50,11 @@ from .._validation import (
     check_seconds,
 )
 from ..momp import MoMP
+from ..momp.gradient import GradientLearner
 from ..robot import Obstacle, PlanarArm, collides, path_length
 from ..robot.dynamics import check_body
 from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
+from .episode import LEARNERS, catch_reward, practice_gradient
 
 
 @dataclass
@@ -83,6 +85,9 @@ class CatchInfo:
             ``q``: ``(n, T, n_joints)`` the executed joint trajectory.
         q_ref: ``(n, T, n_joints)`` the joint reference sent to the body (the same tensor as
             ``q`` without a body).
+        predicted_ok: ``(n,)`` a crossing was predicted in the reachable annulus (where not,
+            the plan aims at the rest position and scores 0 whatever the policy does).
+        planned: ``(n, T, 2)`` the planned task-space movement (before IK and the body).
     """
 
     balls: BallTrajectories
@@ -105,6 +110,8 @@ class CatchInfo:
     movement: Tensor
     q: Tensor
     q_ref: Tensor
+    predicted_ok: Tensor | None = None
+    planned: Tensor | None = None
 
     def success_rate(self) -> float:
         """Share of the catchable throws that were caught (NaN if none was catchable)."""
@@ -320,8 +327,9 @@ class CatchingTask:
                   ) -> tuple[Tensor, CatchInfo]:
         n = len(balls)
         ref = policy.stimuli
-        p_pred, t_pred, pred_ok = self.predict_catch(balls)
-        p_true, t_true, catchable = self.true_catch(balls)
+        with torch.no_grad():  # perception is not the policy's: no gradient into the predictor
+            p_pred, t_pred, pred_ok = self.predict_catch(balls)
+            p_true, t_true, catchable = self.true_catch(balls)
         t0 = self.observe_time
         # Where no crossing is predicted, aim at the rest position (the plan is then unreachable
         # by definition and scores 0); durations are at least min_duration.
@@ -348,6 +356,7 @@ class CatchingTask:
             cand = plan.primitives.y.flatten(1, 2)                       # (n, V*K, T, 2)
             movement, shares, chosen, variation = self._preselect(cand, movement, shares, V)
         unreachable = ~pred_ok | ~self.arm.reachable(movement).all(-1)
+        planned = movement
         q_ref = q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
         if self.body is not None:
             q, _ = self.body.simulate(q_ref, self.phase_step * tau)
@@ -363,16 +372,22 @@ class CatchingTask:
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
                          shares=shares, chosen=chosen, variation=variation, movement=movement,
-                         q=q, q_ref=q_ref)
+                         q=q, q_ref=q_ref, predicted_ok=pred_ok, planned=planned)
         return reward, info
 
     def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
-                 generator: torch.Generator | None = None, weight: float = 1.0) -> list[dict]:
-        """Learn by trial and error: ``n_trials`` explored episodes, a PoWER update per batch.
+                 generator: torch.Generator | None = None, weight: float = 1.0,
+                 learner: str = "power", gradient: GradientLearner | None = None
+                 ) -> list[dict]:
+        """Learn by trial and error: ``n_trials`` episodes, a policy update per batch.
 
-        Each batch of ``batch_size`` throws is run with exploration, and the catchable ones update
-        the policy (:meth:`MoMP.update`, credit by the executed shares). ``weight`` scales the
-        trials' returns in PoWER and the responsibility update (e.g. for imagined trials).
+        ``learner="power"``: each batch of ``batch_size`` throws is run with exploration, and the
+        catchable ones update the policy (:meth:`MoMP.update`, credit by the executed shares).
+        ``weight`` scales the trials' returns in PoWER and the responsibility update (e.g. for
+        imagined trials). ``"gradient"``: an ascent step of ``gradient`` (a
+        :class:`GradientLearner`; default: a fresh one, pass it to keep its settings and Adam
+        state) on the batch's differentiable return instead; ``"hybrid"``: PoWER, then that
+        step on the same throws (:func:`torchmi.tasks.episode.practice_gradient`).
 
         Returns:
             one dict per batch: ``trials`` (run), ``catchable``, ``reward`` (mean over the
@@ -385,6 +400,11 @@ class CatchingTask:
         check_int(n_trials, "n_trials")
         check_int(batch_size, "batch_size")
         check_positive(weight, "weight", allow_zero=True)
+        if learner not in LEARNERS:
+            raise ValueError(f"learner: expected one of {LEARNERS}, got {learner!r}")
+        if learner != "power":
+            return practice_gradient(self, policy, n_trials, batch_size, generator, weight,
+                                     learner == "hybrid", gradient)
         stats = []
         for start in range(0, n_trials, batch_size):  # sequential by nature: learn, then act
             n = min(batch_size, n_trials - start)
@@ -432,14 +452,15 @@ class CatchingTask:
         """
         n, C = candidates.shape[:2]
         K = C // n_goals
-        reach = self.arm.reachable(candidates).all(-1)
-        q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
-        hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
-            if self.obstacles else torch.zeros_like(reach)
+        with torch.no_grad():  # a discrete choice: no gradient flows through the screening
+            reach = self.arm.reachable(candidates).all(-1)
+            q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
+            hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
+                if self.obstacles else torch.zeros_like(reach)
         free = reach & ~hit
         goal_index = torch.arange(C, device=free.device) // K
         # lexicographic: the exact goal before any variation, then the shortest path
-        cost = path_length(candidates) + goal_index.to(candidates) * 1e6
+        cost = path_length(candidates.detach()) + goal_index.to(candidates) * 1e6
         best = torch.where(free, cost, torch.full_like(cost, float("inf"))).argmin(-1)
         any_free = free.any(-1)
         pick = candidates[torch.arange(n, device=best.device), best]
@@ -449,25 +470,6 @@ class CatchingTask:
         chosen = torch.where(any_free, best % K, torch.full_like(best, -1))
         variation = torch.where(any_free, best // K, torch.zeros_like(best))
         return movement, shares, chosen, variation
-
-
-def catch_reward(hand: Tensor, ball: Tensor, valid: Tensor, sigma: float,
-                 catchable: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """The catching reward, one definition for every learner (PoWER's episodes, gradients).
-
-    ``r = exp(-d^2 / (2 sigma^2))`` with ``d = |hand - ball|`` (hand and ball ``(n, 2)`` at the
-    crossing time), and ``r = 0`` where ``valid`` (``(n,)``: catchable, free, reachable) is
-    False. Differentiable w.r.t. ``hand`` where valid.
-
-    Returns:
-        ``reward (n,)`` and ``distance (n,)`` (``inf`` where ``catchable`` is False; default
-        ``valid``).
-    """
-    catchable = valid if catchable is None else catchable
-    distance = torch.where(catchable, (hand - ball).norm(dim=-1),
-                           torch.full_like(hand[..., 0], float("inf")))
-    reward = torch.exp(-0.5 * (distance / sigma).square())
-    return torch.where(valid, reward, torch.zeros_like(reward)), distance
 
 
 def _sample_at(y: Tensor, index: Tensor) -> Tensor:

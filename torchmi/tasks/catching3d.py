@@ -37,7 +37,8 @@ from .._validation import check_positive
 from ..momp import MoMP
 from ..robot import Obstacle, SerialArm, collides
 from ..world import BallRegression, BallTrajectories, WorldModel
-from .catching import CatchInfo, CatchingTask, catch_reward
+from .catching import CatchInfo, CatchingTask
+from .episode import catch_reward
 
 
 def first_inside(t: Tensor, pos: Tensor, valid: Tensor, centre: Tensor, r_min: float,

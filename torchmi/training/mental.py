@@ -14,14 +14,17 @@ physical trial also stores its (joint reference, executed joints) pair; capture 
 robot's model of its own body (``body_model``, by default :func:`torchmi.nominal_body` with
 learnable masses, inertias, friction and latency) to them, and imagined trials execute through
 that self-model, frozen and checked unchanged like the world model.
-
-Physical and imagined trials update the MoMP with PoWER in the same way; an imagined trial's
-return is weighted by ``imagined_reward_weight``. Validation compares the mean reward of the
-previous cycle's imagined trials with this cycle's physical trials (which show what the mental
-practice did in the real world): a gap above ``divergence_threshold`` is logged and, with
-``adapt_ratio``, the number of imagined throws per cycle is halved (back toward physical
-practice). Catch success on a fixed held-out set of physical throws is measured after every cycle
-(evaluation does not train).
+Physical and imagined trials update the MoMP with PoWER in the same way (``learner="power"``);
+an imagined trial's return is weighted by ``imagined_reward_weight``. With ``learner="gradient"``
+or ``"hybrid"`` imagined trials climb the differentiable imagined return instead
+(:mod:`torchmi.momp.gradient`, :func:`torchmi.tasks.episode.smooth_episode`), while physical
+trials keep PoWER (``physical_learner``): PoWER needs only the real reward, no model of the arm's
+body, so physical practice stays a model-free check of what was learned in the mind.
+Validation compares the mean reward of the previous cycle's imagined trials with this cycle's
+physical trials (which show what the mental practice did in the real world): a gap above
+``divergence_threshold`` is logged and, with ``adapt_ratio``, the number of imagined throws per
+cycle is halved (back toward physical practice). Catch success on a fixed held-out set of
+physical throws is measured after every cycle (evaluation does not train).
 
 This module is plain torch: no Lightning (the Lightning run wraps it in ``training.lightning``).
 """
@@ -37,10 +40,11 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from .._validation import check_generator, check_int, check_positive
-from ..momp import MoMP
+from ..momp import GradientLearner, MoMP
 from ..robot import ArmDynamics, PlanarArm
 from ..robot.dynamics import check_body, nominal_body
 from ..tasks import CatchingTask
+from ..tasks.episode import LEARNERS
 from ..world import BallTrajectories, Imagination, WorldModel
 
 log = logging.getLogger(__name__)
@@ -165,6 +169,12 @@ class MentalTraining:
             the model a capture (world-model fit) happens every cycle, also with ``chi = 0``, so
             physical-only practice perceives as well as mixed practice. ``"regression"``: the
             task's own predictor throughout (the seed's per-flight quadratic fit by default).
+        learner: how imagined trials update the MoMP: ``"power"``, ``"gradient"`` or
+            ``"hybrid"`` (see :meth:`CatchingTask.practice`).
+        physical_learner: the same for physical trials (default ``"power"``).
+        gradient: the :class:`GradientLearner` of ``"gradient"``/``"hybrid"`` (or a dict of its
+            arguments: ``lr``, ``max_grad_norm``, ``steps``, penalty weights); one learner
+            serves every phase, so its Adam state persists over the cycles.
     """
 
     def __init__(self, task: CatchingTask, momp: MoMP,
@@ -175,7 +185,9 @@ class MentalTraining:
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
                  imagined_noise: float | None = 0.0, perception: str = "world_model",
                  body_model: ArmDynamics | str | None = "learned", body_fit_iter: int = 5,
-                 body_fit_trials: int = 20, body_fit_samples: int = 61):
+                 body_fit_trials: int = 20, body_fit_samples: int = 61,
+                 learner: str = "power", physical_learner: str = "power",
+                 gradient: GradientLearner | dict | None = None):
         if not isinstance(task, CatchingTask):
             raise TypeError(f"task: expected a tm.CatchingTask, got {type(task).__name__}")
         if not isinstance(momp, MoMP):
@@ -209,6 +221,19 @@ class MentalTraining:
         self.widen = check_positive(widen, "widen", allow_zero=True)
         self.imagined_noise = None if imagined_noise is None else check_positive(
             imagined_noise, "imagined_noise", allow_zero=True)
+        for name, value in (("learner", learner), ("physical_learner", physical_learner)):
+            if value not in LEARNERS:
+                raise ValueError(f"{name}: expected one of {LEARNERS}, got {value!r}")
+        self.learner, self.physical_learner = learner, physical_learner
+        if isinstance(gradient, dict):
+            gradient = GradientLearner(momp, **gradient)
+        if gradient is not None and (not isinstance(gradient, GradientLearner)
+                                     or gradient.momp is not momp):
+            raise ValueError(f"gradient: expected a tm.GradientLearner of momp or a dict of its "
+                             f"arguments, got {gradient!r}")
+        if gradient is None and {learner, physical_learner} != {"power"}:
+            gradient = GradientLearner(momp)
+        self.gradient = gradient
         if perception not in ("world_model", "regression"):
             raise ValueError(f"perception: expected 'world_model' or 'regression', "
                              f"got {perception!r}")
@@ -247,13 +272,15 @@ class MentalTraining:
     # ------------------------------------------------------------------------ phases
     def _practice(self, task: CatchingTask, n: int, generator: torch.Generator,
                   weight: float, store: bool) -> tuple[float, float]:
-        """``n`` explored trials in batches, a PoWER update after each (via
-        :meth:`CatchingTask.practice`).
+        """``n`` trials in batches, an update after each (via :meth:`CatchingTask.practice`,
+        with ``physical_learner`` when storing the flights, ``learner`` in imagination).
 
         Returns:
             the mean reward of the catchable trials and its standard error (NaN if none).
         """
-        batches = task.practice(self.momp, n, self.batch_size, generator, weight)
+        learner = self.physical_learner if store else self.learner
+        batches = task.practice(self.momp, n, self.batch_size, generator, weight, learner,
+                                self.gradient)
         if store:
             self.flights.extend(b["balls"] for b in batches)
             if task.body is not None:  # (a distributed practice may not return executions)
