@@ -11,6 +11,7 @@ import torch
 from torch.distributions import MultivariateNormal
 
 import torchmi as tm
+from torchmi._distributed import Collective
 from torchmi.moe.datasets import sine_data, wave2d_data
 from torchmi.moe.init import kmeans_labels
 
@@ -165,7 +166,7 @@ def test_softmax_gate_m_step_never_decreases_its_objective():
         for n_steps in (1, 2, 5):
             with torch.no_grad():
                 m.gate_weight.copy_(v0)
-                m._softmax_gate_newton(x, resp, n_steps)
+                m._softmax_gate_newton(x, resp, n_steps, Collective(None))
             q_new = _gate_q(x, resp, m.gate_weight.detach())
             assert q_new >= q_prev - 1e-9 * abs(q_prev), (slope, n_steps, q_prev, q_new)
             q_prev = q_new
@@ -173,7 +174,7 @@ def test_softmax_gate_m_step_never_decreases_its_objective():
     # enough steps reach the optimum: the gate's posterior matches the responsibilities
     with torch.no_grad():
         m.gate_weight.zero_()
-        m._softmax_gate_newton(x, resp, 30)
+        m._softmax_gate_newton(x, resp, 30, Collective(None))
     torch.testing.assert_close(m.gate(x), resp, atol=1e-6, rtol=0)
 
 

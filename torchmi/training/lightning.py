@@ -504,10 +504,14 @@ class ShardedCatchingTask(CatchingTask):
     """
 
     def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
-                 generator: torch.Generator | None = None, weight: float = 1.0) -> list[dict]:
+                 generator: torch.Generator | None = None, weight: float = 1.0,
+                 learner: str = "power", gradient=None) -> list[dict]:
         comm = Collective(world_group())
-        if not comm.active:
-            return super().practice(policy, n_trials, batch_size, generator, weight)
+        if not comm.active or learner != "power":
+            # the gradient learners run whole on every rank (same throws, same steps): the
+            # ranks stay identical, but their imagined episodes are not split
+            return super().practice(policy, n_trials, batch_size, generator, weight, learner,
+                                    gradient)
         ref = policy.stimuli
         k, p = policy.n_primitives, policy.n_params
         stats = []
@@ -516,13 +520,16 @@ class ShardedCatchingTask(CatchingTask):
             balls = self.world.throw(n, generator=generator)
             noise = torch.randn((n, p), generator=generator, dtype=ref.dtype, device=ref.device)
             rows = slice(comm.rank * n // comm.world_size, (comm.rank + 1) * n // comm.world_size)
-            mine = ref.new_zeros(0, 5 + k + p)
+            mine, runs = ref.new_zeros(0, 5 + k + p), None
             if rows.stop > rows.start:
                 reward, info = self.run(_PresetExploration(policy, noise[rows]),
                                         rows.stop - rows.start, balls=balls[rows], explore=True)
                 mine = torch.cat([reward[:, None], info.catchable[:, None].to(ref),
                                   info.success[:, None].to(ref), info.stimulus, info.shares,
                                   info.eps], 1)
+                # the executions feed the self-model: every rank gathers all of them
+                runs = torch.cat([info.q_ref.flatten(1), info.q.flatten(1),
+                                  (self.phase_step * info.tau)[:, None]], 1)
             trials = comm.cat(mine)                                   # (n, 5 + K + P)
             reward, c, success = trials[:, 0], trials[:, 1] > 0, trials[:, 2] > 0
             stimulus, shares, eps = trials[:, 3:5], trials[:, 5:5 + k], trials[:, 5 + k:]
@@ -530,10 +537,18 @@ class ShardedCatchingTask(CatchingTask):
                 policy.update(stimulus[c], eps[c], reward[c], shares=shares[c],
                               weight=torch.full_like(reward[c], weight))
             n_c = int(c.sum())
-            stats.append({"trials": n, "catchable": n_c,
-                          "reward": float(reward[c].mean()) if n_c else float("nan"),
-                          "success": int(success[c].sum()) / n_c if n_c else float("nan"),
-                          "rewards": reward[c], "balls": balls})
+            batch = {"trials": n, "catchable": n_c,
+                     "reward": float(reward[c].mean()) if n_c else float("nan"),
+                     "success": int(success[c].sum()) / n_c if n_c else float("nan"),
+                     "rewards": reward[c], "balls": balls}
+            if self.body is not None:
+                n_steps = int(round(self.plan_span / self.phase_step)) + 1
+                width = n_steps * self.arm.n_joints
+                runs = comm.cat(ref.new_zeros(0, 2 * width + 1) if runs is None else runs)
+                batch.update(q_ref=runs[:, :width].reshape(n, n_steps, -1),
+                             q=runs[:, width:2 * width].reshape(n, n_steps, -1),
+                             dt=runs[:, -1])
+            stats.append(batch)
         return stats
 
 
