@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._validation import as_tensor, check_finite, check_int, check_positive
-from ..errors import ShapeError
+from .._validation import as_tensor, check_int, check_positive
 from ..robot import ArmDynamics, PlanarArm
+from ..robot.control import check_reference
 from ..world import AimedRelease, BallTrajectories
 
 
@@ -29,8 +29,9 @@ def _import_mujoco():
         import mujoco
         import mujoco.rollout  # noqa: F401  (the batched rollouts)
     except ImportError as exc:  # pragma: no cover - exercised where mujoco is missing
-        raise ImportError("tm.MujocoWorld needs MuJoCo: install the extra with "
-                          "`pip install torchmi[mujoco]` (or `pip install 'mujoco>=4.0,<4.1'`)"
+        raise ImportError("tm.MujocoWorld and tm.SerialMujocoWorld need MuJoCo: install the "
+                          "extra with `pip install torchmi[mujoco]` (or `pip install "
+                          "'mujoco>=4.0,<4.1'`)"
                           ) from exc
     return mujoco
 
@@ -144,21 +145,8 @@ class MujocoArm:
         """Executed ``q, qd (..., T, n)`` for a reference ``q_ref (..., T, n)`` sampled every
         ``dt`` (a float or per trajectory), from ``q0`` (default ``q_ref[..., 0, :]``) and
         ``qd0`` (default rest); samples between MuJoCo ticks are interpolated linearly."""
-        q_ref = as_tensor(q_ref, "q_ref")
         n = self.n_joints
-        if q_ref.ndim < 2 or q_ref.shape[-1] != n:
-            raise ShapeError(f"q_ref: expected shape (..., T, {n}) (one angle per joint), got "
-                             f"{tuple(q_ref.shape)}")
-        check_finite(q_ref, "q_ref")
-        dt = as_tensor(dt, "dt", dtype=q_ref.dtype, device=q_ref.device)
-        check_finite(dt, "dt")
-        if bool((dt <= 0).any()):
-            raise ValueError(f"dt: expected sample intervals > 0, got min {float(dt.min())}")
-        try:
-            batch = torch.broadcast_shapes(q_ref.shape[:-2], dt.shape)
-        except RuntimeError as exc:
-            raise ShapeError(f"dt: expected a float or a shape broadcastable to q_ref's batch "
-                             f"{tuple(q_ref.shape[:-2])}, got {tuple(dt.shape)}") from exc
+        q_ref, dt, batch = check_reference(q_ref, dt, n)
         T = q_ref.shape[-2]
         ref = q_ref.expand(*batch, T, n).reshape(-1, T, n)
         dt = dt.expand(batch).reshape(-1)

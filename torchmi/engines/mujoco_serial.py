@@ -25,20 +25,11 @@ import torch
 from torch import Tensor
 
 from .._validation import as_tensor, check_finite, check_int, check_positive
-from ..errors import ShapeError
 from ..robot import JointServo, SerialArm, robot_path
+from ..robot.control import check_reference
 from ..robot.serial_dynamics import IIWA_ARMATURE, iiwa_servo
 from ..world import AimedRelease, BallTrajectories
-
-
-def _import_mujoco():
-    try:
-        import mujoco
-        import mujoco.rollout  # noqa: F401  (the batched rollouts)
-    except ImportError as exc:  # pragma: no cover - exercised where mujoco is missing
-        raise ImportError("tm.SerialMujocoWorld needs MuJoCo: `pip install 'mujoco>=4.0,<4.1'`"
-                          ) from exc
-    return mujoco
+from .mujoco import _import_mujoco, _interp, _Rollouts, ball_mjcf
 
 
 def servo_mjcf(mjcf: str, servo: JointServo, armature: Sequence[float], timestep: float,
@@ -83,62 +74,6 @@ def servo_mjcf(mjcf: str, servo: JointServo, armature: Sequence[float], timestep
     return ET.tostring(root, encoding="unicode")
 
 
-def _ball_mjcf(timestep: float, mass: float, radius: float, density: float, viscosity: float,
-              gravity: float) -> str:
-    """A free ball with MuJoCo's ellipsoid fluid model (quadratic and viscous drag), RK4."""
-    return (f'<mujoco model="ball"><option timestep="{timestep!r}" density="{density!r}" '
-            f'viscosity="{viscosity!r}" gravity="0 0 {-gravity!r}" integrator="RK4">'
-            '<flag contact="disable" constraint="disable" actuation="disable"/></option>'
-            '<worldbody><body name="ball"><freejoint/>'
-            f'<geom type="sphere" size="{radius!r}" mass="{mass!r}" fluidshape="ellipsoid" '
-            'contype="0" conaffinity="0"/></body></worldbody></mujoco>')
-
-
-class _Rollouts:
-    """One MuJoCo model rolled out open-loop over a batch (``mujoco.rollout``)."""
-
-    def __init__(self, mujoco, xml: str) -> None:
-        self.mujoco = mujoco
-        self.model = mujoco.MjModel.from_xml_string(xml)
-        self.data = mujoco.MjData(self.model)
-        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        size = mujoco.mj_stateSize(self.model, self.spec)
-        # where qpos and qvel sit in a full-physics state vector: probe once with marked values
-        nq, nv = self.model.nq, self.model.nv
-        self.data.qpos[:] = np.arange(1, nq + 1) * 1e3 + 0.5
-        self.data.qvel[:] = -np.arange(1, nv + 1) * 1e3 - 0.5
-        probe = np.empty(size)
-        mujoco.mj_getState(self.model, self.data, probe, self.spec)
-        self.iq = np.array([int(np.flatnonzero(probe == v)[0]) for v in self.data.qpos])
-        self.iv = np.array([int(np.flatnonzero(probe == v)[0]) for v in self.data.qvel])
-        mujoco.mj_resetData(self.model, self.data)
-        self.template = np.empty(size)
-        mujoco.mj_getState(self.model, self.data, self.template, self.spec)
-
-    def run(self, qpos: np.ndarray, qvel: np.ndarray, nstep: int,
-            control: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``qpos (B, nq)``, ``qvel (B, nv)`` -> states after each of ``nstep`` steps:
-        ``qpos (B, nstep, nq)``, ``qvel (B, nstep, nv)``."""
-        state0 = np.repeat(self.template[None], qpos.shape[0], 0)
-        state0[:, self.iq], state0[:, self.iv] = qpos, qvel
-        state, _ = self.mujoco.rollout.rollout(self.model, self.data, state0, control,
-                                               nstep=nstep)
-        return state[..., self.iq], state[..., self.iv]
-
-
-def _interp(y: Tensor, index: Tensor) -> Tensor:
-    """``y (B, S, D)`` at fractional indices ``index (B, K)`` (clamped), linear -> ``(B, K, D)``."""
-    S = y.shape[1]
-    u = index.clamp(0, S - 1)
-    lo = u.floor().long().clamp(max=max(S - 2, 0))
-    frac = (u - lo.to(u))[..., None]
-    idx = lo[..., None].expand(*lo.shape, y.shape[-1])
-    a = y.gather(1, idx)
-    if S == 1:
-        return a
-    return a + frac * (y.gather(1, idx + 1) - a)
-
-
 class MujocoSerialArm:
     """The arm in MuJoCo, executing joint references like :meth:`SerialDynamics.simulate`.
 
@@ -160,21 +95,8 @@ class MujocoSerialArm:
         """Executed ``q, qd (..., T, n)`` for ``q_ref (..., T, n)`` sampled every ``dt`` (a float
         or per trajectory), from ``q0`` (default ``q_ref[..., 0, :]``) and ``qd0`` (default
         rest); MuJoCo's ticks are interpolated linearly onto the reference samples."""
-        q_ref = as_tensor(q_ref, "q_ref")
         n = self.n_joints
-        if q_ref.ndim < 2 or q_ref.shape[-1] != n:
-            raise ShapeError(f"q_ref: expected shape (..., T, {n}) (one angle per joint), got "
-                             f"{tuple(q_ref.shape)}")
-        check_finite(q_ref, "q_ref")
-        dt = as_tensor(dt, "dt", dtype=q_ref.dtype, device=q_ref.device)
-        check_finite(dt, "dt")
-        if bool((dt <= 0).any()):
-            raise ValueError(f"dt: expected sample intervals > 0, got min {float(dt.min())}")
-        try:
-            batch = torch.broadcast_shapes(q_ref.shape[:-2], dt.shape)
-        except RuntimeError as exc:
-            raise ShapeError(f"dt: expected a float or a shape broadcastable to q_ref's batch "
-                             f"{tuple(q_ref.shape[:-2])}, got {tuple(dt.shape)}") from exc
+        q_ref, dt, batch = check_reference(q_ref, dt, n)
         T = q_ref.shape[-2]
         ref = q_ref.detach().expand(*batch, T, n).reshape(-1, T, n)
         dt = dt.detach().expand(batch).reshape(-1)
@@ -278,7 +200,7 @@ class SerialMujocoWorld:
                              f"got {dt}")
         g = check_positive(gravity, "gravity")
         self.gravity = torch.tensor([0.0, 0.0, -g], dtype=dtype, device=device)
-        self.ball_xml = _ball_mjcf(self.ball_timestep, check_positive(ball_mass, "ball_mass"),
+        self.ball_xml = ball_mjcf(self.ball_timestep, check_positive(ball_mass, "ball_mass"),
                                   check_positive(ball_radius, "ball_radius"),
                                   check_positive(air_density, "air_density", allow_zero=True),
                                   check_positive(air_viscosity, "air_viscosity",

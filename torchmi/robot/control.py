@@ -165,6 +165,28 @@ class JointServo(nn.Module):
         return torch.maximum(torch.minimum(tau, lim), -lim)
 
 
+def check_reference(q_ref, dt, n_joints: int) -> tuple[Tensor, Tensor, torch.Size]:
+    """Validate a joint reference ``q_ref (..., T, n_joints)`` and its sample interval ``dt``
+    (a float or broadcastable to ``q_ref.shape[:-2]``, > 0).
+
+    Returns ``q_ref``, ``dt`` as tensors and the broadcast batch shape."""
+    q_ref = as_tensor(q_ref, "q_ref")
+    if q_ref.ndim < 2 or q_ref.shape[-1] != n_joints:
+        raise ShapeError(f"q_ref: expected shape (..., T, {n_joints}) (one angle per "
+                         f"joint), got {tuple(q_ref.shape)}")
+    check_finite(q_ref, "q_ref")
+    dt = as_tensor(dt, "dt", dtype=q_ref.dtype, device=q_ref.device)
+    check_finite(dt, "dt")
+    if bool((dt <= 0).any()):
+        raise ValueError(f"dt: expected sample intervals > 0, got min {float(dt.min())}")
+    try:
+        batch = torch.broadcast_shapes(q_ref.shape[:-2], dt.shape)
+    except RuntimeError as exc:
+        raise ShapeError(f"dt: expected a float or a shape broadcastable to q_ref's batch "
+                         f"{tuple(q_ref.shape[:-2])}, got {tuple(dt.shape)}") from exc
+    return q_ref, dt, batch
+
+
 def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
           q0: Tensor | None = None, qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Execute a joint reference with ``servo`` on ``body`` (closed loop, batched).
@@ -186,20 +208,7 @@ def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
         executed ``q, qd`` of shape ``(..., T, n)`` at the reference's sample times;
         differentiable w.r.t. ``q_ref``, ``dt`` and every parameter of ``body`` and ``servo``.
     """
-    q_ref = as_tensor(q_ref, "q_ref")
-    if q_ref.ndim < 2 or q_ref.shape[-1] != servo.n_joints:
-        raise ShapeError(f"q_ref: expected shape (..., T, {servo.n_joints}) (one angle per "
-                         f"joint), got {tuple(q_ref.shape)}")
-    check_finite(q_ref, "q_ref")
-    dt = as_tensor(dt, "dt", dtype=q_ref.dtype, device=q_ref.device)
-    check_finite(dt, "dt")
-    if bool((dt <= 0).any()):
-        raise ValueError(f"dt: expected sample intervals > 0, got min {float(dt.min())}")
-    try:
-        batch = torch.broadcast_shapes(q_ref.shape[:-2], dt.shape)
-    except RuntimeError as exc:
-        raise ShapeError(f"dt: expected a float or a shape broadcastable to q_ref's batch "
-                         f"{tuple(q_ref.shape[:-2])}, got {tuple(dt.shape)}") from exc
+    q_ref, dt, batch = check_reference(q_ref, dt, servo.n_joints)
     dt = dt.expand(batch)
     m = servo.substeps(dt)
     h = dt / m
