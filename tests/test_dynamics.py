@@ -290,3 +290,8 @@ def test_experiment_command_checks_the_setting():
         experiment(["ratio", "--world", "mujoco", "--kinematic"])
     with pytest.raises(ValueError, match="models"):
         misspecified_experiment(models=("wrong-arm",), seeds=())
+
+
+def test_empty_reference_gets_a_clear_error():
+    with pytest.raises(ValueError, match="q_ref"):
+        tm.ArmDynamics(tm.default_arm()).simulate(torch.zeros(0, 10, 2), 0.01)

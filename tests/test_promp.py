@@ -192,3 +192,9 @@ def test_save_load_round_trip(promp, tmp_path):
     back = tm.load(tm.save(promp, tmp_path / "promp.pt")).double()
     assert torch.allclose(back.mean(), promp.mean(), atol=1e-6)
     assert torch.allclose(back.cov(), promp.cov(), atol=1e-6)
+
+
+@pytest.mark.parametrize("demos", [torch.zeros(0, 50, 2), []])
+def test_no_demonstration_gets_a_clear_error(demos):
+    with pytest.raises(ValueError, match="demos"):
+        tm.ProMP(2, 10).imitate(demos, dt=0.01)

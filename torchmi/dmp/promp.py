@@ -562,6 +562,8 @@ def _condition(mu, sigma, h, r, noise):
 def _pad_demos(demos, n_dims: int, ref: torch.Tensor) -> torch.Tensor:
     """(M, T, D) demos, padded with NaN: a tensor (NaN = missing) or a list of (T_m, D)."""
     if isinstance(demos, list | tuple):
+        if not demos:
+            raise ValueError("demos: expected at least one demonstration, got an empty list")
         items = [as_tensor(d, f"demos[{i}]", dtype=ref.dtype, device=ref.device)
                  for i, d in enumerate(demos)]
         for i, d in enumerate(items):
@@ -578,6 +580,9 @@ def _pad_demos(demos, n_dims: int, ref: torch.Tensor) -> torch.Tensor:
         if y.ndim != 3 or y.shape[-1] != n_dims:
             raise ShapeError(f"demos: expected (M, T, {n_dims}) (NaN = missing) or a list of "
                              f"(T_m, {n_dims}), got {tuple(y.shape)}")
+    if y.shape[0] == 0 or y.shape[1] == 0:
+        raise ValueError(f"demos: expected at least one demonstration with samples, got shape "
+                         f"{tuple(y.shape)}")
     if bool(torch.isinf(y).any()):
         raise ValueError("demos: contains Inf (use NaN for missing samples)")
     return y

@@ -174,6 +174,9 @@ def check_reference(q_ref, dt, n_joints: int) -> tuple[Tensor, Tensor, torch.Siz
     if q_ref.ndim < 2 or q_ref.shape[-1] != n_joints:
         raise ShapeError(f"q_ref: expected shape (..., T, {n_joints}) (one angle per "
                          f"joint), got {tuple(q_ref.shape)}")
+    if q_ref.numel() == 0:
+        raise ValueError(f"q_ref: expected at least one trajectory of at least one sample, got "
+                         f"shape {tuple(q_ref.shape)}")
     check_finite(q_ref, "q_ref")
     dt = as_tensor(dt, "dt", dtype=q_ref.dtype, device=q_ref.device)
     check_finite(dt, "dt")
