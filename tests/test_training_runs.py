@@ -283,10 +283,12 @@ def test_mental_run_is_mental_training_a_cycle_per_epoch(tmp_path):
 
 def test_mental_run_resumes_where_it_stopped(tmp_path):
     fit(mental_config(tmp_path, "part", cycles=1))
-    resumed = fit(mental_config(tmp_path, "part", cycles=2), "--ckpt_path",
+    # two more cycles, not one: the config's cycle count wins over the checkpoint's
+    resumed = fit(mental_config(tmp_path, "part", cycles=3), "--ckpt_path",
                   str(tmp_path / "checkpoints" / "part" / "last.ckpt"))
-    assert resumed.trainer.global_step == 2 and [r.cycle for r in resumed.model.records] == [0, 1]
-    plain = plain_mental_training(cycles=2)
+    assert resumed.model.cycles == 3 and resumed.trainer.global_step == 3
+    assert [r.cycle for r in resumed.model.records] == [0, 1, 2]
+    plain = plain_mental_training(cycles=3)
     assert repr(plain.run(seed=0).rows()) == repr([vars(r) for r in resumed.model.records])
     for a, b in zip(resumed.model.model.state_dict().values(), plain.momp.state_dict().values(),
                     strict=True):

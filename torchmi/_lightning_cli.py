@@ -55,6 +55,13 @@ class TorchmiCLI(LightningCLI):
                             help="run name: checkpoints go to ROOT/checkpoints/NAME/, logs to "
                                  "ROOT/logs/NAME/ (default: the config file's stem)")
 
+    def _parse_ckpt_path(self) -> None:
+        # Lightning would replace the model's config with the hyperparameters stored in the
+        # checkpoint, so `--ckpt_path last.ckpt --model.init_args.cycles 8` would silently resume
+        # with the old cycle count. In torchmi the given config decides what the run is; the
+        # checkpoint supplies only its state (weights, counters, generator, stored data).
+        return
+
     def _run_name(self) -> str:
         name = self._get(self.config, "name")
         if name:

@@ -646,6 +646,13 @@ class MentalTrainingRun(_Run):
                 self._run_generator.set_state(self._generator_state)
         return self._run_generator
 
+    def on_fit_start(self) -> None:
+        # One epoch per cycle: an open-ended ``max_epochs: -1`` becomes the cycle count, so that
+        # the progress bar reads "Epoch c/cycles-1" rather than "c/-2".
+        loop = self.trainer.fit_loop
+        if loop.max_epochs is None or loop.max_epochs < 0:
+            loop.max_epochs = self.cycles
+
     def train_dataloader(self):
         return _loader(torch.zeros(()))  # one step per epoch: the cycle draws its own throws
 
