@@ -63,3 +63,14 @@ def test_wheel_ships_configs_and_checkpoints_and_loads_them(tmp_path):
     zipfile.ZipFile(wheel).extractall(site)        # installing a wheel is unpacking it
     lines = run_in(tmp_path, site)
     assert Path(lines[0]) == site / "torchmi" and lines[1] == "MixtureOfExperts MoMP"
+
+
+def test_import_torchmi_leaves_heavy_optional_modules_unloaded():
+    # pytorch-kinematics (and through it mujoco and matplotlib.pyplot) cost about half of
+    # `import torchmi`; they load when a chain is first built, not at import
+    heavy = ("pytorch_kinematics", "mujoco", "matplotlib.pyplot", "lightning")
+    code = ("import sys, torchmi\n"
+            f"print([m for m in {heavy!r} if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True).stdout.strip()
+    assert out == "[]", out

@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-import pytorch_kinematics as pk
 import torch
 from torch import nn
 
 from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
 from ..errors import ShapeError, UnreachableError
 from ._checks import finite
+
+if TYPE_CHECKING:
+    import pytorch_kinematics as pk
 
 _ELBOWS = ("down", "up")
 
@@ -233,6 +236,8 @@ class PlanarArm(nn.Module):
         key = (tuple(self.link_lengths.detach().tolist()), tuple(self.base.tolist()),
                self.link_lengths.dtype, self.link_lengths.device)
         if self._chain_cache is None or self._chain_cache[0] != key:
+            import pytorch_kinematics as pk  # imported on use: it costs ~40 % of `import torchmi`
+
             chain = pk.build_serial_chain_from_urdf(self.urdf(), "end_effector")
             chain = chain.to(dtype=self.link_lengths.dtype, device=self.link_lengths.device)
             self._chain_cache = (key, chain)

@@ -13,7 +13,6 @@ from importlib import resources
 from pathlib import Path
 from xml.etree import ElementTree
 
-import pytorch_kinematics as pk
 import torch
 from torch import nn
 
@@ -85,6 +84,8 @@ class SerialArm(nn.Module):
             raise ValueError(f"end_link: {end_link!r} is not a link of this URDF (its links: "
                              f"{', '.join(links)})")
         try:
+            import pytorch_kinematics as pk  # imported on use: it costs ~40 % of `import torchmi`
+
             chain = pk.build_serial_chain_from_urdf(urdf, end_link)
         except Exception as exc:  # noqa: BLE001 - pytorch-kinematics raises many types
             raise ValueError(f"urdf: pytorch-kinematics cannot build a serial chain to "
