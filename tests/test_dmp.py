@@ -537,8 +537,10 @@ def test_list_of_demos():
     listed = tm.DMP(2, 20).double().imitate(list(ys), dt=1 / 199)
     stacked = tm.DMP(2, 20).double().imitate(ys, dt=1 / 199)
     assert listed.batch_shape == (3,) and torch.equal(listed.weights, stacked.weights)
+    # the rhythmic primitive shares one period across its batch (the DMP's ragged lists are
+    # in test_dmp_ragged.py)
     with pytest.raises(ShapeError, match=r"different shapes \[\(150, 2\), \(200, 2\)\].*one clock"):
-        tm.DMP(2, 20).double().imitate([ys[0], ys[1, :150]], dt=1 / 199)
+        tm.RhythmicDMP(2, 20).double().imitate([ys[0], ys[1, :150]], dt=1 / 199)
 
 
 def test_small_argument_checks_and_edge_cases():

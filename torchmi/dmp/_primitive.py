@@ -70,6 +70,17 @@ class LinearPrimitive(nn.Module):
         self.register_buffer("dt", torch.full((), 0.01, **kw))
         self.register_buffer("n_samples", torch.tensor(101, device=device))
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # demos of different durations leave one tau and sample count per primitive
+        # (*batch_shape,) instead of the shared scalar: adopt the checkpoint's shape
+        for name in ("tau", "n_samples"):
+            value = state_dict.get(prefix + name)
+            if (value is not None and value.shape != getattr(self, name).shape
+                    and tuple(value.shape) in ((), self.batch_shape)):
+                old = getattr(self, name)
+                setattr(self, name, old.new_empty(value.shape))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def config(self) -> dict:
         """JSON-serialisable constructor arguments: ``type(m)(**m.config())`` rebuilds ``m``."""
         return {"n_dims": self.n_dims, "n_basis": self.n_basis, "alpha_z": self.alpha_z,
@@ -104,17 +115,20 @@ class LinearPrimitive(nn.Module):
             raise ShapeError(f"demo: expected at least 3 samples along time (dim -2), "
                              f"got shape {tuple(y.shape)}")
         dt = check_positive(dt, "dt")
-        batch = tuple(y.shape[:-2])
-        if batch != self.batch_shape:
-            if self.batch_shape:
-                raise ShapeError(f"demo: batch shape {batch} does not match the primitives' "
-                                 f"batch_shape {self.batch_shape}")
-            self._allocate(batch)
+        self._adopt_batch(tuple(y.shape[:-2]))
         yd = (_derivative(y, dt, periodic) if yd is None
               else self._check_like(yd, "yd", y))
         ydd = (_derivative(yd, dt, periodic) if ydd is None
                else self._check_like(ydd, "ydd", y))
         return y, yd, ydd, dt
+
+    def _adopt_batch(self, batch: tuple[int, ...]) -> None:
+        """A DMP made with ``batch_shape=()`` takes the batch shape of its first batched demo."""
+        if batch != self.batch_shape:
+            if self.batch_shape:
+                raise ShapeError(f"demo: batch shape {batch} does not match the primitives' "
+                                 f"batch_shape {self.batch_shape}")
+            self._allocate(batch)
 
     @staticmethod
     def _check_fit_options(regularization, n_iter, lr) -> None:
@@ -132,13 +146,19 @@ class LinearPrimitive(nn.Module):
                              f"got {tuple(d.shape)}")
         return d
 
-    def _store_demo(self, y0: torch.Tensor, goal: torch.Tensor, tau: float, dt: float,
-                    n_samples: int) -> None:
+    def _store_demo(self, y0: torch.Tensor, goal: torch.Tensor, tau, dt: float,
+                    n_samples) -> None:
+        """Keep the demo's start, goal and clock; ``tau`` and ``n_samples`` are numbers (one
+        clock for the batch) or (*batch_shape,) tensors (demos of different durations)."""
         self.demo_y0.copy_(y0)
         self.demo_goal.copy_(goal)
-        self.tau.fill_(tau)
+        if isinstance(tau, torch.Tensor):
+            self.tau = tau.to(self.tau).clone()
+            self.n_samples = n_samples.to(self.n_samples).clone()
+        else:
+            self.tau = self.tau.new_tensor(tau)
+            self.n_samples = self.n_samples.new_tensor(n_samples)
         self.dt.fill_(dt)
-        self.n_samples.fill_(n_samples)
 
     # ------------------------------------------------------------------------- fitting
     def _solve(self, design: torch.Tensor, kernels: torch.Tensor, gate: torch.Tensor,
@@ -151,7 +171,8 @@ class LinearPrimitive(nn.Module):
         (T,), ``target`` (*batch, T, D) and ``scale`` (*batch, D) (the factor ``a`` in front of
         the learned term); ``row_weight`` optionally weights the samples' residuals: (T,) for
         every demo and dimension, or (*batch, T, D) per demo and dimension (then each column is
-        its own weighted problem, solved in one batched call).
+        its own weighted problem, solved in one batched call; ``design`` and ``kernels`` may
+        then be (*batch, T, N), one per primitive, for demos of different durations).
         ``lwr`` is seed eq. 2.10 with ``s = gate * a``; ``lstsq`` the global least-squares fit;
         ``ridge`` adds ``regularization * mean(diag(X^T X))`` to ``X^T X``.
         """
@@ -160,6 +181,10 @@ class LinearPrimitive(nn.Module):
         if row_weight is not None and row_weight.ndim > 1:
             # one weighted design per column: (C, T, N) with C = B*D
             cw = row_weight.expand_as(target).movedim(-2, 0).reshape(n_t, -1).T[..., None]
+            if design.ndim > 2:  # (*batch, T, N) -> (C, T, N), column c = (batch, dimension)
+                design, kernels = (m[..., None, :, :].expand(
+                    *target.shape[:-2], self.n_dims, *m.shape[-2:]).reshape(cw.shape[0], n_t, -1)
+                    for m in (design, kernels))
             design, kernels, rhs = design * cw, kernels * cw, (rhs.T[..., None] * cw)
             gate = gate * torch.ones_like(cw[..., 0])
         elif row_weight is not None:
@@ -263,10 +288,15 @@ class LinearPrimitive(nn.Module):
     def _grid(self, tau: torch.Tensor, n_steps: int, dt: float
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Response functions on the grid ``t_k = k dt`` (see :func:`._response.responses`)."""
-        ds_max = dt / float(tau.detach().min())
-        r = oversampling(ds_max, self.n_basis)
-        n_fine = r * (n_steps - 1) + 1
-        t_fine = torch.arange(n_fine, dtype=tau.dtype, device=tau.device) * (dt / r)
+        if tau.ndim == 0 or bool((tau == tau.flatten()[0]).all()):
+            r = oversampling(dt / float(tau.detach().min()), self.n_basis)
+            n_fine = r * (n_steps - 1) + 1
+            t_fine = torch.arange(n_fine, dtype=tau.dtype, device=tau.device) * (dt / r)
+        else:  # per duration: the quadrature each primitive would get alone
+            r = oversampling(dt / tau.detach(), self.n_basis)
+            n_fine = int(r.max()) * (n_steps - 1) + 1
+            t_fine = (torch.arange(n_fine, dtype=tau.dtype, device=tau.device)
+                      * (dt / r.to(tau.dtype))[..., None])
         s_fine = t_fine / tau[..., None]
         return responses(self.alpha_z, self.beta_z, s_fine, r, self._forcing)
 
@@ -376,35 +406,98 @@ def _derivative(y: torch.Tensor, dt: float, periodic: bool) -> torch.Tensor:
         return second
     first = torch.gradient(y, spacing=dt, dim=-2, edge_order=1)[0]
     scale = second[..., 1:-1, :].abs().amax(-2, keepdim=True)
-    kink = (second - first).abs() > 0.1 * scale
+    kink = (second - first).abs() > KINK * scale
     return torch.where(kink, first, second)
+
+
+#: an end's second-order difference is replaced by the first-order one where the two differ by
+#: more than this fraction of the largest interior rate of change (see :func:`_derivative`)
+KINK = 0.1
+
+
+def end_rates(y: torch.Tensor, n: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_derivative` at the first and the last sample of demos of different lengths:
+    y (*batch, T, D) with demo ``b`` in its first ``n[b]`` (>= 3) samples -> two (*batch, D)."""
+    last = (n - 1)[..., None, None].expand(*n.shape, 1, y.shape[-1])
+    ya, yb, yc = (y.gather(-2, last - back)[..., 0, :] for back in (2, 1, 0))
+    second = ((-3 * y[..., 0, :] + 4 * y[..., 1, :] - y[..., 2, :]) / (2 * dt),
+              (3 * yc - 4 * yb + ya) / (2 * dt))
+    first = ((y[..., 1, :] - y[..., 0, :]) / dt, (yc - yb) / dt)
+    central = (y[..., 2:, :] - y[..., :-2, :]) / (2 * dt)  # at samples 1 .. T-2
+    inside = torch.arange(1, y.shape[-2] - 1, device=y.device) < (n - 1)[..., None]
+    scale = torch.where(inside[..., None], central.abs(), 0.0).amax(-2)
+    short = (n < 4)[..., None]  # as _derivative: no kink test with fewer than 4 samples
+    return tuple(torch.where(short | ((s - f).abs() <= KINK * scale), s, f)
+                 for s, f in zip(second, first, strict=True))
 
 
 def resample_uniform(y: torch.Tensor, t) -> tuple[torch.Tensor, float]:
     """A demo sampled at increasing times ``t`` (T,) resampled to T uniform samples on
     ``[t_0, t_{T-1}]``: (*batch, T, D) -> ((*batch, T, D), dt).
 
-    Piecewise cubic Hermite interpolation with the three-point derivative of the non-uniform
-    grid as slopes (exact for quadratics, third-order accurate), so that jittered or irregular
-    time stamps do not turn into spurious accelerations when the demo is differentiated.
+    Piecewise cubic Hermite interpolation (:func:`hermite`), so that jittered or irregular time
+    stamps do not turn into spurious accelerations when the demo is differentiated.
     """
     t = as_tensor(t, "t", dtype=y.dtype, device=y.device)
     check_finite(t, "t")
     if t.ndim != 1 or t.shape[0] != y.shape[-2]:
         raise ShapeError(f"t: expected the demo's sample times, shape ({y.shape[-2]},), got "
                          f"{tuple(t.shape)}")
-    h = t.diff()
-    if not bool((h > 0).all()):
-        raise ValueError("t: expected strictly increasing sample times")
+    _check_increasing(t, "t")
     dt = float(t[-1] - t[0]) / (t.shape[0] - 1)
-    slope = torch.gradient(y, spacing=(t,), dim=-2, edge_order=2)[0]
     grid = t[0] + torch.arange(t.shape[0], dtype=t.dtype, device=t.device) * dt
-    k = (torch.searchsorted(t, grid, right=True) - 1).clamp(0, t.shape[0] - 2)
-    hk = h[k][:, None]
-    u = ((grid - t[k]) / h[k]).clamp(0.0, 1.0)[:, None]
+    n = torch.tensor(t.shape[0], device=t.device)
+    return hermite(y, t.expand(*y.shape[:-1]), n, grid.expand(*y.shape[:-1])), dt
+
+
+def _check_increasing(t: torch.Tensor, name: str) -> None:
+    if not bool((t.diff(dim=-1) > 0).all()):
+        raise ValueError(f"{name}: expected strictly increasing sample times")
+
+
+def hermite(y: torch.Tensor, t: torch.Tensor, n: torch.Tensor, query: torch.Tensor
+            ) -> torch.Tensor:
+    """Piecewise cubic Hermite interpolation of demos sampled at their own times.
+
+    Args:
+        y: (*batch, T, D) samples; demo ``b`` uses its first ``n[b]`` (>= 3) samples.
+        t: (*batch, T) their strictly increasing times (past ``n[b]``: anything increasing).
+        n: (*batch,) or () sample counts.
+        query: (*batch, K) times to interpolate at, clamped to each demo's ``[t_0, t_{n-1}]``.
+
+    The slopes are the three-point derivative of the non-uniform grid (the derivative of the
+    parabola through each sample and its neighbours; one-sided at each demo's own ends), so the
+    interpolant is exact for quadratics and third-order accurate. Returns (*batch, K, D).
+    """
+    n = n.expand(t.shape[:-1])
+    h = t.diff(dim=-1)[..., None]  # (*batch, T - 1, 1)
+    h0, h1 = h[..., :-1, :], h[..., 1:, :]
+    y0, y1, y2 = y[..., :-2, :], y[..., 1:-1, :], y[..., 2:, :]
+    inner = (h0**2 * y2 - h1**2 * y0 + (h1**2 - h0**2) * y1) / (h0 * h1 * (h0 + h1))
+    first = (-(2 * h0[..., :1, :] + h1[..., :1, :]) / (h0[..., :1, :] * (h0 + h1)[..., :1, :])
+             * y0[..., :1, :] + (h0 + h1)[..., :1, :] / (h0 * h1)[..., :1, :] * y1[..., :1, :]
+             - h0[..., :1, :] / (h1 * (h0 + h1))[..., :1, :] * y2[..., :1, :])
+    # each demo's last sample: the mirror image of the first-sample formula on n-3, n-2, n-1
+    last = (n - 1)[..., None, None].expand(*n.shape, 1, y.shape[-1])
+
+    def at(v: torch.Tensor, back: int) -> torch.Tensor:
+        return v.gather(-2, (last[..., :1] - back).expand(*v.shape[:-2], 1, v.shape[-1]))
+
+    ya, yb, yc = at(y, 2), at(y, 1), at(y, 0)
+    ha, hb = at(h, 2), at(h, 1)  # t_{n-2} - t_{n-3}, t_{n-1} - t_{n-2}
+    end = (hb / (ha * (ha + hb)) * ya - (ha + hb) / (ha * hb) * yb
+           + (2 * hb + ha) / (hb * (ha + hb)) * yc)
+    slope = torch.cat([first, inner, torch.zeros_like(first)], dim=-2)
+    slope = slope.scatter(-2, last, end)
+    t0 = t[..., :1]
+    t_end = t.gather(-1, (n - 1)[..., None])
+    query = torch.minimum(torch.maximum(query, t0), t_end)
+    k = torch.searchsorted(t.contiguous(), query.contiguous(), right=True) - 1
+    k = torch.minimum(k.clamp_min(0), (n - 2)[..., None])
+    hk = h[..., 0].gather(-1, k)[..., None]
+    u = ((query - t.gather(-1, k))[..., None] / hk).clamp(0.0, 1.0)
     h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
     h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
-    out = (h00 * y[..., k, :] + h10 * hk * slope[..., k, :] + h01 * y[..., k + 1, :]
-           + h11 * hk * slope[..., k + 1, :])
-    return out, dt
-
+    ki = k[..., None].expand(*k.shape, y.shape[-1])
+    return (h00 * y.gather(-2, ki) + h10 * hk * slope.gather(-2, ki)
+            + h01 * y.gather(-2, ki + 1) + h11 * hk * slope.gather(-2, ki + 1))

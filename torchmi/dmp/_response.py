@@ -23,9 +23,12 @@ import torch
 QUAD_FRACTION = 0.05
 
 
-def oversampling(ds_max: float, n_basis: int) -> int:
-    """Even number ``r`` of Simpson sub-steps per output step ``ds_max`` (normalised time)."""
+def oversampling(ds_max: float | torch.Tensor, n_basis: int) -> int | torch.Tensor:
+    """Even number ``r`` of Simpson sub-steps per output step ``ds_max`` (normalised time);
+    elementwise (an integer tensor) for a tensor of steps."""
     step = QUAD_FRACTION / max(n_basis, 1)
+    if isinstance(ds_max, torch.Tensor):
+        return (2 * torch.ceil(ds_max / (2.0 * step))).clamp_min(2).long()
     return max(2, 2 * math.ceil(ds_max / (2.0 * step)))
 
 
@@ -53,7 +56,7 @@ def transition(alpha_z: float, beta_z: float, s: torch.Tensor) -> torch.Tensor:
     return torch.stack([row_e, row_z], dim=-2)
 
 
-def responses(alpha_z: float, beta_z: float, s_fine: torch.Tensor, r: int,
+def responses(alpha_z: float, beta_z: float, s_fine: torch.Tensor, r: int | torch.Tensor,
               forcing: Callable[[torch.Tensor], torch.Tensor]
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Homogeneous and forced responses on the output grid ``s_fine[..., ::r]``.
@@ -61,7 +64,9 @@ def responses(alpha_z: float, beta_z: float, s_fine: torch.Tensor, r: int,
     Args:
         alpha_z, beta_z: gains of the transformation system.
         s_fine: (..., M) uniform fine grid of normalised times starting at 0, ``M = r (T - 1) + 1``.
-        r: even number of fine steps per output step.
+        r: even number of fine steps per output step; or a (...,) integer tensor, one per grid
+            (each grid then has its own step, ``M = max(r) (T - 1) + 1``): primitives of
+            different durations keep the quadrature they would have alone.
         forcing: maps normalised times (..., M) to the forcing functions ``u_j`` (..., M, J).
 
     Returns:
@@ -83,9 +88,19 @@ def responses(alpha_z: float, beta_z: float, s_fine: torch.Tensor, r: int,
     spec_u = torch.fft.rfft(u_hat, n=n_fft, dim=-2)
     spec_k = torch.fft.rfft(kernels, n=n_fft, dim=-2)
     step = (s_fine[..., 1:2] - s_fine[..., 0:1])[..., None] / 3.0  # (..., 1, 1)
-    ge = torch.fft.irfft(spec_u * spec_k[..., 0:1], n=n_fft, dim=-2)[..., :n_fine:r, :] * step
-    gz = torch.fft.irfft(spec_u * spec_k[..., 1:2], n=n_fft, dim=-2)[..., :n_fine:r, :] * step
+    if isinstance(r, int):
+        def out(v: torch.Tensor) -> torch.Tensor:
+            return v[..., :n_fine:r, :]
+    else:  # every grid's own samples 0, r, 2r, ... (r even: Simpson ends on each of them)
+        n_out = (n_fine - 1) // int(r.max()) + 1
+        index = torch.arange(n_out, device=r.device) * r[..., None]
+
+        def out(v: torch.Tensor) -> torch.Tensor:
+            idx = index.reshape(*index.shape, *([1] * (v.ndim - index.ndim)))
+            return v.gather(index.ndim - 1, idx.expand(*index.shape, *v.shape[index.ndim:]))
+    ge = out(torch.fft.irfft(spec_u * spec_k[..., 0:1], n=n_fft, dim=-2)) * step
+    gz = out(torch.fft.irfft(spec_u * spec_k[..., 1:2], n=n_fft, dim=-2)) * step
     # the integral over [0, 0] is zero; the convolution's first term is not
     ge = torch.cat([torch.zeros_like(ge[..., :1, :]), ge[..., 1:, :]], dim=-2)
     gz = torch.cat([torch.zeros_like(gz[..., :1, :]), gz[..., 1:, :]], dim=-2)
-    return phi_fine[..., ::r, :, :], ge, gz, u_fine[..., ::r, :]
+    return out(phi_fine.flatten(-2)).unflatten(-1, (2, 2)), ge, gz, out(u_fine)

@@ -9,7 +9,7 @@ import torch
 
 from .._validation import as_tensor, check_finite, check_int, check_positive
 from ..errors import ShapeError
-from ._primitive import LinearPrimitive, resample_uniform
+from ._primitive import LinearPrimitive, end_rates, hermite, resample_uniform
 from .basis import GaussianBasis
 from .phase import make_phase
 from .trajectory import Trajectory
@@ -50,6 +50,113 @@ def similarity(u: torch.Tensor, v: torch.Tensor, eps: float = 1e-9) -> torch.Ten
     rot = (eye - ab[..., :, None] * ab[..., None, :] / (1.0 + cos).clamp_min(eps)
            + 2.0 * b[..., :, None] * a[..., None, :])
     return (nv / nu.clamp_min(eps))[..., None] * rot
+
+
+def _ragged(demo, lengths, t, dt, n_dims: int, ref: torch.Tensor):
+    """Demos of different lengths or with their own time stamps on one uniform clock.
+
+    Returns ``None`` for demos that already share one clock (one tensor, or a list of equal
+    shapes, with ``dt`` or one (T,) time vector): ``imitate``'s ordinary path. Otherwise
+    ``(y, n, tau, dt, goal)``: the demos (B, K, D) sampled at ``t_k = k dt`` from their own
+    starts and padded with their goals past ``n`` (B,) samples, their durations ``tau`` (B,),
+    the shared ``dt`` and goals (B, D). With time stamps, ``dt`` is the finest demo's mean
+    step, ``tau_b = t_end - t_0`` and demo ``b`` is interpolated (:func:`hermite`) at
+    ``t_0 + k dt`` for ``k dt <= tau_b``; with ``dt``, ``tau_b = (T_b - 1) dt``.
+    """
+    kw = {"dtype": ref.dtype, "device": ref.device}
+    if isinstance(demo, list | tuple):
+        if not demo:
+            raise ShapeError("demo: expected at least one demonstration, got an empty list")
+        if lengths is not None:
+            raise TypeError("lengths: only with a padded (B, T, D) demo tensor; a list of "
+                            "demos gives each its own length")
+        ys = [as_tensor(d, f"demo[{i}]", **kw) for i, d in enumerate(demo)]
+        for i, d in enumerate(ys):
+            if d.ndim != 2 or d.shape[-1] != n_dims:
+                raise ShapeError(f"demo[{i}]: expected shape (T_i, {n_dims}) (n_dims={n_dims}), "
+                                 f"got {tuple(d.shape)}")
+        n_list = [d.shape[0] for d in ys]
+        if t is None and len(set(n_list)) == 1:
+            return None  # one clock: stacked by the ordinary path
+        if isinstance(t, list | tuple):
+            if len(t) != len(ys):
+                raise ShapeError(f"t: expected one time vector per demo ({len(ys)}), got {len(t)}")
+            ts = [as_tensor(v, f"t[{i}]", **kw) for i, v in enumerate(t)]
+            for i, (v, m) in enumerate(zip(ts, n_list, strict=True)):
+                if v.shape != (m,):
+                    raise ShapeError(f"t[{i}]: expected demo[{i}]'s sample times, shape ({m},), "
+                                     f"got {tuple(v.shape)}")
+        elif t is not None:
+            ts = as_tensor(t, "t", **kw)
+            if len(set(n_list)) > 1 or ts.shape not in ((n_list[0],), (len(ys), n_list[0])):
+                raise ShapeError(f"t: with a list of demos, expected a list of their time "
+                                 f"vectors (T_i,) or one tensor (T,) / (B, T) for equal lengths, "
+                                 f"got {tuple(ts.shape)}")
+            ts = list(ts.expand(len(ys), n_list[0]))
+        big = max(n_list)
+        y = torch.stack([torch.cat([d, d[-1:].expand(big - len(d), n_dims)]) for d in ys])
+        n = torch.tensor(n_list, device=ref.device)
+        if t is not None:
+            # past its end a demo's times only need to keep increasing (never interpolated)
+            t = torch.stack([torch.cat([v, v[-1] + torch.arange(1, big - len(v) + 1, **kw)])
+                             for v in ts])
+        valid = torch.arange(big, device=ref.device) < n[:, None]
+    else:
+        y = as_tensor(demo, "demo", **kw)
+        if y.ndim < 2 or y.shape[-1] != n_dims:
+            raise ShapeError(f"demo: expected shape (T, {n_dims}) or (*batch, T, {n_dims}) "
+                             f"(n_dims={n_dims}), got {tuple(y.shape)}")
+        big = y.shape[-2]
+        if lengths is None:
+            n = torch.full(y.shape[:-2], big, device=ref.device)
+        else:
+            n = torch.as_tensor(lengths, device=ref.device)
+            if n.is_floating_point() or n.is_complex() or n.dtype == torch.bool:
+                raise TypeError(f"lengths: expected integer sample counts, got dtype {n.dtype}")
+            if tuple(n.shape) != tuple(y.shape[:-2]):
+                raise ShapeError(f"lengths: expected one sample count per demo, shape "
+                                 f"{tuple(y.shape[:-2])}, got {tuple(n.shape)}")
+            if bool((n > big).any()):
+                raise ShapeError(f"lengths: expected at most the demo's {big} samples, got "
+                                 f"max {int(n.max())}")
+        if t is not None:
+            t = as_tensor(t, "t", **kw)
+            if t.shape not in ((big,), tuple(y.shape[:-1])):
+                raise ShapeError(f"t: expected the demos' sample times, shape ({big},) or "
+                                 f"{tuple(y.shape[:-1])}, got {tuple(t.shape)}")
+        if y.ndim == 2 or (bool((n == big).all()) and (t is None or t.ndim == 1)):
+            if lengths is not None and not bool((n == big).all()):
+                raise ShapeError("lengths: a single (T, D) demo has one length; slice it")
+            return None
+        valid = torch.arange(big, device=ref.device) < n[..., None]
+        if t is not None:
+            t = t.expand(*y.shape[:-1])
+            # padding is ignored: continue each demo's times past its end
+            past = (torch.arange(big, device=ref.device) - (n[..., None] - 1)).clamp_min(0)
+            t = torch.where(valid, t, t.gather(-1, (n - 1).clamp_min(0)[..., None]) + past)
+    name = "demo" if not isinstance(demo, list | tuple) else "demo (a list)"
+    if bool((n < 3).any()):
+        raise ShapeError(f"{'lengths' if lengths is not None else name}: every demo needs at "
+                         f"least 3 samples, got {int(n.min())}")
+    check_finite(y[valid], name)
+    last = (n - 1)[..., None, None].expand(*n.shape, 1, n_dims)
+    goal = y.gather(-2, last)[..., 0, :]
+    y = torch.where(valid[..., None], y, goal[..., None, :])  # padding (e.g. NaN) -> the goal
+    if t is None:
+        dt = check_positive(dt, "dt")
+        return y, n, (n - 1).to(ref.dtype) * dt, dt, goal
+    check_finite(t[valid], "t")
+    if not bool(((t.diff(dim=-1) > 0) | ~valid[..., 1:]).all()):
+        raise ValueError("t: expected strictly increasing sample times within each demo")
+    t0, t_end = t[..., 0], t.gather(-1, (n - 1)[..., None])[..., 0]
+    tau = t_end - t0
+    dt = float((tau / (n - 1)).min())
+    # samples with k dt <= tau (up to rounding: a stamp at t_end lands on the grid)
+    m = torch.floor(tau / dt * (1 + 1e-12) + 1e-9).long() + 1
+    k = torch.arange(int(m.max()), **kw)
+    y = hermite(y, t, n, t0[..., None] + k * dt)
+    y = torch.where((k < m[..., None])[..., None], y, goal[..., None, :])
+    return y, m, tau, dt, goal
 
 
 def _nonzero(x: torch.Tensor, eps: float) -> torch.Tensor:
@@ -174,7 +281,7 @@ class DMP(LinearPrimitive):
         return self._stack_coefficients(goal, y0, yd0, tau, a, b)
 
     def imitate(self, demo, dt: float | None = None, method: str = "positions", *, t=None,
-                yd=None, ydd=None,
+                lengths=None, yd=None, ydd=None,
                 regularization: float | None = None, n_iter: int = 500,
                 lr: float = 0.02, rest: float = 0.25) -> DMP:
         """Learn the weights from demonstrations (learning from demonstration, seed section 2.2.1).
@@ -182,12 +289,21 @@ class DMP(LinearPrimitive):
         Args:
             demo: (T, D) or (*batch_shape, T, D) positions sampled every ``dt`` seconds from
                 rest or not; its first/last samples become the start ``y0`` and goal ``g``, and
-                ``tau = (T - 1) dt``.
-            dt: sampling step in seconds (> 0), for a uniformly sampled demo; or
-            t: (T,) its sample times in seconds instead (irregular or jittered time stamps):
-                the demo is then resampled to T uniform samples on ``[t_0, t_{T-1}]`` by
-                :func:`resample_uniform` (cubic Hermite) and fitted as with
-                ``dt = (t_{T-1} - t_0) / (T - 1)``; ``rollout()`` samples that uniform clock.
+                ``tau = (T - 1) dt``. Demos of different lengths: a list of (T_b, D) tensors,
+                or a padded (B, T, D) tensor with ``lengths``; each primitive keeps its own
+                duration ``tau_b`` (the buffer ``tau`` is then (B,), ``n_samples`` too) and
+                ``rollout()`` reproduces demo b in ``y[b, :n_samples[b]]``.
+            dt: sampling step in seconds (> 0), for uniformly sampled demos; or
+            t: their sample times in seconds instead (irregular or jittered time stamps):
+                (T,) for every demo, (B, T) one per demo, or a list of (T_b,) for a list of
+                demos. With one (T,) vector the demo is resampled to T uniform samples on
+                ``[t_0, t_{T-1}]`` by :func:`resample_uniform` (cubic Hermite) and fitted as
+                with ``dt = (t_{T-1} - t_0) / (T - 1)``. With one per demo, ``dt`` is the
+                finest demo's mean step, ``tau_b = t_end - t_0`` of demo b, and each demo is
+                interpolated at ``t_0 + k dt`` (:func:`hermite`). ``rollout()`` samples that
+                uniform clock.
+            lengths: (B,) sample counts of a padded (B, T, D) demo (each >= 3); the samples
+                past them are ignored (padding may be anything, NaN included).
             method: ``"positions"`` (the default: least squares on the exact rollout's
                 positions, i.e. on the reproduction error itself; see :meth:`_fit_positions`),
                 ``"lstsq"`` (global least squares on the forcing target of eq. 2.8),
@@ -195,7 +311,7 @@ class DMP(LinearPrimitive):
                 squares with ``regularization`` times the mean diagonal of ``X^T X``, default
                 1e-6) or ``"gradient"`` (Adam on the rollout's squared error, ``n_iter`` steps of
                 size ``lr`` in units of each weight's scale; its :class:`FitHistory` is left in
-                ``self.history``).
+                ``self.history``). Demos of different lengths or time stamps: ``"positions"``.
             yd, ydd: optional velocities/accelerations of the demo (same shape); central
                 differences otherwise.
             rest: in a dimension that ends at rest (``tau |yd(T)|`` below 1 % of its extent),
@@ -218,14 +334,23 @@ class DMP(LinearPrimitive):
         if (dt is None) == (t is None):
             raise TypeError("imitate: pass exactly one of dt (uniform sampling step) and t "
                             "(the demo's sample times)")
+        if dt is not None:
+            dt = check_positive(dt, "dt")
+        ragged = _ragged(demo, lengths, t, dt, self.n_dims, self.weights)
+        if ragged is not None:
+            if not positions:
+                raise ValueError(f"method: demos of different lengths or with their own time "
+                                 f"stamps are fitted by method='positions' only, got {method!r}")
+            if yd is not None or ydd is not None:
+                raise TypeError("imitate: yd/ydd cannot be given with demos of different "
+                                "lengths or time stamps (they are differentiated on one clock)")
+            self._check_fit_options(regularization, n_iter, lr)
+            return self._imitate_ragged(*ragged, check_positive(rest, "rest", allow_zero=True))
         if t is not None:
             if yd is not None or ydd is not None:
                 raise TypeError("imitate: yd/ydd cannot be given with t (the demo is resampled)")
             ref = self.weights
             demo = as_tensor(demo, "demo", dtype=ref.dtype, device=ref.device)
-            if demo.ndim < 2:
-                raise ShapeError(f"demo: expected shape (T, D) or (*batch, T, D), got "
-                                 f"{tuple(demo.shape)}")
             check_finite(demo, "demo")
             demo, dt = resample_uniform(demo, t)
         y, yd, ydd, dt = self._check_demo(demo, dt, "lstsq" if positions else method, yd, ydd,
@@ -243,73 +368,115 @@ class DMP(LinearPrimitive):
             # forcing target, eq. 2.8 (z = tau * yd)
             f_target = tau ** 2 * ydd - self.alpha_z * (self.beta_z * (goal[..., None, :] - y)
                                                         - tau * yd)
+            span = y.amax(-2) - y.amin(-2)
+            moving = self._start_and_end(yd[..., 0, :], yd[..., -1, :], span, tau)
             # tail: F = 0 (the goal held at rest) where the demo ends at rest, none (weight 0)
             # where it ends in motion
-            span = y.amax(-2, keepdim=True) - y.amin(-2, keepdim=True)
-            moving = (tau * yd[..., -1:, :]).abs() > 1e-2 * span
-            # a demo that starts in motion is reproduced from its own initial velocity
-            started = (tau * yd[..., :1, :]).abs() > 1e-2 * span
-            self.demo_yd0.copy_(torch.where(started, yd[..., :1, :], 0.0)[..., 0, :])
             f_target = torch.cat([f_target, f_target.new_zeros(*f_target.shape[:-2], n_rest,
                                                                self.n_dims)], dim=-2)
             amp = goal - y0
-            if self.formulation == "auto":
-                self.hoffmann_dims.copy_(amp.abs() <= AUTO_RATIO * span[..., 0, :])
+            scale = self._amplitude_scale(amp, span)
             hof = self.hoffmann_dims
-            eps = 1e-6 * span[..., 0, :].clamp_min(1.0)
-            if bool(((amp.abs() < eps) & ~hof).any()):
-                warnings.warn("imitate: goal == start in some dimension; the 'ijspeert' "
-                              "forcing term scales with (g - y0), so its amplitude was "
-                              "regularised and that dimension is not reproduced (use "
-                              "formulation='auto' or 'hoffmann' for such demos)",
-                              RuntimeWarning, stacklevel=2)
             k = self.alpha_z * self.beta_z
-            scale = torch.where(hof, k, torch.where(amp.abs() < eps,
-                                                    torch.where(amp < 0, -eps, eps), amp))
             rhs = f_target + torch.where(hof, k * amp, 0.0)[..., None, :] * gate[:, None]
             row_weight = torch.ones_like(s)
             row_weight[n_t:] = POSITIONS_REST_WEIGHT if positions else REST_WEIGHT
             if bool(moving.any()):  # per demo and dimension: no tail where it ends in motion
                 tail = torch.arange(len(s), device=s.device)[:, None] >= n_t
-                row_weight = torch.where(tail & moving, 0.0, row_weight[:, None])
+                row_weight = torch.where(tail & moving[..., None, :], 0.0, row_weight[:, None])
             if positions:
-                self.weights.copy_(self._fit_positions(y, goal, amp, scale, n_rest, row_weight))
+                want = torch.cat([y, goal[..., None, :].expand(*goal.shape[:-1], n_rest,
+                                                               self.n_dims)], dim=-2)
+                self.weights.copy_(self._fit_positions(want, goal, amp, scale, row_weight))
                 self.history = None
                 return self
         self._fit(method, self.basis(x) * gate[:, None], self.basis.unnormalised(x), gate, rhs,
                   scale, regularization, row_weight, y, yd[..., 0, :], n_iter, lr)
         return self
 
-    def _fit_positions(self, y, goal, amp, scale, n_rest: int, row_weight) -> torch.Tensor:
+    def _imitate_ragged(self, y: torch.Tensor, n: torch.Tensor, tau: torch.Tensor, dt: float,
+                        goal: torch.Tensor, rest: float) -> DMP:
+        """``imitate`` of demos with their own durations (see :func:`_ragged`): y (B, K, D)
+        padded with the goals past n (B,) samples, tau (B,). The same fit as one demo alone,
+        row by row: the demo's samples, then ``round(rest (n - 1))`` tail rows ``y = g``
+        (weight 0 where that demo ends in motion), then rows of weight 0 up to the longest."""
+        with torch.no_grad():
+            self._adopt_batch(tuple(y.shape[:-2]))
+            y0 = y[..., 0, :]
+            self._store_demo(y0, goal, tau, dt, n)
+            span = y.amax(-2) - y.amin(-2)  # the padding repeats the goal, a demo sample
+            moving = self._start_and_end(*end_rates(y, n, dt), span, tau[..., None])
+            amp = goal - y0
+            scale = self._amplitude_scale(amp, span)
+            n_rest = torch.round(rest * (n - 1)).long()
+            rows = int((n + n_rest).max())
+            want = torch.cat([y, goal[..., None, :].expand(*goal.shape[:-1], rows - y.shape[-2],
+                                                           self.n_dims)], dim=-2)
+            k = torch.arange(rows, device=y.device)
+            demo_rows, tail = k < n[..., None], k < (n + n_rest)[..., None]
+            row_weight = torch.where(demo_rows, 1.0, torch.where(tail, POSITIONS_REST_WEIGHT,
+                                                                 0.0)).to(y.dtype)[..., None]
+            row_weight = torch.where(~demo_rows[..., None] & moving[..., None, :], 0.0,
+                                     row_weight.expand(*row_weight.shape[:-1], self.n_dims))
+            self.weights.copy_(self._fit_positions(want, goal, amp, scale, row_weight))
+            self.history = None
+        return self
+
+    def _start_and_end(self, yd_first: torch.Tensor, yd_last: torch.Tensor, span: torch.Tensor,
+                       tau) -> torch.Tensor:
+        """Keep the demo's initial velocity where it started in motion (``tau |yd(0)|`` above
+        1 % of its extent ``span``; reproduced from it) in ``demo_yd0``; return where it ends in
+        motion (no resting tail there), (*batch, D)."""
+        started = (tau * yd_first).abs() > 1e-2 * span
+        self.demo_yd0.copy_(torch.where(started, yd_first, 0.0))
+        return (tau * yd_last).abs() > 1e-2 * span
+
+    def _amplitude_scale(self, amp: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
+        """Choose the formulation per dimension (``"auto"``) and return the factor (*batch, D)
+        in front of ``phi . w`` for the demo's ``amp = g - y0``: ``K`` (Hoffmann) or ``g - y0``
+        (Ijspeert), regularised to ``+-1e-6`` of the extent ``span`` where it vanishes."""
+        if self.formulation == "auto":
+            self.hoffmann_dims.copy_(amp.abs() <= AUTO_RATIO * span)
+        hof = self.hoffmann_dims
+        eps = 1e-6 * span.clamp_min(1.0)
+        if bool(((amp.abs() < eps) & ~hof).any()):
+            warnings.warn("imitate: goal == start in some dimension; the 'ijspeert' "
+                          "forcing term scales with (g - y0), so its amplitude was "
+                          "regularised and that dimension is not reproduced (use "
+                          "formulation='auto' or 'hoffmann' for such demos)",
+                          RuntimeWarning, stacklevel=3)
+        k = self.alpha_z * self.beta_z
+        return torch.where(hof, k, torch.where(amp.abs() < eps,
+                                               torch.where(amp < 0, -eps, eps), amp))
+
+    def _fit_positions(self, want, goal, amp, scale, row_weight) -> torch.Tensor:
         """Least squares on the rollout's positions (the default ``imitate`` method).
 
         The exact rollout from the demo's start, initial velocity and goal is linear in the
         weights: ``y(t) = g + Phi_ee(t) e0 + Phi_ez(t) z0 + b G_n(t) + c (G(t) . w)`` with the
         position responses ``G`` (T, N) of the gated kernels and ``G_n`` of the gate alone
         (:mod:`._response`), so the weights that minimise the squared reproduction error solve
-        one linear least-squares problem (as ProDMP's do, Li et al. 2023); the resting tail
-        asks for ``y = g`` after the demo, where the demo ends at rest.
+        one linear least-squares problem (as ProDMP's do, Li et al. 2023). ``want``
+        (*batch, T, D) holds the demo followed by its resting tail ``y = g``, sampled every
+        ``dt``; ``row_weight`` (T,) or (*batch, T, D) weights the rows. With one ``tau`` per
+        primitive the responses ``G`` are per primitive, (*batch, T, N).
         """
-        n_t, n = y.shape[-2], self.n_basis
+        n_t, n = want.shape[-2], self.n_basis
         # the late kernels' responses are tiny: solve in float64 where the device has it
-        work = (torch.float64 if y.device.type != "mps" and y.dtype != torch.float64
-                else y.dtype)
-        y, goal, amp, scale = (v.to(work) for v in (y, goal, amp, scale))
+        work = (torch.float64 if want.device.type != "mps" and want.dtype != torch.float64
+                else want.dtype)
+        want, goal, amp, scale = (v.to(work) for v in (want, goal, amp, scale))
         tau = self.tau.to(work)
-        phi, ge, _, _ = self._grid(tau, n_t + n_rest, float(self.dt))
+        phi, ge, _, _ = self._grid(tau, n_t, float(self.dt))
         k = self.alpha_z * self.beta_z
         e0 = (self.demo_y0.to(work) - goal)[..., None, :]
-        z0 = (tau * self.demo_yd0.to(work))[..., None, :]
+        z0 = (tau[..., None] * self.demo_yd0.to(work))[..., None, :]
         b = (-k * torch.where(self.hoffmann_dims, amp, 0.0))[..., None, :]
-        free = phi[:, 0, 0, None] * e0 + phi[:, 0, 1, None] * z0 + ge[:, n:n + 1] * b
-        want = torch.cat([y, goal[..., None, :].expand(*goal.shape[:-1], n_rest, self.n_dims)],
-                         dim=-2)
-        design = ge[:, :n]
-        gate = torch.ones_like(design[:, 0])
-        if row_weight is not None:
-            row_weight = row_weight.to(work)
+        free = phi[..., 0, 0, None] * e0 + phi[..., 0, 1, None] * z0 + ge[..., n:n + 1] * b
+        design = ge[..., :n]
+        gate = torch.ones(n_t, dtype=work, device=want.device)  # unused by "lstsq"
         w = self._solve(design, design, gate, want - goal[..., None, :] - free, scale,
-                        "lstsq", None, row_weight)
+                        "lstsq", None, row_weight.to(work))
         return w.to(self.weights.dtype)
 
     def rollout(self, y0=None, yd0=None, goal=None, tau=None, n_steps: int | None = None,
