@@ -4,6 +4,7 @@ against the analytic curves the demos were sampled from."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -148,3 +149,26 @@ def test_ragged_bad_input_names_the_argument():
         dmp.imitate(demos, dt=-0.01)
     with pytest.raises(ShapeError, match="an empty list"):
         dmp.imitate([], dt=0.01)
+
+
+def test_outlier_demos_are_named_with_the_reason():
+    # five smooth demos; in demo 3 one sample is a tracking glitch, demo 4 wiggles faster
+    # than 10 kernels resolve: both are named, with why; fit_rmse is the rollout's own RMSE
+    t = torch.linspace(0, 1, 200, dtype=F64)
+    s = minimum_jerk(t)
+    demos = torch.stack([torch.stack([a * s, torch.sin(math.pi * s) * b], -1)
+                         for a, b in ((1, 0.5), (2, 0.3), (1.5, 0.8), (1, 1), (0.7, 0.6))])
+    demos[3, 90, 1] -= 0.6
+    demos[4, :, 0] += 0.05 * torch.sin(60 * t)
+    with pytest.warns(RuntimeWarning) as record:
+        dmp = tm.DMP(2, 10).double().imitate(demos, dt=1 / 199)
+    text = "\n".join(str(w.message) for w in record)
+    assert "demo 3:" in text and "sample 90 jumps" in text and "glitch" in text
+    assert "demo 4:" in text and "finer than 10 kernels" in text
+    assert "demo 0:" not in text and "demo 1:" not in text and "demo 2:" not in text
+    rollout_rmse = (dmp.rollout().y - demos).pow(2).mean((-1, -2)).sqrt()
+    torch.testing.assert_close(dmp.fit_rmse, rollout_rmse, rtol=1e-9, atol=1e-12)
+    # the clean demos alone: no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tm.DMP(2, 10).double().imitate(demos[:3], dt=1 / 199)

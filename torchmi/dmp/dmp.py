@@ -159,6 +159,65 @@ def _ragged(demo, lengths, t, dt, n_dims: int, ref: torch.Tensor):
     return y, m, tau, dt, goal
 
 
+#: ``imitate`` warns about a demo reproduced worse than this fraction of its own extent (its
+#: largest range over the dimensions), ...
+OUTLIER_EXTENT = 1e-2
+#: ... or worse than this many times the batch's median RMSE and ``OUTLIER_FLOOR`` of its extent
+#: (below that an outlier of the batch is still a close reproduction)
+OUTLIER_FACTOR = 10.0
+OUTLIER_FLOOR = 5e-3
+#: a sample farther than this fraction of the extent from its neighbours' mean is a jump
+JUMP_EXTENT = 0.1
+
+
+def _report_outliers(want: torch.Tensor, demo_rows: torch.Tensor, sq: torch.Tensor,
+                     rmse: torch.Tensor, n_basis: int) -> None:
+    """Warn, naming the demos and the reason, where the positions fit reproduces a demo worse
+    than ``OUTLIER_EXTENT`` of its extent, or than ``OUTLIER_FACTOR`` x the batch's median RMSE
+    (batches of 3 or more) and ``OUTLIER_FLOOR`` of its extent. ``want`` (*batch, T, D) holds
+    the demos, ``demo_rows`` (*batch, T) (or (T,)) marks their samples, ``sq`` (*batch, T, D)
+    the squared residuals.
+
+    The reason is read at the worst sample: a sample that jumps away from both neighbours by
+    more than ``JUMP_EXTENT`` of the extent is a glitch in the recording (a tracking dropout), which
+    a smooth primitive does not follow; otherwise the demo has detail finer than the kernels.
+    """
+    rows = demo_rows.expand(want.shape[:-1])
+    hi = torch.where(rows[..., None], want, -torch.inf).amax(-2)
+    lo = torch.where(rows[..., None], want, torch.inf).amin(-2)
+    extent = (hi - lo).amax(-1).flatten()
+    flat = rmse.detach().flatten().to(extent.dtype)
+    extent = extent.clamp_min(torch.finfo(extent.dtype).tiny)
+    bad = flat > OUTLIER_EXTENT * extent
+    median = flat.median()
+    if flat.numel() >= 3:
+        bad |= (flat > OUTLIER_FACTOR * median) & (flat > OUTLIER_FLOOR * extent)
+    if not bool(bad.any()):
+        return
+    y = want.flatten(0, -3) if want.ndim > 2 else want[None]
+    worst = sq.flatten(0, -3).amax(-1) if sq.ndim > 2 else sq.amax(-1)[None]
+    k = worst.argmax(-1)  # (B,) the worst sample of every demo
+    inner = (k > 0) & (k < rows.reshape(-1, rows.shape[-1]).sum(-1) - 1)
+    b = torch.arange(len(k))
+    kk = k.clamp(1, y.shape[-2] - 2)
+    jump = (y[b, kk] - 0.5 * (y[b, kk - 1] + y[b, kk + 1])).abs().amax(-1)
+    glitch = inner & (jump > JUMP_EXTENT * extent)
+    index = torch.nonzero(bad)[:, 0].tolist()
+    lines = []
+    for i in index[:8]:  # the message only: the fit above is one batched solve
+        why = (f"sample {int(k[i])} jumps {float(jump[i]):.3g} away from both neighbours (a "
+               f"glitch in the recording?), which a smooth primitive does not follow: remove or "
+               f"interpolate it" if glitch[i] else
+               f"its worst error is at sample {int(k[i])}: detail finer than {n_basis} kernels "
+               f"resolve (more basis functions, or a shorter demo)")
+        lines.append(f"demo {i}: RMSE {float(flat[i]):.3g} ({float(flat[i] / median):.1f}x the "
+                     f"median, {100 * float(flat[i] / extent[i]):.1f} % of its extent); {why}")
+    more = f" (and {len(index) - 8} more)" if len(index) > 8 else ""
+    warnings.warn("imitate: some demos are not reproduced closely" + more + ":\n  "
+                  + "\n  ".join(lines) + "\n(dmp.fit_rmse holds every demo's RMSE)",
+                  RuntimeWarning, stacklevel=4)
+
+
 def _nonzero(x: torch.Tensor, eps: float) -> torch.Tensor:
     """``x`` with entries of magnitude below ``eps`` moved to ``+-eps`` (sign kept, 0 -> +eps)."""
     sign = torch.where(x < 0, -torch.ones_like(x), torch.ones_like(x))
@@ -387,7 +446,7 @@ class DMP(LinearPrimitive):
             if positions:
                 want = torch.cat([y, goal[..., None, :].expand(*goal.shape[:-1], n_rest,
                                                                self.n_dims)], dim=-2)
-                self.weights.copy_(self._fit_positions(want, goal, amp, scale, row_weight))
+                self.weights.copy_(self._fit_positions(want, goal, amp, scale, row_weight, n_t))
                 self.history = None
                 return self
         self._fit(method, self.basis(x) * gate[:, None], self.basis.unnormalised(x), gate, rhs,
@@ -418,7 +477,7 @@ class DMP(LinearPrimitive):
                                                                  0.0)).to(y.dtype)[..., None]
             row_weight = torch.where(~demo_rows[..., None] & moving[..., None, :], 0.0,
                                      row_weight.expand(*row_weight.shape[:-1], self.n_dims))
-            self.weights.copy_(self._fit_positions(want, goal, amp, scale, row_weight))
+            self.weights.copy_(self._fit_positions(want, goal, amp, scale, row_weight, n))
             self.history = None
         return self
 
@@ -449,7 +508,7 @@ class DMP(LinearPrimitive):
         return torch.where(hof, k, torch.where(amp.abs() < eps,
                                                torch.where(amp < 0, -eps, eps), amp))
 
-    def _fit_positions(self, want, goal, amp, scale, row_weight) -> torch.Tensor:
+    def _fit_positions(self, want, goal, amp, scale, row_weight, n_demo) -> torch.Tensor:
         """Least squares on the rollout's positions (the default ``imitate`` method).
 
         The exact rollout from the demo's start, initial velocity and goal is linear in the
@@ -458,8 +517,10 @@ class DMP(LinearPrimitive):
         (:mod:`._response`), so the weights that minimise the squared reproduction error solve
         one linear least-squares problem (as ProDMP's do, Li et al. 2023). ``want``
         (*batch, T, D) holds the demo followed by its resting tail ``y = g``, sampled every
-        ``dt``; ``row_weight`` (T,) or (*batch, T, D) weights the rows. With one ``tau`` per
-        primitive the responses ``G`` are per primitive, (*batch, T, N).
+        ``dt``; ``row_weight`` (T,) or (*batch, T, D) weights the rows; the first ``n_demo`` (an
+        int, or (*batch,)) rows are the demo's. With one ``tau`` per primitive the responses ``G``
+        are per primitive, (*batch, T, N). The fit's own reproduction RMSE over the demo is left
+        in ``self.fit_rmse`` (*batch,) and checked by :func:`_report_outliers`.
         """
         n_t, n = want.shape[-2], self.n_basis
         # the late kernels' responses are tiny: solve in float64 where the device has it
@@ -477,6 +538,12 @@ class DMP(LinearPrimitive):
         gate = torch.ones(n_t, dtype=work, device=want.device)  # unused by "lstsq"
         w = self._solve(design, design, gate, want - goal[..., None, :] - free, scale,
                         "lstsq", None, row_weight.to(work))
+        fit = goal[..., None, :] + free + design @ (w * scale[..., None]).transpose(-1, -2)
+        demo_rows = torch.arange(n_t, device=want.device) < torch.as_tensor(n_demo)[..., None]
+        sq = torch.where(demo_rows[..., None], (fit - want) ** 2, 0.0)
+        self.fit_rmse = (sq.sum((-1, -2)) / (demo_rows.sum(-1) * self.n_dims)).sqrt().to(
+            self.weights.dtype)
+        _report_outliers(want, demo_rows, sq, self.fit_rmse, self.n_basis)
         return w.to(self.weights.dtype)
 
     def rollout(self, y0=None, yd0=None, goal=None, tau=None, n_steps: int | None = None,
