@@ -68,11 +68,6 @@ class ProDMP(WeightDistribution):
         self.register_buffer("demo_y0", torch.zeros(self.n_dims, dtype=self.weight_mean.dtype,
                                                     device=self.weight_mean.device))
 
-    def _copy_extra(self, other: ProDMP) -> None:
-        self.demo_y0.copy_(other.demo_y0)
-        self.tau.copy_(other.tau)
-        self.dt.copy_(other.dt)
-
     def config(self) -> dict:
         """JSON-serialisable constructor arguments."""
         return {**super().config(), "n_basis": self.n_basis, "alpha_z": self.alpha_z,

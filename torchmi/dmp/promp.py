@@ -18,6 +18,7 @@ responses of a DMP (offset: the response to the initial state).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Sequence
@@ -88,9 +89,13 @@ class WeightDistribution(nn.Module):
         """:meth:`features` of derivatives 0, 1, 2 (subclasses may share work between them)."""
         return [self.features(t, tau, k, **start) for k in range(3)]
 
+    def _tau(self, tau) -> torch.Tensor:
+        """The duration as a 0-d tensor: ``tau`` seconds, or the demos' by default."""
+        return self.tau if tau is None else check_positive(tau, "tau") * torch.ones_like(self.tau)
+
     def _times(self, t, tau) -> tuple[torch.Tensor, torch.Tensor]:
         ref = self.weight_mean
-        tau = self.tau if tau is None else check_positive(tau, "tau") * torch.ones_like(self.tau)
+        tau = self._tau(tau)
         if t is None:
             n = int(round(float(tau) / float(self.dt))) + 1
             t = torch.arange(n, dtype=ref.dtype, device=ref.device) * self.dt
@@ -145,9 +150,9 @@ class WeightDistribution(nn.Module):
         root = self._sqrt_cov()
         eps = torch.randn(n, *root.shape[:-1], dtype=root.dtype, device=root.device,
                           generator=generator)
-        # theta = mu + R eps, as one matrix product (eps @ R^T) when unbatched
+        # theta = mu + R eps, as one fused matrix product (mu + eps @ R^T) when unbatched
         if root.ndim == 2:
-            return self.weight_mean + eps @ root.T
+            return torch.addmm(self.weight_mean, eps, root.T)
         return self.weight_mean + (eps[..., None, :] @ root.transpose(-1, -2))[..., 0, :]
 
     def sample(self, n: int, t=None, tau: float | None = None,
@@ -178,9 +183,9 @@ class WeightDistribution(nn.Module):
         return Trajectory(t=t, y=out[0], yd=out[1], ydd=out[2])
 
     def _sqrt_cov(self) -> torch.Tensor:
-        cov = 0.5 * (self.weight_cov + self.weight_cov.transpose(-1, -2))
+        cov = self.weight_cov  # stored symmetric; Cholesky and eigh read one triangle
         chol, info = torch.linalg.cholesky_ex(cov)
-        if bool((info == 0).all()):  # positive definite: the Cholesky factor is a square root
+        if not bool(info.any()):  # positive definite: the Cholesky factor is a square root
             return chol
         evals, evecs = torch.linalg.eigh(cov)
         scale = evals.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(cov.dtype).tiny)
@@ -244,7 +249,7 @@ class WeightDistribution(nn.Module):
         scalar_t = t.ndim == 0
         t = t.reshape(-1)
         check_finite(t, "t")
-        tau_t = self._times(t, tau)[1]
+        tau_t = self._tau(tau)
         rows, targets, noises = [], [], []
         for k, (obs, sd, name, c) in enumerate(((y, std, "y", cov), (yd, yd_std, "yd", None))):
             if obs is None:
@@ -255,54 +260,65 @@ class WeightDistribution(nn.Module):
             if obs.ndim < 2 or obs.shape[-2:] != (t.numel(), self.n_dims):
                 raise ShapeError(f"{name}: expected (..., K={t.numel()}, D={self.n_dims}) for "
                                  f"{t.numel()} via-point time(s), got {tuple(obs.shape)}")
-            if bool(torch.isinf(obs).any()):
+            # one check for the common case (everything observed); NaN/Inf handled only if there
+            every = bool(torch.isfinite(obs).all())
+            if not every and bool(torch.isinf(obs).any()):
                 raise ValueError(f"{name}: contains Inf (use NaN for unobserved entries)")
             psi, off = self.features(t, tau_t, k, **start)  # (..., K, P), (..., K, D)
-            seen = ~torch.isnan(obs)
             h = _block_rows(psi, self.n_dims)  # (..., K, D, D P)
-            obs_c = torch.where(seen, _plus(obs, off, -1.0), torch.zeros_like(obs))
-            h = torch.where(seen[..., None], h, torch.zeros_like(h))
+            obs_c = _plus(obs, off, -1.0)
             if c is not None:
                 noise = as_tensor(c, "cov", dtype=ref.dtype, device=ref.device)
                 check_finite(noise, "cov")
                 if noise.shape[-3:] != (t.numel(), self.n_dims, self.n_dims):
                     raise ShapeError(f"cov: expected (..., K={t.numel()}, D, D), got "
                                      f"{tuple(noise.shape)}")
-            else:
-                sd = as_tensor(sd, f"{name}_std" if name == "yd" else "std", dtype=ref.dtype,
-                               device=ref.device)
-                check_finite(sd, "std")
-                if bool((sd < 0).any()):
-                    raise ValueError(f"std: expected standard deviations >= 0, got min "
-                                     f"{float(sd.min())}")
-                shape = torch.broadcast_shapes(sd.shape, obs.shape)
-                sd, obs, obs_c = sd.expand(shape), obs.expand(shape), obs_c.expand(shape)
-                h, seen = h.expand(*shape, h.shape[-1]), seen.expand(shape)
-                noise = torch.diag_embed(sd ** 2)
-            # an unobserved entry gets a zero row and unit noise: it carries no information
-            unseen = torch.diag_embed((~seen).to(ref.dtype))
-            noise = noise * (seen[..., :, None] & seen[..., None, :]) + unseen
+            else:  # independent observations: a variance per entry (..., K, D)
+                sd = _std(sd, "yd_std" if name == "yd" else "std", ref)
+                noise, obs_c = _bcast([sd * sd, obs_c], 0)
+            if not every:
+                # an unobserved entry gets a zero row, zero target and unit noise: no information
+                seen = ~torch.isnan(obs)
+                obs_c = torch.where(seen, obs_c, torch.zeros_like(obs_c))
+                h = torch.where(seen[..., None], h, torch.zeros_like(h))
+                if c is not None:
+                    both = seen[..., :, None] & seen[..., None, :]
+                    noise = noise * both + torch.diag_embed((~seen).to(ref.dtype))
+                else:
+                    noise = torch.where(seen, noise, torch.ones_like(noise))
             rows.append(h.flatten(-3, -2))
             targets.append(obs_c.flatten(-2))
-            noises.append(noise)
+            noises.append((noise, c is not None))
         if not rows:
             raise ValueError("condition: give y and/or yd")
-        h = torch.cat(_bcast(rows, 2), -2)  # (..., O, D P)
-        r = torch.cat(_bcast(targets, 1), -1)  # (..., O)
-        noise = _block_noise(noises)
+        h = _cat(rows, 2)  # (..., O, D P)
+        r = _cat(targets, 1)  # (..., O)
+        if not any(full for _, full in noises):  # independent observations: variances (..., O)
+            noise = _cat([n.flatten(-2) for n, _ in noises], 1)
+        else:  # block-diagonal (..., O, O) from the per-via-point covariances
+            noise = _block_noise([n if full else torch.diag_embed(n) for n, full in noises])
         mean, cov_w = _condition(self.weight_mean, self.weight_cov, h, r, noise)
-        out = type(self)(**self.config()).to(ref)
-        out._allocate(mean.shape[:-1], like=ref)
-        out.tau.copy_(self.tau)
-        out.dt.copy_(self.dt)
-        out._copy_extra(self)
-        out.weight_mean.copy_(mean)
-        out.weight_cov.copy_(cov_w)
-        out.noise_var.copy_(self.noise_var.expand(mean.shape[:-1]))
-        return out
+        return self._like(mean, cov_w, self.noise_var.expand(mean.shape[:-1]))
 
-    def _copy_extra(self, other: WeightDistribution) -> None:
-        """Copy subclass buffers that conditioning keeps (e.g. a ProDMP's start state)."""
+    def _like(self, mean: torch.Tensor, cov: torch.Tensor, noise_var: torch.Tensor
+              ) -> WeightDistribution:
+        """A module of this class and configuration holding the distribution ``mean``
+        (*batch, D P), ``cov`` (*batch, D P, D P) (taken, not copied) and ``noise_var``, and
+        copies of every other buffer (clock, a ProDMP's start state).
+
+        A shallow copy with its own registries rather than a constructor call: building the
+        module costs more than conditioning it (a ProMP's whole fit + conditioning + sampling
+        takes a few milliseconds)."""
+        out = copy.copy(self)
+        for key, value in self.__dict__.items():  # nn.Module's registries: buffers, hooks, ...
+            if isinstance(value, dict | set):
+                out.__dict__[key] = copy.copy(value)
+        new = {"weight_mean": mean, "weight_cov": cov, "noise_var": noise_var.clone()}
+        out._buffers = {k: new[k] if k in new else b.clone() for k, b in self._buffers.items()}
+        out._modules = {k: copy.deepcopy(m) for k, m in self._modules.items()}
+        out.batch_shape = tuple(mean.shape[:-1])
+        out.history = None
+        return out
 
     # ------------------------------------------------------------------------- fitting
     def _fit_demos(self, demos, dt: float, method: str, regularization: float | None,
@@ -312,22 +328,31 @@ class WeightDistribution(nn.Module):
         if method not in ("ridge", "em"):
             raise ValueError(f"method: expected 'ridge' or 'em', got {method!r}")
         ref = self.weight_mean
-        y = _pad_demos(demos, self.n_dims, ref)  # (M, T, D), NaN = missing
+        y, complete = _pad_demos(demos, self.n_dims, ref)  # (M, T, D), NaN = missing
         dt = check_positive(dt, "dt")
-        self._allocate((), like=ref)
-        seen = ~torch.isnan(y)
-        any_seen = seen.any(-1)
-        idx = torch.arange(y.shape[-2], device=y.device)
-        last = torch.where(any_seen, idx, -1).amax(-1)  # (M,) last observed sample
-        if bool((last < 2).any()):
+        if self.batch_shape != ():
+            self._allocate((), like=ref)
+        n_demo, n_t = y.shape[:2]
+        if n_t < 3:
             raise ShapeError("demos: every demonstration needs at least 3 samples")
-        if start_from_demo and not bool(seen[:, :3, :].all()):
-            raise ValueError("demos: a ProDMP needs every demo's first three samples (its start "
-                             "state)")
-        lengths = (last + 1).to(ref.dtype)
-        tau = float((lengths.mean() - 1.0) * dt)
-        # each demo on its own clock: sample k of demo m sits at phase k / (L_m - 1)
-        t_m = idx.to(ref.dtype)[None, :] / (lengths[:, None] - 1.0) * tau  # (M, T) seconds
+        if complete:  # every sample observed: one length, one clock (no masks)
+            seen = None
+            lengths = torch.full((n_demo,), float(n_t), dtype=ref.dtype, device=ref.device)
+            tau = (n_t - 1) * dt
+            t_m = torch.arange(n_t, dtype=ref.dtype, device=ref.device)[None] * (tau / (n_t - 1))
+        else:
+            seen = ~torch.isnan(y)
+            idx = torch.arange(n_t, device=y.device)
+            last = torch.where(seen.any(-1), idx, -1).amax(-1)  # (M,) last observed sample
+            if bool((last < 2).any()):
+                raise ShapeError("demos: every demonstration needs at least 3 samples")
+            if start_from_demo and not bool(seen[:, :3, :].all()):
+                raise ValueError("demos: a ProDMP needs every demo's first three samples (its "
+                                 "start state)")
+            lengths = (last + 1).to(ref.dtype)
+            tau = float((lengths.mean() - 1.0) * dt)
+            # each demo on its own clock: sample k of demo m sits at phase k / (L_m - 1)
+            t_m = idx.to(ref.dtype)[None, :] / (lengths[:, None] - 1.0) * tau  # (M, T) seconds
         start = {}
         if start_from_demo:  # start velocity on the common clock (second-order difference)
             if yd0 is None:
@@ -340,46 +365,47 @@ class WeightDistribution(nn.Module):
                                      f"{tuple(y[:, 0].shape)}, got {tuple(yd0.shape)}")
             start = {"y0": y[:, 0], "yd0": yd0 * (lengths[:, None] - 1.0) * dt / tau}
         psi, off = self._demo_features(t_m, tau, start)  # (T, P) shared or (M, T, P)
-        mask = seen.to(ref.dtype)
-        target = torch.where(seen, _plus(y, off, -1.0), torch.zeros_like(y))
         lam = RIDGE if regularization is None else check_positive(
             regularization, "regularization", allow_zero=True)
-        eye = torch.eye(self.n_params, dtype=ref.dtype, device=ref.device)
-        if psi.ndim == 2 and bool(seen.all()):
+        if complete:
+            mask, target = None, _plus(y, off, -1.0)
+        else:
+            mask = seen.to(ref.dtype)
+            target = torch.where(seen, _plus(y, off, -1.0), torch.zeros_like(y))
+        if psi.ndim == 2 and complete:
             # one clock, nothing missing: one Gram matrix, all demos and dims as right-hand sides
             gram = psi.T @ psi
             rhs = target.transpose(-1, -2) @ psi  # (M, D, P)
-            diag = gram.diagonal().mean()
-            w = torch.linalg.solve(gram + lam * diag.clamp_min(1e-300) * eye,
-                                   rhs.reshape(-1, self.n_params).T).T
+            _add_ridge(gram, lam)
+            w = torch.linalg.solve(gram, rhs.reshape(-1, self.n_params).T).T
         else:
-            psi = psi.expand(y.shape[0], *psi.shape[-2:])
+            psi = psi.expand(n_demo, *psi.shape[-2:])
+            mask = torch.ones_like(y) if mask is None else mask
             # per-demo, per-dimension normal equations in one batch: (M, D, P, P), (M, D, P)
             gram = torch.einsum("mtp,mtd,mtq->mdpq", psi, mask, psi)
             rhs = torch.einsum("mtp,mtd->mdp", psi, target)
-            diag = gram.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None]
-            w = torch.linalg.solve(gram + lam * diag.clamp_min(1e-300) * eye,
-                                   rhs[..., None])[..., 0]
-        w = w.reshape(y.shape[0], -1)  # (M, D P)
-        n_demo = w.shape[0]
+            _add_ridge(gram, lam)
+            w = torch.linalg.solve(gram, rhs[..., None])[..., 0]
+        w = w.reshape(n_demo, -1)  # (M, D P)
         mu = w.mean(0)
         dev = w - mu
         sigma = dev.T @ dev / max(n_demo - 1, 1)
         hist = FitHistory(method=method)
         clock = time.perf_counter()
-        noise = torch.zeros((), dtype=ref.dtype, device=ref.device)
+        noise = 0.0
         if method == "em":
-            psi = psi.expand(y.shape[0], *psi.shape[-2:])
+            psi = psi.expand(n_demo, *psi.shape[-2:])
+            mask = torch.ones_like(y) if mask is None else mask
             mu, sigma, noise = self._em(psi, mask, target, mu, sigma, n_iter, tol, min_noise,
                                         lam, hist, clock)
+            noise = float(noise)
         else:
             # keep Sigma usable (fewer demos than weights): a ridge of lam * mean variance
-            sigma = sigma + lam * sigma.diagonal().mean().clamp_min(1e-300) * torch.eye(
-                sigma.shape[-1], dtype=ref.dtype, device=ref.device)
+            _add_ridge(sigma, lam)
             hist.record(seconds=time.perf_counter() - clock)
         self.weight_mean.copy_(mu)
         self.weight_cov.copy_(0.5 * (sigma + sigma.T))
-        self.noise_var.fill_(float(noise))
+        self.noise_var.fill_(noise)
         self.tau.fill_(tau)
         self.dt.fill_(dt)
         self.history = hist
@@ -390,7 +416,7 @@ class WeightDistribution(nn.Module):
         """Features of every demo on its own clock: rows (T, P) when all demos share one clock,
         else (M, T, P); offsets (M, T, D) or None."""
         tau_t = torch.full((), tau, dtype=t_m.dtype, device=t_m.device)
-        if bool((t_m == t_m[:1]).all()):  # one clock for all demos: compute the rows once
+        if t_m.shape[0] == 1 or bool((t_m == t_m[:1]).all()):  # one clock: the rows once
             return self.features(t_m[0], tau_t, 0, **start)
         return self.features(t_m, tau_t, 0, **start)
 
@@ -456,6 +482,12 @@ class WeightDistribution(nn.Module):
         return mu, sigma, s2
 
 
+def _add_ridge(a: torch.Tensor, lam: float) -> None:
+    """``A += lam * mean(diag A) I`` in place (square matrices (..., P, P))."""
+    diag = a.diagonal(dim1=-2, dim2=-1)
+    diag.add_(lam * diag.mean(-1, keepdim=True).clamp_min(1e-300))
+
+
 def _psd_tol(dtype: torch.dtype) -> float:
     """Relative size of negative eigenvalues still accepted as round-off: ``sqrt(eps)``
     (1.5e-8 in float64, 3.5e-4 in float32, where a conditioned covariance loses digits)."""
@@ -472,7 +504,7 @@ def _offset(product: torch.Tensor, off: torch.Tensor | None) -> torch.Tensor:
     allow: one output-sized buffer fewer)."""
     if off is None:
         return product
-    if torch.broadcast_shapes(off.shape, product.shape) != product.shape:
+    if _broadcast_shapes([off.shape, product.shape]) != product.shape:
         return product + off
     return product.add_(off)
 
@@ -481,8 +513,9 @@ def apply_rows(psi: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``y[..., t, d] = psi[..., t, :] . w[..., d, :]``: rows (..., T, P), weights (..., D, P)
     -> (..., T, D); one matrix product when the rows are shared by the batch."""
     if psi.ndim == 2:
-        flat = w.reshape(-1, w.shape[-1]) @ psi.T.contiguous()  # one GEMM (batch*D, T)
-        return flat.reshape(*w.shape[:-1], psi.shape[0]).transpose(-1, -2)
+        # one GEMM (T, batch*D), returned as a view: (T, P) x (P, many) is the fast layout
+        flat = psi @ w.reshape(-1, w.shape[-1]).T
+        return flat.view(psi.shape[0], *w.shape[:-1]).movedim(0, -2)
     return torch.einsum("...tp,...dp->...td", psi, w)
 
 
@@ -501,8 +534,31 @@ def _block_gram(psi: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def _bcast(parts: list[torch.Tensor], core: int) -> list[torch.Tensor]:
-    shape = torch.broadcast_shapes(*(p.shape[:-core] for p in parts))
-    return [p.expand(*shape, *p.shape[-core:]) for p in parts]
+    """``parts`` expanded to one batch shape (all but their last ``core`` dims)."""
+    batch = [p.shape[:p.ndim - core] for p in parts]
+    if all(b == batch[0] for b in batch):
+        return parts
+    shape = _broadcast_shapes(batch)
+    return [p.expand(*shape, *p.shape[p.ndim - core:]) for p in parts]
+
+
+def _broadcast_shapes(shapes: list[tuple[int, ...]]) -> tuple[int, ...]:
+    """``torch.broadcast_shapes`` in plain Python (that one costs ~30 us a call, a large part
+    of conditioning a small ProMP); raises ``ShapeError`` for incompatible shapes."""
+    n = max(len(s) for s in shapes)
+    out = [1] * n
+    for s in shapes:
+        for i, size in enumerate(s, n - len(s)):
+            if size != 1:
+                if out[i] not in (1, size):
+                    raise ShapeError(f"shapes {[tuple(s) for s in shapes]} do not broadcast")
+                out[i] = size
+    return tuple(out)
+
+
+def _cat(parts: list[torch.Tensor], core: int) -> torch.Tensor:
+    """``parts`` broadcast over their batch dims and joined along dim ``-core``."""
+    return parts[0] if len(parts) == 1 else torch.cat(_bcast(parts, core), -core)
 
 
 def _block_noise(noises: list[torch.Tensor]) -> torch.Tensor:
@@ -524,43 +580,68 @@ def _block_noise(noises: list[torch.Tensor]) -> torch.Tensor:
 def _condition(mu, sigma, h, r, noise):
     """Gaussian conditioning of ``N(mu, Sigma)`` on ``r = H theta - H mu + eps``, eps ~ N(0, R).
 
-    ``r`` is the centred observation ``y* - o``; returns ``(mu', Sigma')``. The innovation
-    covariance ``S = H Sigma H^T + R`` is factorised by Cholesky; if it is singular (noise-free
-    observations of directions without variance) the observations must lie in its range, else
-    ``ValueError``.
+    ``r`` is the centred observation ``y* - o``; ``noise`` is ``R`` (..., O, O) or, for
+    independent observations, its diagonal (..., O); returns ``(mu', Sigma')``. The innovation
+    covariance ``S = H Sigma H^T + R`` gets a jitter ``J = 1e-12 max diag(S) I``, is factorised
+    once by Cholesky and ``S^-1 [H Sigma, innov]`` is solved together. A singular ``S``
+    (noise-free observations of directions without variance) needs the observations in its
+    range: ``|S v - innov| = |J v|`` must be small, else ``ValueError``.
     """
     sh = sigma @ h.transpose(-1, -2)  # (..., DP, O)
-    s = h @ sh + noise
-    s = 0.5 * (s + s.transpose(-1, -2))
+    s = h @ sh  # Cholesky and eigh read one triangle: no symmetrisation needed
+    if noise.ndim == s.ndim - 1:
+        s.diagonal(dim1=-2, dim2=-1).add_(noise)
+    else:
+        s = s + noise
+    scale = s.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)  # S is PSD: diag >= 0
+    jitter = 1e-12 * scale
+    s.diagonal(dim1=-2, dim2=-1).add_(jitter[..., None])
     innov = r - (h @ mu[..., None])[..., 0]
-    scale = s.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
-    jitter = 1e-12 * scale[..., None, None] * torch.eye(s.shape[-1], dtype=s.dtype,
-                                                        device=s.device)
-    chol, info = torch.linalg.cholesky_ex(s + jitter)
-    ok = bool((info == 0).all())
-    if ok:
-        gain_t = torch.cholesky_solve(sh.transpose(-1, -2), chol)  # S^-1 H Sigma
-        v = torch.cholesky_solve(innov[..., None], chol)
-        ok = bool(torch.isfinite(v).all() and torch.isfinite(gain_t).all())
-    if not ok:
+    size = torch.linalg.vector_norm(innov, dim=-1) + scale.sqrt()
+    tol = max(CONSISTENCY_TOL, 1e4 * torch.finfo(s.dtype).eps)  # float32: 1.2e-3
+    chol, info = torch.linalg.cholesky_ex(s)
+    rhs = torch.cat(_bcast([sh.transpose(-1, -2), innov[..., None]], 2), -1)
+    sol = torch.cholesky_solve(rhs, chol)  # S^-1 [H Sigma, innov]
+    gain_t, v = sol[..., :-1], sol[..., -1:]
+    # S v - innov = -J v for the jittered solve: its size is the inconsistency; one sync for
+    # the factorisation and the check together (NaN fails)
+    good = (info == 0) & (jitter * torch.linalg.vector_norm(v[..., 0], dim=-1) <= tol * size)
+    if not bool(good.all()):  # indefinite, numerically singular or inconsistent: pseudo-inverse
         pinv = torch.linalg.pinv(s, hermitian=True, rtol=1e-10)
         gain_t = pinv @ sh.transpose(-1, -2)
         v = pinv @ innov[..., None]
-    # a singular or near-singular S: y* must be explainable (S S^+ r = r); NaN counts as failure
-    mismatch = torch.linalg.vector_norm((s @ v)[..., 0] - innov, dim=-1)
-    size = torch.linalg.vector_norm(innov, dim=-1) + scale.sqrt()
-    tol = max(CONSISTENCY_TOL, 1e4 * torch.finfo(s.dtype).eps)  # float32: 1.2e-3
-    if not bool((mismatch <= tol * size).all()):
-        raise ValueError("condition: the via-points are impossible under this distribution "
-                         "(noise-free values where the trajectory has no variance, or "
-                         "contradicting via-points at the same time); give them a std > 0")
+        if not bool((torch.linalg.vector_norm((s @ v)[..., 0] - innov, dim=-1)
+                     <= tol * size).all()):
+            _impossible()
     mean = mu + (sh @ v)[..., 0]
     cov = sigma - sh @ gain_t
     return mean, 0.5 * (cov + cov.transpose(-1, -2))
 
 
-def _pad_demos(demos, n_dims: int, ref: torch.Tensor) -> torch.Tensor:
-    """(M, T, D) demos, padded with NaN: a tensor (NaN = missing) or a list of (T_m, D)."""
+def _impossible():
+    raise ValueError("condition: the via-points are impossible under this distribution "
+                     "(noise-free values where the trajectory has no variance, or "
+                     "contradicting via-points at the same time); give them a std > 0")
+
+
+def _std(value, name: str, ref: torch.Tensor) -> torch.Tensor:
+    """Observation standard deviations as a tensor like ``ref``: finite and >= 0."""
+    if isinstance(value, float | int) and not isinstance(value, bool):  # checked in Python
+        sd, low = torch.full((), float(value), dtype=ref.dtype, device=ref.device), value
+        ok = 0.0 <= value < math.inf
+    else:
+        sd = as_tensor(value, name, dtype=ref.dtype, device=ref.device)
+        ok = bool(((sd >= 0) & (sd < math.inf)).all())  # one test; NaN fails it too
+        low = float(sd.min()) if sd.numel() else 0.0
+    if not ok:
+        check_finite(sd, name)
+        raise ValueError(f"{name}: expected standard deviations >= 0, got min {low}")
+    return sd
+
+
+def _pad_demos(demos, n_dims: int, ref: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    """(M, T, D) demos, padded with NaN, from a tensor (NaN = missing) or a list of (T_m, D);
+    and whether every sample is observed."""
     if isinstance(demos, list | tuple):
         if not demos:
             raise ValueError("demos: expected at least one demonstration, got an empty list")
@@ -583,9 +664,10 @@ def _pad_demos(demos, n_dims: int, ref: torch.Tensor) -> torch.Tensor:
     if y.shape[0] == 0 or y.shape[1] == 0:
         raise ValueError(f"demos: expected at least one demonstration with samples, got shape "
                          f"{tuple(y.shape)}")
-    if bool(torch.isinf(y).any()):
+    complete = bool(torch.isfinite(y).all())  # one test for the common case
+    if not complete and bool(torch.isinf(y).any()):
         raise ValueError("demos: contains Inf (use NaN for missing samples)")
-    return y
+    return y, complete
 
 
 class ProMP(WeightDistribution):
@@ -629,10 +711,11 @@ class ProMP(WeightDistribution):
         c = torch.linspace(0.0, 1.0, self.n_basis, dtype=s.dtype, device=s.device)
         if self.n_basis == 1:
             c = torch.zeros(1, dtype=s.dtype, device=s.device)
-        g = -(s[..., None] - c) / self.width
-        phi = torch.softmax(-(s[..., None] - c) ** 2 / (2.0 * self.width), dim=-1)
+        diff = s[..., None] - c
+        phi = torch.softmax(diff * diff * (-0.5 / self.width), dim=-1)
         if derivative == 0:
             return phi
+        g = diff * (-1.0 / self.width)
         centred = g - (phi * g).sum(-1, keepdim=True)
         d1 = phi * centred
         if derivative == 1:
@@ -644,7 +727,8 @@ class ProMP(WeightDistribution):
             raise TypeError(f"ProMP takes no start state, got {sorted(start)}")
         if derivative not in (0, 1, 2):
             raise ValueError(f"derivative: expected 0, 1 or 2, got {derivative!r}")
-        return self.basis(t / tau, derivative) / tau ** derivative, None
+        phi = self.basis(t / tau, derivative)
+        return (phi if derivative == 0 else phi / tau ** derivative), None
 
     def imitate(self, demos, dt: float, method: str = "ridge", *,
                 regularization: float | None = None, n_iter: int = 100, tol: float = 1e-8,
