@@ -13,9 +13,9 @@ default; its float64 path is not supported by every generator).
     mp_pytorch has no conditioning; there the Gaussian update is written out in torch (the code a
     user would write).
 (b) ProDMP: 1,000 rollouts (positions and velocities; torchmi also returns accelerations) of
-    1,000 weight vectors, T = 500, 10 basis functions, 2-D, both in float32; and the extra peak
-    memory (RSS, forked child). torchmi's accuracy (float64) against a DOP853 integration
-    (rtol 1e-12) of the same ODE.
+    1,000 weight vectors, T = 500, 10 basis functions, 2-D, both in float32; the peak memory
+    of the call, result included (``extra_memory_mb``); torchmi's accuracy (float64) against a
+    DOP853 integration (rtol 1e-12) of the same ODE.
 (c) Cartesian DMP: imitate one pose demo (T = 1001, dt = 1 ms, 50 basis functions), reproduction
     error (position RMSE, orientation RMSE in rad), and 1,000 rollouts to 1,000 goal poses
     (movement_primitives has no batch: a loop, timed on a subset and scaled).
@@ -32,8 +32,8 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import ctypes  # noqa: E402
 import math  # noqa: E402
-import resource  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -60,21 +60,31 @@ def best_of(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
     return cpu, wall
 
 
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field):
+                return int(line.split()[1])
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
 def extra_memory_mb(fn: Callable[[], object]) -> float:
-    """Peak RSS growth (MB) of one call of ``fn`` in a forked child."""
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(read)
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        fn()
-        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        os.write(write, str((after - before) / 1024.0).encode())
-        os._exit(0)
-    os.close(write)
-    value = float(os.read(read, 64).decode() or "nan")
-    os.waitpid(pid, 0)
-    return value
+    """Peak resident memory (MB) one call of ``fn`` adds, its result included, in this process.
+
+    Free heap memory is first returned to the system (``malloc_trim``) and the kernel's peak
+    RSS is reset to the current RSS (``/proc/self/clear_refs``, Linux), so the peak after the
+    call minus the RSS before it is what the call needed: a 12 MB tensor measures 11.4 MiB,
+    an empty call 0. (A forked child's ``ru_maxrss`` growth, used before, mixed the parent's
+    earlier peak and free heap into the figure: the same 12 MB tensor measured 4.9 MB.)
+    """
+    ctypes.CDLL(None).malloc_trim(0)
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = _status_kb("VmRSS:")
+    out = fn()
+    after = _status_kb("VmHWM:")
+    del out
+    return (after - before) / 1024.0
 
 
 def row(name: str, cpu: float, wall: float, ref: float | None = None, extra: str = "") -> None:
