@@ -23,6 +23,10 @@ default; its float64 path is not supported by every generator).
     executed hand path without help, with the imagined pre-selection, and with the obstacle
     avoidance couplings (hand: potential field / steering angle; links: ArmObstacleAvoidance),
     on held-out throws (seeds 11, 12; the arm coupling's gain was chosen on seed 21).
+(e) Soft catching: a MoMP of FinalVelocityDMPs whose hand passes the predicted catch point with
+    a fraction ``velocity_match`` of the predicted in-plane ball velocity, against the ordinary
+    catching MoMP: success and in-plane hand-ball relative speed at the true crossing, on the
+    held-out throws of (d), untrained and after PoWER practice (throws of seed 5).
 """
 
 from __future__ import annotations
@@ -345,6 +349,35 @@ def bench_coupling(n_eval: int) -> None:
                   f"{float(lengths.mean()):.3f} m  cpu {cpu:5.1f} s")
 
 
+# --------------------------------------------------------- (e) final velocity in the task
+def bench_final_velocity(n_eval: int, n_practice: int) -> None:
+    print(f"(e) soft catch: final-velocity MoMP vs the ordinary MoMP, {n_eval} held-out throws "
+          f"per seed, untrained and after {n_practice} PoWER trials")
+    world, arm = tm.BallPhysics(), tm.default_arm()
+    evals = [world.throw(n_eval, generator=torch.Generator().manual_seed(s)) for s in (11, 12)]
+    rows = [("ordinary MoMP (feature-scaled DMPs)", {}, {}),
+            ("FinalVelocityDMP MoMP, velocity_match 0", {"final_velocity": True},
+             {"velocity_match": 0.0})]
+    rows += [(f"FinalVelocityDMP MoMP, velocity_match {f:g}", {"final_velocity": True},
+              {"velocity_match": f}) for f in (0.25, 0.5, 0.75, 1.0)]
+    for name, momp_kw, task_kw in rows:
+        task = tm.CatchingTask(arm, world, **task_kw)
+        momp = tm.catching_momp(**momp_kw)
+        cells = []
+        for stage in ("untrained", "practised"):
+            if stage == "practised":
+                task.practice(momp, n_practice, generator=torch.Generator().manual_seed(5))
+            succ, rel = [], []
+            for balls in evals:
+                _, info = task.run(momp, n_eval, balls=balls)
+                ok = info.catchable
+                succ.append(info.success_rate())
+                rel.append(float((info.hand_velocity - info.ball_velocity)[ok].norm(dim=-1)
+                                 .mean()))
+            cells.append(f"success {np.mean(succ):.3f} rel. speed {np.mean(rel):4.2f} m/s")
+        print(f"  {name:42s} untrained: {cells[0]} | practised: {cells[1]}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="fewer repeats and throws")
@@ -356,6 +389,7 @@ def main() -> None:
     bench_prodmp(repeat)
     bench_cartesian(5 if args.quick else 20, repeat)
     bench_coupling(100 if args.quick else 500)
+    bench_final_velocity(100 if args.quick else 500, 100 if args.quick else 300)
 
 
 if __name__ == "__main__":

@@ -124,3 +124,72 @@ def test_runs_the_catching_task():
     reward, info = task.run(momp, 20, generator=torch.Generator().manual_seed(0))
     assert reward.shape == (20,) and torch.isfinite(reward).all()
     assert info.movement.shape[0] == 20 and torch.isfinite(info.movement).all()
+
+
+def test_momp_goal_velocity_is_passed_exactly_and_needs_final_velocity_primitives():
+    """MoMP.plan(goal_velocity=): the gated movement reaches goal + offset with that velocity."""
+    y, dt = hitting_demo(101)
+    prims = tm.FinalVelocityDMP(2, 10, batch_shape=(3,)).double()
+    prims.imitate(y.expand(3, -1, -1).contiguous(), dt)
+    momp = tm.MoMP(prims, torch.arange(3, dtype=F64)[:, None], bandwidth=1.0)
+    gd = torch.tensor([[0.7, -1.3], [-2.0, 0.4]], dtype=F64)
+    goal = torch.tensor([[1.0, 0.5], [0.2, 0.9]], dtype=F64)
+    plan = momp.plan(torch.tensor([[0.3], [1.7]], dtype=F64), y[0].expand(2, 2), goal,
+                     torch.full((2,), 0.8, dtype=F64), dt=0.01, goal_velocity=gd)
+    k = round(0.8 / 0.01)
+    assert torch.allclose(plan.movement.y[:, k], goal, atol=1e-9)
+    assert torch.allclose(plan.movement.yd[:, k], gd, atol=1e-9)
+    plain = tm.catching_momp()
+    with pytest.raises(TypeError, match="goal_velocity"):
+        plain.plan(plain.stimuli[:1], torch.zeros(2), plain.stimuli[:1], 1.0,
+                   goal_velocity=torch.zeros(1, 2))
+
+
+def _soft_catch(step: float, match: float, balls):
+    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics(), velocity_match=match,
+                           phase_step=step)
+    _, info = task.run(tm.catching_momp(final_velocity=True).double(), len(balls), balls=balls)
+    return task, info
+
+
+def test_soft_catch_executes_the_prescribed_fraction_of_the_predicted_ball_velocity():
+    """The executed hand passes the predicted catch point, at the predicted time, with
+    velocity_match times the predicted in-plane ball velocity (finite differences of the
+    executed movement converge to it at first order in the grid step)."""
+    balls = tm.BallPhysics().throw(40, generator=torch.Generator().manual_seed(3)).to(
+        dtype=F64)
+    errors = []
+    for step in (0.02, 0.005):
+        task, info = _soft_catch(step, 0.5, balls)
+        ok = info.predicted_ok
+        _, _, _, v_pred = task._predict(balls)
+        assert torch.allclose(info.goal_velocity[ok], 0.5 * v_pred[ok], atol=1e-12)
+        k = round(1 / step)  # s = 1: the predicted catch time
+        assert torch.allclose(info.movement[ok, k], info.stimulus[ok], atol=1e-9)
+        v_exec = (info.movement[:, k] - info.movement[:, k - 1]) / (step * info.tau[:, None])
+        errors.append(float((v_exec - info.goal_velocity)[ok].norm(dim=-1).max()))
+        speed = float(info.goal_velocity[ok].norm(dim=-1).mean())
+    assert speed > 1.0  # a real velocity is prescribed (m/s)
+    assert errors[1] < 0.35 * errors[0] and errors[1] < 0.02 * speed
+    # after the catch the hand brakes: it ends (nearly) at rest inside the workspace
+    tail = info.movement[ok, -2:]
+    assert float(((tail[:, 1] - tail[:, 0]).norm(dim=-1) / (0.005 * info.tau[ok])).max()) < 0.05
+
+
+def test_soft_catch_lowers_the_impact_speed_and_needs_final_velocity_primitives():
+    balls = tm.BallPhysics().throw(60, generator=torch.Generator().manual_seed(4)).to(
+        dtype=F64)
+    speeds = []
+    for match in (0.0, 1.0):
+        _, info = _soft_catch(0.02, match, balls)
+        ok = info.catchable & info.predicted_ok
+        speeds.append(float((info.hand_velocity - info.ball_velocity)[ok].norm(dim=-1).mean()))
+        ball_speed = float(info.ball_velocity[ok].norm(dim=-1).mean())
+    # arriving at rest the impact speed is the ball's; matching it removes most of it
+    assert abs(speeds[0] - ball_speed) < 0.05 * ball_speed
+    assert speeds[1] < 0.3 * speeds[0]
+    task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics(), velocity_match=0.5)
+    with pytest.raises(TypeError, match="velocity_match"):
+        task.run(tm.catching_momp(), 5, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="velocity_match"):
+        tm.CatchingTask(tm.default_arm(), tm.BallPhysics(), velocity_match=-1.0)

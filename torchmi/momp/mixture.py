@@ -294,7 +294,7 @@ class MoMP(nn.Module):
 
     # ------------------------------------------------------------------------ rollout
     def rollouts(self, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
-                 eps: Tensor | None = None, coupling=None) -> Trajectory:
+                 eps: Tensor | None = None, coupling=None, goal_velocity=None) -> Trajectory:
         """Every primitive rolled out from ``y0`` to ``goal + delta_i`` in time ``tau``
         (``tau * exp(log_duration_i)`` with ``learn_timing``).
 
@@ -306,6 +306,9 @@ class MoMP(nn.Module):
                 primitive's parameters.
             coupling: optional coupling term ``C(t, y, yd)`` (e.g. obstacle avoidance) for every
                 primitive's rollout (see :meth:`torchmi.DMP.rollout`).
+            goal_velocity: optional ``(..., D)`` velocity every primitive passes its goal with
+                at ``tau`` (units per second of the rollout's clock); only for
+                :class:`torchmi.FinalVelocityDMP` primitives (default: their demos').
 
         Returns:
             :class:`Trajectory` with ``y``, ``yd``, ``ydd`` of shape ``(..., K, T, D)``.
@@ -328,30 +331,46 @@ class MoMP(nn.Module):
         tau = tau[..., None]
         if self.log_duration is not None:
             tau = tau * self.log_duration.exp()                          # (..., K)
-        return self._rollout_with(weights, y0[..., None, :], goals, tau, n_steps, dt, coupling)
+        extra = {}
+        if goal_velocity is not None:
+            if not isinstance(self.primitives, FinalVelocityDMP):
+                raise TypeError(f"goal_velocity: needs tm.FinalVelocityDMP primitives, this "
+                                f"MoMP has {type(self.primitives).__name__}")
+            gd = check_finite(as_tensor(goal_velocity, "goal_velocity", dtype=ref.dtype,
+                                        device=ref.device), "goal_velocity")
+            check_last_dim(gd, "goal_velocity", self.n_dims, "the primitives' n_dims")
+            extra["goal_velocity"] = gd[..., None, :]
+        return self._rollout_with(weights, y0[..., None, :], goals, tau, n_steps, dt, coupling,
+                                  **extra)
 
     def _rollout_with(self, weights: Tensor, y0: Tensor, goal: Tensor, tau: Tensor,
-                      n_steps: int | None, dt: float | None, coupling=None) -> Trajectory:
-        """``primitives.rollout`` with the weights replaced by ``weights (..., K, D, N)``."""
-        kwargs = {"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps, "dt": dt}
+                      n_steps: int | None, dt: float | None, coupling=None,
+                      **extra) -> Trajectory:
+        """``primitives.rollout`` with the weights replaced by ``weights (..., K, D, N)``
+        (``extra``: further rollout arguments, e.g. a final-velocity primitive's
+        ``goal_velocity``)."""
+        kwargs = {"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps, "dt": dt, **extra}
         if coupling is not None:
             kwargs["coupling"] = coupling
         return functional_call(self._rollout, {"dmp.weights": weights}, kwargs=kwargs)
 
     def plan(self, x, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
-             eps: Tensor | None = None, coupling=None) -> MoMPPlan:
+             eps: Tensor | None = None, coupling=None, goal_velocity=None) -> MoMPPlan:
         """Gated movement for stimuli ``x`` (eq. 2.56).
 
         Args:
             x: ``(..., S)`` stimuli; y0, goal ``(..., D)``; tau ``(...)``; eps ``(..., P)``;
-            coupling: optional coupling term for every primitive (:meth:`rollouts`).
+            coupling: optional coupling term for every primitive (:meth:`rollouts`);
+            goal_velocity: ``(..., D)`` final velocity of every primitive (final-velocity
+                primitives only, :meth:`rollouts`): the gated movement passes its goal with it.
 
         Returns:
             :class:`MoMPPlan` with the executed movement ``(..., T, D)``, the K primitives'
             trajectories ``(..., K, T, D)`` and the gate ``(..., K)``.
         """
         g = self.gate(x)
-        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps, coupling=coupling)
+        each = self.rollouts(y0, goal, tau, n_steps=n_steps, dt=dt, eps=eps, coupling=coupling,
+                             goal_velocity=goal_velocity)
         w = g[..., :, None, None]
 
         def mix(v: Tensor) -> Tensor:

@@ -49,6 +49,7 @@ from .._validation import (
     check_real,
     check_seconds,
 )
+from ..dmp import FinalVelocityDMP
 from ..momp import MoMP
 from ..momp.gradient import GradientLearner
 from ..robot import Obstacle, PlanarArm, collides, path_length
@@ -88,6 +89,13 @@ class CatchInfo:
         predicted_ok: ``(n,)`` a crossing was predicted in the reachable annulus (where not,
             the plan aims at the rest position and scores 0 whatever the policy does).
         planned: ``(n, T, 2)`` the planned task-space movement (before IK and the body).
+        hand_velocity: ``(n, 2)`` the executed hand velocity (m/s) at the true crossing time
+            (central differences of ``movement``).
+        ball_velocity: ``(n, 2)`` the ball's true velocity in the arm's plane (world x, z) at
+            the crossing (zeros if it never crosses); ``hand_velocity - ball_velocity`` is
+            the in-plane impact velocity of the catch.
+        goal_velocity: ``(n, 2)`` the hand velocity the plan prescribed at the predicted
+            crossing (with ``velocity_match``; None otherwise).
     """
 
     balls: BallTrajectories
@@ -112,6 +120,9 @@ class CatchInfo:
     q_ref: Tensor
     predicted_ok: Tensor | None = None
     planned: Tensor | None = None
+    hand_velocity: Tensor | None = None
+    ball_velocity: Tensor | None = None
+    goal_velocity: Tensor | None = None
 
     def success_rate(self) -> float:
         """Share of the catchable throws that were caught (NaN if none was catchable)."""
@@ -162,6 +173,15 @@ class CatchingTask:
         coupling: optional coupling term ``C(s, y, yd)`` added to every primitive's planned
             movement (e.g. ``tm.ObstacleAvoidance(obstacles)``); the plan runs in the
             movement's normalised time ``s``, so its accelerations are per ``s^2``.
+        velocity_match: a soft catch (Kober et al. 2010; Muelling et al. 2013): the hand
+            passes the predicted catch point with this fraction of the ball's predicted
+            in-plane velocity there (0: arrive at rest, 1: move with the ball). Needs a MoMP
+            of :class:`torchmi.FinalVelocityDMP` primitives (``tm.catching_momp(
+            final_velocity=True)``); None (default): the primitives' own final velocity.
+        brake_time: with ``velocity_match``, after the predicted catch the hand brakes from
+            the catch velocity ``v`` exponentially with this time constant (seconds),
+            ``y = y_c + v b (1 - exp(-(t - t_c) / b))``, instead of following the moving goal
+            out of the workspace.
         body: what executes the joint reference: anything with ``simulate(q_ref, dt) ->
             (q, qd)`` (:class:`torchmi.ArmDynamics`), or None: the world's ``body`` if it has
             one (:class:`torchmi.MujocoWorld`), else pure kinematics (the hand follows the plan
@@ -176,7 +196,8 @@ class CatchingTask:
                  phase_step: float = 0.02, plan_span: float = 2.0,
                  min_duration: float = 0.1, preselect: bool = False, goal_variations: int = 0,
                  variation_radius: float = 0.03, link_radius: float = 0.0,
-                 elbow: str = "down", coupling=None, body=None):
+                 elbow: str = "down", coupling=None, body=None,
+                 velocity_match: float | None = None, brake_time: float = 0.1):
         if not isinstance(arm, PlanarArm):
             raise TypeError(f"arm: expected a tm.PlanarArm, got {type(arm).__name__} {arm!r}")
         if not callable(getattr(world, "throw", None)):
@@ -231,6 +252,9 @@ class CatchingTask:
             raise TypeError(f"coupling: expected a callable C(t, y, yd), got "
                             f"{type(coupling).__name__}")
         self.coupling = coupling
+        self.velocity_match = None if velocity_match is None else check_positive(
+            velocity_match, "velocity_match", allow_zero=True)
+        self.brake_time = check_seconds(brake_time, "brake_time", 10.0)
         self.body = getattr(world, "body", None) if body is None else body
         if self.body is not None:
             check_body(self.body)
@@ -243,6 +267,11 @@ class CatchingTask:
             ``point (n, 2)`` in arm coordinates, ``time (n,)`` and ``ok (n,)`` (the predicted
             crossing exists, lies in the reachable annulus and after the observation).
         """
+        return self._predict(balls)[:3]
+
+    def _predict(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`predict_catch` plus the predicted ball velocity there ``(n, 2)`` (m/s, arm
+        coordinates; zeros where none is predicted)."""
         if not isinstance(balls, BallTrajectories):
             raise TypeError(f"balls: expected tm.BallTrajectories, got {type(balls).__name__}")
         times = balls.times                                             # (n, T)
@@ -271,16 +300,21 @@ class CatchingTask:
         n = len(balls)
         point = cp.point.new_zeros(n, 3).index_copy(0, keep, cp.point)
         time = cp.time.new_full((n,), math.inf).index_copy(0, keep, cp.time)
+        velocity = cp.velocity.new_zeros(n, 3).index_copy(0, keep, cp.velocity)
         ok = seen_ok.clone()
         ok[keep] = cp.reachable
-        return point[..., [0, 2]], time, ok
+        return point[..., [0, 2]], time, ok, velocity[..., [0, 2]]
 
     def true_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
         """True crossing of every flight: ``point (n, 2)``, ``time (n,)``, ``catchable (n,)``."""
+        return self._true(balls)[:3]
+
+    def _true(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`true_catch` plus the ball's velocity at the crossing ``(n, 2)`` (m/s)."""
         after = balls.mask & (balls.times >= self.observe_time)
         cp = catch_point(balls.times, balls.pos, after, **self._plane())
         catchable = cp.reachable & (cp.time >= self.observe_time + self.min_duration)
-        return cp.point[..., [0, 2]], cp.time, catchable
+        return cp.point[..., [0, 2]], cp.time, catchable, cp.velocity[..., [0, 2]]
 
     def _plane(self) -> dict:
         """The arm's plane ``y = 0`` through its base, and its reachable annulus."""
@@ -328,8 +362,8 @@ class CatchingTask:
         n = len(balls)
         ref = policy.stimuli
         with torch.no_grad():  # perception is not the policy's: no gradient into the predictor
-            p_pred, t_pred, pred_ok = self.predict_catch(balls)
-            p_true, t_true, catchable = self.true_catch(balls)
+            p_pred, t_pred, pred_ok, v_pred = self._predict(balls)
+            p_true, t_true, catchable, v_true = self._true(balls)
         t0 = self.observe_time
         # Where no crossing is predicted, aim at the rest position (the plan is then unreachable
         # by definition and scores 0); durations are at least min_duration.
@@ -347,13 +381,26 @@ class CatchingTask:
         offsets = self._goal_offsets().to(ref)                           # (V, 2), V = 1 + var.
         V = offsets.shape[0]
         goals = goal[:, None, :] + offsets                               # (n, V, 2)
+        v_goal = gd = None
+        if self.velocity_match is not None:
+            if not isinstance(getattr(policy, "primitives", None), FinalVelocityDMP):
+                raise TypeError("velocity_match: needs a MoMP of tm.FinalVelocityDMP primitives "
+                                "(tm.catching_momp(final_velocity=True))")
+            v_goal = self.velocity_match * torch.where(pred_ok[:, None], v_pred,
+                                                       torch.zeros_like(v_pred))
+            gd = (v_goal * tau[:, None])[:, None, :].expand(n, V, 2)     # per unit of s
         plan = policy.plan(goal[:, None, :].expand(n, V, 2), rest, goals, one, n_steps=n_steps,
                            dt=self.phase_step, eps=None if eps is None else eps[:, None, :],
-                           coupling=self.coupling)
+                           coupling=self.coupling,
+                           **({} if gd is None else {"goal_velocity": gd}))
         movement, shares = plan.movement.y[:, 0], plan.gate[:, 0]       # the exact goal
+        candidates = plan.primitives.y
+        if gd is not None:
+            movement = self._brake(movement, gd[:, 0], tau)
+            candidates = self._brake(candidates, gd[:, :, None], tau[:, None, None])
         chosen = variation = None
         if self.preselect:
-            cand = plan.primitives.y.flatten(1, 2)                       # (n, V*K, T, 2)
+            cand = candidates.flatten(1, 2)                              # (n, V*K, T, 2)
             movement, shares, chosen, variation = self._preselect(cand, movement, shares, V)
         unreachable = ~pred_ok | ~self.arm.reachable(movement).all(-1)
         planned = movement
@@ -365,6 +412,9 @@ class CatchingTask:
             if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)
         s_catch = ((t_end - t0) / tau).clamp(0, self.plan_span)
         hand = _sample_at(movement, s_catch / self.phase_step)
+        # executed velocity: central differences on the plan grid (one-sided at its ends)
+        vel = torch.gradient(movement, spacing=self.phase_step, dim=-2)[0] / tau[:, None, None]
+        hand_velocity = _sample_at(vel, s_catch / self.phase_step)
         reward, distance = catch_reward(hand, p_true, catchable & ~collided & ~unreachable,
                                         self.reward_sigma, catchable)
         info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=p_pred,
@@ -372,8 +422,27 @@ class CatchingTask:
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
                          shares=shares, chosen=chosen, variation=variation, movement=movement,
-                         q=q, q_ref=q_ref, predicted_ok=pred_ok, planned=planned)
+                         q=q, q_ref=q_ref, predicted_ok=pred_ok, planned=planned,
+                         hand_velocity=hand_velocity, ball_velocity=v_true,
+                         goal_velocity=v_goal)
         return reward, info
+
+    def _brake(self, y: Tensor, gd: Tensor, tau: Tensor) -> Tensor:
+        """After the predicted catch (``s = 1``) brake from the catch velocity instead of
+        following the moving goal: ``y(s) = y(1) + gd b (1 - exp(-(s - 1) / b))`` with
+        ``b = brake_time / tau`` (normalised time; ``gd`` (..., 2) per unit of ``s``, the
+        velocity a final-velocity plan has at ``s = 1``, so velocity stays continuous).
+
+        ``y`` (..., T, 2) on the grid ``s_k = k * phase_step``; samples with ``s <= 1`` keep.
+        """
+        k1 = int(math.floor(1.0 / self.phase_step + 1e-9))  # last sample at or before s = 1
+        if k1 >= y.shape[-2] - 1:  # the plan ends by s = 1: nothing after the catch
+            return y
+        s = torch.arange(y.shape[-2], dtype=y.dtype, device=y.device) * self.phase_step
+        b = (self.brake_time / tau)[..., None, None]
+        after = (s - k1 * self.phase_step).clamp_min(0.0)[:, None]     # (T, 1)
+        braked = y[..., k1:k1 + 1, :] + gd[..., None, :] * b * (1.0 - torch.exp(-after / b))
+        return torch.where((s > k1 * self.phase_step)[:, None], braked, y)
 
     def practice(self, policy: MoMP, n_trials: int, batch_size: int = 10,
                  generator: torch.Generator | None = None, weight: float = 1.0,

@@ -15,7 +15,7 @@ from .._validation import (
     check_ndim,
     check_positive,
 )
-from ..dmp import DMP
+from ..dmp import DMP, FinalVelocityDMP
 from ..dmp.examples import REACHING_NAMES, reaching_demos
 from ..momp import MoMP
 from ..robot import Circle, PlanarArm
@@ -45,8 +45,9 @@ def catch_stimuli(radius: float = 1.05, angles_deg: Sequence[float] = (40.0, 90.
 
 def catching_momp(rest: Sequence[float] = REST, stimuli: torch.Tensor | None = None,
                   n_basis: int = 20, bandwidth: float = 0.4, bump: float = 0.3,
-                  wave_amplitude: float = 0.1, n_waves: int = 2, weight_std: float = 5.0,
-                  offset_std: float = 0.03, **momp_kwargs) -> MoMP:
+                  wave_amplitude: float = 0.1, n_waves: int = 2, weight_std: float | None = None,
+                  offset_std: float = 0.03, final_velocity: bool = False,
+                  **momp_kwargs) -> MoMP:
     """A MoMP of the three demonstration shapes (sine, parabolic, linear; seed Fig. 5.14) imitated
     towards each of ``G`` catch points: ``K = 3 G`` primitives in one batched DMP.
 
@@ -60,7 +61,13 @@ def catching_momp(rest: Sequence[float] = REST, stimuli: torch.Tensor | None = N
         n_basis: basis functions per DMP.
         bandwidth: the gate's kernel width (m).
         bump, wave_amplitude, n_waves: shape of the parabolic and sine demonstrations.
-        weight_std, offset_std: initial PoWER exploration of weights and goal offsets.
+        weight_std, offset_std: initial PoWER exploration of weights and goal offsets
+            (``weight_std`` default 5 for the feature-scaled DMPs, 0.04 for final-velocity
+            ones: Hoffmann's weights are in other units; both then perturb the planned paths
+            by ~2 mm through the weights, and by ``offset_std`` through the goals).
+        final_velocity: :class:`torchmi.FinalVelocityDMP` primitives (Hoffmann's form, no
+            feature scaling: each shape is imitated towards each catch point) that can pass
+            the catch point with a prescribed velocity (``CatchingTask(velocity_match=...)``).
         **momp_kwargs: passed on to :class:`MoMP` (``kappa``, ``xi``, ``memory`` ...).
     """
     goals = catch_stimuli() if stimuli is None else check_finite(as_tensor(stimuli, "stimuli"),
@@ -72,14 +79,24 @@ def catching_momp(rest: Sequence[float] = REST, stimuli: torch.Tensor | None = N
     check_last_dim(rest, "rest", 2, "arm-plane point (world x, world z)")
     check_positive(bandwidth, "bandwidth")
     check_int(n_basis, "n_basis")
-    # With feature scaling a primitive rolled out to any goal is its demonstration rotated and
-    # scaled, so one demonstration per shape serves every stimulus: imitate it once per copy.
-    t, demo = reaching_demos(start=tuple(rest.tolist()), goal=tuple(goals.mean(0).tolist()), T=201,
-                             duration=1.0, bump=bump, wave_amplitude=wave_amplitude,
-                             n_waves=n_waves)
-    y = demo.repeat(len(goals), 1, 1)                                   # (G * 3, T, 2)
-    dmp = DMP(2, n_basis, feature_scaling=True, batch_shape=(y.shape[0],))
+    shape = {"T": 201, "duration": 1.0, "bump": bump, "wave_amplitude": wave_amplitude,
+             "n_waves": n_waves}
+    if final_velocity:
+        # no feature scaling: every shape demonstrated towards every catch point
+        demos = [reaching_demos(start=tuple(rest.tolist()), goal=tuple(g.tolist()), **shape)
+                 for g in goals]  # G demonstration sets
+        t, y = demos[0][0], torch.cat([d for _, d in demos])           # (G * 3, T, 2)
+        dmp = FinalVelocityDMP(2, n_basis, batch_shape=(y.shape[0],))
+    else:
+        # With feature scaling a primitive rolled out to any goal is its demonstration rotated
+        # and scaled, so one demonstration per shape serves every stimulus: imitate it per copy.
+        t, demo = reaching_demos(start=tuple(rest.tolist()), goal=tuple(goals.mean(0).tolist()),
+                                 **shape)
+        y = demo.repeat(len(goals), 1, 1)                               # (G * 3, T, 2)
+        dmp = DMP(2, n_basis, feature_scaling=True, batch_shape=(y.shape[0],))
     dmp.imitate(y, dt=float(t[1] - t[0]), method="lstsq")  # the fit the catching results used
+    if weight_std is None:
+        weight_std = 0.04 if final_velocity else 5.0
     stim = goals.repeat_interleave(len(REACHING_NAMES), dim=0).to(y)
     return MoMP(dmp, stim, bandwidth, weight_std=weight_std, offset_std=offset_std,
                 **momp_kwargs)

@@ -197,6 +197,7 @@ class CatchPoint(NamedTuple):
     time: torch.Tensor       # (...,) crossing time (inf where never crossed)
     crossed: torch.Tensor    # (...,) bool: the flight reaches the plane within the samples
     reachable: torch.Tensor  # (...,) bool: crossed and inside the annulus r_min <= r <= r_max
+    velocity: torch.Tensor | None = None  # (..., 3) velocity at the crossing (zeros if none)
 
 
 def catch_point(t, pos, mask=None, *, base: Sequence[float] = (0.0, 0.0, 0.0),
@@ -248,8 +249,11 @@ def catch_point(t, pos, mask=None, *, base: Sequence[float] = (0.0, 0.0, 0.0),
     p0, p1 = pos[..., :-1, :].gather(-2, kk)[..., 0, :], pos[..., 1:, :].gather(-2, kk)[..., 0, :]
     point = p0 + u * (p1 - p0)
     time = (t0 + u * (t1 - t0))[..., 0]
+    # the crossing segment's secant velocity (the velocity at its midpoint for a parabola)
+    span = torch.where(t1 > t0, t1 - t0, torch.ones_like(t1))
+    velocity = torch.where(crossed[..., None], (p1 - p0) / span, torch.zeros_like(point))
     point = torch.where(crossed[..., None], point, torch.zeros_like(point))
     time = torch.where(crossed, time, torch.full_like(time, float("inf")))
     r = (point - base_t).norm(dim=-1)
     reachable = crossed & (r >= r_min) & (r <= r_max)
-    return CatchPoint(point, time, crossed, reachable)
+    return CatchPoint(point, time, crossed, reachable, velocity)
