@@ -193,3 +193,90 @@ def test_save_load_round_trip(fitted, tmp_path):
     assert isinstance(back, tm.CartesianDMP)
     # tm.load rebuilds in the default dtype (float32 here)
     assert torch.allclose(back.double().rollout().q, dmp.rollout().q, atol=1e-5)
+
+
+# ------------------------------------------------------------------ Cartesian primitives in a MoMP
+def _cartesian_momp(**kw) -> tm.MoMP:
+    """Three pose primitives (arcs up, straight, down) towards three goals in the x-y plane, all
+    turning to one demonstrated orientation."""
+    t = torch.linspace(0, 1, 101, dtype=F64)
+    s = (10 * t**3 - 15 * t**4 + 6 * t**5)[:, None]
+    goals = torch.tensor([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [-1.0, 0.0, 0.5]], dtype=F64)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    bump = torch.tensor([0.3, 0.0, -0.3], dtype=F64)[:, None, None]
+    pos = goals[:, None] * s + bump * torch.sin(math.pi * s) * up
+    q = Q.exp(0.5 * torch.tensor([0.4, 0.8, 0.2], dtype=F64) * s).expand(3, -1, -1)
+    prims = tm.CartesianDMP(15, batch_shape=(3,)).double().imitate((pos, q), dt=0.01)
+    return tm.MoMP(prims, goals[:, :2], **{"bandwidth": 0.5, **kw})
+
+
+def _poses(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    return torch.cat([p, q.expand(*p.shape[:-1], 4)], -1)
+
+
+def test_momp_of_cartesian_primitives_gates_poses_on_the_unit_sphere(tmp_path):
+    momp = _cartesian_momp(bandwidth=1e-3)  # a one-hot gate at each primitive's stimulus
+    assert momp.n_params == 6 * 15 + 3
+    y0 = _poses(torch.zeros(3, 3, dtype=F64), torch.tensor([1.0, 0, 0, 0], dtype=F64))
+    qg = Q.exp(torch.tensor([0.2, -0.4, 0.1], dtype=F64))
+    goal = _poses(momp.stimuli.new_tensor([[0.9, 0.1, 0.4], [0.1, 1.1, 0.6], [-1.0, 0.2, 0.5]]),
+                  qg)
+    plan = momp.plan(momp.stimuli, y0, goal, torch.ones(3, dtype=F64), dt=0.01)
+    own = momp.primitives.rollout(y0=y0, goal=goal, tau=1.0, dt=0.01, n_steps=101)
+    assert torch.allclose(plan.movement.y, own.y, atol=1e-9)
+    assert torch.allclose(plan.movement.q, own.q, atol=1e-9)
+    # a blend of all three stays unit and reaches the goal pose
+    mixed = _cartesian_momp(bandwidth=2.0)
+    x = torch.tensor([[0.3, 0.4]], dtype=F64)
+    with torch.no_grad():
+        p = mixed.plan(x, y0[:1], goal[:1], torch.full((1,), 1.0, dtype=F64), dt=0.01,
+                       n_steps=301)
+    assert (p.gate > 0.1).all()
+    assert float((p.movement.q.norm(dim=-1) - 1).abs().max()) < 1e-12
+    assert float(Q.rotation_error(qg, p.movement.q[:, -1]).norm(dim=-1).max()) < 1e-3
+    assert torch.allclose(p.movement.y[:, -1], goal[:1, :3], atol=1e-3)
+    back = tm.load(tm.save(mixed, tmp_path / "cart_momp.pt")).double()
+    assert isinstance(back.primitives, tm.CartesianDMP)
+    assert torch.allclose(back.plan(x, y0[:1], goal[:1], 1.0, dt=0.01, n_steps=301).movement.q,
+                          p.movement.q, atol=1e-9)
+    with pytest.raises(ValueError, match="y0"):
+        mixed.plan(x, torch.zeros(1, 3, dtype=F64), goal[:1], 1.0)
+
+
+def test_power_practice_with_cartesian_primitives_improves_the_reward():
+    """A simple pose task: pass an orientation via-point at mid-movement (0.3 rad about z more
+    than demonstrated) and end at a goal shifted by an unknown bias. PoWER must change the
+    orientation weights and the position offsets to collect the reward."""
+    momp = _cartesian_momp(weight_std=2.0, offset_std=0.03, n_best=10)
+    bias = torch.tensor([0.04, -0.03, 0.02], dtype=F64)
+    rest = torch.tensor([1.0, 0, 0, 0], dtype=F64)
+    qg = Q.exp(0.5 * torch.tensor([0.4, 0.8, 0.2], dtype=F64))
+    gen = torch.Generator().manual_seed(0)
+
+    def episode(x, eps=None):
+        n = x.shape[0]
+        goal = _poses(torch.cat([x, torch.full((n, 1), 0.5, dtype=F64)], -1), qg)
+        plan = momp.plan(x, _poses(torch.zeros(n, 3, dtype=F64), rest), goal,
+                         torch.ones(n, dtype=F64), dt=0.02, n_steps=51, eps=eps).movement
+        want = Q.multiply(Q.exp(torch.tensor([0.0, 0.0, 0.15], dtype=F64)), plan_mid_demo)
+        rot = Q.rotation_error(want, plan.q[:, 25]).norm(dim=-1)
+        miss = (plan.y[:, -1] - goal[:, :3] - bias).norm(dim=-1)
+        return torch.exp(-0.5 * (miss / 0.03) ** 2 - 0.5 * (rot / 0.1) ** 2)
+
+    with torch.no_grad():
+        x0 = momp.stimuli[:1]
+        plan_mid_demo = momp.plan(x0, _poses(torch.zeros(1, 3, dtype=F64), rest),
+                                  _poses(torch.cat([x0, torch.full((1, 1), 0.5, dtype=F64)],
+                                                   -1), qg),
+                                  1.0, dt=0.02, n_steps=51).movement.q[0, 25]
+        held_out = momp.stimuli + 0.1 * torch.randn(3, 2, dtype=F64, generator=gen)
+        before = float(episode(held_out).mean())
+        w_orient = momp.primitives.orientation.weights.clone()
+        for _ in range(40):  # PoWER on 40 batches of 10 explored trials
+            x = momp.stimuli[torch.randint(0, 3, (10,), generator=gen)]
+            x = x + 0.1 * torch.randn(10, 2, dtype=F64, generator=gen)
+            eps = momp.explore(x, generator=gen)
+            momp.update(x, eps, episode(x, eps))
+        after = float(episode(held_out).mean())
+    assert after > before + 0.3, (before, after)
+    assert float((momp.primitives.orientation.weights - w_orient).abs().max()) > 0.1

@@ -58,7 +58,7 @@ class GradientLearner:
         self.collision_margin = check_positive(collision_margin, "collision_margin",
                                                allow_zero=True)
         self.reach_weight = check_positive(reach_weight, "reach_weight", allow_zero=True)
-        groups = [(momp.primitives.weights, momp.weight_std)]
+        groups = [(w, momp.weight_std) for w in momp.weight_tensors()]
         if momp.learn_offsets:
             groups.append((momp.goal_offset, momp.offset_std))
         if momp.log_duration is not None:

@@ -31,7 +31,7 @@ from .._validation import (
     check_last_dim,
     check_positive,
 )
-from ..dmp import DMP, FinalVelocityDMP, Trajectory
+from ..dmp import DMP, CartesianDMP, FinalVelocityDMP, PoseTrajectory, Trajectory
 from ..errors import ShapeError
 from ..history import FitHistory
 from ..moe import MixtureOfExperts
@@ -39,7 +39,8 @@ from ..moe._gaussian import raw_from_cov
 from .power import PoWERMemory
 
 #: primitive classes a MoMP config may name (``"type"``; default ``"DMP"``)
-_PRIMITIVE_TYPES = {"DMP": DMP, "FinalVelocityDMP": FinalVelocityDMP}
+_PRIMITIVE_TYPES = {"DMP": DMP, "FinalVelocityDMP": FinalVelocityDMP,
+                    "CartesianDMP": CartesianDMP}
 
 
 @dataclass
@@ -103,17 +104,23 @@ class MoMP(nn.Module):
                 raise ValueError(f"primitives: unknown type {kind!r} in the config; expected one "
                                  f"of {sorted(_PRIMITIVE_TYPES)}")
             primitives = _PRIMITIVE_TYPES[kind](**cfg)
-        if not isinstance(primitives, DMP):
-            raise TypeError(f"primitives: expected a torchmi.DMP (batch_shape=(K,)) or its config "
-                            f"dict, got {type(primitives).__name__}")
+        if not isinstance(primitives, DMP | CartesianDMP):
+            raise TypeError(f"primitives: expected a torchmi.DMP or torchmi.CartesianDMP "
+                            f"(batch_shape=(K,)) or its config dict, got "
+                            f"{type(primitives).__name__}")
         if len(primitives.batch_shape) != 1:
             raise ShapeError(f"primitives: expected a DMP with batch_shape=(K,), got batch_shape "
                              f"{tuple(primitives.batch_shape)}")
         self.primitives = primitives
         # functional_call needs a forward(); this wrapper's forward is the DMP's rollout.
         object.__setattr__(self, "_rollout", _Rollout(primitives))
-        K, D = primitives.batch_shape[0], primitives.n_dims
-        ref = primitives.weights
+        # Cartesian primitives: the weights of position and orientation (6 rows), goal offsets
+        # of the position only (the orientation goal is the one given), poses (7) in and out
+        self.cartesian = isinstance(primitives, CartesianDMP)
+        K = primitives.batch_shape[0]
+        D = 3 if self.cartesian else primitives.n_dims
+        self.weight_rows = 6 if self.cartesian else D
+        ref = self.weight_tensors()[0]
         x = as_tensor(stimuli, "stimuli", dtype=ref.dtype, device=ref.device)
         check_finite(x, "stimuli")
         if x.ndim != 2 or x.shape[0] != K:
@@ -173,15 +180,28 @@ class MoMP(nn.Module):
                 "gate_model": None if self.gate_model is None else self.gate_model.config()}
 
     # --------------------------------------------------------------------- parameters
+    def weight_tensors(self) -> list[Tensor]:
+        """The primitives' forcing weights, each ``(K, rows, N)``: a DMP's ``weights``; a
+        Cartesian DMP's position then orientation weights."""
+        if isinstance(self.primitives, CartesianDMP):
+            return [self.primitives.position.weights, self.primitives.orientation.weights]
+        return [self.primitives.weights]
+
+    def _weight_names(self) -> list[str]:
+        return (["dmp.position.weights", "dmp.orientation.weights"] if self.cartesian
+                else ["dmp.weights"])
+
     @property
     def n_params(self) -> int:
-        """``P = D*N + D``: forcing weights and goal offset of one primitive."""
-        return self.n_dims * self.primitives.n_basis + self.n_dims
+        """``P = R*N + D``: forcing weights (``R`` rows: D, or 6 for Cartesian primitives) and
+        goal offset (D; the position's for Cartesian primitives) of one primitive."""
+        return self.weight_rows * self.primitives.n_basis + self.n_dims
 
     def theta(self) -> Tensor:
         """``(K, P)`` every primitive's parameter vector ``[w_i.flatten(), delta_i]``."""
         K = self.n_primitives
-        return torch.cat([self.primitives.weights.reshape(K, -1), self.goal_offset], dim=-1)
+        return torch.cat([w.reshape(K, -1) for w in self.weight_tensors()] + [self.goal_offset],
+                         dim=-1)
 
     @torch.no_grad()
     def set_theta(self, theta: Tensor) -> None:
@@ -192,13 +212,16 @@ class MoMP(nn.Module):
         if theta.shape != (self.n_primitives, self.n_params):
             raise ShapeError(f"theta: expected shape ({self.n_primitives}, {self.n_params}), got "
                              f"{tuple(theta.shape)}")
-        DN = self.n_dims * self.primitives.n_basis
-        self.primitives.weights.copy_(theta[:, :DN].reshape(self.primitives.weights.shape))
-        self.goal_offset.copy_(theta[:, DN:])
+        start = 0
+        for w in self.weight_tensors():
+            size = w[0].numel()
+            w.copy_(theta[:, start:start + size].reshape(w.shape))
+            start += size
+        self.goal_offset.copy_(theta[:, start:])
 
     def _std_vector(self) -> Tensor:
         """``(K, P)`` exploration standard deviation of every parameter."""
-        DN = self.n_dims * self.primitives.n_basis
+        DN = self.weight_rows * self.primitives.n_basis
         off = self.std[:, 1:2] if self.learn_offsets else torch.zeros_like(self.std[:, 1:2])
         return torch.cat([self.std[:, :1].expand(-1, DN), off.expand(-1, self.n_dims)], dim=-1)
 
@@ -313,21 +336,27 @@ class MoMP(nn.Module):
         Returns:
             :class:`Trajectory` with ``y``, ``yd``, ``ydd`` of shape ``(..., K, T, D)``.
         """
-        DN = self.n_dims * self.primitives.n_basis
+        DN = self.weight_rows * self.primitives.n_basis
         theta = self.theta()
         if eps is not None:
             if eps.ndim == 0 or eps.shape[-1] != self.n_params:
                 raise ShapeError(f"eps: expected shape (..., {self.n_params}), got "
                                  f"{tuple(eps.shape)}")
             theta = theta + eps[..., None, :]
-        weights = theta[..., :DN].reshape(*theta.shape[:-1], self.n_dims, -1)
+        weights = theta[..., :DN].reshape(*theta.shape[:-1], self.weight_rows, -1)
         ref = theta
         y0 = check_finite(as_tensor(y0, "y0", dtype=ref.dtype, device=ref.device), "y0")
         goal = check_finite(as_tensor(goal, "goal", dtype=ref.dtype, device=ref.device), "goal")
-        check_last_dim(y0, "y0", self.n_dims, "the primitives' n_dims")
-        check_last_dim(goal, "goal", self.n_dims, "the primitives' n_dims")
+        width = 7 if self.cartesian else self.n_dims
+        meaning = "poses [x, y, z, qw, qx, qy, qz]" if self.cartesian else "the primitives' n_dims"
+        check_last_dim(y0, "y0", width, meaning)
+        check_last_dim(goal, "goal", width, meaning)
         tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
-        goals = goal[..., None, :] + theta[..., DN:]
+        goals = goal[..., None, :self.n_dims] + theta[..., DN:]
+        if self.cartesian:  # the offset moves the goal position; the orientation goal is kept
+            rot = goal[..., None, 3:]
+            shape = torch.broadcast_shapes(goals.shape[:-1], rot.shape[:-1])
+            goals = torch.cat([goals.expand(*shape, 3), rot.expand(*shape, 4)], -1)
         tau = tau[..., None]
         if self.log_duration is not None:
             tau = tau * self.log_duration.exp()                          # (..., K)
@@ -352,7 +381,10 @@ class MoMP(nn.Module):
         kwargs = {"y0": y0, "goal": goal, "tau": tau, "n_steps": n_steps, "dt": dt, **extra}
         if coupling is not None:
             kwargs["coupling"] = coupling
-        return functional_call(self._rollout, {"dmp.weights": weights}, kwargs=kwargs)
+        names = self._weight_names()
+        parts = weights.split([weights.shape[-2] // len(names)] * len(names), dim=-2)
+        return functional_call(self._rollout, dict(zip(names, parts, strict=True)),
+                               kwargs=kwargs)
 
     def plan(self, x, y0, goal, tau, n_steps: int | None = None, dt: float | None = None,
              eps: Tensor | None = None, coupling=None, goal_velocity=None) -> MoMPPlan:
@@ -376,7 +408,14 @@ class MoMP(nn.Module):
         def mix(v: Tensor) -> Tensor:
             return (w * v).sum(-3)
 
-        movement = Trajectory(t=each.t, y=mix(each.y), yd=mix(each.yd), ydd=mix(each.ydd))
+        if isinstance(each, PoseTrajectory):
+            # every primitive's orientation is its log error xi to the same goal orientation:
+            # mixed in that tangent space, the gated orientation stays a unit quaternion
+            movement = PoseTrajectory(t=each.t, y=mix(each.y), yd=mix(each.yd),
+                                      ydd=mix(each.ydd), xi=mix(each.xi), xid=mix(each.xid),
+                                      xidd=mix(each.xidd), goal_q=each.goal_q[..., 0, :])
+        else:
+            movement = Trajectory(t=each.t, y=mix(each.y), yd=mix(each.yd), ydd=mix(each.ydd))
         return MoMPPlan(movement=movement, primitives=each, gate=g)
 
     # ----------------------------------------------------------------------- learning
@@ -441,7 +480,7 @@ class MoMP(nn.Module):
         new_theta, var, ok = self.power.update(theta)
         self.set_theta(new_theta)
         if self.adapt_exploration:
-            DN = self.n_dims * self.primitives.n_basis
+            DN = self.weight_rows * self.primitives.n_basis
             init = torch.tensor([self.weight_std, self.offset_std], dtype=var.dtype,
                                 device=var.device)
             # One scale per block: the weight block's variance averaged over its D*N entries.
