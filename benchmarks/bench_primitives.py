@@ -34,6 +34,10 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# one thread for every library, numpy's BLAS too (movement_primitives): extra BLAS threads
+# spin on a loaded machine and their CPU time would count against the peer
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
 import ctypes  # noqa: E402

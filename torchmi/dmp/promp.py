@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_finite, check_int, check_positive
-from ..errors import FitError, ShapeError
+from ..errors import FitError, NonFiniteError, ShapeError
 from ..history import FitHistory
 from .trajectory import Trajectory
 
@@ -245,10 +245,15 @@ class WeightDistribution(nn.Module):
         impossible (outside the support of the distribution, or contradicting each other).
         """
         ref = self.weight_mean
-        t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device)
-        scalar_t = t.ndim == 0
-        t = t.reshape(-1)
-        check_finite(t, "t")
+        if isinstance(t, float | int) and not isinstance(t, bool):  # checked in Python
+            if not math.isfinite(t):
+                raise NonFiniteError(f"t: expected a finite time, got {t!r}")
+            scalar_t, t = True, torch.full((1,), float(t), dtype=ref.dtype, device=ref.device)
+        else:
+            t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device)
+            scalar_t = t.ndim == 0
+            t = t.reshape(-1)
+            check_finite(t, "t")
         tau_t = self._tau(tau)
         rows, targets, noises = [], [], []
         for k, (obs, sd, name, c) in enumerate(((y, std, "y", cov), (yd, yd_std, "yd", None))):
@@ -337,7 +342,8 @@ class WeightDistribution(nn.Module):
             raise ShapeError("demos: every demonstration needs at least 3 samples")
         if complete:  # every sample observed: one length, one clock (no masks)
             seen = None
-            lengths = torch.full((n_demo,), float(n_t), dtype=ref.dtype, device=ref.device)
+            lengths = None if not start_from_demo else torch.full(
+                (n_demo,), float(n_t), dtype=ref.dtype, device=ref.device)
             tau = (n_t - 1) * dt
             t_m = torch.arange(n_t, dtype=ref.dtype, device=ref.device)[None] * (tau / (n_t - 1))
         else:
