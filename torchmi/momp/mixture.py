@@ -361,6 +361,8 @@ class MoMP(nn.Module):
         if self.log_duration is not None:
             tau = tau * self.log_duration.exp()                          # (..., K)
         extra = {}
+        if coupling is not None and isinstance(self.primitives, FinalVelocityDMP):
+            raise TypeError("coupling: tm.FinalVelocityDMP primitives take no coupling term")
         if goal_velocity is not None:
             if not isinstance(self.primitives, FinalVelocityDMP):
                 raise TypeError(f"goal_velocity: needs tm.FinalVelocityDMP primitives, this "
