@@ -13,9 +13,9 @@ default; its float64 path is not supported by every generator).
     mp_pytorch has no conditioning; there the Gaussian update is written out in torch (the code a
     user would write).
 (b) ProDMP: 1,000 rollouts (positions and velocities; torchmi also returns accelerations) of
-    1,000 weight vectors, T = 500, 10 basis functions, 2-D, both in float32; and the extra peak
-    memory (RSS, forked child). torchmi's accuracy (float64) against a DOP853 integration
-    (rtol 1e-12) of the same ODE.
+    1,000 weight vectors, T = 500, 10 basis functions, 2-D, both in float32; the peak memory
+    of the call, result included (``extra_memory_mb``); torchmi's accuracy (float64) against a
+    DOP853 integration (rtol 1e-12) of the same ODE.
 (c) Cartesian DMP: imitate one pose demo (T = 1001, dt = 1 ms, 50 basis functions), reproduction
     error (position RMSE, orientation RMSE in rad), and 1,000 rollouts to 1,000 goal poses
     (movement_primitives has no batch: a loop, timed on a subset and scaled).
@@ -23,6 +23,10 @@ default; its float64 path is not supported by every generator).
     executed hand path without help, with the imagined pre-selection, and with the obstacle
     avoidance couplings (hand: potential field / steering angle; links: ArmObstacleAvoidance),
     on held-out throws (seeds 11, 12; the arm coupling's gain was chosen on seed 21).
+(e) Soft catching: a MoMP of FinalVelocityDMPs whose hand passes the predicted catch point with
+    a fraction ``velocity_match`` of the predicted in-plane ball velocity, against the ordinary
+    catching MoMP: success and in-plane hand-ball relative speed at the true crossing, on the
+    held-out throws of (d), untrained and after PoWER practice (throws of seed 5).
 """
 
 from __future__ import annotations
@@ -30,10 +34,14 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# one thread for every library, numpy's BLAS too (movement_primitives): extra BLAS threads
+# spin on a loaded machine and their CPU time would count against the peer
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import ctypes  # noqa: E402
 import math  # noqa: E402
-import resource  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -60,21 +68,31 @@ def best_of(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
     return cpu, wall
 
 
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field):
+                return int(line.split()[1])
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
 def extra_memory_mb(fn: Callable[[], object]) -> float:
-    """Peak RSS growth (MB) of one call of ``fn`` in a forked child."""
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:
-        os.close(read)
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        fn()
-        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        os.write(write, str((after - before) / 1024.0).encode())
-        os._exit(0)
-    os.close(write)
-    value = float(os.read(read, 64).decode() or "nan")
-    os.waitpid(pid, 0)
-    return value
+    """Peak resident memory (MB) one call of ``fn`` adds, its result included, in this process.
+
+    Free heap memory is first returned to the system (``malloc_trim``) and the kernel's peak
+    RSS is reset to the current RSS (``/proc/self/clear_refs``, Linux), so the peak after the
+    call minus the RSS before it is what the call needed: a 12 MB tensor measures 11.4 MiB,
+    an empty call 0. (A forked child's ``ru_maxrss`` growth, used before, mixed the parent's
+    earlier peak and free heap into the figure: the same 12 MB tensor measured 4.9 MB.)
+    """
+    ctypes.CDLL(None).malloc_trim(0)
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = _status_kb("VmRSS:")
+    out = fn()
+    after = _status_kb("VmHWM:")
+    del out
+    return (after - before) / 1024.0
 
 
 def row(name: str, cpu: float, wall: float, ref: float | None = None, extra: str = "") -> None:
@@ -335,6 +353,35 @@ def bench_coupling(n_eval: int) -> None:
                   f"{float(lengths.mean()):.3f} m  cpu {cpu:5.1f} s")
 
 
+# --------------------------------------------------------- (e) final velocity in the task
+def bench_final_velocity(n_eval: int, n_practice: int) -> None:
+    print(f"(e) soft catch: final-velocity MoMP vs the ordinary MoMP, {n_eval} held-out throws "
+          f"per seed, untrained and after {n_practice} PoWER trials")
+    world, arm = tm.BallPhysics(), tm.default_arm()
+    evals = [world.throw(n_eval, generator=torch.Generator().manual_seed(s)) for s in (11, 12)]
+    rows = [("ordinary MoMP (feature-scaled DMPs)", {}, {}),
+            ("FinalVelocityDMP MoMP, velocity_match 0", {"final_velocity": True},
+             {"velocity_match": 0.0})]
+    rows += [(f"FinalVelocityDMP MoMP, velocity_match {f:g}", {"final_velocity": True},
+              {"velocity_match": f}) for f in (0.25, 0.5, 0.75, 1.0)]
+    for name, momp_kw, task_kw in rows:
+        task = tm.CatchingTask(arm, world, **task_kw)
+        momp = tm.catching_momp(**momp_kw)
+        cells = []
+        for stage in ("untrained", "practised"):
+            if stage == "practised":
+                task.practice(momp, n_practice, generator=torch.Generator().manual_seed(5))
+            succ, rel = [], []
+            for balls in evals:
+                _, info = task.run(momp, n_eval, balls=balls)
+                ok = info.catchable
+                succ.append(info.success_rate())
+                rel.append(float((info.hand_velocity - info.ball_velocity)[ok].norm(dim=-1)
+                                 .mean()))
+            cells.append(f"success {np.mean(succ):.3f} rel. speed {np.mean(rel):4.2f} m/s")
+        print(f"  {name:42s} untrained: {cells[0]} | practised: {cells[1]}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="fewer repeats and throws")
@@ -346,6 +393,7 @@ def main() -> None:
     bench_prodmp(repeat)
     bench_cartesian(5 if args.quick else 20, repeat)
     bench_coupling(100 if args.quick else 500)
+    bench_final_velocity(100 if args.quick else 500, 100 if args.quick else 300)
 
 
 if __name__ == "__main__":
