@@ -1,6 +1,7 @@
 """The differentiable catching episode and gradient practice: gradients against central finite
 differences, one reward for the hard and the smooth episode, learning, checkpoints."""
 
+import copy
 import math
 
 import pytest
@@ -202,3 +203,25 @@ def test_no_gradient_reaches_a_world_model_predictor():
     ep.objective.backward()
     assert momp.goal_offset.grad is not None
     assert all(p.grad is None for p in wm.parameters())
+
+
+def test_power_update_keeps_a_gradient_step():
+    # PoWER's update is the reward-weighted mean of its stored absolute parameters; a gradient
+    # step between two updates (hybrid practice; imagined gradient trials before physical PoWER
+    # ones) must survive the next update: update(after the step) = update(without it) + step.
+    g = torch.Generator().manual_seed(0)
+    momp = tm.catching_momp(learn_timing=True).double()
+    x = momp.stimuli[torch.randint(momp.n_primitives, (30,), generator=g)]
+    momp.update(x, momp.explore(x, generator=g), torch.rand(30, generator=g, dtype=F64))
+    untouched = copy.deepcopy(momp)
+    target = momp.theta().detach() + torch.randn(momp.theta().shape, generator=g, dtype=F64)
+    learner = tm.GradientLearner(momp, lr=0.1, steps=3)
+    learner.step(lambda: -(momp.theta() - target).square().sum())
+    step = (momp.theta() - untouched.theta()).detach()
+    assert bool((step.abs() > 0).any())
+    new, _, ok = momp.power.update(momp.theta().detach())
+    ref, _, _ = untouched.power.update(untouched.theta().detach())
+    assert bool(ok.all())
+    torch.testing.assert_close(new, ref + step)
+    with pytest.raises(ValueError, match="delta"):
+        momp.power.shift(torch.zeros(2, 3))

@@ -12,6 +12,12 @@ standard deviation (``weight_std`` for the forcing weights, ``offset_std`` for t
 ``timing_std`` for the log duration factors): with ``u = theta / unit``, Adam's step of about
 ``lr`` per coordinate in ``u`` is a step of ``lr * unit`` in ``theta``, so one ``lr`` suits all
 three blocks, and ``max_grad_norm`` clips the gradient in these units.
+
+PoWER's update is the reward-weighted mean of its stored absolute parameters, so it would undo a
+gradient step at its next update (in ``"hybrid"`` practice, and when physical PoWER trials follow
+imagined gradient trials in :class:`~torchmi.MentalTraining`). Every step therefore moves the
+MoMP's PoWER memory along with the parameters (:meth:`PoWERMemory.shift`): stored rollouts keep
+their exploration relative to the current policy.
 """
 
 from __future__ import annotations
@@ -77,11 +83,15 @@ class GradientLearner:
     def step(self, objective: Callable[[], Tensor]) -> dict:
         """``steps`` Adam steps maximising ``objective()`` (a scalar tensor, recomputed per step).
 
+        The MoMP's PoWER memory is shifted by the change of ``theta`` (see the module
+        docstring).
+
         Returns:
             ``objective`` (its value before the first step) and ``grad_norm`` (the first step's
             gradient norm in parameter units, before clipping).
         """
         first: dict = {}
+        theta0 = self.momp.theta().detach().clone()
         for _ in range(self.steps):
             self.optimizer.zero_grad(set_to_none=True)
             with torch.enable_grad():
@@ -97,6 +107,8 @@ class GradientLearner:
             self.n_steps += 1
             if not first:
                 first = {"objective": float(value.detach()), "grad_norm": float(norm)}
+        # the PoWER memory follows the step, or PoWER's next update would undo it
+        self.momp.power.shift(self.momp.theta().detach() - theta0)
         return first
 
     @torch.no_grad()

@@ -90,6 +90,23 @@ class PoWERMemory(nn.Module):
         self.count += J
 
     @torch.no_grad()
+    def shift(self, delta: Tensor) -> None:
+        """Move every stored rollout by ``delta (K, P)``: ``theta_j <- theta_j + delta``.
+
+        The update above is the reward-weighted mean of the stored *absolute* parameters, so it
+        does not depend on the current ``theta``: a change of the policy made outside PoWER (a
+        gradient step) would be undone by the next update. Shifting the memory with the policy
+        keeps every rollout's exploration ``theta_j - theta`` and makes the next update
+        ``update(theta + delta) = update(theta) + delta`` (translation equivariance).
+        """
+        delta = check_finite(as_tensor(delta, "delta", dtype=self.theta.dtype,
+                                       device=self.theta.device), "delta")
+        if delta.shape != (self.n_policies, self.n_params):
+            raise ValueError(f"delta: expected shape ({self.n_policies}, {self.n_params}), got "
+                             f"{tuple(delta.shape)}")
+        self.theta[:self.size] += delta
+
+    @torch.no_grad()
     def update(self, theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """One PoWER step for all ``K`` policies (eq. 2.57, corrected).
 
