@@ -10,6 +10,7 @@ import torch
 
 import torchmi as tm
 from torchmi.errors import NonFiniteError, ShapeError, UnreachableError
+from torchmi.robot.collision import links_collide
 from torchmi.robot.examples import example_paths, restricted_workspace
 
 F64 = torch.float64
@@ -527,3 +528,22 @@ def test_boolean_collides_agrees_with_signed_clearance(link_radius):
         want = (tm.clearance(arm, q, scene, link_radius) <= 0).flatten(-3).any(-1)
         got = tm.collides(arm, q, scene, link_radius)
         assert torch.equal(got, want) and 0 < int(got.sum()) < 400
+
+
+@pytest.mark.parametrize("elbow", ["down", "up"])
+def test_elbow_points_are_the_joint_positions_of_the_ik(elbow):
+    arm = tm.PlanarArm(torch.tensor([1.0, 0.8], dtype=torch.float64), base=(0.1, -0.2))
+    g = torch.Generator().manual_seed(0)
+    r = 0.2 + 1.6 * torch.rand(500, generator=g, dtype=torch.float64)
+    a = 2 * math.pi * torch.rand(500, generator=g, dtype=torch.float64)
+    p = arm.base + r[:, None] * torch.stack([a.cos(), a.sin()], -1)
+    expected = arm.joint_positions(arm.ik(p, elbow))
+    torch.testing.assert_close(arm.elbow_points(p, elbow), expected, rtol=0, atol=1e-12)
+    # and the collision test from the points is the one from the angles
+    path = p.reshape(50, 10, 2)
+    obstacles = [tm.Circle(torch.tensor([[0.6, 0.9], [-0.5, 0.3]]), torch.tensor([0.3, 0.2]))]
+    hits = links_collide(arm.elbow_points(path, elbow), obstacles)
+    assert torch.equal(hits, tm.collides(arm, arm.ik(path, elbow), obstacles))
+    assert bool(hits.any()) and bool((~hits).any())
+    with pytest.raises(ValueError, match="elbow_points"):
+        tm.PlanarArm((1.0, 0.5, 0.3)).elbow_points(torch.ones(2))

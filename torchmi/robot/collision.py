@@ -106,7 +106,26 @@ def collides(arm: nn.Module, q_traj: torch.Tensor, obstacles: Obstacle | Sequenc
     """
     items = _obstacle_list(obstacles)
     a, b = _links(arm, q_traj, items)
-    radius = _radii(link_radius, a)
+    return _segments_collide(a, b, items, _radii(link_radius, a))
+
+
+def links_collide(points: torch.Tensor, obstacles: Obstacle | Sequence[Obstacle],
+                  link_radius: float | Sequence[float] | torch.Tensor = 0.0) -> torch.Tensor:
+    """:func:`collides` from the joint positions instead of the angles: ``points (..., T, L +
+    1, D)`` (base, joints, end effector at every step, e.g. ``PlanarArm.elbow_points``) ->
+    bool ``(...,)``."""
+    items = _obstacle_list(obstacles)
+    points = as_tensor(points, "points")
+    if points.ndim < 3:
+        raise ShapeError(f"points: expected shape (..., T, L + 1, D), got "
+                         f"{tuple(points.shape)}")
+    a, b = points[..., :-1, :], points[..., 1:, :]
+    return _segments_collide(a, b, items, _radii(link_radius, a))
+
+
+def _segments_collide(a: torch.Tensor, b: torch.Tensor, items: list[Obstacle],
+                      radius: torch.Tensor | float) -> torch.Tensor:
+    """Any link segment ``[a, b] (..., T, L, D)`` touching any obstacle -> bool ``(...,)``."""
     if not items:
         return torch.zeros(a.shape[:-3], dtype=torch.bool, device=a.device)
     if isinstance(radius, torch.Tensor):     # per-link radii: the exact gaps, without a graph

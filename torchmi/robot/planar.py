@@ -263,6 +263,32 @@ class PlanarArm(nn.Module):
         theta1 = torch.remainder(theta1 + math.pi, 2 * math.pi) - math.pi
         return torch.stack((theta1, theta2), dim=-1)
 
+    def elbow_points(self, p: torch.Tensor, elbow: str = "down") -> torch.Tensor:
+        """Base, elbow and hand of the closed-form IK of a two-link arm, without angles:
+        ``(..., 2)`` reachable targets -> ``(..., 3, 2)``, equal to
+        ``joint_positions(ik(p, elbow))`` (joint limits aside).
+
+        With ``d = p - base``, ``r = |d|``, ``u = d / r`` and ``c = cos theta_2`` (eq. 5.14),
+        the elbow is ``base + l1 (cos gamma u + sin gamma u_perp)``, ``cos gamma = (l1 + l2 c)
+        / r``, ``sin gamma = l2 s / r``, ``s = +-sqrt(1 - c^2)`` (``+`` for ``"down"``),
+        ``u_perp = (u_z, -u_x)``: the rotation by ``-gamma`` of eq. 5.15 without atan2/cos/sin,
+        for screening many candidate paths (``CatchingTask``'s pre-selection).
+        """
+        if self.n_joints != 2:
+            raise ValueError(f"elbow_points: closed form for two links, the arm has "
+                             f"{self.n_joints}")
+        _check_elbow(elbow)
+        d, r = self._relative_targets(p, "p")
+        lengths, base = self._params(d)
+        l1, l2 = lengths.unbind(-1)
+        c = (((r * r) - l1 * l1 - l2 * l2) / (2 * l1 * l2)).clamp(-1.0, 1.0)
+        s = torch.sqrt((1 - c * c).clamp_min(0.0))
+        r_safe = r.clamp_min(torch.finfo(d.dtype).tiny)
+        cos_g, sin_g = (l1 + l2 * c) / r_safe, (s if elbow == "down" else -s) * l2 / r_safe
+        ux, uz = d[..., 0] / r_safe, d[..., 1] / r_safe
+        e = torch.stack((cos_g * ux + sin_g * uz, cos_g * uz - sin_g * ux), dim=-1) * l1
+        return torch.stack((base.expand_as(d), base + e, base + d), dim=-2)
+
     def _limit_violation(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Wrap ``q`` into the joint limits where possible; return it and the violation (rad).
 

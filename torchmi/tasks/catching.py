@@ -52,6 +52,7 @@ from .._validation import (
 from ..momp import MoMP
 from ..momp.gradient import GradientLearner
 from ..robot import Obstacle, PlanarArm, collides, path_length
+from ..robot.collision import links_collide
 from ..robot.dynamics import check_body
 from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
 from .episode import LEARNERS, catch_reward, practice_gradient
@@ -438,6 +439,21 @@ class CatchingTask:
         ring = self.variation_radius * torch.stack([angle.cos(), angle.sin()], -1)
         return torch.cat([torch.zeros(1, 2, dtype=self.rest.dtype), ring])
 
+    def _collides_planned(self, paths: Tensor) -> Tensor:
+        """Would the arm, following the planned paths ``(m, T, 2)`` (projected into reach),
+        hit an obstacle? bool ``(m,)``."""
+        if not self.obstacles:
+            return torch.zeros(paths.shape[0], dtype=torch.bool, device=paths.device)
+        inside = self._into_reach(paths)
+        if self.arm.n_joints == 2 and self.arm.joint_limits is None:
+            # the links' end points straight from the targets (no angles): the positions of
+            # FK(follow(.)) at a fraction of the cost
+            return links_collide(self.arm.elbow_points(inside, self.elbow), self.obstacles,
+                                 self.link_radius)
+        # joint limits: follow() unwraps and checks them
+        return collides(self.arm, self.arm.follow(inside, elbow=self.elbow), self.obstacles,
+                        link_radius=self.link_radius)
+
     def _preselect(self, candidates: Tensor, gated: Tensor, gate: Tensor, n_goals: int
                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Shortest free candidate per throw (seed §5.4.2); the gated movement if none is free.
@@ -453,16 +469,27 @@ class CatchingTask:
         n, C = candidates.shape[:2]
         K = C // n_goals
         with torch.no_grad():  # a discrete choice: no gradient flows through the screening
-            reach = self.arm.reachable(candidates).all(-1)
-            q = self.arm.follow(self._into_reach(candidates), elbow=self.elbow)
-            hit = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
-                if self.obstacles else torch.zeros_like(reach)
-        free = reach & ~hit
-        goal_index = torch.arange(C, device=free.device) // K
-        # lexicographic: the exact goal before any variation, then the shortest path
-        cost = path_length(candidates.detach()) + goal_index.to(candidates) * 1e6
-        best = torch.where(free, cost, torch.full_like(cost, float("inf"))).argmin(-1)
-        any_free = free.any(-1)
+            goal_index = torch.arange(C, device=candidates.device) // K
+            reach = self.arm.reachable(candidates).all(-1)               # (n, C)
+            # lexicographic: the exact goal before any variation, then the shortest path
+            cost = path_length(candidates) + goal_index.to(candidates) * 1e6
+            cost = torch.where(reach, cost, torch.full_like(cost, float("inf")))
+            order = cost.argsort(dim=-1, stable=True)    # ties: the lower index, as argmin
+            n_reach = reach.sum(-1)
+            best = torch.zeros(n, dtype=torch.long, device=candidates.device)
+            any_free = torch.zeros(n, dtype=torch.bool, device=candidates.device)
+            # Check collisions lazily in order of cost: the first free reachable candidate of
+            # a throw is its cheapest free one, so a later rank is checked only for the throws
+            # still without one that have a reachable candidate left (a loop over ranks,
+            # batched over throws; most throws stop at the first rank).
+            for rank in range(C):
+                todo = (~any_free & (n_reach > rank)).nonzero()[:, 0]
+                if todo.numel() == 0:
+                    break
+                index = order[todo, rank]
+                free = ~self._collides_planned(candidates[todo, index])
+                best[todo[free]] = index[free]
+                any_free[todo[free]] = True
         pick = candidates[torch.arange(n, device=best.device), best]
         movement = torch.where(any_free[:, None, None], pick, gated)
         onehot = torch.nn.functional.one_hot(best % K, K).to(gate)
