@@ -205,7 +205,23 @@ def test_no_gradient_reaches_a_world_model_predictor():
     assert all(p.grad is None for p in wm.parameters())
 
 
-def test_power_update_keeps_a_gradient_step():
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_each_optimizer_raises_the_smooth_return(optimizer):
+    task, momp, balls = _setup("obstacle", n=30)
+    before = float(smooth_episode(task, momp, balls).objective.detach())
+    learner = tm.GradientLearner(momp, optimizer=optimizer, steps=5,
+                                 lr=0.05 if optimizer == "adam" else 1.0)
+    out = learner.step(lambda: smooth_episode(task, momp, balls).objective)
+    after = float(smooth_episode(task, momp, balls).objective.detach())
+    assert out["objective"] == pytest.approx(before)
+    assert 1 <= learner.n_steps <= 5
+    assert after > before, (optimizer, before, after)
+    with pytest.raises(ValueError, match="optimizer"):
+        tm.GradientLearner(momp, optimizer="sgd")
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_power_update_keeps_a_gradient_step(optimizer):
     # PoWER's update is the reward-weighted mean of its stored absolute parameters; a gradient
     # step between two updates (hybrid practice; imagined gradient trials before physical PoWER
     # ones) must survive the next update: update(after the step) = update(without it) + step.
@@ -215,7 +231,7 @@ def test_power_update_keeps_a_gradient_step():
     momp.update(x, momp.explore(x, generator=g), torch.rand(30, generator=g, dtype=F64))
     untouched = copy.deepcopy(momp)
     target = momp.theta().detach() + torch.randn(momp.theta().shape, generator=g, dtype=F64)
-    learner = tm.GradientLearner(momp, lr=0.1, steps=3)
+    learner = tm.GradientLearner(momp, lr=0.1, steps=3, optimizer=optimizer)
     learner.step(lambda: -(momp.theta() - target).square().sum())
     step = (momp.theta() - untouched.theta()).detach()
     assert bool((step.abs() > 0).any())

@@ -13,6 +13,12 @@ standard deviation (``weight_std`` for the forcing weights, ``offset_std`` for t
 ``lr`` per coordinate in ``u`` is a step of ``lr * unit`` in ``theta``, so one ``lr`` suits all
 three blocks, and ``max_grad_norm`` clips the gradient in these units.
 
+``optimizer="lbfgs"`` replaces Adam by L-BFGS (Nocedal 1980; ``torch.optim.LBFGS`` with a
+strong-Wolfe line search) on the same unit-scaled coordinates ``u``: per batch a fresh L-BFGS
+runs ``steps`` iterations on that batch's return (its curvature pairs belong to that batch's
+throws, so they are not carried to the next), ``lr`` is its initial step length in units, and
+the line search, not clipping, bounds the step (``max_grad_norm`` applies to Adam only).
+
 PoWER's update is the reward-weighted mean of its stored absolute parameters, so it would undo a
 gradient step at its next update (in ``"hybrid"`` practice, and when physical PoWER trials follow
 imagined gradient trials in :class:`~torchmi.MentalTraining`). Every step therefore moves the
@@ -27,12 +33,12 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from .._validation import check_int, check_positive
+from .._validation import check_choice, check_int, check_positive
 from .mixture import MoMP
 
 
 class GradientLearner:
-    """Adam ascent on a differentiable return of a :class:`MoMP`.
+    """Adam (or L-BFGS) ascent on a differentiable return of a :class:`MoMP`.
 
     Args:
         momp: the mixture whose forcing weights, goal offsets (if ``learn_offsets``) and duration
@@ -41,6 +47,7 @@ class GradientLearner:
         max_grad_norm: clip the gradient's norm (in those units) to this; None: no clipping.
         steps: ascent steps per batch of episodes (each recomputes the return).
         betas: Adam's moment decay rates.
+        optimizer: ``"adam"`` or ``"lbfgs"`` (see the module docstring).
         collision_weight: weight of :func:`torchmi.collision_penalty` (summed metres of
             violation) in the smooth return; it replaces the hard 0 of a collision.
         collision_margin: clearance (m) below which the collision penalty starts.
@@ -51,7 +58,7 @@ class GradientLearner:
     def __init__(self, momp: MoMP, lr: float = 0.05, max_grad_norm: float | None = 10.0,
                  steps: int = 1, betas: tuple[float, float] = (0.9, 0.999),
                  collision_weight: float = 1.0, collision_margin: float = 0.02,
-                 reach_weight: float = 10.0):
+                 reach_weight: float = 10.0, optimizer: str = "adam"):
         if not isinstance(momp, MoMP):
             raise TypeError(f"momp: expected a tm.MoMP, got {type(momp).__name__}")
         self.momp = momp
@@ -71,8 +78,10 @@ class GradientLearner:
             groups.append((momp.log_duration, momp.timing_std))
         # a zero exploration scale (e.g. offset_std=0) still needs a unit: fall back to 1
         self.groups = [(p, unit if unit > 0 else 1.0) for p, unit in groups]
+        self.method = check_choice(optimizer, "optimizer", ("adam", "lbfgs"))
         self.optimizer = torch.optim.Adam(
-            [{"params": [p], "lr": self.lr * unit} for p, unit in self.groups], betas=betas)
+            [{"params": [p], "lr": self.lr * unit} for p, unit in self.groups], betas=betas) \
+            if self.method == "adam" else None
         self.n_steps = 0
 
     @property
@@ -90,15 +99,18 @@ class GradientLearner:
             ``objective`` (its value before the first step) and ``grad_norm`` (the first step's
             gradient norm in parameter units, before clipping).
         """
-        first: dict = {}
         theta0 = self.momp.theta().detach().clone()
+        first = self._adam(objective) if self.method == "adam" else self._lbfgs(objective)
+        # the PoWER memory follows the step, or PoWER's next update would undo it
+        self.momp.power.shift(self.momp.theta().detach() - theta0)
+        return first
+
+    def _adam(self, objective: Callable[[], Tensor]) -> dict:
+        first: dict = {}
         for _ in range(self.steps):
             self.optimizer.zero_grad(set_to_none=True)
             with torch.enable_grad():
-                value = objective()
-                if value.ndim != 0:
-                    raise ValueError(f"objective: expected a scalar tensor, got shape "
-                                     f"{tuple(value.shape)}")
+                value = _scalar(objective())
                 (-value).backward()
             norm = self._clip()
             if not torch.isfinite(norm):
@@ -107,9 +119,46 @@ class GradientLearner:
             self.n_steps += 1
             if not first:
                 first = {"objective": float(value.detach()), "grad_norm": float(norm)}
-        # the PoWER memory follows the step, or PoWER's next update would undo it
-        self.momp.power.shift(self.momp.theta().detach() - theta0)
         return first
+
+    def _lbfgs(self, objective: Callable[[], Tensor]) -> dict:
+        """``steps`` L-BFGS iterations on ``-objective`` in the unit-scaled coordinates
+        ``u = theta / unit`` (one flat leaf; the closure writes ``u * unit`` into the MoMP)."""
+        units = torch.cat([torch.full((p.numel(),), unit, dtype=p.dtype, device=p.device)
+                           for p, unit in self.groups])
+        u = (torch.cat([p.detach().flatten() for p in self.parameters]) / units
+             ).requires_grad_(True)
+        opt = torch.optim.LBFGS([u], lr=self.lr, max_iter=self.steps,
+                                line_search_fn="strong_wolfe")
+        first: dict = {}
+
+        def closure() -> Tensor:
+            self._write(u.detach() * units)
+            for p in self.parameters:
+                p.grad = None
+            with torch.enable_grad():
+                value = _scalar(objective())
+                (-value).backward()
+            grad = torch.cat([torch.zeros_like(p).flatten() if p.grad is None
+                              else p.grad.flatten() for p in self.parameters]) * units
+            if not bool(torch.isfinite(grad).all()):
+                raise FloatingPointError("GradientLearner: the return's gradient is not finite")
+            u.grad = grad
+            if not first:
+                first.update(objective=float(value.detach()), grad_norm=float(grad.norm()))
+            return -value.detach()
+
+        opt.step(closure)
+        self._write(u.detach() * units)        # where L-BFGS ended (not the last trial point)
+        self.n_steps += int(opt.state[u].get("n_iter", 0))
+        return first
+
+    @torch.no_grad()
+    def _write(self, flat: Tensor) -> None:
+        """Copy a flat parameter vector into the learned tensors."""
+        for p, chunk in zip(self.parameters, flat.split([p.numel() for p in self.parameters]),
+                            strict=True):
+            p.copy_(chunk.view_as(p))
 
     @torch.no_grad()
     def _clip(self) -> Tensor:
@@ -121,6 +170,13 @@ class GradientLearner:
                 if p.grad is not None:
                     p.grad.mul_(self.max_grad_norm / norm)
         return norm
+
+
+def _scalar(value: Tensor) -> Tensor:
+    if not isinstance(value, Tensor) or value.ndim != 0:
+        raise ValueError(f"objective: expected a scalar tensor, got "
+                         f"{tuple(value.shape) if isinstance(value, Tensor) else value!r}")
+    return value
 
 
 __all__ = ["GradientLearner"]
