@@ -6,8 +6,9 @@ the smooth reward with the collision and reach penalties), its backward pass and
 update. Beside it, in the same process and on the same imagined throws: one PoWER batch (the
 explored episodes without autograd plus :meth:`MoMP.update`), the episodes alone without
 autograd (``CatchingTask.run``), and the imagined throws themselves (``Imagination.throw``,
-not part of either step). Run: ``python benchmarks/bench_gradient.py``. One thread; CPU time (``time.process_time``) is the
-figure to trust on a shared machine; each measurement is the best of several repeats.
+not part of either step). Run: ``python benchmarks/bench_gradient.py [--body]``. One thread;
+CPU time (``time.process_time``) is the figure to trust on a shared machine; each measurement
+is the best of several repeats.
 """
 
 from __future__ import annotations
