@@ -153,3 +153,7 @@ def test_compare_policy_same_start_same_budget(tmp_path):
     assert_valid_png(tmp_path / "curves.png")
     with pytest.raises(ValueError, match="methods"):
         run_comparison({"task": "policy", "methods": ["sgd"]})
+    with pytest.raises(ValueError, match="world"):
+        run_comparison({"task": "policy", "world": "bullet"})
+    with pytest.raises(ValueError, match="body"):
+        run_comparison({"task": "policy", "world": "mujoco", "body": False})

@@ -63,7 +63,7 @@ def compare(argv: list[str]) -> int:
     parser.add_argument("--config", required=True,
                         help="shipped config name (compare_moe, compare_moe_multimodal, "
                              "compare_dmp, compare_world, compare_moe_tiny, compare_policy, "
-                             "compare_policy_tiny) or a YAML path")
+                             "compare_policy_mujoco, compare_policy_tiny) or a YAML path")
     parser.add_argument("--out", default=None,
                         help="output folder (default: runs/compare/CONFIG_NAME)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,

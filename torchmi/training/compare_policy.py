@@ -7,6 +7,10 @@ and practises the same number of imagined trials in the same batches, in the ope
 obstacle scene. Held-out catch success on fixed *physical* throws is measured every
 ``eval_every`` batches (evaluation does not train), against imagined trials and wall time.
 
+The arm executes through its body by default (``body=True``): physical trials through the
+world's arm (:class:`~torchmi.ArmDynamics`, or MuJoCo's with ``world="mujoco"``), imagined ones
+through :class:`~torchmi.ArmDynamics` with the true parameters.
+
 The same learners also run inside the mental-training loop (:class:`~torchmi.MentalTraining`,
 physical trials by PoWER, imagined ones by the learner): how many physical throws each needs to
 reach the held-out success that physical-only PoWER practice has after
@@ -25,7 +29,7 @@ import torch
 from .._validation import check_int
 from ..history import FitHistory
 from ..momp import GradientLearner
-from ..robot import PlanarArm
+from ..robot import ArmDynamics, PlanarArm
 from ..tasks import CatchingTask, catching_momp, default_arm, obstacle_scene
 from ..tasks.episode import LEARNERS
 from ..world import BallPhysics, Imagination, WorldModel
@@ -35,14 +39,27 @@ from .mental import MentalTraining
 SCENES = ("open", "obstacle")
 
 
-def scene_task(arm: PlanarArm, world, scene: str) -> CatchingTask:
+def scene_task(arm: PlanarArm, world, scene: str, body=None) -> CatchingTask:
     """The catching task of a scene: ``"open"``, or ``"obstacle"`` (:func:`obstacle_scene`,
-    with the imagined pre-selection of a free primitive)."""
+    with the imagined pre-selection of a free primitive); ``body`` executes the joint reference
+    (None: the world's body if it has one, else kinematics)."""
     if scene not in SCENES:
         raise ValueError(f"scenes: expected entries of {SCENES}, got {scene!r}")
     obstacle = scene == "obstacle"
     return CatchingTask(arm, world, obstacles=obstacle_scene() if obstacle else [],
-                        preselect=obstacle)
+                        preselect=obstacle, body=body)
+
+
+def _physical_world(world: str, arm: PlanarArm, dtype: torch.dtype):
+    """The physical world: ``"torch"`` (:class:`BallPhysics`) or ``"mujoco"`` (ball and arm
+    in :class:`torchmi.MujocoWorld`, the ``mujoco`` extra)."""
+    if world == "torch":
+        return BallPhysics(dtype=dtype)
+    if world == "mujoco":
+        from ..engines import MujocoWorld
+
+        return MujocoWorld(arm, dtype=dtype)
+    raise ValueError(f"world: expected 'torch' or 'mujoco', got {world!r}")
 
 
 def _first_reaching(hist: FitHistory, target: float) -> tuple[float, float]:
@@ -58,6 +75,7 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
                    batch_size: int = 10, eval_every: int = 3, n_eval: int = 300,
                    fit_iter: int = 20, learn_timing: bool = True,
                    gradient: Mapping | None = None, mental: Mapping | None = None,
+                   body: bool = True, world: str = "torch",
                    dtype: torch.dtype = torch.float32) -> Comparison:
     """PoWER vs gradient vs hybrid practice of one MoMP in the same imagination.
 
@@ -78,6 +96,12 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
             penalty weights).
         mental: arguments of the mental-training comparison (``eta``, ``chi``, ``cycles``) or
             None to skip it.
+        body: the arm executes its joint reference through its dynamics (physical trials
+            through the world's arm, imagined ones through :class:`~torchmi.ArmDynamics` with
+            the true parameters: the self-model's fit is :class:`MentalTraining`'s business,
+            not this comparison's); False: a kinematic arm. ``world="mujoco"`` always has one.
+        world: ``"torch"`` (:class:`BallPhysics`, :class:`~torchmi.ArmDynamics`) or
+            ``"mujoco"`` (ball and arm in MuJoCo, :class:`torchmi.MujocoWorld`).
 
     Returns:
         :class:`Comparison` (task ``"policy"``), one method label ``"LEARNER (SCENE)"``; its
@@ -98,7 +122,12 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
         check_int(value, name)
     gradient = dict(gradient or {})
     arm = default_arm().to(dtype)
-    physics = BallPhysics(dtype=dtype)
+    if world == "mujoco" and not body:
+        raise ValueError("body: the MuJoCo world's arm is always a body; got body=False")
+    physics = _physical_world(world, arm, dtype)
+    # the torch world's arm and the robot's imagined body: the true dynamics (or none)
+    model_body = ArmDynamics(arm).to(dtype) if body else None
+    real_body = model_body if world == "torch" else None   # None: MuJoCo's arm
     runs: list[MethodRun] = []
     for seed in seeds:
         g = torch.Generator().manual_seed(int(seed))
@@ -112,7 +141,8 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
         held_out = physics.throw(n_eval, generator=torch.Generator().manual_seed(seed + 10_000))
         for scene in scenes:
             base = catching_momp(learn_timing=learn_timing).to(dtype)
-            imagine, real = scene_task(arm, mind, scene), scene_task(arm, physics, scene)
+            imagine = scene_task(arm, mind, scene, model_body)
+            real = scene_task(arm, physics, scene, real_body)
             start = real.run(base, n_eval, balls=held_out)[1].success_rate()
             target_mental = None if mental is None else _physical_only(real, base, mental,
                                                                        n_eval, fit_iter, seed)
@@ -152,7 +182,9 @@ def compare_policy(methods: Sequence[str] = LEARNERS, scenes: Sequence[str] = SC
     return Comparison("policy", runs, "success", True,
                       f"{imagined} imagined trials (batches of {batch_size}) after "
                       f"{n_physical} physical flights; held-out success on {n_eval} "
-                      f"physical throws", time_label="CPU time of practice (s, 1 thread)")
+                      f"physical throws ({world} world, "
+                      f"{'body' if body else 'kinematic arm'})",
+                      time_label="CPU time of practice (s, 1 thread)")
 
 
 def _loop_settings(mental: Mapping, n_eval: int, fit_iter: int, seed: int) -> dict:

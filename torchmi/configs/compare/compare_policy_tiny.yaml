@@ -1,4 +1,5 @@
-# A seconds-long smoke run of compare_policy (tests, CI): one seed, a few batches.
+# A seconds-long smoke run of compare_policy (tests, CI): one seed, a few batches, the arm with
+# its body (tm.ArmDynamics), as in compare_policy.
 task: policy
 dtype: float32
 methods: [power, gradient, hybrid]
