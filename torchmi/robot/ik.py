@@ -25,22 +25,30 @@ import torch
 from .._validation import as_tensor, check_int, check_last_dim, check_positive
 from ..errors import ShapeError, UnreachableError
 from ._checks import finite
+from .rnea import Frames, _cross, _mm, chain_frames
 
 
 def _axis_error(rot: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-    """Rotation vector that turns the flange z axis onto ``a``, on the flange x/y axes: ``(B, 2)``.
+    """Rotation vector that turns the flange z axis onto ``a``, on the flange x/y axes, batch-last:
+    ``rot (3, 3, B)`` (columns: the flange axes), ``a (3, B)`` -> ``(2, B)``.
 
     ``r = angle * (z x a) / |z x a|`` with ``angle = atan2(|z x a|, z . a)``; ``r`` is
     perpendicular to ``z``, so its x/y components carry all of it.
     """
-    z = rot[..., :, 2]
-    s = torch.linalg.cross(z, a, dim=-1)
-    sn = torch.linalg.vector_norm(s, dim=-1, keepdim=True)
-    angle = torch.atan2(sn, (z * a).sum(-1, keepdim=True))
+    z = rot[:, 2]
+    s = _cross(z, a)
+    sn = (s * s).sum(0).sqrt()
+    angle = torch.atan2(sn, (z * a).sum(0))
     tiny = torch.finfo(a.dtype).eps
     scale = torch.where(sn > tiny, angle / sn.clamp_min(tiny), torch.ones_like(sn))
-    r = s * scale
-    return torch.einsum("bij,bi->bj", rot[..., :, :2], r)
+    return (rot[:, :2] * (s * scale)[:, None]).sum(0)
+
+
+def _flange(arm, q: torch.Tensor) -> tuple[Frames, torch.Tensor]:
+    """Frames of ``q (n, B)`` and the flange orientation ``(3, 3, B)``."""
+    chain = arm.chain_constants(q)
+    frames = chain_frames(q, chain)
+    return frames, _mm(frames.rot[:, :, -1], chain.end_rot)
 
 
 def _uniform_start(low: torch.Tensor, high: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -51,36 +59,41 @@ def _uniform_start(low: torch.Tensor, high: torch.Tensor, u: torch.Tensor) -> to
 
 
 def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked):
-    """:func:`dls_ik`'s iterations on flat ``(B, .)`` tensors -> ``q (B, n)``, error ``(B,)``."""
+    """:func:`dls_ik`'s iterations, batch-last: ``target, a (3, B)``, ``rest, q (n, B)``,
+    ``low, high (n, 1)`` -> ``q (n, B)``, error ``(B,)``.
+
+    The kinematics are the closed form of :mod:`torchmi.robot.rnea` (the URDF's numbers, the
+    flange Jacobian ``[z_i x (p - o_i); z_i]``), a few fused ops per iteration for the whole
+    batch; both damped solves go to one batched LU."""
     like = {"dtype": q.dtype, "device": q.device}
     m = 3 if a is None else 5
     eye_m = torch.eye(m, **like)
-    eye_n = torch.eye(q.shape[-1], **like)
     eps = 1e3 * torch.finfo(q.dtype).eps
+    damp = torch.stack((lam * lam * eye_m, eps * eye_m))[:, None]          # (2, 1, m, m)
     done = max(1e-8, 1e2 * torch.finfo(q.dtype).eps)
     for _ in range(n_iter):
-        jac, pose = arm.chain.jacobian(q, ret_eef_pose=True)
-        err = target - pose[:, :3, 3]
-        jt = jac[:, :3]
+        frames, rot = _flange(arm, q)
+        err = target - frames.flange
+        jt = _cross(frames.z, frames.flange[:, None] - frames.o)             # (3, n, B)
         if a is not None:
-            rot = pose[:, :3, :3]
-            err = torch.cat((err, _axis_error(rot, a)), dim=-1)
-            jt = torch.cat((jt, rot[:, :, :2].transpose(-1, -2) @ jac[:, 3:]), dim=-2)
-        jjt = jt @ jt.transpose(-1, -2)
-        task = jt.transpose(-1, -2) @ torch.linalg.solve(jjt + lam * lam * eye_m, err[..., None])
-        proj = eye_n - jt.transpose(-1, -2) @ torch.linalg.solve(jjt + eps * eye_m, jt)
-        dq = task[..., 0] + gain * (proj @ (rest - q)[..., None])[..., 0]
-        big = dq.abs().amax(-1, keepdim=True)
+            err = torch.cat((err, _axis_error(rot, a)))
+            jt = torch.cat((jt, (rot[:, :2, None] * frames.z[:, None]).sum(0)))
+        rq = rest - q
+        jjt = (jt[:, None] * jt[None]).sum(2).permute(2, 0, 1)              # (B, m, m)
+        rhs = torch.stack((err.t(), (jt * rq).sum(1).t()))                  # (2, B, m)
+        x = torch.linalg.solve(jjt + damp, rhs).permute(0, 2, 1)            # (2, m, B)
+        jtx = (x[:, :, None] * jt).sum(1)                                   # (2, n, B)
+        dq = jtx[0] + gain * (rq - jtx[1])   # task step + posture step in J's null space
+        big = dq.abs().amax(0)
         dq = dq * (step / big.clamp_min(step))
         q = torch.minimum(torch.maximum(q + dq, low), high)
         if not tracked and bool(big.amax() < done):
             break                                   # converged: task and posture steps ~ 0
     with torch.no_grad():
-        pose = arm.chain.forward_kinematics(q).get_matrix()
-        error = torch.linalg.vector_norm(target - pose[:, :3, 3], dim=-1)
+        frames, rot = _flange(arm, q)
+        error = ((target - frames.flange) ** 2).sum(0).sqrt()
         if a is not None:
-            error = torch.maximum(error, torch.linalg.vector_norm(
-                _axis_error(pose[:, :3, :3], a), dim=-1))
+            error = torch.maximum(error, (_axis_error(rot, a) ** 2).sum(0).sqrt())
     return q, error
 
 
@@ -161,18 +174,22 @@ def dls_ik(arm, p: torch.Tensor, axis: torch.Tensor | None = None, q0: torch.Ten
     lim = arm.joint_limits.to(**like)
     low, high = lim[:, 0], lim[:, 1]
     q = torch.minimum(torch.maximum(q, low), high)
-    arm._flat(q[:1].detach())                         # chain on p's dtype/device
     tracked = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (p, axis, rest, q0))
-    q, error = _solve(arm, target, a, rest_f, q, low, high, gain, lam, step, n_iter, tracked)
+
+    def solve(target, a, rest, q):                # batch-first in and out
+        q, error = _solve(arm, target.t(), None if a is None else a.t(), rest.t(), q.t(),
+                          low[:, None], high[:, None], gain, lam, step, n_iter, tracked)
+        return q.t(), error
+
+    q, error = solve(target, a, rest_f, q)
     for _ in range(restarts):
         bad = (error > tol).nonzero()[:, 0]
         if bad.numel() == 0:
             break
         u = torch.rand(bad.numel(), n, generator=generator, dtype=p.dtype, device=p.device)
         start = _uniform_start(low, high, u)
-        q_b, e_b = _solve(arm, target[bad], None if a is None else a[bad], rest_f[bad], start,
-                          low, high, gain, lam, step, n_iter, tracked)
+        q_b, e_b = solve(target[bad], None if a is None else a[bad], rest_f[bad], start)
         better = e_b < error[bad]
         q = q.index_put((bad,), torch.where(better[:, None], q_b, q[bad]))
         error = error.index_put((bad,), torch.where(better, e_b, error[bad]))

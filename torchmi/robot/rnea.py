@@ -87,8 +87,9 @@ def chain_inertials(urdf: str, end_link: str, root_link: str | None = None) -> d
 
     Returns float64 tensors: ``origin_rot (n, 3, 3)``, ``origin_pos (n, 3)`` (joint origins, fixed
     joints folded in), ``axis (n, 3)`` (unit), ``mass (n,)``, ``com (n, 3)``, ``inertia (n, 3, 3)``
-    (about the COM, link frame), ``damping (n,)`` and ``friction (n,)`` (URDF ``<dynamics>``).
-    The root link's own inertial is dropped (the base is fixed).
+    (about the COM, link frame), ``damping (n,)`` and ``friction (n,)`` (URDF ``<dynamics>``),
+    ``end_rot (3, 3)`` and ``end_pos (3,)`` (the fixed transform from the last joint's frame to
+    ``end_link``). The root link's own inertial is dropped (the base is fixed).
     """
     from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
@@ -145,110 +146,158 @@ def chain_inertials(urdf: str, end_link: str, root_link: str | None = None) -> d
         raise ValueError(f"end_link: no moving joint between the root and {end_link!r}")
     out = {k: torch.stack(v) if isinstance(v[0], Tensor) else torch.tensor(v, dtype=torch.float64)
            for k, v in rows.items()}
+    out["end_rot"], out["end_pos"] = pending_rot, pending_pos
     return out
 
 
-def _mv(a: Tensor, x: Tensor) -> Tensor:
-    """Batched matrix times vector ``(..., 3, 3) @ (..., 3)``."""
-    return (a @ x[..., None])[..., 0]
+# ------------------------------------------------------------------------------------------------
+# The recursions, batch-last: a vector field over the links is ``(3, n, B)`` (component, link,
+# batch), a matrix field ``(3, 3, n, B)``. Every step of a simulation runs a few hundred of these
+# small tensor ops on a batch of ~1000 arms; at that size an op costs its dispatch, so the layout
+# is chosen for few, fused ops (a cross product is 7 flat ops, a 3x3 product 2) rather than the
+# slow small-matrix kernels of a batch-first layout (``bmm``/``linalg.cross`` over trailing 3s).
 
 
-def _rodrigues(axis: Tensor, q: Tensor) -> Tensor:
-    """``Rot(a, q) = I + sin q [a]x + (1 - cos q) [a]x^2``: axis ``(n, 3)``, ``q (..., n)`` ->
-    ``(..., n, 3, 3)``."""
-    ax, ay, az = axis.unbind(-1)
-    zero = torch.zeros_like(ax)
-    k = torch.stack((zero, -az, ay, az, zero, -ax, -ay, ax, zero), -1).reshape(-1, 3, 3)
-    s, c = torch.sin(q)[..., None, None], torch.cos(q)[..., None, None]
-    return torch.eye(3, dtype=q.dtype, device=q.device) + s * k + (1 - c) * (k @ k)
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """``a x b`` over the component axis 0: ``(a_{k+1} b_{k+2} - a_{k+2} b_{k+1})_k``."""
+    return a.roll(-1, 0) * b.roll(-2, 0) - a.roll(-2, 0) * b.roll(-1, 0)
 
 
-class ChainState(NamedTuple):
-    """World-frame kinematics of every link: ``z, o, r`` ``(..., n, 3)`` (joint axes, joint
-    origins, COMs) and ``inertia`` ``(..., n, 3, 3)`` (world inertia about each COM)."""
-
-    z: Tensor
-    o: Tensor
-    r: Tensor
-    inertia: Tensor
+def _mv(m: Tensor, v: Tensor) -> Tensor:
+    """``m v`` for ``m (3, 3, ...)``, ``v (3, ...)``."""
+    return (m * v[None]).sum(1)
 
 
-def chain_state(q: Tensor, origin_rot: Tensor, origin_pos: Tensor, axis: Tensor, com: Tensor,
-                inertia: Tensor) -> ChainState:
-    """Forward kinematics of all link frames, ``q (..., n)`` -> :class:`ChainState`."""
-    n = axis.shape[0]
-    if q.shape[-1] != n:
-        raise ShapeError(f"q: expected last dimension {n} (one value per joint), got "
-                         f"{tuple(q.shape)}")
-    local = origin_rot @ _rodrigues(axis, q)             # (..., n, 3, 3) in frame i-1
-    rots, origins = [], []
-    rot = None
-    o = q.new_zeros((*q.shape[:-1], 3))
-    for i in range(n):                                      # the chain: sequential by nature
-        if rot is None:
-            o = o + origin_pos[0]
-            rot = local[..., 0, :, :]
-        else:
-            o = o + _mv(rot, origin_pos[i])
-            rot = rot @ local[..., i, :, :]
-        rots.append(rot)
-        origins.append(o)
-    w = torch.stack(rots, -3)                               # (..., n, 3, 3)
-    o = torch.stack(origins, -2)
-    z = _mv(w, axis)
-    r = o + _mv(w, com)
-    return ChainState(z, o, r, w @ inertia @ w.transpose(-1, -2))
+def _mm(a: Tensor, b: Tensor) -> Tensor:
+    """``a b`` for ``(3, 3, ...)`` matrices."""
+    return (a[:, :, None] * b[None]).sum(1)
 
 
 def _shift(x: Tensor) -> Tensor:
-    """``x_{i-1}`` along the link axis ``-2`` (zero before the first link)."""
-    return torch.cat((torch.zeros_like(x[..., :1, :]), x[..., :-1, :]), -2)
+    """``x_{i-1}`` along the link axis 1 of ``(3, n, B)`` (zero before the first link)."""
+    return torch.nn.functional.pad(x[:, :-1], (0, 0, 1, 0))
 
 
-def _rcumsum(x: Tensor) -> Tensor:
-    """``sum_{k >= i} x_k`` along the link axis ``-2``."""
-    return x.flip(-2).cumsum(-2).flip(-2)
+def _rcumsum(x: Tensor, dim: int) -> Tensor:
+    """``sum_{k >= i} x_k`` along the link axis ``dim``."""
+    return x.flip(dim).cumsum(dim).flip(dim)
 
 
-def rnea(q: Tensor, qd: Tensor, qdd: Tensor, origin_rot: Tensor, origin_pos: Tensor,
-         axis: Tensor, mass: Tensor, com: Tensor, inertia: Tensor, gravity: Tensor,
-         state: ChainState | None = None) -> Tensor:
-    """Joint torques of the rigid chain (module docstring), no friction: ``tau = M q'' + c + g``.
+class Chain(NamedTuple):
+    """Constants of a chain for :func:`chain_frames`, batch-last, in one dtype/device.
 
-    Args:
-        q, qd, qdd: ``(..., n)`` joint positions, velocities, accelerations (broadcast).
-        origin_rot ``(n, 3, 3)``, origin_pos ``(n, 3)``, axis ``(n, 3)``, mass ``(n,)``,
-        com ``(n, 3)``, inertia ``(n, 3, 3)``: the chain (:func:`chain_inertials`).
-        gravity: ``(3,)`` (or broadcastable ``(..., 3)``) gravitational acceleration in the
-            base frame, e.g. ``(0, 0, -9.81)``.
-        state: :func:`chain_state` of ``q`` if already computed.
-
-    Returns:
-        ``tau (..., n)``; differentiable w.r.t. every argument.
+    ``rot0, rotk, rotk2 (3, 3, n, 1)``: ``R0_i``, ``R0_i [a_i]x``, ``R0_i [a_i]x^2`` (so that the
+    joint's local rotation is ``R0_i Rot(a_i, q_i) = R0_i + sin q_i R0_i [a_i]x + (1 - cos q_i)
+    R0_i [a_i]x^2``, Rodrigues); ``points (1, 3, n, k, 1)``: per link, in its own frame, the axis
+    ``a_i``, the next joint's origin ``p_{i+1}`` (the end link's for the last) and optionally the
+    COM ``c_i``; ``base (3, 1, 1)``: the first joint's origin ``p_0``; ``end_rot (3, 3, 1)``.
     """
-    q, qd, qdd = torch.broadcast_tensors(q, qd, qdd)
-    if state is None:
-        state = chain_state(q, origin_rot, origin_pos, axis, com, inertia)
-    z, o, r, inertia_w = state
-    cross = torch.linalg.cross
-    zqd = z * qd[..., None]
-    w = zqd.cumsum(-2)
+
+    rot0: Tensor
+    rotk: Tensor
+    rotk2: Tensor
+    points: Tensor
+    base: Tensor
+    end_rot: Tensor
+
+
+def chain_constants(origin_rot: Tensor, origin_pos: Tensor, axis: Tensor, end_rot: Tensor,
+                    end_pos: Tensor, com: Tensor | None = None) -> Chain:
+    """:class:`Chain` from :func:`chain_inertials`' tensors (differentiable w.r.t. ``com``)."""
+    ax, ay, az = axis.unbind(-1)
+    zero = torch.zeros_like(ax)
+    k = torch.stack((zero, -az, ay, az, zero, -ax, -ay, ax, zero), -1).reshape(-1, 3, 3)
+    rk = origin_rot @ k
+
+    def lay(m):                                   # (n, 3, 3) -> (3, 3, n, 1)
+        return m.permute(1, 2, 0)[..., None]
+
+    nxt = torch.cat((origin_pos[1:], end_pos[None]), 0)
+    cols = [axis, nxt] + ([] if com is None else [com])
+    points = torch.stack(cols, -1).permute(1, 0, 2)[None, ..., None]      # (1, 3, n, k, 1)
+    return Chain(lay(origin_rot), lay(rk), lay(rk @ k), points, origin_pos[0][:, None, None],
+                 end_rot[..., None])
+
+
+class Frames(NamedTuple):
+    """World-frame kinematics of every link of a batch, batch-last (:func:`chain_frames`):
+    ``rot (3, 3, n, B)`` (link orientations ``W_i``), ``o, z, d, lever (3, n, B)`` (joint origins,
+    joint axes, ``d_i = o_i - o_{i-1}``, and ``r_i - o_i``, the COM lever, when the chain has
+    COMs, else None), ``flange (3, B)`` (the end link's origin)."""
+
+    rot: Tensor
+    o: Tensor
+    z: Tensor
+    d: Tensor
+    lever: Tensor | None
+    flange: Tensor
+
+
+def chain_frames(q: Tensor, chain: Chain) -> Frames:
+    """Forward kinematics of all link frames, ``q (n, B)`` -> :class:`Frames`.
+
+    ``W_i = W_{i-1} R0_i Rot(a_i, q_i)``; the points of :class:`Chain` are rotated by their
+    link's ``W_i`` in one op, and ``o_i = p_0 + sum_{j<i} W_j p_{j+1}``.
+    """
+    local = chain.rot0 + q.sin() * chain.rotk + (1 - q.cos()) * chain.rotk2   # (3, 3, n, B)
+    rots = [local[:, :, 0]]
+    for i in range(1, q.shape[0]):                          # the chain: sequential by nature
+        rots.append(_mm(rots[-1], local[:, :, i]))
+    rot = torch.stack(rots, 2)
+    y = (rot[:, :, :, None] * chain.points).sum(1)          # (3, n, k, B)
+    z, step = y[:, :, 0], y[:, :, 1]
+    d = torch.cat((chain.base.expand(3, 1, q.shape[1]), step[:, :-1]), 1)
+    o = d.cumsum(1)
+    lever = y[:, :, 2] if y.shape[2] > 2 else None
+    return Frames(rot, o, z, d, lever, o[:, -1] + step[:, -1])
+
+
+def world_inertia(rot: Tensor, inertia: Tensor) -> Tensor:
+    """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames)."""
+    return _mm(_mm(rot, inertia), rot.transpose(0, 1))
+
+
+def composite(frames: Frames, mass: Tensor) -> tuple[Tensor, Tensor]:
+    """Mass moments of the composite bodies ``C_i`` of links ``k >= i``: ``m_i r_i`` and
+    ``m_i (r_i - o_i)`` ``(3, n, B)`` (``m_i r_i = sum_{k>=i} m_k r_k``); ``mass (n, 1)``."""
+    mr = _rcumsum(mass * (frames.o + frames.lever), 1)
+    return mr, mr - _rcumsum(mass, 0) * frames.o
+
+
+def gravity_torque(frames: Frames, moment: Tensor, gravity: Tensor) -> Tensor:
+    """``g_i = z_i . (m_i (r_i - o_i) x -g)``, the composite's weight about joint ``i``:
+    ``moment`` the second output of :func:`composite`, ``gravity (3, 1, 1)`` -> ``(n, B)``."""
+    return (frames.z * _cross(moment, -gravity)).sum(0)
+
+
+def rnea_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, qd: Tensor,
+               qdd: Tensor | None = None, gravity: Tensor | None = None) -> Tensor:
+    """Recursive Newton-Euler (module docstring) on :class:`Frames`: ``qd, qdd (n, B)``,
+    ``mass (n, 1)``, ``inertia_w`` from :func:`world_inertia`, ``gravity (3, 1, 1)`` (None: the
+    velocity terms only) -> ``tau (n, B)``; ``qdd=None`` is ``q'' = 0`` (the bias ``c (+ g)``)."""
+    z, o, d, lever = frames.z, frames.o, frames.d, frames.lever
+    zqd = z * qd
+    w = zqd.cumsum(1)
     w_prev = _shift(w)
-    dw = (z * qdd[..., None] + cross(w_prev, zqd)).cumsum(-2)
-    d = o - _shift(o)
-    dw_prev = _shift(dw)
-    dv = (cross(dw_prev, d) + cross(w_prev, cross(w_prev, d))).cumsum(-2)
-    lever = r - o
-    acc = dv + cross(dw, lever) + cross(w, cross(w, lever)) - gravity[..., None, :]
-    force = mass[:, None] * acc
-    moment = _mv(inertia_w, dw) + cross(w, _mv(inertia_w, w))
-    total_f = _rcumsum(force)
-    total_n = _rcumsum(moment + cross(r, force)) - cross(o, total_f)
-    return (z * total_n).sum(-1)
+    dw = _cross(w_prev, zqd)
+    if qdd is not None:
+        dw = dw + z * qdd
+    dw = dw.cumsum(1)
+    dv = (_cross(_shift(dw), d) + _cross(w_prev, _cross(w_prev, d))).cumsum(1)
+    acc = dv + _cross(dw, lever) + _cross(w, _cross(w, lever))
+    if gravity is not None:
+        acc = acc - gravity
+    force = mass * acc
+    moment = _mv(inertia_w, dw) + _cross(w, _mv(inertia_w, w))
+    total_f = _rcumsum(force, 1)
+    total_n = _rcumsum(moment + _cross(o + lever, force), 1) - _cross(o, total_f)
+    return (z * total_n).sum(0)
 
 
-def mass_matrix(state: ChainState, mass: Tensor) -> Tensor:
-    """Joint-space inertia by composite rigid bodies, ``(..., n, n)``.
+def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tensor,
+                      moment: Tensor) -> Tensor:
+    """Joint-space inertia by composite rigid bodies, ``(n, n, B)`` (``mr, moment`` from
+    :func:`composite`).
 
     A unit acceleration of joint ``j`` (at rest, no gravity) turns the composite ``C_j`` of links
     ``k >= j`` about the axis ``z_j`` through ``o_j``: angular velocity ``z_j`` and world-origin
@@ -257,17 +306,15 @@ def mass_matrix(state: ChainState, mass: Tensor) -> Tensor:
     ``p_j = m_j z_j x (r_j - o_j)`` (``m_j, r_j``: the composite's mass and COM), and
     ``M_ij = z_i . (h_j - o_i x p_j)`` for ``i <= j`` (Walker & Orin 1982), symmetric.
     """
-    z, o, r, inertia_w = state
-    m = mass[:, None]
-    eye = torch.eye(3, dtype=r.dtype, device=r.device)
-    outer = (r * r).sum(-1)[..., None, None] * eye - r[..., :, None] * r[..., None, :]
-    ibar = (inertia_w + m[..., None] * outer).flip(-3).cumsum(-3).flip(-3)
-    m_c = _rcumsum(m.expand(*r.shape[:-1], 1))
-    mr_c = _rcumsum(m * r)                                  # m_j r_j
-    cross = torch.linalg.cross
-    u = -cross(z, o)
-    h = _mv(ibar, z) + cross(mr_c, u)
-    p = cross(z, mr_c - m_c * o)
-    a = z @ h.transpose(-1, -2) + u @ p.transpose(-1, -2)   # z_i . h_j - (z_i x o_i) . p_j
-    upper = a.triu()
-    return upper + upper.triu(1).transpose(-1, -2)
+    z, o = frames.z, frames.o
+    r = o + frames.lever
+    eye = torch.eye(3, dtype=r.dtype, device=r.device)[..., None, None]
+    outer = (r * r).sum(0) * eye - r[:, None] * r[None]
+    ibar = _rcumsum(inertia_w + mass * outer, 2)
+    u = _cross(o, z)
+    h = _mv(ibar, z) + _cross(mr, u)
+    p = _cross(z, moment)
+    a = (torch.cat((z, u))[:, :, None] * torch.cat((h, p))[:, None]).sum(0)   # (n, n, B)
+    n = z.shape[1]
+    upper = torch.ones(n, n, dtype=torch.bool, device=z.device).triu()[..., None]
+    return torch.where(upper, a, a.transpose(0, 1))

@@ -1,7 +1,7 @@
-"""Any serial URDF arm in 3-D via pytorch-kinematics: flange pose, Jacobians, IK, limits.
+"""Any serial URDF arm in 3-D: flange pose, Jacobians, IK, limits.
 
-The chain (``arm.chain``) is pytorch-kinematics' ``SerialChain``; torchmi adds the joint, velocity
-and effort limits as tensors, batched damped-least-squares IK with a null-space posture term
+The chain (``arm.chain``) is pytorch-kinematics' ``SerialChain`` (parsing, frames, limits);
+torchmi adds closed-form batched kinematics, the joint, velocity and effort limits as tensors, batched damped-least-squares IK with a null-space posture term
 (:mod:`torchmi.robot.ik`) and the shipped KUKA LBR iiwa (:meth:`SerialArm.iiwa`).
 """
 
@@ -57,9 +57,11 @@ def _link_names(urdf: str) -> list[str]:
 class SerialArm(nn.Module):
     """A serial kinematic chain from URDF text, ending at link ``end_link`` (the flange).
 
-    Positions are 3-D world coordinates (metres). The chain follows the dtype/device of the
-    joint angles it is given (pytorch-kinematics builds its joint origins in float32, so
-    float64 FK carries the URDF numbers to about 1e-7 relative).
+    Positions are 3-D world coordinates (metres), in the dtype/device of the joint angles given.
+    pytorch-kinematics parses the URDF (``arm.chain``: joints, limits, frames); the flange pose,
+    Jacobian and joint positions are the closed-form chain of :mod:`torchmi.robot.rnea` on the
+    URDF's numbers in float64 (pytorch-kinematics' own FK rounds the joint origins to float32,
+    ~1e-7 m on the iiwa), a few fused tensor ops for a whole batch. Revolute (and fixed) joints.
 
     Args:
         urdf: URDF XML text.
@@ -116,6 +118,21 @@ class SerialArm(nn.Module):
                 raise ValueError(f"home: expected a posture within the joint limits, got "
                                  f"{home_t.tolist()}")
         self.register_buffer("home", home_t)
+        self._chains: dict = {}
+
+    def chain_constants(self, like: torch.Tensor):
+        """The chain's closed-form kinematics (:class:`torchmi.robot.rnea.Chain`, from the URDF's
+        numbers) in ``like``'s dtype/device, for batched solvers (:func:`~torchmi.dls_ik`);
+        cached per dtype/device. Revolute (and fixed) joints only."""
+        key = (like.dtype, like.device)
+        if key not in self._chains:
+            from .rnea import chain_constants, chain_inertials
+
+            c = chain_inertials(self.urdf, self.end_link)
+            kw = {"dtype": like.dtype, "device": like.device}
+            self._chains[key] = chain_constants(*(c[k].to(**kw) for k in (
+                "origin_rot", "origin_pos", "axis", "end_rot", "end_pos")))
+        return self._chains[key]
 
     @classmethod
     def from_urdf(cls, urdf_or_path: str | os.PathLike, end_link: str) -> SerialArm:
@@ -152,39 +169,57 @@ class SerialArm(nn.Module):
         q = as_tensor(q, "q")
         check_last_dim(q, "q", self.n_joints, "one value per joint")
         finite(q, "q")
-        if self.chain.dtype != q.dtype or str(self.chain.device) != str(q.device):
-            self.chain = self.chain.to(dtype=q.dtype, device=q.device)
         return q.reshape(-1, self.n_joints)
+
+    def _frames(self, q: torch.Tensor):
+        """Closed-form kinematics of ``q (..., n)``: :class:`~torchmi.robot.rnea.Frames` of the
+        flattened batch (batch-last) and the flange orientation ``(3, 3, B)``."""
+        from .rnea import _mm, chain_frames
+
+        flat = self._flat(q)
+        chain = self.chain_constants(flat)
+        frames = chain_frames(flat.t(), chain)
+        return frames, _mm(frames.rot[:, :, -1], chain.end_rot)
 
     def fk(self, q: torch.Tensor) -> torch.Tensor:
         """Flange position: ``(..., n)`` -> ``(..., 3)``. Differentiable w.r.t. ``q``."""
-        return self.pose(q)[..., :3, 3]
+        frames, _ = self._frames(q)
+        return frames.flange.t().reshape(*q.shape[:-1], 3)
 
     def pose(self, q: torch.Tensor) -> torch.Tensor:
         """Flange pose ``T = [[R, p], [0, 1]]`` in the base frame: ``(..., n)`` -> ``(..., 4, 4)``.
 
         ``R``'s columns are the flange's x, y, z axes in world coordinates.
         """
-        flat = self._flat(q)
-        mat = self.chain.forward_kinematics(flat).get_matrix()
-        return mat.reshape(*q.shape[:-1], 4, 4)
+        frames, rot = self._frames(q)
+        top = torch.cat((rot, frames.flange[:, None]), 1).permute(2, 0, 1)       # (B, 3, 4)
+        bottom = top.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(top.shape[0], 1, 4)
+        return torch.cat((top, bottom), 1).reshape(*q.shape[:-1], 4, 4)
 
     def joint_positions(self, q: torch.Tensor) -> torch.Tensor:
         """Positions of the root, every joint frame and the end link: ``(..., n + 2, 3)``
         (``n + 1`` when the end link is itself a joint frame). Consecutive points are the
         links' segments for collision checks."""
-        flat = self._flat(q)
-        frames = self.chain.forward_kinematics(flat, end_only=False)
-        pos = torch.stack([frames[n].get_matrix()[:, :3, 3] for n in self.frame_names], dim=-2)
+        frames, _ = self._frames(q)
+        o = frames.o
+        parts = [torch.zeros_like(o[:, :1]), o]
+        if len(self.frame_names) == self.n_joints + 2:
+            parts.append(frames.flange[:, None])
+        pos = torch.cat(parts, 1).permute(2, 1, 0)
         return pos.reshape(*q.shape[:-1], len(self.frame_names), 3)
 
     def jacobian(self, q: torch.Tensor, angular: bool = False) -> torch.Tensor:
         """Geometric Jacobian of the flange in the base frame: ``(..., n)`` -> ``(..., 3, n)``
-        (``v = J qd``), or with ``angular=True`` ``(..., 6, n)`` (rows ``v``, then ``omega``)."""
-        flat = self._flat(q)
-        jac = self.chain.jacobian(flat)
-        rows = 6 if angular else 3
-        return jac[:, :rows, :].reshape(*q.shape[:-1], rows, self.n_joints)
+        (``v = J qd``), or with ``angular=True`` ``(..., 6, n)`` (rows ``v``, then ``omega``):
+        column ``i`` is ``[z_i x (p - o_i); z_i]`` (joint axis ``z_i`` through ``o_i``)."""
+        from .rnea import _cross
+
+        frames, _ = self._frames(q)
+        jac = _cross(frames.z, frames.flange[:, None] - frames.o)
+        if angular:
+            jac = torch.cat((jac, frames.z))
+        rows = jac.shape[0]
+        return jac.permute(2, 0, 1).reshape(*q.shape[:-1], rows, self.n_joints)
 
     def ik(self, p: torch.Tensor, axis: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
         """Joint angles that put the flange at ``p`` ``(..., 3)`` (and its z axis along

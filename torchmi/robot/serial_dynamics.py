@@ -10,6 +10,7 @@ the URDF's ``<dynamics damping>``, Coulomb from its ``friction``).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -18,7 +19,18 @@ from .._validation import as_tensor, check_finite, check_last_dim, check_positiv
 from ..errors import ShapeError
 from ._checks import finite
 from .control import JointServo, _positive, register_positive, track
-from .rnea import ChainState, chain_inertials, chain_state, mass_matrix, rnea
+from .rnea import (
+    Chain,
+    Frames,
+    chain_constants,
+    chain_frames,
+    chain_inertials,
+    composite,
+    gravity_torque,
+    mass_matrix_terms,
+    rnea_terms,
+    world_inertia,
+)
 from .serial import SerialArm
 
 _LEARNABLE = ("masses", "com", "inertias", "friction", "armature", "gains", "delay")
@@ -33,6 +45,27 @@ def iiwa_servo(**overrides) -> dict:
                 "torque_limit": 300.0, "velocity_limit": 10.0, "delay": 0.01,
                 "control_dt": 0.005}
     return settings | overrides
+
+
+class _Constants(NamedTuple):
+    """A :class:`SerialDynamics`' parameters, batch-last (:mod:`torchmi.robot.rnea`)."""
+
+    chain: Chain
+    inertia: Tensor          # (3, 3, n, 1) about the COM, link frames
+    mass: Tensor             # (n, 1)
+    gravity: Tensor          # (3, 1, 1)
+    armature: Tensor         # (n, n, 1) diagonal
+
+
+class _State(NamedTuple):
+    """The terms of one joint configuration batch ``(B, n)`` shared by ``g``, ``c`` and ``M``."""
+
+    const: _Constants
+    frames: Frames
+    inertia: Tensor          # (3, 3, n, B) world inertias J_i
+    mr: Tensor               # (3, n, B) composite mass moments (rnea.composite)
+    moment: Tensor
+    gravity: Tensor          # (n, B) g(q)
 
 
 # reflected rotor inertia of the iiwa's drives (kg m^2): the links alone give the wrist joints
@@ -84,7 +117,7 @@ class SerialDynamics(nn.Module):
         if urdf["axis"].shape[0] != n:
             raise ValueError(f"arm: its chain has {n} joints but {urdf['axis'].shape[0]} "
                              f"revolute joints carry inertials")
-        for name in ("origin_rot", "origin_pos", "axis"):
+        for name in ("origin_rot", "origin_pos", "axis", "end_rot", "end_pos"):
             self.register_buffer(name, urdf[name])
         kw = {"n": n, "dtype": torch.float64}
         register_positive(self, "masses", urdf["mass"] if masses is None else masses,
@@ -137,7 +170,8 @@ class SerialDynamics(nn.Module):
             raise ValueError(f"servo: drives {servo.n_joints} joints, the arm has {n}")
         self.servo = servo
         self.learn = tuple(learn)
-        self._last: tuple[Tensor, ChainState] | None = None
+        self._last: tuple[Tensor, _State] | None = None
+        self._const: _Constants | None = None
         self._simulating = False
 
     @classmethod
@@ -178,68 +212,84 @@ class SerialDynamics(nn.Module):
         check_last_dim(x, name, self.n_joints, "one value per joint")
         return finite(x, name)
 
-    def _chain(self, like: Tensor) -> dict[str, Tensor]:
+    def _constants(self, like: Tensor) -> _Constants:
+        """The chain's constants in ``like``'s dtype/device (inside :meth:`simulate` computed
+        once, not at every step; differentiable w.r.t. the parameters)."""
+        if self._const is not None and self._const.mass.dtype == like.dtype:  # in simulate
+            return self._const
         kw = {"dtype": like.dtype, "device": like.device}
-        return {"origin_rot": self.origin_rot.to(**kw), "origin_pos": self.origin_pos.to(**kw),
-                "axis": self.axis.to(**kw), "com": self.com.to(**kw),
-                "inertia": self.inertias.to(**kw)}
+        chain = chain_constants(self.origin_rot.to(**kw), self.origin_pos.to(**kw),
+                                self.axis.to(**kw), self.end_rot.to(**kw),
+                                self.end_pos.to(**kw), self.com.to(**kw))
+        n = self.n_joints
+        return _Constants(chain, self.inertias.to(**kw).permute(1, 2, 0)[..., None],
+                          self.masses.to(**kw)[:, None],
+                          like.new_tensor([0.0, 0.0, -self.gravity]).reshape(3, 1, 1),
+                          torch.diag_embed(self.armature.to(**kw)).reshape(n, n, 1))
 
-    def _rnea(self, q: Tensor, qd: Tensor, qdd: Tensor, gravity: Tensor,
-              state: ChainState | None = None) -> Tensor:
-        return rnea(q, qd, qdd, mass=self.masses.to(q), gravity=gravity, state=state,
-                    **self._chain(q))
-
-    def _g(self, like: Tensor) -> Tensor:
-        return like.new_tensor([0.0, 0.0, -self.gravity])
+    def _kinematics(self, q: Tensor) -> _State:
+        """Kinematic terms of ``q (..., n)`` (flattened to a batch-last ``B``); inside
+        :meth:`simulate` remembered for the same tensor (the servo asks for ``g(q)`` and then
+        ``forward_dynamics(q, ...)`` at every step of :func:`track`, whose states are fresh
+        tensors, never changed in place)."""
+        if self._last is not None and self._last[0] is q:
+            return self._last[1]
+        c = self._constants(q)
+        frames = chain_frames(q.reshape(-1, self.n_joints).t(), c.chain)
+        mr, moment = composite(frames, c.mass)
+        state = _State(c, frames, world_inertia(frames.rot, c.inertia), mr, moment,
+                       gravity_torque(frames, moment, c.gravity))
+        if self._simulating:
+            self._last = (q, state)
+        return state
 
     def friction(self, qd: Tensor) -> Tensor:
         """``f(q') = b q' + f_c tanh(q' / v_c)``: ``(..., n) -> (..., n)``."""
         return (self.viscous.to(qd) * qd
                 + self.coulomb.to(qd) * torch.tanh(qd / self.coulomb_velocity))
 
+    def _batch(self, x: Tensor, shape: torch.Size) -> Tensor:
+        """``x (..., n)`` broadcast to ``shape`` and batch-last, ``(n, B)``."""
+        return x.expand(shape).reshape(-1, self.n_joints).t()
+
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
         """``tau = (M + diag(armature)) q'' + c + g + f(q')`` (RNEA), all ``(..., n)``."""
         q, qd, qdd = self._state(q, "q"), self._state(qd, "qd"), self._state(qdd, "qdd")
-        return (self._rnea(q, qd, qdd, self._g(q)) + self.armature.to(q) * qdd
-                + self.friction(qd))
-
-    def _kinematics(self, q: Tensor) -> ChainState:
-        """:func:`chain_state` of ``q``; inside :meth:`simulate` remembered for the same tensor
-        (the servo asks for ``g(q)`` and then ``forward_dynamics(q, ...)`` at every step of
-        :func:`track`, whose states are fresh tensors, never changed in place)."""
-        if self._last is not None and self._last[0] is q:
-            return self._last[1]
-        state = chain_state(q, **self._chain(q))
-        if self._simulating:
-            self._last = (q, state)
-        return state
+        shape = torch.broadcast_shapes(q.shape, qd.shape, qdd.shape)
+        st = self._kinematics(q.expand(shape))
+        c = st.const
+        tau = rnea_terms(st.frames, st.inertia, c.mass, self._batch(qd, shape),
+                         self._batch(qdd, shape), c.gravity).t().reshape(shape)
+        return tau + self.armature.to(q) * qdd + self.friction(qd)
 
     def gravity_torque(self, q: Tensor) -> Tensor:
-        """``g(q)``: RNEA at rest, ``(..., n) -> (..., n)``."""
-        zero = torch.zeros_like(q)
-        return self._rnea(q, zero, zero, self._g(q), state=self._kinematics(q))
+        """``g(q)``, the static torques ``z_i . (m_i (r_i - o_i) x -g)`` of the composites
+        (:func:`~torchmi.robot.rnea.gravity_torque`): ``(..., n) -> (..., n)``."""
+        if not self._simulating:
+            q = self._state(q, "q")
+        return self._kinematics(q).gravity.t().reshape(q.shape)
 
-    def _mass_and_bias(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor]:
-        """``M + diag(armature)`` ``(..., n, n)`` and ``c + g`` ``(..., n)`` on one forward
-        kinematics: the bias is RNEA with ``q'' = 0``, ``M`` the COM-Jacobian sum."""
-        if q.shape != qd.shape:
-            q, qd = torch.broadcast_tensors(q, qd)
-        state = self._kinematics(q)
-        bias = self._rnea(q, qd, torch.zeros_like(q), self._g(q), state=state)
-        mass = mass_matrix(state, self.masses.to(q)) + torch.diag_embed(self.armature.to(q))
-        return mass, bias
+    def _mass(self, st: _State) -> Tensor:
+        """``M + diag(armature)``, ``(n, n, B)``."""
+        c = st.const
+        return mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment) + c.armature
 
     def mass_matrix(self, q: Tensor) -> Tensor:
         """Joint-space inertia ``M(q) + diag(armature)``: ``(..., n) -> (..., n, n)``."""
         q = self._state(q, "q")
-        state = self._kinematics(q)
-        return mass_matrix(state, self.masses.to(q)) + torch.diag_embed(self.armature.to(q))
+        mass = self._mass(self._kinematics(q))
+        return mass.permute(2, 0, 1).reshape(*q.shape, self.n_joints)
 
     def forward_dynamics(self, q: Tensor, qd: Tensor, tau: Tensor) -> Tensor:
-        """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))`` by Cholesky, ``(..., n)``."""
-        mass, bias = self._mass_and_bias(q, qd)
-        rhs = tau - bias - self.friction(qd)
-        return torch.cholesky_solve(rhs[..., None], torch.linalg.cholesky(mass))[..., 0]
+        """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, all ``(..., n)``; ``c + g``
+        by RNEA with ``q'' = 0``, ``M`` by composite bodies, on one forward kinematics."""
+        shape = torch.broadcast_shapes(q.shape, qd.shape, tau.shape)
+        st = self._kinematics(q if q.shape == shape else q.expand(shape))
+        c = st.const
+        bias = rnea_terms(st.frames, st.inertia, c.mass, self._batch(qd, shape)) + st.gravity
+        rhs = self._batch(tau, shape) - bias - self._batch(self.friction(qd), shape)
+        acc = torch.linalg.solve(self._mass(st).permute(2, 0, 1), rhs.t())
+        return acc.reshape(shape)
 
     # ---------------------------------------------------------------------------- execution
     def simulate(self, q_ref: Tensor, dt: float | Tensor, q0: Tensor | None = None,
@@ -255,11 +305,13 @@ class SerialDynamics(nn.Module):
             executed ``q, qd`` ``(..., T, n)`` on the same samples, differentiable w.r.t.
             ``q_ref`` and all parameters.
         """
+        self._const = None
+        self._const = self._constants(as_tensor(q_ref, "q_ref"))
         self._simulating = True
         try:
             return track(self, self.servo, q_ref, dt, q0, qd0)
         finally:
-            self._simulating, self._last = False, None
+            self._simulating, self._last, self._const = False, None, None
 
     forward = simulate
 
