@@ -81,6 +81,24 @@ def test_flange_pose_matches_mujoco(iiwa):
                                    atol=1e-6, rtol=0)
 
 
+def test_closed_form_kinematics_match_pytorch_kinematics():
+    """The closed-form chain (URDF numbers in float64) against pytorch-kinematics' own FK,
+    Jacobian and frames (its joint origins rounded to float32: ~1e-7 m), on the iiwa and on a
+    URDF with fixed joints between and after the moving ones."""
+    from test_serial_dynamics import FIXED_URDF
+
+    for arm, seed in ((tm.SerialArm.iiwa(), 11), (tm.SerialArm(FIXED_URDF, "tool"), 12)):
+        q = random_q(arm, (30,), seed=seed)
+        chain = arm.chain.to(dtype=F64)
+        torch.testing.assert_close(arm.pose(q), chain.forward_kinematics(q).get_matrix(),
+                                   atol=1e-6, rtol=0)
+        torch.testing.assert_close(arm.jacobian(q, angular=True), chain.jacobian(q), atol=1e-6,
+                                   rtol=0)
+        frames = chain.forward_kinematics(q, end_only=False)
+        ref = torch.stack([frames[n].get_matrix()[:, :3, 3] for n in arm.frame_names], -2)
+        torch.testing.assert_close(arm.joint_positions(q), ref, atol=1e-6, rtol=0)
+
+
 def test_jacobian_is_the_derivative_of_the_pose(iiwa):
     q = random_q(iiwa, (4, 6), seed=2)
     h = 1e-6

@@ -178,8 +178,11 @@ def dls_ik(arm, p: torch.Tensor, axis: torch.Tensor | None = None, q0: torch.Ten
         t is not None and t.requires_grad for t in (p, axis, rest, q0))
 
     def solve(target, a, rest, q):                # batch-first in and out
-        q, error = _solve(arm, target.t(), None if a is None else a.t(), rest.t(), q.t(),
-                          low[:, None], high[:, None], gain, lam, step, n_iter, tracked)
+        def last(x):                              # batch-last, contiguous (fast slabs)
+            return None if x is None else x.t().contiguous()
+
+        q, error = _solve(arm, last(target), last(a), last(rest), last(q), low[:, None],
+                          high[:, None], gain, lam, step, n_iter, tracked)
         return q.t(), error
 
     q, error = solve(target, a, rest_f, q)

@@ -17,10 +17,12 @@ origin from forward kinematics; ``z_i = W_i a_i``, ``r_i = o_i + W_i c_i`` the w
     N_k  = J_k dw_k + w_k x J_k w_k
     tau_i = z_i . sum_{k>=i} (N_k + (r_k - o_i) x F_k)                       (the moment at o_i)
 
-The joint-space inertia ``M`` comes from composite rigid bodies (:func:`mass_matrix`), equal to
-``sum_k m_k Jv_k^T Jv_k + Jw_k^T J_k Jw_k`` over the links' COM Jacobians (Spong et al., *Robot
-Modeling and Control*, eq. 7.59). Only the forward kinematics loops over the links; everything
-else is batched tensor algebra (cumulative sums over the link axis).
+The joint-space inertia ``M`` comes from composite rigid bodies (:func:`mass_matrix_terms`),
+equal to ``sum_k m_k Jv_k^T Jv_k + Jw_k^T J_k Jw_k`` over the links' COM Jacobians (Spong et
+al., *Robot Modeling and Control*, eq. 7.59), and the gravity torque in closed form from the composites'
+mass moments, ``g_i = z_i . (sum_{k>=i} m_k (r_k - o_i)) x -g``. Only the forward kinematics
+loops over the links; everything else is batched tensor algebra (cumulative sums over the link
+axis), batch-last (see below).
 
 Joints chained by ``fixed`` URDF joints are merged: their transforms fold into the next joint's
 origin and the inertials of fixed-attached links into the moving link that carries them.
@@ -34,8 +36,6 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
-
-from ..errors import ShapeError
 
 
 def _rpy(rpy) -> Tensor:
@@ -186,11 +186,12 @@ def _rcumsum(x: Tensor, dim: int) -> Tensor:
 class Chain(NamedTuple):
     """Constants of a chain for :func:`chain_frames`, batch-last, in one dtype/device.
 
-    ``rot0, rotk, rotk2 (3, 3, n, 1)``: ``R0_i``, ``R0_i [a_i]x``, ``R0_i [a_i]x^2`` (so that the
-    joint's local rotation is ``R0_i Rot(a_i, q_i) = R0_i + sin q_i R0_i [a_i]x + (1 - cos q_i)
-    R0_i [a_i]x^2``, Rodrigues); ``points (1, 3, n, k, 1)``: per link, in its own frame, the axis
-    ``a_i``, the next joint's origin ``p_{i+1}`` (the end link's for the last) and optionally the
-    COM ``c_i``; ``base (3, 1, 1)``: the first joint's origin ``p_0``; ``end_rot (3, 3, 1)``.
+    ``rot0, rotk, rotk2 (3, 3, n, 1)``: ``R0_i + R0_i [a_i]x^2``, ``R0_i [a_i]x``,
+    ``R0_i [a_i]x^2`` (the joint's local rotation is ``R0_i Rot(a_i, q_i) = R0_i + sin q_i
+    R0_i [a_i]x + (1 - cos q_i) R0_i [a_i]x^2``, Rodrigues); ``points (1, 3, k, n, 1)``: per
+    link, in its own frame, the axis ``a_i``, the next joint's origin ``p_{i+1}`` (the end link's
+    for the last) and optionally the COM ``c_i``; ``base (3, 1, 1)``: the first joint's origin
+    ``p_0``; ``end_rot (3, 3, 1)``.
     """
 
     rot0: Tensor
@@ -214,9 +215,9 @@ def chain_constants(origin_rot: Tensor, origin_pos: Tensor, axis: Tensor, end_ro
 
     nxt = torch.cat((origin_pos[1:], end_pos[None]), 0)
     cols = [axis, nxt] + ([] if com is None else [com])
-    points = torch.stack(cols, -1).permute(1, 0, 2)[None, ..., None]      # (1, 3, n, k, 1)
-    return Chain(lay(origin_rot), lay(rk), lay(rk @ k), points, origin_pos[0][:, None, None],
-                 end_rot[..., None])
+    points = torch.stack(cols, 0).permute(2, 0, 1)[None, ..., None]       # (1, 3, k, n, 1)
+    return Chain(lay(origin_rot + rk @ k), lay(rk), lay(rk @ k), points,
+                 origin_pos[0][:, None, None], end_rot[..., None])
 
 
 class Frames(NamedTuple):
@@ -239,16 +240,19 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
     ``W_i = W_{i-1} R0_i Rot(a_i, q_i)``; the points of :class:`Chain` are rotated by their
     link's ``W_i`` in one op, and ``o_i = p_0 + sum_{j<i} W_j p_{j+1}``.
     """
-    local = chain.rot0 + q.sin() * chain.rotk + (1 - q.cos()) * chain.rotk2   # (3, 3, n, B)
+    q = q.contiguous()      # batch innermost: every op below then runs on contiguous slabs
+    # R0 Rot(a, q) = (R0 + R0 [a]x^2) + sin q R0 [a]x - cos q R0 [a]x^2     (3, 3, n, B)
+    local = torch.addcmul(torch.addcmul(chain.rot0, q.sin(), chain.rotk), q.cos(), chain.rotk2,
+                          value=-1)
     rots = [local[:, :, 0]]
     for i in range(1, q.shape[0]):                          # the chain: sequential by nature
         rots.append(_mm(rots[-1], local[:, :, i]))
     rot = torch.stack(rots, 2)
-    y = (rot[:, :, :, None] * chain.points).sum(1)          # (3, n, k, B)
-    z, step = y[:, :, 0], y[:, :, 1]
+    y = (rot[:, :, None] * chain.points).sum(1)             # (3, k, n, B)
+    z, step = y[:, 0], y[:, 1]
     d = torch.cat((chain.base.expand(3, 1, q.shape[1]), step[:, :-1]), 1)
     o = d.cumsum(1)
-    lever = y[:, :, 2] if y.shape[2] > 2 else None
+    lever = y[:, 2] if y.shape[1] > 2 else None
     return Frames(rot, o, z, d, lever, o[:, -1] + step[:, -1])
 
 
@@ -311,10 +315,11 @@ def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tenso
     eye = torch.eye(3, dtype=r.dtype, device=r.device)[..., None, None]
     outer = (r * r).sum(0) * eye - r[:, None] * r[None]
     ibar = _rcumsum(inertia_w + mass * outer, 2)
-    u = _cross(o, z)
+    u, p = _cross(o, z), _cross(z, moment)
     h = _mv(ibar, z) + _cross(mr, u)
-    p = _cross(z, moment)
-    a = (torch.cat((z, u))[:, :, None] * torch.cat((h, p))[:, None]).sum(0)   # (n, n, B)
+    a = z[0, :, None] * h[0, None]                          # a_ij = z_i . h_j + u_i . p_j
+    for x, y in ((z[1], h[1]), (z[2], h[2]), (u[0], p[0]), (u[1], p[1]), (u[2], p[2])):
+        a = torch.addcmul(a, x[:, None], y[None])           # (n, n, B)
     n = z.shape[1]
     upper = torch.ones(n, n, dtype=torch.bool, device=z.device).triu()[..., None]
     return torch.where(upper, a, a.transpose(0, 1))

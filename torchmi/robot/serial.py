@@ -1,8 +1,9 @@
 """Any serial URDF arm in 3-D: flange pose, Jacobians, IK, limits.
 
 The chain (``arm.chain``) is pytorch-kinematics' ``SerialChain`` (parsing, frames, limits);
-torchmi adds closed-form batched kinematics, the joint, velocity and effort limits as tensors, batched damped-least-squares IK with a null-space posture term
-(:mod:`torchmi.robot.ik`) and the shipped KUKA LBR iiwa (:meth:`SerialArm.iiwa`).
+torchmi adds closed-form batched kinematics, the joint, velocity and effort limits as tensors,
+batched damped-least-squares IK with a null-space posture term (:mod:`torchmi.robot.ik`) and the
+shipped KUKA LBR iiwa (:meth:`SerialArm.iiwa`).
 """
 
 from __future__ import annotations

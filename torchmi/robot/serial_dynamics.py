@@ -250,7 +250,7 @@ class SerialDynamics(nn.Module):
 
     def _batch(self, x: Tensor, shape: torch.Size) -> Tensor:
         """``x (..., n)`` broadcast to ``shape`` and batch-last, ``(n, B)``."""
-        return x.expand(shape).reshape(-1, self.n_joints).t()
+        return x.expand(shape).reshape(-1, self.n_joints).t().contiguous()
 
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
         """``tau = (M + diag(armature)) q'' + c + g + f(q')`` (RNEA), all ``(..., n)``."""
