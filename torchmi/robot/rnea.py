@@ -19,10 +19,10 @@ origin from forward kinematics; ``z_i = W_i a_i``, ``r_i = o_i + W_i c_i`` the w
 
 The joint-space inertia ``M`` comes from composite rigid bodies (:func:`mass_matrix_terms`),
 equal to ``sum_k m_k Jv_k^T Jv_k + Jw_k^T J_k Jw_k`` over the links' COM Jacobians (Spong et
-al., *Robot Modeling and Control*, eq. 7.59), and the gravity torque in closed form from the composites'
-mass moments, ``g_i = z_i . (sum_{k>=i} m_k (r_k - o_i)) x -g``. Only the forward kinematics
-loops over the links; everything else is batched tensor algebra (cumulative sums over the link
-axis), batch-last (see below).
+al., *Robot Modeling and Control*, eq. 7.59), and the gravity torque in closed form from the
+composites' mass moments, ``g_i = z_i . (sum_{k>=i} m_k (r_k - o_i)) x -g``. Only the forward
+kinematics loops over the links; everything else is batched tensor algebra (cumulative sums
+over the link axis), batch-last (see below).
 
 Joints chained by ``fixed`` URDF joints are merged: their transforms fold into the next joint's
 origin and the inertials of fixed-attached links into the moving link that carries them.
