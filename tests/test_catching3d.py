@@ -120,3 +120,20 @@ def test_catch_iiwa_config_runs_and_loads(tmp_path, capsys):
     assert int(row[1]) == 10 and int(row[2]) == 10
     momp = tm.load(last)
     assert isinstance(momp, tm.MoMP) and momp.stimuli.shape[-1] == 3
+
+
+def test_mental_training_fits_the_serial_self_model(setup):
+    """body_model='learned' on a SerialArm: the nominal SerialDynamics guess is fitted to the
+    physical executions at capture (its latency moving towards the body's 10 ms) and imagined
+    trials execute through it (balls imagined in the true world: no world-model fit here)."""
+    world, arm, _, _ = setup
+    task = tm.SerialCatchingTask(arm, world, body=tm.SerialDynamics.iiwa(arm))
+    momp = tm.serial_catching_momp(task, world.throw(8, generator=gen(6)))
+    mental = tm.MentalTraining(task, momp, eta=5, chi=5, cycles=1, n_eval=5, batch_size=5,
+                               imagined_world=world, body_fit_iter=2, body_fit_samples=16)
+    model = mental.body_model
+    assert isinstance(model, tm.SerialDynamics) and model is not task.body
+    delay = float(model.servo.delay.detach())
+    rec = mental.run().cycles[0]
+    assert rec.imagined_throws == 5 and 0 < rec.body_model_error < 0.05
+    assert abs(float(model.servo.delay.detach()) - 0.01) < abs(delay - 0.01)

@@ -174,3 +174,60 @@ def test_simulate_gradient_matches_finite_differences():
         e[idx] = 1e-6
         fd = (loss(q_ref.detach() + e) - loss(q_ref.detach() - e)) / 2e-6
         assert abs(float(grad[idx]) - float(fd)) < 1e-5 * max(1.0, abs(float(fd)))
+
+
+# ------------------------------------------------------------------------- the self-model
+def smooth_references(arm, n: int, T: int, dt: float, seed: int, amp: float = 0.8):
+    t = torch.arange(T, dtype=F64) * dt
+    s = ((1 - torch.cos(torch.pi * t / t[-1])) / 2)[:, None]
+    return arm.home + (2 * torch.rand(n, 1, 7, generator=gen(seed), dtype=F64) - 1) * amp * s
+
+
+def test_self_model_fit_recovers_a_perturbed_body():
+    """The nominal guess (masses 20 % light, light friction, half armature, 20 ms latency) fitted
+    to executions of a different body (URDF masses +10 %, damping 0.8, 10 ms latency) executes
+    held-out references closer to that body than before, the latency moving towards the truth
+    (at these stiff gains the latency dominates the joint error; masses and friction are
+    weakly identifiable, the model compensating its own gravity)."""
+    arm = tm.SerialArm.iiwa()
+    urdf_mass = tm.SerialDynamics(arm).masses
+    truth = tm.SerialDynamics.iiwa(arm, masses=urdf_mass * 1.1, viscous=0.8)
+    dt = 0.02
+    q_ref = smooth_references(arm, 8, 12, dt, seed=9)
+    with torch.no_grad():
+        q = truth.simulate(q_ref, dt)[0]
+    model = tm.nominal_body(arm)
+    assert isinstance(model, tm.SerialDynamics)
+    assert sorted(n for n, p in model.named_parameters() if p.requires_grad) == [
+        "log_armature", "log_coulomb", "log_masses", "log_viscous", "servo.log_delay"]
+
+    def held_out_rmse():
+        with torch.no_grad():
+            return float((model.simulate(q_ref[4:], dt)[0] - q[4:]).square().mean().sqrt())
+
+    before, delay_before = held_out_rmse(), float(model.servo.delay.detach())
+    hist = model.fit(q_ref[:4], q[:4], dt, n_iter=4)
+    assert hist.final("rmse") < hist.loss[0] ** 0.5
+    assert held_out_rmse() < 0.6 * before
+    assert abs(float(model.servo.delay.detach()) - 0.01) < 0.7 * abs(delay_before - 0.01)
+    with pytest.raises(ValueError, match="q"):
+        model.fit(q_ref[:2], q[:3], dt)
+    with pytest.raises(TypeError, match="arm"):
+        tm.robot.serial_dynamics.nominal_serial_body(tm.PlanarArm())
+
+
+def test_gradcheck_simulate_wrt_physical_parameters():
+    """d(executed joints)/d(log masses, friction, armature, delay) against finite differences
+    (the parameters swapped in by ``torch.func.functional_call``)."""
+    arm = tm.SerialArm.iiwa()
+    model = tm.nominal_body(arm)
+    names = [n for n, p in model.named_parameters() if p.requires_grad]
+    q_ref = smooth_references(arm, 1, 3, 0.01, seed=10, amp=0.3)
+
+    def executed(*values):
+        return torch.func.functional_call(model, dict(zip(names, values, strict=True)),
+                                          (q_ref, 0.01))[0]
+
+    inputs = tuple(p.detach().clone().requires_grad_(True) for p in model.parameters()
+                   if p.requires_grad)
+    assert torch.autograd.gradcheck(executed, inputs)

@@ -16,14 +16,16 @@ the planar arm; a serial-chain model only needs the two methods of :class:`Rigid
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from typing import Protocol
 
 import torch
 from torch import Tensor, nn
 
-from .._validation import as_tensor, check_finite, check_positive
+from .._validation import as_tensor, check_finite, check_int, check_positive
 from ..errors import ShapeError
+from ..history import FitHistory
 
 
 class RigidBody(Protocol):
@@ -234,3 +236,49 @@ def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
             qs.append(q)
             qds.append(qd)
     return torch.stack(qs, -2), torch.stack(qds, -2)
+
+
+def fit_execution(body: nn.Module, q_ref: Tensor, q: Tensor, dt: float | Tensor,
+                  n_iter: int = 20, lr: float = 1.0) -> FitHistory:
+    """Fit a body model's learnable parameters to observed executions (the self-model's
+    capture): :meth:`ArmDynamics.fit` and :meth:`SerialDynamics.fit`.
+
+    Minimises the mean squared joint error ``mean |body.simulate(q_ref, dt, q0=q[:, 0]) - q|^2``
+    by L-BFGS (strong Wolfe line search); a step that makes the loss non-finite restores the
+    best iterate. Returns the :class:`FitHistory` (also ``body.history``).
+    """
+    check_int(n_iter, "n_iter", minimum=0)
+    q_ref, q = as_tensor(q_ref, "q_ref"), as_tensor(q, "q")
+    if q.shape != q_ref.shape:
+        raise ValueError(f"q: expected the shape of q_ref {tuple(q_ref.shape)}, "
+                         f"got {tuple(q.shape)}")
+    params = [p for p in body.parameters() if p.requires_grad]
+    hist = FitHistory(method="lbfgs")
+    body.history = hist
+    if not params or n_iter == 0:
+        return hist
+    start = time.perf_counter()
+    best = {"loss": math.inf, "state": [p.detach().clone() for p in params]}
+
+    def closure():
+        opt.zero_grad()
+        with torch.enable_grad():
+            loss = (body.simulate(q_ref, dt, q0=q[..., 0, :])[0] - q).square().mean()
+            if torch.isfinite(loss):
+                loss.backward()
+        value = float(loss.detach())
+        hist.record(loss=value, rmse=math.sqrt(value) if value >= 0 else math.nan,
+                    seconds=time.perf_counter() - start)
+        if value < best["loss"]:
+            best["loss"], best["state"] = value, [p.detach().clone() for p in params]
+        return loss
+
+    opt = torch.optim.LBFGS(params, lr=lr, max_iter=n_iter, history_size=20,
+                            line_search_fn="strong_wolfe")
+    opt.step(closure)
+    with torch.no_grad():  # the best iterate (L-BFGS may end on a worse trial point)
+        for p, v in zip(params, best["state"], strict=True):
+            p.copy_(v)
+    hist.record(loss=best["loss"], rmse=math.sqrt(best["loss"]),
+                seconds=time.perf_counter() - start)
+    return hist

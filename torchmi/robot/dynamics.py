@@ -16,17 +16,15 @@ friction ``f(q') = b q' + f_c tanh(q' / v_c)`` (viscous and smoothed Coulomb).
 
 from __future__ import annotations
 
-import math
-import time
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
 
-from .._validation import as_tensor, check_int, check_last_dim, check_positive
+from .._validation import as_tensor, check_last_dim, check_positive
 from ..history import FitHistory
 from ._checks import finite
-from .control import JointServo, _positive, register_positive, track
+from .control import JointServo, _positive, fit_execution, register_positive, track
 from .planar import PlanarArm
 
 _LEARNABLE = ("masses", "com", "inertias", "friction", "gains", "delay")
@@ -241,49 +239,26 @@ class ArmDynamics(nn.Module):
             (its root) per function evaluation, the last entry being the best iterate, which
             the module keeps; also kept as ``self.history``.
         """
-        check_int(n_iter, "n_iter", minimum=0)
-        q_ref, q = as_tensor(q_ref, "q_ref"), as_tensor(q, "q")
-        if q.shape != q_ref.shape:
-            raise ValueError(f"q: expected the shape of q_ref {tuple(q_ref.shape)}, "
-                             f"got {tuple(q.shape)}")
-        params = [p for p in self.parameters() if p.requires_grad]
-        hist = FitHistory(method="lbfgs")
-        self.history = hist
-        if not params or n_iter == 0:
-            return hist
-        start = time.perf_counter()
-        best = {"loss": math.inf, "state": [p.detach().clone() for p in params]}
-
-        def closure():
-            opt.zero_grad()
-            with torch.enable_grad():
-                loss = (self.simulate(q_ref, dt, q0=q[..., 0, :])[0] - q).square().mean()
-                if torch.isfinite(loss):
-                    loss.backward()
-            value = float(loss.detach())
-            hist.record(loss=value, rmse=math.sqrt(value) if value >= 0 else math.nan,
-                        seconds=time.perf_counter() - start)
-            if value < best["loss"]:
-                best["loss"], best["state"] = value, [p.detach().clone() for p in params]
-            return loss
-
-        opt = torch.optim.LBFGS(params, lr=lr, max_iter=n_iter, history_size=20,
-                                line_search_fn="strong_wolfe")
-        opt.step(closure)
-        with torch.no_grad():  # the best iterate (L-BFGS may end on a worse trial point)
-            for p, v in zip(params, best["state"], strict=True):
-                p.copy_(v)
-        hist.record(loss=best["loss"], rmse=math.sqrt(best["loss"]),
-                    seconds=time.perf_counter() - start)
-        return hist
+        return fit_execution(self, q_ref, q, dt, n_iter, lr)
 
 
-def nominal_body(arm: PlanarArm, learn: Sequence[str] = ("masses", "inertias", "friction",
-                                                         "delay"), **kwargs) -> ArmDynamics:
-    """The robot's first guess of its own body, before any execution was observed: 2 kg
-    links, uniform-rod inertias, light friction, 20 ms latency; the servo's gains and limits
-    are the robot's own settings (:class:`JointServo` defaults). ``learn`` names what
-    :meth:`ArmDynamics.fit` may change; ``kwargs`` override the guesses."""
+def nominal_body(arm, learn: Sequence[str] | None = None, **kwargs):
+    """The robot's first guess of its own body, before any execution was observed.
+
+    For a :class:`PlanarArm` an :class:`ArmDynamics`: 2 kg links, uniform-rod inertias, light
+    friction, 20 ms latency, the servo's gains and limits the robot's own settings
+    (:class:`JointServo` defaults); ``learn`` (default masses, inertias, friction, delay) names
+    what :meth:`ArmDynamics.fit` may change. For a :class:`SerialArm` a
+    :class:`SerialDynamics` (:func:`~torchmi.robot.serial_dynamics.nominal_serial_body`).
+    ``kwargs`` override the guesses."""
+    from .serial import SerialArm
+
+    if isinstance(arm, SerialArm):
+        from .serial_dynamics import nominal_serial_body
+
+        return nominal_serial_body(arm, **({} if learn is None else {"learn": learn}), **kwargs)
+    if learn is None:
+        learn = ("masses", "inertias", "friction", "delay")
     guess = {"masses": (2.0, 2.0), "viscous": 0.3, "coulomb": 0.1,
              "servo": {"delay": 0.02}} | kwargs
     return ArmDynamics(arm, learn=learn, **guess)

@@ -17,8 +17,9 @@ from torch import Tensor, nn
 
 from .._validation import as_tensor, check_finite, check_last_dim, check_positive
 from ..errors import ShapeError
+from ..history import FitHistory
 from ._checks import finite
-from .control import JointServo, _positive, register_positive, track
+from .control import JointServo, _positive, fit_execution, register_positive, track
 from .rnea import (
     Chain,
     Frames,
@@ -315,5 +316,43 @@ class SerialDynamics(nn.Module):
 
     forward = simulate
 
+    def fit(self, q_ref: Tensor, q: Tensor, dt: float | Tensor, n_iter: int = 20,
+            lr: float = 1.0) -> FitHistory:
+        """Fit the learnable parameters to observed executions (the self-model's capture).
 
-__all__ = ["IIWA_ARMATURE", "SerialDynamics", "iiwa_servo"]
+        Minimises ``mean |simulate(q_ref, dt, q0=q[:, 0]) - q|^2`` over the stored executions by
+        L-BFGS on the (log-)parameters (:func:`~torchmi.robot.control.fit_execution`, shared
+        with :meth:`ArmDynamics.fit`).
+
+        Args:
+            q_ref: ``(N, T, n)`` joint references that were sent; ``q``: ``(N, T, n)`` what was
+                executed (from rest); ``dt`` as in :meth:`simulate`.
+            n_iter: L-BFGS iterations; lr: its step size.
+
+        Returns:
+            a :class:`FitHistory` (``loss`` in rad^2, ``rmse`` in rad per evaluation, the last
+            entry the best iterate, which the module keeps); also ``self.history``.
+        """
+        return fit_execution(self, q_ref, q, dt, n_iter, lr)
+
+
+def nominal_serial_body(arm: SerialArm, learn: Sequence[str] = ("masses", "friction",
+                                                                "armature", "delay"),
+                        **kwargs) -> SerialDynamics:
+    """The robot's first guess of its own body before any execution was observed: the URDF's
+    link inertials but every mass 20 % light (cables, drives and payload left out), light
+    viscous friction (0.1 N m s/rad, no Coulomb), half the drives' reflected inertia and 20 ms
+    latency; the servo's gains and limits are the robot's own settings. For a 7-joint arm
+    these are :func:`iiwa_servo` and :data:`IIWA_ARMATURE`; other arms pass ``servo`` and
+    ``armature``. ``learn`` names what :meth:`SerialDynamics.fit` may change; ``kwargs``
+    override any guess (constructor arguments)."""
+    if not isinstance(arm, SerialArm):
+        raise TypeError(f"arm: expected a tm.SerialArm, got {type(arm).__name__}")
+    masses = chain_inertials(arm.urdf, arm.end_link)["mass"] * 0.8
+    guess: dict = {"masses": masses, "viscous": 0.1, "coulomb": 0.0}
+    if arm.n_joints == 7:
+        guess |= {"armature": [0.5 * a for a in IIWA_ARMATURE], "servo": iiwa_servo(delay=0.02)}
+    return SerialDynamics(arm, learn=learn, **(guess | kwargs))
+
+
+__all__ = ["IIWA_ARMATURE", "SerialDynamics", "iiwa_servo", "nominal_serial_body"]

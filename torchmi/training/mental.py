@@ -41,7 +41,7 @@ import torch
 
 from .._validation import check_generator, check_int, check_positive
 from ..momp import GradientLearner, MoMP
-from ..robot import ArmDynamics, PlanarArm
+from ..robot import ArmDynamics, SerialDynamics
 from ..robot.dynamics import check_body, nominal_body
 from ..tasks import CatchingTask
 from ..tasks.episode import LEARNERS
@@ -153,9 +153,10 @@ class MentalTraining:
             model's fit residual (``rmse / sqrt(3)``). Measured: noise-free imagination learns
             faster (``torchmi experiment ratio --imagined-noise estimate``).
         body_model: the body imagined trials execute through, when the physical task has a body:
-            ``"learned"`` (default: a fresh :func:`torchmi.nominal_body`, fitted at every
-            capture), ``"truth"`` (the physical body itself: a perfect self-model), an
-            :class:`torchmi.ArmDynamics` (fitted at capture if it has learnable parameters,
+            ``"learned"`` (default: a fresh :func:`torchmi.nominal_body`, an ArmDynamics or
+            for a SerialArm a SerialDynamics, fitted at every capture), ``"truth"`` (the
+            physical task's body model itself), an :class:`torchmi.ArmDynamics` or
+            :class:`torchmi.SerialDynamics` (fitted at capture if it has learnable parameters,
             else used as it is, e.g. a mis-specified model), or None (imagine kinematically).
             Ignored without a physical body (imagination is then kinematic, like the task).
         body_fit_iter: L-BFGS iterations of each body-model fit.
@@ -184,7 +185,8 @@ class MentalTraining:
                  divergence_threshold: float = 0.25, adapt_ratio: bool = True,
                  imagined_world=None, fit_iter: int = 30, widen: float = 1.0,
                  imagined_noise: float | None = 0.0, perception: str = "world_model",
-                 body_model: ArmDynamics | str | None = "learned", body_fit_iter: int = 5,
+                 body_model: ArmDynamics | SerialDynamics | str | None = "learned",
+                 body_fit_iter: int = 5,
                  body_fit_trials: int = 20, body_fit_samples: int = 61,
                  learner: str = "power", physical_learner: str = "power",
                  gradient: GradientLearner | dict | None = None):
@@ -255,16 +257,12 @@ class MentalTraining:
     def _body_model(self, body_model):
         if self.task.body is None or body_model is None:
             return None
-        if body_model == "learned":
-            if not isinstance(self.task.arm, PlanarArm):
-                raise ValueError(f"body_model: 'learned' fits a planar tm.ArmDynamics; for a "
-                                 f"{type(self.task.arm).__name__} pass 'truth' (the task's "
-                                 f"body model) or a body model of its own")
+        if body_model == "learned":   # a tm.ArmDynamics or, for a SerialArm, a SerialDynamics
             return nominal_body(self.task.arm).to(self.momp.stimuli)
         if body_model == "truth":
             return self.task.body
         if isinstance(body_model, str):
-            raise ValueError(f"body_model: expected 'learned', 'truth', an ArmDynamics or None, "
+            raise ValueError(f"body_model: expected 'learned', 'truth', a body model or None, "
                              f"got {body_model!r}")
         check_body(body_model)
         return body_model
