@@ -1,23 +1,27 @@
 """The iiwa learns to catch in MuJoCo, with and without mental training (3-D task, 7-DoF body).
 
 For each seed: a fresh :func:`serial_catching_momp` (stimuli from 10 observed, unpractised
-throws), then either
+throws) trained by :class:`MentalTraining` for ``cycles`` cycles of ``eta`` physical throws in
+MuJoCo (:class:`SerialMujocoWorld`, whose arm executes every physical catch), in one of
 
-* ``physical``: ``cycles x eta`` physical throws practised in MuJoCo (:class:`SerialMujocoWorld`);
-* ``mental``: the same physical throws, and after each cycle's ``eta`` physical ones ``chi``
-  imagined throws: a gray-box :class:`WorldModel` fitted to all physical flights so far flies
-  balls sampled from the captured release distribution (:class:`Imagination`), and the catch is
-  executed by the torch body :meth:`SerialDynamics.iiwa` (the self-model; here its nominal
-  parameters, which are the MuJoCo arm's -- learning them is not part of this script).
+* ``physical``: ``chi = 0`` (physical practice only; the world model is still fitted at every
+  capture, so both conditions perceive through it);
+* ``mental``: after each cycle's ``eta`` physical throws ``chi`` imagined ones (``chi = 3 eta``:
+  75 % of the practice imagined): a gray-box :class:`WorldModel` fitted to all physical flights
+  so far flies balls drawn from the captured release distribution (:class:`Imagination`), and
+  the catch is executed by the robot's learned self-model: ``body_model="learned"``, the
+  nominal guess :func:`tm.nominal_body` (URDF inertials with masses 20 % light, light friction,
+  half the drives' armature, 20 ms latency) fitted at every capture to the MuJoCo executions.
 
-Held-out physical success (100 MuJoCo throws per seed, never practised on) before and after.
-Run: ``python benchmarks/exp_iiwa_mental.py [--seeds 0 1 2] [--eta 20] [--chi 60] [--cycles 3]
-[--conditions physical mental] [--figure docs/figures/iiwa_imagined_catches.png]``.
+Held-out physical success (100 MuJoCo throws per seed, never practised on) before and after,
+and the self-model's joint RMSE on the last 20 MuJoCo executions: the nominal guess vs the
+fitted model. Run: ``python benchmarks/exp_iiwa_mental.py [--seeds 0 1 2] [--eta 20] [--chi 60]
+[--cycles 3] [--conditions physical mental] [--figure docs/figures/iiwa_imagined_catches.png]``.
 """
-
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 
@@ -59,34 +63,41 @@ def figure(path: str, task, mind, momp, generator: torch.Generator) -> None:
     fig.savefig(path, dpi=120)
 
 
-def run(seed: int, eta: int, chi: int, cycles: int, mental: bool,
-        figure_path: str | None = None) -> tuple[float, float, float]:
+def run(seed: int, eta: int, chi: int, cycles: int, n_eval: int, fit_iter: int,
+        body_fit_iter: int, figure_path: str | None = None) -> dict:
     world = tm.SerialMujocoWorld(dtype=torch.float64)
     arm = world.arm
-    task = tm.SerialCatchingTask(arm, world)
+    # the torch body marks the task as embodied (executions are stored for the self-model);
+    # physical trials are executed by MuJoCo's arm (world.body)
+    task = tm.SerialCatchingTask(arm, world, body=tm.SerialDynamics.iiwa(arm))
     g = torch.Generator().manual_seed(seed)
-    held = world.throw(100, generator=torch.Generator().manual_seed(10_000 + seed))
     momp = tm.serial_catching_momp(task, world.throw(10, generator=g))
-    before = task.run(momp, 100, balls=held)[1].success_rate()
-    body = tm.SerialDynamics.iiwa(arm)
-    flights = []
+    mental = tm.MentalTraining(
+        task, momp, world_model=tm.WorldModel(kind="graybox", seed=seed), eta=eta, chi=chi,
+        cycles=cycles, n_eval=n_eval, eval_seed=10_000 + seed, fit_iter=fit_iter,
+        body_model="learned" if chi else None, body_fit_iter=body_fit_iter)
+    before = mental.evaluate()
     cpu = time.process_time()
-    for _ in range(cycles):                    # the loop: act, capture, imagine, repeat
-        stats = task.practice(momp, eta, batch_size=10, generator=g)
-        flights += [s["balls"] for s in stats]
-        if mental:
-            balls = tm.BallTrajectories(torch.cat([b.t.expand(len(b), -1) for b in flights]),
-                                        torch.cat([b.pos for b in flights]))
-            model = tm.WorldModel(kind="graybox").fit(balls)
-            mind = tm.Imagination(model, balls, duration=1.5)
-            tm.SerialCatchingTask(arm, mind, body=body).practice(momp, chi, batch_size=10,
-                                                                 generator=g)
+    hist = mental.run(generator=g)
     cpu = time.process_time() - cpu
-    after = task.run(momp, 100, balls=held)[1].success_rate()
-    if figure_path is not None and mental:
+    out = {"before": before, "after": hist.cycles[-1].eval_success, "cpu": cpu,
+           "curve": [c.eval_success for c in hist.cycles]}
+    body = mental.body_model
+    if chi:   # the self-model on the last 20 executions: the nominal guess vs the fitted one
+        q_ref, q, dt = (torch.cat([e[k] for e in mental.executions])[-20:] for k in range(3))
+
+        def rmse(model) -> float:
+            with torch.no_grad():
+                return math.sqrt(float((model.simulate(q_ref, dt, q0=q[:, 0])[0] - q)
+                                       .square().mean()))
+
+        out["body_rmse"] = (rmse(tm.nominal_body(arm)), rmse(body))
+        out["delay"] = float(body.servo.delay.detach())
+    if figure_path is not None and chi:
+        mind, _ = mental.capture(g)
         task.body = body
         figure(figure_path, task, mind, momp, torch.Generator().manual_seed(seed))
-    return before, after, cpu
+    return out
 
 
 def main() -> None:
@@ -95,22 +106,32 @@ def main() -> None:
     ap.add_argument("--eta", type=int, default=20)
     ap.add_argument("--chi", type=int, default=60)
     ap.add_argument("--cycles", type=int, default=3)
+    ap.add_argument("--n-eval", type=int, default=100)
+    ap.add_argument("--fit-iter", type=int, default=10, help="world-model L-BFGS iterations")
+    ap.add_argument("--body-fit-iter", type=int, default=5, help="self-model L-BFGS iterations")
     ap.add_argument("--conditions", nargs="+", default=["physical", "mental"],
                     choices=["physical", "mental"])
     ap.add_argument("--figure", default=None,
                     help="PNG path: imagined catches after mental training (first seed)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    for mental in [c == "mental" for c in args.conditions]:
-        rows = [run(s, args.eta, args.chi, args.cycles, mental,
-                    args.figure if s == args.seeds[0] else None) for s in args.seeds]
-        after = [r[1] for r in rows]
-        name = "mental" if mental else "physical"
+    for name in args.conditions:
+        chi = args.chi if name == "mental" else 0
+        rows = []
+        for s in args.seeds:
+            r = run(s, args.eta, chi, args.cycles, args.n_eval, args.fit_iter,
+                    args.body_fit_iter, args.figure if s == args.seeds[0] else None)
+            rows.append(r)
+            extra = (f", self-model rmse {r['body_rmse'][0]:.4f} -> {r['body_rmse'][1]:.4f} rad,"
+                     f" delay {r['delay'] * 1e3:.1f} ms" if "body_rmse" in r else "")
+            print(f"  {name} seed {s}: success {r['before']:.2f} -> {r['curve']}{extra}; "
+                  f"cpu {r['cpu']:.0f} s", flush=True)
+        after = [r["after"] for r in rows]
         print(f"{name:>8}: {args.cycles * args.eta} physical"
-              f"{f' + {args.cycles * args.chi} imagined' if mental else ''} throws; held-out "
-              f"success before {[round(r[0], 2) for r in rows]} -> after "
+              f"{f' + {args.cycles * chi} imagined' if chi else ''} throws; held-out "
+              f"success before {[round(r['before'], 2) for r in rows]} -> after "
               f"{[round(a, 2) for a in after]} (mean {statistics.mean(after):.2f}, sd "
-              f"{statistics.pstdev(after):.2f}); cpu s {[round(r[2], 1) for r in rows]}")
+              f"{statistics.pstdev(after):.2f})", flush=True)
 
 
 if __name__ == "__main__":
