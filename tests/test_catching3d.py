@@ -112,7 +112,8 @@ def test_catch_iiwa_config_runs_and_loads(tmp_path, capsys):
                      str(tmp_path), "--trainer.enable_progress_bar", "false",
                      "--model.init_args.cycles", "1", "--model.init_args.eta", "10",
                      "--model.init_args.chi", "10", "--model.init_args.n_eval", "10",
-                     "--model.init_args.fit_iter", "3"]) == 0
+                     "--model.init_args.fit_iter", "3",
+                     "--model.init_args.body_fit_iter", "1"]) == 0
     out = capsys.readouterr().out
     last = tmp_path / "checkpoints" / "catch_iiwa" / "last.ckpt"
     assert last.is_file() and "held-out success" in out
