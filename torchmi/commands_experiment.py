@@ -13,6 +13,10 @@
   model fitted on 10 and 40 flights and the true model; spin recovery.
   ``torchmi experiment catching --perception world_model``: the catching table perceiving through
   a gray box fitted on 40 physical flights.
+* ``torchmi experiment transfer``: physical throws the iiwa needs from the planar arm's learned
+  skill vs from its own untrained MoMP, with and without imagery, and the reverse (issue 20;
+  ``--world mujoco`` for the iiwa in MuJoCo; writes ``transfer.json`` and the skill database
+  ``skills/``).
 
 Every experiment runs with the arm's body (``tm.ArmDynamics``) in torchmi's world by default;
 ``--world mujoco`` runs it in MuJoCo (ball and arm), ``--kinematic`` in the seed's setting (pure
@@ -47,7 +51,8 @@ def _noise(text: str) -> float | None:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchmi experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("which", choices=("catching", "ratio", "misspecified", "perception", "body"))
+    p.add_argument("which", choices=("catching", "ratio", "misspecified", "perception", "body",
+                                     "transfer"))
     p.add_argument("--seeds", type=int, default=None,
                    help="number of seeds, run as seeds 0, 1, ... (default: 3; 'perception': 2)")
     p.add_argument("--perception", choices=("regression", "world_model"), default="regression",
@@ -79,6 +84,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
+    p.add_argument("--chi", type=int, default=30,
+                   help="'transfer': imagined throws per cycle with imagery (default 30)")
+    p.add_argument("--cycles", type=int, default=4,
+                   help="'transfer': cycles of --eta physical throws per run (default 4)")
+    p.add_argument("--level", type=float, default=0.7,
+                   help="'transfer': held-out success level of the iiwa (default 0.7)")
+    p.add_argument("--reverse-level", type=float, default=0.6,
+                   help="'transfer': held-out success level of the planar arm (default 0.6)")
+    p.add_argument("--no-reverse", action="store_true",
+                   help="'transfer': skip the iiwa -> planar direction")
     return p
 
 
@@ -87,7 +102,8 @@ def _progress(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-@subcommand("experiment", "measured results: catching | ratio | misspecified | perception | body")
+@subcommand("experiment", "measured results: catching | ratio | misspecified | perception | body "
+                          "| transfer")
 def experiment(argv: list[str]) -> int:
     """Run one experiment, print its table and write its CSV under ``--out``."""
     from .training import experiments as ex
@@ -105,6 +121,8 @@ def experiment(argv: list[str]) -> int:
     start = time.perf_counter()
     if args.which == "perception":
         _perception(ex, seeds, 400 if args.n_eval is None else args.n_eval, args.out)
+    elif args.which == "transfer":
+        _transfer(args, seeds)
     elif args.which == "catching":
         rows = ex.catching_table(n_eval=1000 if args.n_eval is None else args.n_eval, seeds=seeds,
                                  perception=args.perception, progress=_progress, **setting)
@@ -157,6 +175,32 @@ def experiment(argv: list[str]) -> int:
                                                            "imagined_throws"))
     print(f"({time.perf_counter() - start:.0f} s; CSV in {args.out}/)")
     return 0
+
+
+def _transfer(args, seeds) -> None:
+    """Print the transfer table (issue 20) and write ``transfer.json`` and ``skills/``."""
+    import json
+
+    from .training import transfer as tr
+
+    rows = tr.transfer_experiment(seeds=seeds, eta=args.eta, chi=args.chi, cycles=args.cycles,
+                                  source_cycles=args.cycles,
+                                  n_eval=100 if args.n_eval is None else args.n_eval,
+                                  level=args.level, reverse_level=args.reverse_level,
+                                  world=args.world, reverse=not args.no_reverse,
+                                  database=args.out / "skills", progress=_progress)
+    budgets = " / ".join(str(i * args.eta) for i in range(args.cycles + 1))
+    print(f"held-out success (mean ± sd over seeds {list(seeds)}) after {budgets} physical "
+          f"throws; imagery: {args.chi} imagined throws per {args.eta} physical\n")
+    print("| direction | start | imagery | success after " + budgets + " | throws to level "
+          "(per seed) |\n|---|---|---|---|---|")
+    for s in tr.summarise_transfer(rows):
+        curve = " / ".join(f"{m:.2f}±{d:.2f}" for m, d in zip(s["mean"], s["sd"]))
+        throws = ", ".join("-" if t is None else str(t) for t in s["throws"])
+        print(f"| {s['direction']} | {s['start']} | {'on' if s['imagery'] else 'off'} | "
+              f"{curve} | {s['level']}: {throws} |")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "transfer.json").write_text(json.dumps(rows, indent=1))
 
 
 def _perception(ex, seeds, n_eval: int, out: Path) -> None:

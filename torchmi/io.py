@@ -34,7 +34,8 @@ from torch import nn
 
 from .errors import CheckpointError
 
-__all__ = ["FORMAT_VERSION", "atomic_save", "load", "model_record", "save", "shipped_checkpoints"]
+__all__ = ["FORMAT_VERSION", "atomic_save", "checkpoint_record", "load", "model_record", "save",
+           "shipped_checkpoints"]
 
 FORMAT_VERSION = 1
 _KEY = "torchmi"
@@ -144,13 +145,13 @@ def _resolve_path(path: str | os.PathLike) -> Path:
     return shipped_checkpoints().get(stem, p)
 
 
-def _read(path: Path, map_location: Any) -> Any:
+def _read(path: Path, map_location: Any, mmap: bool = False) -> Any:
     if not path.is_file():
         shipped = ", ".join(shipped_checkpoints()) or "none"
         raise CheckpointError(f"path: no checkpoint file at {str(path)!r} "
                               f"(shipped checkpoints: {shipped})")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as exc:
         unsafe = re.search(r"GLOBAL (\S+)", str(exc))
         if unsafe:
@@ -184,6 +185,19 @@ def _record(ckpt: Any, path: Path) -> Mapping[str, Any]:
         raise CheckpointError(f"path: {str(path)!r} has checkpoint format {record['format']}; this "
                               f"torchmi reads formats up to {FORMAT_VERSION} (upgrade torchmi)")
     return record
+
+
+def checkpoint_record(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``"torchmi"`` record of the checkpoint at ``path`` (class name, ``config``, format)
+    without rebuilding the module, e.g. to list a directory of skills by what they describe.
+
+    The tensors are memory-mapped, not read. Raises :class:`CheckpointError` like :func:`load`.
+    """
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"path: expected a file path (str or os.PathLike), got "
+                        f"{type(path).__name__} {path!r}")
+    path = _resolve_path(path)
+    return dict(_record(_read(path, "cpu", mmap=True), path))
 
 
 def load(path: str | os.PathLike, map_location: Any = "cpu") -> nn.Module:

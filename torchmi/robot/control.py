@@ -123,7 +123,7 @@ class JointServo(nn.Module):
     def config(self) -> dict:
         """Constructor kwargs as plain numbers (current values)."""
         return {"n_joints": self.n_joints, "kp": self.kp.tolist(), "kd": self.kd.tolist(),
-                "delay": float(self.delay), "torque_limit": self.torque_limit.tolist(),
+                "delay": float(self.delay.detach()), "torque_limit": self.torque_limit.tolist(),
                 "velocity_limit": self.velocity_limit.tolist(), "control_dt": self.control_dt}
 
     def substeps(self, dt: Tensor) -> int:

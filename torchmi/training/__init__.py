@@ -11,8 +11,12 @@ import importlib
 from typing import Any
 
 from .mental import CycleRecord, MentalHistory, MentalTraining, concat_throws
+from .skills import Skill, SkillDatabase, describe_robot, describe_task
+from .transfer import TaskFrame, map_momp, map_primitives, transfer_skill
 
-__all__ = ["CycleRecord", "MentalHistory", "MentalTraining", "concat_throws"]
+__all__ = ["CycleRecord", "MentalHistory", "MentalTraining", "Skill", "SkillDatabase",
+           "TaskFrame", "concat_throws", "describe_robot", "describe_task", "map_momp",
+           "map_primitives", "transfer_skill"]
 
 # name -> submodule that defines it; importing the submodule imports Lightning
 _LAZY = {
