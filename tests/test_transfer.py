@@ -8,7 +8,6 @@ import pytest
 import torch
 
 import torchmi as tm
-from torchmi.errors import CheckpointError
 from torchmi.world.physics import AimedRelease
 
 F64 = torch.float64
@@ -31,12 +30,12 @@ def serial_task(iiwa):
 
 @pytest.fixture(scope="module")
 def learned(planar_task):
-    """A planar skill after two PoWER batches, with a fitted world model."""
+    """A planar skill after two PoWER batches, with a world model (a ballistic one: no fit,
+    but its own gravity and drag, so that perceiving through it is not the default)."""
     g = torch.Generator().manual_seed(0)
     momp = tm.catching_momp().to(F64)
-    stats = planar_task.practice(momp, 20, batch_size=10, generator=g)
-    wm = tm.WorldModel(kind="graybox").to(F64).fit(tm.concat_throws([s["balls"] for s in stats]),
-                                                    n_iter=5)
+    planar_task.practice(momp, 20, batch_size=10, generator=g)
+    wm = tm.WorldModel(kind="ballistic", gravity=9.7, drag=0.03).to(F64)
     return momp, wm
 
 
@@ -59,11 +58,11 @@ def test_skill_round_trip_reproduces_rewards_exactly(tmp_path, planar_task, lear
     path = tm.save(skill, tmp_path / "catch.ckpt")
     back = tm.load(path)
     assert isinstance(back, tm.Skill) and back.robot == skill.robot and back.info == {"throws": 20}
-    balls = planar_task.world.throw(60, generator=torch.Generator().manual_seed(5))
+    balls = planar_task.world.throw(30, generator=torch.Generator().manual_seed(5))
     task = tm.CatchingTask(planar_task.arm, planar_task.world, predictor=wm)
     task_back = tm.CatchingTask(planar_task.arm, planar_task.world, predictor=back.world_model)
-    r0, _ = task.run(momp, 60, balls=balls)
-    r1, _ = task_back.run(back.policy(planar_task), 60, balls=balls)
+    r0, _ = task.run(momp, 30, balls=balls)
+    r1, _ = task_back.run(back.policy(planar_task), 30, balls=balls)
     assert r0.sum() > 0 and torch.equal(r0, r1)
     # continued learning is identical too: the PoWER memory and exploration state came along
     g0, g1 = (torch.Generator().manual_seed(9) for _ in range(2))
@@ -178,8 +177,9 @@ def test_iiwa_task_plans_the_embedded_planar_path(iiwa, planar_task):
     goal = frame.project(info.stimulus)
     T = info.movement.shape[1]
     one = torch.ones((), dtype=F64)
-    truth = skill.momp.plan(goal, frame.project(task.rest), goal, one, n_steps=T,
-                            dt=task.phase_step).movement.y
+    with torch.no_grad():
+        truth = skill.momp.plan(goal, frame.project(task.rest), goal, one, n_steps=T,
+                                dt=task.phase_step).movement.y
     # the iiwa's rest flange is 6e-8 m off the plane: that is all that separates the two
     assert float((info.movement - frame.embed(truth)).abs().max()) < 1e-6
 

@@ -92,8 +92,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="'transfer': held-out success level of the iiwa (default 0.7)")
     p.add_argument("--reverse-level", type=float, default=0.6,
                    help="'transfer': held-out success level of the planar arm (default 0.6)")
-    p.add_argument("--no-reverse", action="store_true",
-                   help="'transfer': skip the iiwa -> planar direction")
+    p.add_argument("--starts", nargs="+", choices=("scratch", "transfer", "transfer+wm"),
+                   default=["scratch", "transfer"],
+                   help="'transfer': the target's starts: its own untrained MoMP, the "
+                        "transferred skill, and that perceiving through the source's world model")
+    p.add_argument("--directions", nargs="+", choices=("forward", "reverse"),
+                   default=["forward", "reverse"],
+                   help="'transfer': planar -> iiwa (forward) and/or iiwa -> planar (reverse; "
+                        "alone it reads the iiwa skills a forward run stored under --out)")
     return p
 
 
@@ -187,7 +193,8 @@ def _transfer(args, seeds) -> None:
                                   source_cycles=args.cycles,
                                   n_eval=100 if args.n_eval is None else args.n_eval,
                                   level=args.level, reverse_level=args.reverse_level,
-                                  world=args.world, reverse=not args.no_reverse,
+                                  world=args.world, directions=args.directions,
+                                  starts=args.starts,
                                   database=args.out / "skills", progress=_progress)
     budgets = " / ".join(str(i * args.eta) for i in range(args.cycles + 1))
     print(f"held-out success (mean ± sd over seeds {list(seeds)}) after {budgets} physical "
@@ -195,7 +202,8 @@ def _transfer(args, seeds) -> None:
     print("| direction | start | imagery | success after " + budgets + " | throws to level "
           "(per seed) |\n|---|---|---|---|---|")
     for s in tr.summarise_transfer(rows):
-        curve = " / ".join(f"{m:.2f}±{d:.2f}" for m, d in zip(s["mean"], s["sd"]))
+        curve = " / ".join(f"{m:.2f}±{d:.2f}" for m, d in zip(s["mean"], s["sd"],
+                                                                       strict=True))
         throws = ", ".join("-" if t is None else str(t) for t in s["throws"])
         print(f"| {s['direction']} | {s['start']} | {'on' if s['imagery'] else 'off'} | "
               f"{curve} | {s['level']}: {throws} |")

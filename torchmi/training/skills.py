@@ -26,6 +26,7 @@ import copy
 import os
 import re
 from pathlib import Path
+
 import torch
 from torch import nn
 

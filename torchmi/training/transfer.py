@@ -122,7 +122,8 @@ class TaskFrame:
         return cls(origin, A, s)
 
     def linear(self, direction: str) -> tuple[Tensor, Tensor]:
-        """``(L, b)`` of the map ``y -> L y + b``: ``"embed"`` ``(3, 2)``, ``"project"`` ``(2, 3)``."""
+        """``(L, b)`` of the map ``y -> L y + b``: ``"embed"`` ``L (3, 2)``, ``"project"``
+        ``L (2, 3)``."""
         check_choice(direction, "direction", ("embed", "project"))
         if direction == "embed":
             return self.scale * self.axes, self.origin
@@ -283,7 +284,8 @@ def map_momp(momp: MoMP, frame: TaskFrame, direction: str) -> MoMP:
     else:
         per_dim = torch.where(old.hoffmann_dims, gain, 1.0).to(ref)
     factor = per_dim.square().mean(-1).sqrt()                            # (K,)
-    out = MoMP(prim, momp.stimuli @ L.T + b, (h[0] * gain).expand(L.shape[0]), kappa=momp.kappa, xi=momp.xi,
+    out = MoMP(prim, momp.stimuli @ L.T + b, (h[0] * gain).expand(L.shape[0]),
+               kappa=momp.kappa, xi=momp.xi,
                weight_std=momp.weight_std * float(factor.mean()),
                offset_std=momp.offset_std * gain, learn_offsets=momp.learn_offsets,
                adapt_exploration=momp.adapt_exploration,
@@ -364,8 +366,10 @@ def throws_to_level(curve: Sequence[float], eta: int, level: float) -> int | Non
 
 def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: int = 30,
                         cycles: int = 4, source_cycles: int = 4, n_eval: int = 100,
-                        level: float = 0.3, reverse_level: float = 0.6, world: str = "mujoco",
-                        reverse: bool = True, database: str | Path | None = None,
+                        level: float = 0.7, reverse_level: float = 0.6, world: str = "mujoco",
+                        directions: Sequence[str] = ("forward", "reverse"),
+                        starts: Sequence[str] = ("scratch", "transfer"),
+                        database: str | Path | None = None,
                         progress: Callable[[str], None] | None = None) -> list[dict]:
     """What a skill transferred from the other robot buys, in physical throws.
 
@@ -382,9 +386,13 @@ def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: in
        (:func:`transfer_skill`), each without (``chi = 0``) and with ``chi`` imagined throws
        per cycle (a fresh gray-box world model, the torch body as self-model); (c) as (b),
        perceiving through the source skill's world model until the iiwa's first capture (so
-       also before any practice), instead of the per-flight regression;
-    3. with ``reverse``: the iiwa's skill from (a) with imagery is stored, projected onto the
-       plane, and the planar arm practises from it vs from its own untrained MoMP, likewise.
+       also before any practice), instead of the per-flight regression (``starts`` picks
+       among ``"scratch"``, ``"transfer"``, ``"transfer+wm"``; (a) always runs when
+       ``"reverse"`` needs its skill);
+    3. ``"reverse"`` in ``directions``: the iiwa's skill from (a) with imagery (stored in the
+       database by step 2, or read from ``database`` when ``"forward"`` is not run) is
+       projected onto the plane, and the planar arm practises from it vs from its own untrained
+       MoMP, likewise.
 
     Held-out physical success (``n_eval`` throws, never practised on) is measured before
     practice and after every cycle. ``throws`` is the first physical budget at which it reaches
@@ -398,14 +406,22 @@ def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: in
     import time
 
     from ..engines import SerialMujocoWorld
+    from ..engines.mujoco_serial import iiwa_release
     from ..robot import SerialArm, SerialDynamics
     from ..tasks import catching_momp, serial_catching_momp
     from ..world import BallPhysics
-    from ..engines.mujoco_serial import iiwa_release
     from .experiments import catching_setting
     from .skills import SkillDatabase
 
     check_choice(world, "world", ("mujoco", "torch"))
+    if isinstance(starts, str) or not set(starts) <= {"scratch", "transfer", "transfer+wm"}:
+        raise ValueError(f"starts: expected some of 'scratch', 'transfer', 'transfer+wm', got "
+                         f"{starts!r}")
+    if "reverse" in directions and "forward" in directions and "scratch" not in starts:
+        starts = ("scratch", *starts)
+    if isinstance(directions, str) or not directions or \
+            not set(directions) <= {"forward", "reverse"}:
+        raise ValueError(f"directions: expected 'forward' and/or 'reverse', got {directions!r}")
     say = progress or (lambda line: None)
     db = SkillDatabase(database if database is not None else tempfile.mkdtemp(prefix="skills-"))
     rows: list[dict] = []
@@ -427,8 +443,7 @@ def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: in
         say(f"{direction} {start:>8} imagery={imagery!s:5} seed {seed}: success "
             f"{[round(c, 2) for c in curve]} ({cpu:.0f} cpu s)")
 
-    for seed in seeds:
-        eval_seed = 10_000 + seed
+    def forward(seed: int, eval_seed: int) -> None:
         # 1. the planar source skill, through the database
         cpu = time.process_time()
         planar = catching_setting("torch", body=True)
@@ -444,7 +459,7 @@ def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: in
                time.process_time() - cpu)
         # 2. the iiwa from scratch or from the transferred skill, without and with imagery
         source = db.load(f"planar-seed{seed}")
-        for start in ("scratch", "transfer", "transfer+wm"):
+        for start in starts:
             for imagery in (False, True):
                 cpu = time.process_time()
                 task = iiwa_task()
@@ -466,8 +481,8 @@ def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: in
                                            info={"physical_throws": eta * cycles,
                                                  "imagined_throws": chi * cycles,
                                                  "eval_success": curve[-1]}), overwrite=True)
-        if not reverse:
-            continue
+
+    def reverse(seed: int, eval_seed: int) -> None:
         # 3. the reverse: the iiwa's skill projected onto the planar arm's plane
         source = db.load(f"iiwa-seed{seed}")
         for start in ("scratch", "transfer"):
@@ -480,6 +495,13 @@ def transfer_experiment(seeds: Sequence[int] = (0, 1, 2), eta: int = 10, chi: in
                                            n_eval, eval_seed, seed, "learned")
                 record("iiwa->planar", start, imagery, seed, curve, reverse_level,
                        time.process_time() - cpu)
+
+    for seed in seeds:
+        eval_seed = 10_000 + seed
+        if "forward" in directions:
+            forward(seed, eval_seed)
+        if "reverse" in directions:
+            reverse(seed, eval_seed)
     return rows
 
 
