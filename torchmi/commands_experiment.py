@@ -15,8 +15,8 @@
   a gray box fitted on 40 physical flights.
 * ``torchmi experiment transfer``: physical throws the iiwa needs from the planar arm's learned
   skill vs from its own untrained MoMP, with and without imagery, and the reverse (issue 20;
-  ``--world mujoco`` for the iiwa in MuJoCo; writes ``transfer.json`` and the skill database
-  ``skills/``).
+  ``--world mujoco`` for the iiwa in MuJoCo; writes ``transfer.json`` (``transfer_forward.json``
+  / ``transfer_reverse.json`` for one direction) and the skill database ``skills/``).
 
 Every experiment runs with the arm's body (``tm.ArmDynamics``) in torchmi's world by default;
 ``--world mujoco`` runs it in MuJoCo (ball and arm), ``--kinematic`` in the seed's setting (pure
@@ -184,7 +184,7 @@ def experiment(argv: list[str]) -> int:
 
 
 def _transfer(args, seeds) -> None:
-    """Print the transfer table (issue 20) and write ``transfer.json`` and ``skills/``."""
+    """Print the transfer table (issue 20); write the rows as JSON and the skills under --out."""
     import json
 
     from .training import transfer as tr
@@ -208,7 +208,8 @@ def _transfer(args, seeds) -> None:
         print(f"| {s['direction']} | {s['start']} | {'on' if s['imagery'] else 'off'} | "
               f"{curve} | {s['level']}: {throws} |")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "transfer.json").write_text(json.dumps(rows, indent=1))
+    name = "transfer.json" if len(args.directions) == 2 else f"transfer_{args.directions[0]}.json"
+    (args.out / name).write_text(json.dumps(rows, indent=1))
 
 
 def _perception(ex, seeds, n_eval: int, out: Path) -> None:
