@@ -241,3 +241,13 @@ def test_experiment_rows_count_throws_to_level():
     (s,) = summarise_transfer(rows)
     assert s["throws"] == [10, None] and s["reached"] == "1/2" and s["throws_mean"] == 10
     assert s["mean"] == pytest.approx([0.2, 0.5]) and s["sd"] == pytest.approx([0.1, 0.1])
+
+
+def test_experiment_checks_its_arguments():
+    from torchmi.training.transfer import transfer_experiment
+
+    for kwargs, name in (({"directions": ("sideways",)}, "directions"),
+                         ({"directions": "forward"}, "directions"),
+                         ({"starts": ("nowhere",)}, "starts"), ({"world": "moon"}, "world")):
+        with pytest.raises(ValueError, match=name):
+            transfer_experiment(seeds=(), **kwargs)
