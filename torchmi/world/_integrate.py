@@ -55,21 +55,23 @@ def rk4_rollout(accel: Accel, state0: torch.Tensor, n_steps: int, dt: float,
     return rk4(second_order(accel), state0, n_steps, dt, substeps)
 
 
-def hermite(states: torch.Tensor, dt: float, t_query: torch.Tensor) -> torch.Tensor:
+def hermite(states: torch.Tensor, dt: float, t_query: torch.Tensor, dim: int = 3
+            ) -> torch.Tensor:
     """Cubic Hermite interpolation of sampled ``(p, v)`` at arbitrary times.
 
     Args:
-        states: ``(..., T, D)`` samples at ``t_k = k * dt``, position ``[..., :3]`` and velocity
-            ``[..., 3:6]`` first (further columns, e.g. a latent spin, are ignored).
+        states: ``(..., T, D)`` samples at ``t_k = k * dt``, position ``[..., :dim]`` and
+            velocity ``[..., dim:2 dim]`` first (further columns, e.g. a latent spin, are
+            ignored); ``dim`` 3 (a flight) or e.g. 1 (a distance to a plane and its rate).
         t_query: ``(..., Tq)`` times relative to the first sample, clamped to ``[0, (T-1) dt]``.
 
     Returns:
-        ``(..., Tq, 3)`` positions (error O(dt^4), uses the sampled velocities as slopes).
+        ``(..., Tq, dim)`` positions (error O(dt^4), uses the sampled velocities as slopes).
     """
     T = states.shape[-2]
     if T == 1:
-        return states[..., :1, :3].expand(*t_query.shape, 3)
-    states = states[..., :6]
+        return states[..., :1, :dim].expand(*t_query.shape, dim)
+    states = states[..., :2 * dim]
     flat = t_query.reshape(-1, t_query.shape[-1])
     shared = flat.shape[0] > 1 and bool((flat == flat[:1]).all())
     # one clock for every flight (the common case): index the samples once, not per flight
@@ -79,10 +81,29 @@ def hermite(states: torch.Tensor, dt: float, t_query: torch.Tensor) -> torch.Ten
     if shared:
         a, b = states.index_select(-2, i), states.index_select(-2, i + 1)
     else:
-        idx = i[..., None].expand(*i.shape, 6)
+        idx = i[..., None].expand(*i.shape, 2 * dim)
         a, b = states.gather(-2, idx), states.gather(-2, idx + 1)
     h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
     h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
-    out = (h00 * a[..., :3] + h10 * dt * a[..., 3:6] + h01 * b[..., :3]
-           + h11 * dt * b[..., 3:6])
-    return out.expand(*t_query.shape, 3) if shared else out
+    out = (h00 * a[..., :dim] + h10 * dt * a[..., dim:] + h01 * b[..., :dim]
+           + h11 * dt * b[..., dim:])
+    return out.expand(*t_query.shape, dim) if shared else out
+
+
+def hermite_matrix(dt: float, n_samples: int, t_query: torch.Tensor) -> torch.Tensor:
+    """The weights of :func:`hermite` as a matrix: ``M (..., Tq, 2 T)`` with
+    ``hermite(states, dt, t_query)[..., q, :] = sum_k M[..., q, k] p_k + M[..., q, T + k] v_k``
+    for samples ``(p_k, v_k)``, ``k < T = n_samples`` (``T >= 2``).
+
+    Interpolating many sampled signals at the same times (a flight and its sensitivities) is
+    then one matrix product instead of four scaled gathers per signal.
+    """
+    T = n_samples
+    s = (t_query / dt).clamp(0, T - 1)
+    i = s.floor().clamp(max=T - 2).long()
+    u = s - i
+    u2, u3 = u * u, u * u * u
+    weights = torch.stack([2 * u3 - 3 * u2 + 1, -2 * u3 + 3 * u2,
+                           dt * (u3 - 2 * u2 + u), dt * (u3 - u2)], -1)       # (..., Tq, 4)
+    cols = torch.stack([i, i + 1, T + i, T + i + 1], -1)
+    return weights.new_zeros(*t_query.shape, 2 * T).scatter_(-1, cols, weights)

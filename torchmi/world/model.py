@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -23,8 +23,8 @@ from .._validation import (
 )
 from ..errors import NotFittedError, ShapeError
 from ..history import FitHistory
-from ._integrate import hermite, rk4
-from .regression import BallRegression, _times_like
+from ._integrate import hermite, hermite_matrix, rk4
+from .regression import BallRegression, CatchPoint, _plane, _times_like, catch_point
 from .trajectories import BallTrajectories
 
 _KINDS = ("graybox", "ensemble", "ballistic")
@@ -209,12 +209,7 @@ class WorldModel(nn.Module):
                 v = x[..., 3:]
                 return g - drag * v.norm(dim=-1, keepdim=True) * v
         else:
-            drag = nn.functional.softplus(self.raw_drag)
-            lin1, lin2 = self.residual[0], self.residual[2]
-            w1 = lin1.weight / self.in_std
-            b1 = lin1.bias - w1 @ self.in_mean
-            w2 = self.residual_scale * lin2.weight
-            b2 = self.residual_scale * lin2.bias + self.gravity
+            drag, w1, b1, w2, b2 = self._graybox_terms()
 
             spin = None
             if self.spin:
@@ -223,10 +218,87 @@ class WorldModel(nn.Module):
             def accel(x: torch.Tensor) -> torch.Tensor:
                 v = x[..., 3:]
                 h = torch.tanh(nn.functional.linear(x, w1, b1))
-                a = nn.functional.linear(h, w2, b2) - drag * v.norm(dim=-1, keepdim=True) * v
+                # fused: the RK4 loop calls this 4 times per step, mostly on small batches
+                a = torch.addcmul(nn.functional.linear(h, w2, b2),
+                                  drag * torch.linalg.vector_norm(v, dim=-1, keepdim=True), v,
+                                  value=-1.0)
                 return a if spin is None else a + torch.linalg.cross(spin.expand_as(v), v)
 
         return lambda x: torch.cat([x[..., 3:], accel(x)], -1)
+
+    def _graybox_terms(self) -> tuple[torch.Tensor, ...]:
+        """Graybox ``drag k, w1, b1, w2, b2`` with ``a = w2 tanh(w1 x + b1) + b2 - k |v| v (+ s x v)``:
+        the input normalisation folded into the residual's first layer, ``residual_scale`` and
+        gravity into its last."""
+        lin1, lin2 = self.residual[0], self.residual[2]
+        w1 = lin1.weight / self.in_std
+        return (nn.functional.softplus(self.raw_drag), w1, lin1.bias - w1 @ self.in_mean,
+                self.residual_scale * lin2.weight,
+                self.residual_scale * lin2.bias + self.gravity)
+
+    def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
+                         ) -> torch.Tensor:
+        """Graybox flights of ``state (B, state_dim)`` with their exact sensitivities to the
+        first ``n_free`` state columns: ``(B, 1 + n_free, T, 6)``, row 0 the flight (as
+        :meth:`_flights`), row ``1 + j`` its derivative ``d(p, v)(t_k) / d state_j``.
+
+        Forward-mode sensitivities: RK4 integrates the variational equations ``X' = X F^T``
+        beside ``x' = f(x)`` for the extended state ``x = (p, v, w)`` (``w' = 0``),
+        ``F = [[0, I, 0], [da/dp, da/dv, da/dw]]`` with
+        ``da/d(p, v) = w2 diag(1 - h^2) w1 + [0 | -k (|v| I + v v^T / |v|) + [s]_x]`` and
+        ``da/dw = -c_M [v]_x`` (``[u]_x y = u x y``). An explicit RK4 step of the augmented system
+        is the exact derivative of the RK4 step, so row ``1 + j`` is the Jacobian of the
+        discrete flight itself (to rounding), for the cost of one flight and per-point 3 x 9
+        products, where differences fly ``n_free`` more flights.
+        """
+        drag, w1, b1, w2, b2 = self._graybox_terms()
+        B, D = state.shape[0], n_free
+        dtype, device = state.dtype, state.device
+        spin = self._magnus_of(state)
+        E = torch.zeros(3, 3, 3, dtype=dtype, device=device)  # Levi-Civita: [u]_x = u @ E
+        E[0, 2, 1] = E[1, 0, 2] = E[2, 1, 0] = 1.0
+        E[0, 1, 2] = E[1, 2, 0] = E[2, 0, 1] = -1.0
+        E = E.permute(1, 2, 0)                                # E[i, j, k]: ([u]_x)_jk = E_ijk u_i
+        # da/dx = base - (h^2) @ C + drag and spin-rate terms: C[h] = w2[:, h] w1[h, :], so that
+        # w2 diag(1 - h^2) w1 is one (B, H) x (H, 3 * 9) product per stage
+        cols = 9 if D > 6 else 6
+        C = torch.zeros(w1.shape[0], 3, cols, dtype=dtype, device=device)
+        C[..., :6] = w2.T[:, :, None] * w1[:, None, :]
+        base = C.sum(0).expand(B, 3, cols).clone()
+        if spin is not None:
+            base[:, :, 3:6] += (spin @ E.reshape(3, 9)).view(B, 3, 3)
+        spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
+        if D > 6:
+            spin_rate[..., 6:] = -self.magnus.to(state) * E
+        C, base, spin_rate = C.reshape(-1, 3 * cols), base.reshape(B, -1), spin_rate.reshape(3, -1)
+        tiny = torch.finfo(dtype).tiny
+
+        def deriv(y: torch.Tensor) -> torch.Tensor:
+            x, X = y[:, 0], y[:, 1:]                                   # (B, 6), (B, D, 6)
+            v = x[:, 3:]
+            h = torch.tanh(nn.functional.linear(x, w1, b1))            # (B, H)
+            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, 1)
+            a = torch.addcmul(nn.functional.linear(h, w2, b2), drag * speed, v, value=-1.0)
+            if spin is not None:
+                a = a + torch.linalg.cross(spin.expand_as(v), v)
+            jac = torch.addmm(base, h * h, C, alpha=-1.0)              # (B, 3 * cols)
+            if D > 6:
+                jac = jac.addmm_(v, spin_rate)
+            jac = jac.view(B, 3, cols)
+            # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
+            dv = v[:, :, None] * (v / speed.clamp_min(tiny))[:, None, :]
+            dv.diagonal(dim1=1, dim2=2).add_(speed)
+            jac[:, :, 3:6] -= drag * dv
+            out = torch.empty_like(y)
+            out[:, 0, :3], out[:, 0, 3:], out[:, 1:, :3] = v, a, X[..., 3:]
+            out[:, 1:, 3:] = torch.bmm(X, jac[:, :, :6].transpose(1, 2))
+            if D > 6:  # the spin rows' tangent is the unit vector of their spin column
+                out[:, 7:, 3:] += jac[:, :, 6:].transpose(1, 2)
+            return out
+
+        eye = torch.eye(D, 6, dtype=dtype, device=device)
+        y0 = torch.cat([state[:, None, :6], eye.expand(B, -1, -1)], 1)  # (B, 1 + D, 6)
+        return rk4(deriv, y0, n_steps, self.dt)
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
@@ -588,24 +660,44 @@ class WorldModel(nn.Module):
             return torch.cat([x, held.expand(*x.shape[:-1], -1)], -1)
 
         n_steps = self._steps_for(tr.amax(-1))
+        # perception (chord) on the graybox: forward-mode sensitivities instead of differences
+        exact = chord and self.kind == "graybox"
+        if exact:
+            shared = bool((tr == tr[:1]).all())
+            interp = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
+            interp = interp.transpose(-1, -2)
+
+            def at_obs(y: torch.Tensor) -> torch.Tensor:
+                """Samples ``(B, R, S, 6)`` -> positions at ``tr`` as ``(B, R, 3, T)``."""
+                R = y.shape[1]
+                cols = y.view(B, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(B, R * 3, -1)
+                return torch.matmul(cols, interp).view(B, R, 3, -1)
         H0 = lu = None
         for it in range(max(n_iter, 1)):
             if it == 0 or not chord:
-                eps = torch.finfo(s.dtype).eps
-                step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())           # (B, D)
-                delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step  # (nd, B, D)
-                states = self._flights(full(torch.cat([s[None], s + delta])), n_steps, self.dt)
-                out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
-                jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
-                    (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])  # (D, B, T, 3)
-                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                if exact:  # the flight and its exact sensitivities, one batched product
+                    out = at_obs(self._flights_tangent(full(s), D, n_steps))  # (B, 1+D, 3, T)
+                    fit = out[:, 0].transpose(1, 2)
+                    J = (out[:, 1:].permute(0, 3, 2, 1) * w[:, :, None, None]).reshape(B, -1, D)
+                else:
+                    eps = torch.finfo(s.dtype).eps
+                    step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())       # (B, D)
+                    delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step
+                    states = self._flights(full(torch.cat([s[None], s + delta])), n_steps,
+                                           self.dt)
+                    out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
+                    jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
+                        (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
+                    J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                    fit = out[0]
                 H = J.transpose(-1, -2) @ J + torch.diag(prior)
                 H0 = H if H0 is None else H0
                 if n_iter == 0:
                     break
                 damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
                 lu = torch.linalg.lu_factor(H + damp * eye)
-                fit = out[0]
+            elif exact:
+                fit = at_obs(self._flights(full(s), n_steps, self.dt)[:, None])[:, 0].transpose(1, 2)
             else:
                 fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
             r = (pos - fit) * w[..., None]                                      # (B, T, 3)
@@ -704,18 +796,10 @@ class WorldModel(nn.Module):
             s = self._gauss_newton(s, tr, p_obs, w, n_iter, chord=True)
         return s.reshape(*batch, self.state_dim), t0.reshape(batch)
 
-    def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
-        """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
-
-        Args:
-            t_obs: ``(T,)`` or ``(..., T)``; p_obs: ``(..., T, 3)``; mask: ``(..., T)`` or None.
-            t_query: ``(Tq,)`` or ``(..., Tq)`` on the same clock as ``t_obs`` (times before a
-                throw's first observation are clamped to it).
-            return_std: also return the ensemble's epistemic position spread ``(..., Tq)``.
-
-        Returns:
-            ``(..., Tq, 3)`` predicted positions (and the spread if asked).
-        """
+    def _query(self, t_obs, p_obs, t_query, mask) -> tuple[torch.Tensor, torch.Tensor,
+                                                           torch.Tensor, int]:
+        """Checked :meth:`predict` inputs: state ``(..., D)``, ``t0 (...)``, query times
+        relative to ``t0`` ``(..., Tq)`` (clamped to >= 0) and the RK4 samples they need."""
         state, t0 = self.estimate_state(t_obs, p_obs, mask)
         tq = as_tensor(t_query, "t_query").to(state)
         check_finite(tq, "t_query")
@@ -731,6 +815,21 @@ class WorldModel(nn.Module):
                              f"WorldModel flies balls for at most MAX_HORIZON = "
                              f"{self.MAX_HORIZON:g} s (are the times in seconds?)")
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
+        return state, t0, tq, n_steps
+
+    def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
+        """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
+
+        Args:
+            t_obs: ``(T,)`` or ``(..., T)``; p_obs: ``(..., T, 3)``; mask: ``(..., T)`` or None.
+            t_query: ``(Tq,)`` or ``(..., Tq)`` on the same clock as ``t_obs`` (times before a
+                throw's first observation are clamped to it).
+            return_std: also return the ensemble's epistemic position spread ``(..., Tq)``.
+
+        Returns:
+            ``(..., Tq, 3)`` predicted positions (and the spread if asked).
+        """
+        state, t0, tq, n_steps = self._query(t_obs, p_obs, t_query, mask)
         with torch.no_grad():
             states = self.rollout_states(state, n_steps)
             pred = hermite(states, self.dt, tq)
@@ -741,3 +840,72 @@ class WorldModel(nn.Module):
             mem = self.rollout_states(state, n_steps, members=True)
             pm = hermite(mem, self.dt, tq.expand(self.n_members, *tq.shape))
             return pred, pm.std(0).pow(2).mean(-1).sqrt()
+
+    @torch.no_grad()
+    def catch_point(self, t_obs, p_obs, t_query, mask=None, *,
+                    base: Sequence[float] = (0.0, 0.0, 0.0),
+                    normal: Sequence[float] = (0.0, 1.0, 0.0), r_min: float = 0.2,
+                    r_max: float = 1.8) -> CatchPoint:
+        """Where each predicted flight first crosses a plane: the perception of a catch.
+
+        The same crossing as ``tm.catch_point(t_query, self.predict(t_obs, p_obs, t_query,
+        mask), base=, normal=, r_min=, r_max=)`` (the first segment of the ``t_query`` grid
+        where the signed distance ``d = (p - base) . n`` changes sign, linearly interpolated;
+        equal up to rounding), computed for less: the flights are integrated in blocks of
+        0.25 s only until every one has crossed (a flight that never does flies the whole
+        grid), and the grid holds only ``d`` (Hermite-interpolated from the samples' ``d`` and
+        ``d' = v . n``); positions are interpolated at the two grid times around the crossing.
+
+        Args:
+            t_obs, p_obs, mask: the observed flights, as :meth:`predict`.
+            t_query: ``(Tq,)`` or ``(..., Tq)`` increasing grid on the clock of ``t_obs``.
+            base, normal, r_min, r_max: the plane and reachable annulus, as
+                :func:`~torchmi.catch_point`.
+
+        Returns:
+            :class:`~torchmi.world.regression.CatchPoint` batched over the throws ``...``.
+        """
+        base_t, n, _, _ = _plane(base, normal, r_min, r_max, next(iter(self.buffers())))
+        state, t0, tq, n_total = self._query(t_obs, p_obs, t_query, mask)
+        batch = t0.shape
+        grid = as_tensor(t_query, "t_query").to(state).expand(*batch, tq.shape[-1])
+        state, tq = state.reshape(-1, state.shape[-1]), tq.reshape(-1, tq.shape[-1])
+        grid = grid.reshape(-1, tq.shape[-1])
+        if tq.shape[-1] < 2:  # no segment to cross: as catch_point on fewer than 2 samples
+            return catch_point(grid, hermite(self._flights(state, n_total, self.dt), self.dt, tq),
+                               base=base, normal=normal, r_min=r_min, r_max=r_max)
+        if bool((grid[:, 1:] <= grid[:, :-1]).any()):
+            raise ValueError("t_query: sample times must increase along the last dimension")
+        block = max(1, round(0.25 / self.dt))
+        samples, k = [state[:, None, :6]], 1
+        while True:
+            if k < n_total:  # the next block of RK4 steps, from the last sample
+                steps = min(block, n_total - k)
+                last = torch.cat([samples[-1][:, -1], state[:, 6:]], -1)
+                samples.append(self._flights(last, steps + 1, self.dt)[:, 1:])
+                k += steps
+            flights = torch.cat(samples, 1) if len(samples) > 1 else samples[0]  # (B, k, 6)
+            dist = torch.stack([flights[..., :3] @ n - base_t @ n, flights[..., 3:6] @ n], -1)
+            if k < n_total:  # cheap test first: is every flight's last sample across the plane?
+                side = hermite(dist, self.dt, tq[:, :1], dim=1)[:, 0, 0] > 0
+                if not bool((side != (dist[:, -1, 0] > 0)).all()):
+                    continue
+            # the grid's first crossing among the grid times the samples reach (there the
+            # interpolant is that of the whole flight); else fly on
+            d = hermite(dist, self.dt, tq, dim=1)[..., 0]                     # (B, Tq)
+            covered = tq <= (k - 1) * self.dt
+            d0, d1 = d[:, :-1], d[:, 1:]
+            seg = covered[:, 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & covered[:, :-1]
+            found = seg.any(-1)
+            if k >= n_total or bool(found.all()):
+                break
+        j = seg.to(torch.int8).argmax(-1, keepdim=True)                       # (B, 1)
+        pair = torch.cat([j, j + 1], -1)
+        cp = catch_point(grid.gather(-1, pair), hermite(flights, self.dt, tq.gather(-1, pair)),
+                         base=base, normal=normal, r_min=r_min, r_max=r_max)
+        crossed = cp.crossed & found
+        return CatchPoint(torch.where(crossed[:, None], cp.point, torch.zeros_like(cp.point))
+                          .reshape(*batch, 3),
+                          torch.where(crossed, cp.time, torch.full_like(cp.time, math.inf))
+                          .reshape(batch), crossed.reshape(batch),
+                          (cp.reachable & found).reshape(batch))

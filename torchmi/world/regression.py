@@ -199,6 +199,20 @@ class CatchPoint(NamedTuple):
     reachable: torch.Tensor  # (...,) bool: crossed and inside the annulus r_min <= r <= r_max
 
 
+def _plane(base, normal, r_min, r_max, like: torch.Tensor
+           ) -> tuple[torch.Tensor, torch.Tensor, float, float]:
+    """Checked catch plane of :func:`catch_point`: ``base (3,)``, unit ``normal (3,)``, radii."""
+    base_t = _point3(base, "base", like)
+    n = _point3(normal, "normal", like)
+    if float(n.norm()) == 0:
+        raise ValueError(f"normal: expected a non-zero vector, got {normal!r}")
+    r_min = check_positive(r_min, "r_min", allow_zero=True)
+    r_max = check_positive(r_max, "r_max", allow_zero=True)
+    if not r_min <= r_max:
+        raise ValueError(f"r_max: expected r_min <= r_max, got r_min={r_min}, r_max={r_max}")
+    return base_t, n / n.norm(), r_min, r_max
+
+
 def catch_point(t, pos, mask=None, *, base: Sequence[float] = (0.0, 0.0, 0.0),
                 normal: Sequence[float] = (0.0, 1.0, 0.0), r_min: float = 0.2,
                 r_max: float = 1.8) -> CatchPoint:
@@ -221,15 +235,7 @@ def catch_point(t, pos, mask=None, *, base: Sequence[float] = (0.0, 0.0, 0.0),
     check_last_dim(pos, "pos", 3, "x, y, z")
     t = check_finite(as_tensor(t, "t", dtype=pos.dtype, device=pos.device), "t")
     t = _times_like(t, pos, "t")
-    base_t = _point3(base, "base", pos)
-    n = _point3(normal, "normal", pos)
-    if float(n.norm()) == 0:
-        raise ValueError(f"normal: expected a non-zero vector, got {normal!r}")
-    r_min = check_positive(r_min, "r_min", allow_zero=True)
-    r_max = check_positive(r_max, "r_max", allow_zero=True)
-    if not r_min <= r_max:
-        raise ValueError(f"r_max: expected r_min <= r_max, got r_min={r_min}, r_max={r_max}")
-    n = n / n.norm()
+    base_t, n, r_min, r_max = _plane(base, normal, r_min, r_max, pos)
     d = (pos - base_t) @ n
     valid = torch.ones_like(d, dtype=torch.bool) if mask is None else \
         check_mask(mask, d.shape, "mask").to(pos.device)
