@@ -196,13 +196,15 @@ def test_two_processes_equal_one(two_process_results, name):
             if key == "gate_weight":
                 # softmax logits are defined up to a shift over experts, and a gate that turns
                 # into hard boundaries (weights in the hundreds) is ill-conditioned in its
-                # parameters, not in its probabilities: compare those to 1e-9
+                # parameters, not in its probabilities: compare those to 1e-9, the weights to
+                # 1e-7 (one-process fits of this case move them by 1.4e-8 when x moves by one
+                # ulp, so summing the shards' moments in another order moves them as much)
                 gate = tm.MixtureOfExperts(2, 2, 4, gate="softmax").double()
                 probs = [gate.load_state_dict(st) or gate.gate(data()[0]) for st in
                          (state, d_state)]
                 torch.testing.assert_close(probs[1], probs[0], rtol=0, atol=1e-9)
                 shift = [w - w.mean(0) for w in (value, d_state[key])]
-                assert float((shift[1] - shift[0]).norm() / shift[0].norm()) < 1e-8
+                assert float((shift[1] - shift[0]).norm() / shift[0].norm()) < 1e-7
                 continue
             torch.testing.assert_close(d_state[key], value, rtol=1e-9, atol=1e-9 * (
                 1 + float(value.abs().max())), msg=f"{name}: {key} on rank {rank}")

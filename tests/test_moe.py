@@ -390,6 +390,41 @@ def test_em_step_equals_weighted_moments_of_responsibilities(expert_cov):
         assert torch.allclose(cov(m.expert_scale), sig, rtol=1e-7, atol=1e-12)
 
 
+@pytest.mark.parametrize("gate", ["gaussian", "softmax"])
+def test_blocked_e_step_equals_the_direct_computation(gate, monkeypatch):
+    """The E-step's blocks (here 37 points, the last one short) against the log-sum-exp path
+    of log_prob / responsibilities / predict on all points at once, and the fit with one
+    block against the fit with many."""
+    from torchmi.moe.mixture import _EMData, joint_outer
+
+    x, t = random_data(n=300)
+    m = tm.MixtureOfExperts(2, 2, 4, gate=gate).double()
+    m.initialize(x, t, "kmeans", generator=gen(0))
+    with torch.no_grad():
+        packed, sums, ll, resp = m._e_step(_EMData(m, x, t, block=37), t)
+        r = m.responsibilities(x, t)                              # (N, K)
+        cond = m.log_prob(x, t)
+        obj = m.joint_log_prob(x, t) if gate == "gaussian" else cond
+        u = torch.cat([m.features(x), t], 1)
+    assert torch.allclose(resp, r.T, rtol=1e-12, atol=1e-15)
+    assert torch.allclose(ll, obj, rtol=1e-12)
+    assert torch.allclose(packed, r.T @ joint_outer(u), rtol=1e-12)
+    want = torch.stack([obj.sum(), cond.sum(), (m.predict(x) - t).square().sum(),
+                        torch.tensor(300.0, dtype=F64)])
+    assert torch.allclose(sums, want, rtol=1e-12)
+    if gate == "softmax":  # its Newton-fitted logits amplify round-off: compared above only
+        return
+    fits = []
+    for block in (300, 37):
+        monkeypatch.setattr(_EMData, "BLOCK", block)
+        f = type(m)(**m.config()).double()
+        f.load_state_dict(m.state_dict())
+        fits.append((f, f.fit_em(x, t, n_iter=10, tol=0, init=None)))
+    for key, a in fits[0][0].state_dict().items():
+        assert torch.allclose(a, fits[1][0].state_dict()[key], rtol=1e-9, atol=1e-12), key
+    assert fits[0][1].loglik == pytest.approx(fits[1][1].loglik, rel=1e-12)
+
+
 # ---------------------------------------------------------------- initialisers, collapse
 def test_initialisers_are_seeded_and_kmeans_finds_clusters():
     g = gen(0)

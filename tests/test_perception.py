@@ -246,3 +246,37 @@ def test_perception_summary_reports_mean_and_range_over_seeds():
     assert float(wm.magnus) == pytest.approx(0.2) and float(wm.spin_mean[1]) == pytest.approx(0.1)
     drag = float(torch.nn.functional.softplus(wm.raw_drag.detach()))
     assert drag == pytest.approx(0.07, rel=1e-4)
+
+
+# ---------------------------------------------------------------- perception fast paths
+def _spun_model():
+    """A gray box with spin, a non-zero mean spin and a non-zero residual (every term acts)."""
+    wm = _true_model(0.05, 0.3, 0.002, spin=(0.1, -0.2, 0.05))
+    with torch.no_grad():
+        wm.residual[2].weight.normal_(0, 0.1, generator=gen(0))
+    return wm
+
+
+def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
+    wm = _spun_model()
+    balls = tm.BallPhysics(drag=0.05, spin_std=0.2, noise_std=0.002,
+                           dtype=torch.float64).throw(80, generator=gen(5))
+    obs = balls.head(26)
+    mask = obs.mask.clone()
+    mask[::3, :2] = False            # some throws seen later: their own clocks (t0 > 0)
+    t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
+    for plane in ({}, {"base": (0.1, 0.3, 0.5), "normal": (0.2, 1.0, -0.1), "r_max": 1.2},
+                  {"base": (0.0, 2.5, 0.0)}):  # the last: a plane most flights never reach
+        fast = wm.catch_point(obs.times, obs.pos, t_q, mask=mask, **plane)
+        ref = tm.catch_point(t_q, wm.predict(obs.times, obs.pos, t_q, mask=mask), **plane)
+        assert torch.equal(fast.crossed, ref.crossed) and torch.equal(fast.reachable,
+                                                                      ref.reachable)
+        assert 0 < int(ref.crossed.sum()) and (plane.get("base") != (0.0, 2.5, 0.0)
+                                               or not bool(ref.crossed.all()))
+        assert torch.allclose(fast.point, ref.point, atol=1e-12)
+        assert torch.equal(torch.isinf(fast.time), torch.isinf(ref.time))
+        assert torch.allclose(fast.time[ref.crossed], ref.time[ref.crossed], atol=1e-12)
+    with pytest.raises(ValueError, match="t_query"):
+        wm.catch_point(obs.times, obs.pos, t_q.flip(0))
+    with pytest.raises(ValueError, match="normal"):
+        wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))

@@ -80,22 +80,36 @@ class _EMData:
 
     ``ut`` (P, N): the joint features ``u = [phi(x), t]``, P = F + O, transposed; ``outer``
     (N, P(P+1)/2): ``u u^T`` per point (:func:`joint_outer`), whose responsibility-weighted
-    sums hold every statistic of the M-step; preallocated buffers for the whitened gate
-    (R*K, N), whitened residuals (O*K, N) and the two log-density tables (K, N) (refilling
-    them costs no page faults).
+    sums hold every statistic of the M-step, a view of the contiguous ``outer_t``
+    (P(P+1)/2, N) (``outer_t @ resp^T`` runs twice as fast as ``resp @ outer`` point-major);
+    ``resp`` (K, N) and ``ll``, ``cond`` (N,): the last E-step's responsibilities and
+    per-point log-likelihoods; preallocated buffers of one block of ``block`` points for the
+    whitened gate (R*K, n), whitened residuals (O*K, n) and the gate's log-density table
+    (K, n) (refilling them costs no page faults).
+
+    The E-step runs block by block (:attr:`BLOCK` points): a pass of one elementwise op over
+    the whole (K, N) table streams it through memory (12.8 MB at N = 100k, K = 16, float64),
+    while a block's tables stay in the cache through the dozen ops the E-step makes on them.
     """
 
-    def __init__(self, model: MixtureOfExperts, x: torch.Tensor, t: torch.Tensor) -> None:
+    BLOCK = 8192
+
+    def __init__(self, model: MixtureOfExperts, x: torch.Tensor, t: torch.Tensor,
+                 block: int | None = None) -> None:
         u = torch.cat([model.features(x), t], 1)
         n, k = x.shape[0], model.n_experts
         self.ut = u.T.contiguous()
         self.phit = self.ut[:model.n_features]                   # (F, N)
-        self.outer = joint_outer(u)
+        a, b = torch.triu_indices(u.shape[1], u.shape[1], device=u.device)
+        self.outer_t = self.ut[a] * self.ut[b]
+        self.outer = self.outer_t.T
+        self.block = max(1, min(n, self.BLOCK if block is None else block))
         rows_gate = model.in_dim if model.gate_type == "gaussian" else 1
-        self.gate = u.new_empty(rows_gate * k, n)
-        self.expert = u.new_empty(model.out_dim * k, n)
-        self.log_gate = u.new_empty(k, n)
-        self.log_joint = u.new_empty(k, n)
+        self.gate = u.new_empty(rows_gate * k, self.block)
+        self.expert = u.new_empty(model.out_dim * k, self.block)
+        self.log_gate = u.new_empty(k, self.block)
+        self.resp = u.new_empty(k, n)
+        self.ll, self.cond = u.new_empty(n), u.new_empty(n)
 
 
 def joint_outer(u: torch.Tensor) -> torch.Tensor:
@@ -555,9 +569,10 @@ class MixtureOfExperts(nn.Module):
         cond = terms.cond()
         return (terms.joint() if objective == "joint" else cond), cond
 
-    def _e_step(self, data: _EMData
+    def _e_step(self, data: _EMData, t_true: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """E-step (eq. 2.29) in place in ``data``'s buffers, components on dim 0.
+        """E-step (eq. 2.29) in place in ``data``'s buffers, components on dim 0, and its
+        sufficient statistics, block by block (:class:`_EMData`).
 
         With ``s_j = log g~_j(x) + log N(t | A_j phi(x), Sigma_j)``, ``g~_j`` the unnormalised gate
         (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), one in-place softmax over
@@ -565,30 +580,44 @@ class MixtureOfExperts(nn.Module):
         ``log sum_j g~_j`` and the gate up to its column sum, which is divided out of the
         conditional mean (O values per point) only. ``log p(t|x)`` is the difference.
 
-        Returns the objective per point (N,) (``log p(x, t)`` for the Gaussian gate,
-        ``log p(t|x)`` for softmax), ``log p(t|x)`` (N,), the responsibilities
-        (K, N) (a view of ``data.log_joint``, valid until the next E-step) and the conditional
-        mean (N, O).
+        Returns this process's moments ``resp @ outer`` (K, P(P+1)/2), sums [objective,
+        ``log p(t|x)``, squared error of the conditional mean against ``t_true`` (N, O), count]
+        (4,), the objective per point (N,) (``log p(x, t)`` for the Gaussian gate,
+        ``log p(t|x)`` for softmax) and the responsibilities (K, N) (``data.ll`` and
+        ``data.resp``, valid until the next E-step).
         """
         k, o, f = self.expert_weight.shape
         w_gate, c_gate = self._gate_rows()
         w_expert, c_expert = self._expert_rows()
-        log_gate, s = data.log_gate, data.log_joint               # (K, N) each
-        z = torch.mm(w_gate, data.phit, out=data.gate)            # (R*K, N)
-        if self.gate_type == "gaussian":
-            G.minus_block_sq(c_gate[:, None], z, log_gate)        # log a_j N(x | mu_j, S_j)
-        else:
-            log_gate.copy_(z)
-        z = torch.mm(w_expert, data.ut, out=data.expert)          # (O*K, N)
-        G.minus_block_sq(log_gate, z, s).add_(c_expert[:, None])
-        gate_sum, log_norm = G.shifted_exp_(log_gate)             # log_gate: now g * gate_sum
-        resp_sum, log_sum = G.shifted_exp_(s)
-        resp = s.div_(resp_sum)
-        cond = log_sum - log_norm
-        # eq. 2.12 as (sum_j g_j A_j) phi: (O*F, K) x (K, N), then O dot products of length F
-        mixed = (self.expert_weight.reshape(k, o * f).T @ log_gate).view(o, f, -1)
-        mean = mixed.mul_(data.phit).sum(1).div_(gate_sum).T
-        return (log_sum if self.gate_type == "gaussian" else cond), cond, resp, mean
+        mix = self.expert_weight.reshape(k, o * f).T                  # (O*F, K)
+        c_gate, c_expert = c_gate[:, None], c_expert[:, None]
+        gaussian = self.gate_type == "gaussian"
+        n = data.resp.shape[1]
+        packed_t = data.outer_t.new_zeros(data.outer_t.shape[0], k)
+        sq_err = data.outer_t.new_zeros(())
+        for a in range(0, n, data.block):  # blocks of points (cache), not a loop per point
+            b = min(a + data.block, n)
+            m = b - a
+            log_gate, s = data.log_gate[:, :m], data.resp[:, a:b]    # (K, m) each
+            phit, ut = data.phit[:, a:b], data.ut[:, a:b]
+            z = torch.mm(w_gate, phit, out=data.gate[:, :m])          # (R*K, m)
+            if gaussian:
+                G.minus_block_sq(c_gate, z, log_gate)                # log a_j N(x | mu_j, S_j)
+            else:
+                log_gate.copy_(z)
+            z = torch.mm(w_expert, ut, out=data.expert[:, :m])        # (O*K, m)
+            G.minus_block_sq(log_gate, z, s).add_(c_expert)
+            gate_sum, log_norm = G.shifted_exp_(log_gate)             # log_gate: now g * gate_sum
+            resp_sum, log_sum = G.shifted_exp_(s)
+            resp = s.div_(resp_sum)
+            torch.sub(log_sum, log_norm, out=data.cond[a:b])
+            data.ll[a:b] = log_sum if gaussian else data.cond[a:b]
+            # eq. 2.12 as (sum_j g_j A_j) phi: (O*F, K) x (K, m), then O dot products of length F
+            mean = (mix @ log_gate).view(o, f, -1).mul_(phit).sum(1).div_(gate_sum)   # (O, m)
+            sq_err += mean.sub_(t_true[a:b].T).square_().sum()
+            packed_t.addmm_(data.outer_t[:, a:b], resp.T)
+        sums = torch.stack([data.ll.sum(), data.cond.sum(), sq_err, sq_err.new_tensor(float(n))])
+        return packed_t.T.contiguous(), sums, data.ll, data.resp
 
     def _e_stats(self, data: _EMData, t_true: torch.Tensor, comm: Collective
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[float]]:
@@ -598,10 +627,8 @@ class MixtureOfExperts(nn.Module):
         (N,) and responsibilities (K, N), and the means over the union of the shards of the
         objective, of ``log p(t|x)`` and the RMSE (eq. 5.3) against ``t_true`` (N, O).
         """
-        ll, cond, resp, pred = self._e_step(data)
-        sums = torch.stack([ll.sum(), cond.sum(), (pred - t_true).square().sum(),
-                            ll.new_tensor(float(ll.shape[0]))])
-        packed, sums = comm.sum(resp @ data.outer, sums)
+        packed, sums, ll, resp = self._e_step(data, t_true)
+        packed, sums = comm.sum(packed, sums)
         n = float(sums[3])
         metrics = [float(sums[0]) / n, float(sums[1]) / n,
                    math.sqrt(float(sums[2]) / (n * t_true.shape[1]))]
@@ -798,10 +825,8 @@ class MixtureOfExperts(nn.Module):
         error, count] (4,), the chunk's buffers, objective per point and the checked x."""
         x, t, _ = self._check_shard(x, t, None, True)
         data = _EMData(self, x, t)
-        ll, cond, resp, pred = self._e_step(data)
-        sums = torch.stack([ll.sum(), cond.sum(), (pred - t).square().sum(),
-                            ll.new_tensor(float(ll.shape[0]))])
-        return resp @ data.outer, sums, data, ll, x
+        packed, sums, ll, _ = self._e_step(data, t)
+        return packed, sums, data, ll, x
 
     def _stream_pass(self, chunks, comm: Collective):
         """One pass of exact streamed EM: the E-step statistics summed over the chunks, then
