@@ -257,6 +257,44 @@ def _spun_model():
     return wm
 
 
+def test_chord_sensitivities_are_the_discrete_flights_jacobian():
+    wm = _spun_model()
+    s = torch.cat([torch.randn(5, 3, dtype=torch.float64, generator=gen(1)),
+                   torch.randn(5, 3, dtype=torch.float64, generator=gen(2)) * 3,
+                   torch.randn(5, 3, dtype=torch.float64, generator=gen(3))], -1)
+    with torch.no_grad():
+        out = wm._flights_tangent(s, 9, 8)                         # (B, 10, T, 6)
+        held = wm._flights_tangent(s, 6, 8)                        # spin held: 6 columns
+    # reference: forward-mode autograd through the RK4 flight of each state alone
+    ref = torch.func.jacfwd(lambda x: wm._flights(x, 8, wm.dt))(s)  # (B, T, 6, B, 9)
+    ref = torch.stack([ref[i, :, :, i] for i in range(len(s))]).permute(0, 3, 1, 2).detach()
+    assert torch.allclose(out[:, 0], wm._flights(s, 8, wm.dt).detach(), rtol=1e-12)
+    assert torch.allclose(out[:, 1:], ref, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(held[:, 1:], ref[:, :6], rtol=1e-10, atol=1e-12)
+    assert float(ref[:, 7:].abs().max()) > 1e-3  # the spin columns act
+
+
+def test_chord_state_estimate_nearly_minimises_the_map_objective():
+    """The chord steps with the exact Jacobian land next to the MAP that Gauss-Newton with
+    central differences reaches when iterated to convergence (an independent computation)."""
+    wm = _true_model(0.05, 0.1, 0.002)
+    balls = tm.BallPhysics(drag=0.05, spin_std=0.1, noise_std=0.002,
+                           dtype=torch.float64).throw(60, generator=gen(4)).head(26)
+    state, t0 = wm.estimate_state(balls.times, balls.pos, balls.mask)
+    tr, w = balls.times - t0[:, None], balls.mask.to(torch.float64)
+    best = wm._gauss_newton(state, tr, balls.pos, w, 20)           # chord=False: differences
+    steps = wm._steps_for(tr.amax(-1))
+
+    def objective(s):  # the MAP least squares of _gauss_newton, per throw
+        fit = tm.world._integrate.hermite(wm._flights(s, steps, wm.dt), wm.dt, tr)
+        return (((fit - balls.pos) ** 2).sum(-1) * w).sum(-1) + wm.noise_var * (
+            s[:, 6:] ** 2).sum(-1)
+
+    chord, converged = objective(state).detach(), objective(best).detach()
+    assert bool((converged <= chord * (1 + 1e-9)).all())  # the reference is the optimum
+    assert float(((chord - converged) / converged).max()) < 1e-3
+
+
 def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
     wm = _spun_model()
     balls = tm.BallPhysics(drag=0.05, spin_std=0.2, noise_std=0.002,

@@ -261,13 +261,13 @@ class CatchingTask:
                              f"observe longer")
         keep = seen_ok.nonzero()[:, 0]
         t_obs, p_obs, m_obs = t_obs[keep], p_obs[keep], m_obs[keep]
-        if isinstance(self.predictor, WorldModel):
-            pred = self.predictor.predict(t_obs, p_obs, t_q, mask=m_obs)
+        if isinstance(self.predictor, WorldModel):  # flies each ball only up to the plane
+            cp = self.predictor.catch_point(t_obs, p_obs, t_q, mask=m_obs, **self._plane())
         else:
             reg = BallRegression() if isinstance(self.predictor, str) else \
                 BallRegression(**{**self.predictor.config(), "batch_shape": ()})
-            pred = reg.to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q)
-        cp = catch_point(t_q, pred, **self._plane())
+            cp = catch_point(t_q, reg.to(balls.pos).fit(t_obs, p_obs, m_obs).predict(t_q),
+                             **self._plane())
         n = len(balls)
         point = cp.point.new_zeros(n, 3).index_copy(0, keep, cp.point)
         time = cp.time.new_full((n,), math.inf).index_copy(0, keep, cp.time)

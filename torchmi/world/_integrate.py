@@ -89,3 +89,21 @@ def hermite(states: torch.Tensor, dt: float, t_query: torch.Tensor, dim: int = 3
            + h11 * dt * b[..., dim:])
     return out.expand(*t_query.shape, dim) if shared else out
 
+
+def hermite_matrix(dt: float, n_samples: int, t_query: torch.Tensor) -> torch.Tensor:
+    """The weights of :func:`hermite` as a matrix: ``M (..., Tq, 2 T)`` with
+    ``hermite(states, dt, t_query)[..., q, :] = sum_k M[..., q, k] p_k + M[..., q, T + k] v_k``
+    for samples ``(p_k, v_k)``, ``k < T = n_samples`` (``T >= 2``).
+
+    Interpolating many sampled signals at the same times (a flight and its sensitivities) is
+    then one matrix product instead of four scaled gathers per signal.
+    """
+    T = n_samples
+    s = (t_query / dt).clamp(0, T - 1)
+    i = s.floor().clamp(max=T - 2).long()
+    u = s - i
+    u2, u3 = u * u, u * u * u
+    weights = torch.stack([2 * u3 - 3 * u2 + 1, -2 * u3 + 3 * u2,
+                           dt * (u3 - 2 * u2 + u), dt * (u3 - u2)], -1)       # (..., Tq, 4)
+    cols = torch.stack([i, i + 1, T + i, T + i + 1], -1)
+    return weights.new_zeros(*t_query.shape, 2 * T).scatter_(-1, cols, weights)

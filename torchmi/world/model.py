@@ -23,7 +23,7 @@ from .._validation import (
 )
 from ..errors import NotFittedError, ShapeError
 from ..history import FitHistory
-from ._integrate import hermite, rk4
+from ._integrate import hermite, hermite_matrix, rk4
 from .regression import BallRegression, CatchPoint, _plane, _times_like, catch_point
 from .trajectories import BallTrajectories
 
@@ -235,6 +235,70 @@ class WorldModel(nn.Module):
         return (nn.functional.softplus(self.raw_drag), w1, lin1.bias - w1 @ self.in_mean,
                 self.residual_scale * lin2.weight,
                 self.residual_scale * lin2.bias + self.gravity)
+
+    def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
+                         ) -> torch.Tensor:
+        """Graybox flights of ``state (B, state_dim)`` with their exact sensitivities to the
+        first ``n_free`` state columns: ``(B, 1 + n_free, T, 6)``, row 0 the flight (as
+        :meth:`_flights`), row ``1 + j`` its derivative ``d(p, v)(t_k) / d state_j``.
+
+        Forward-mode sensitivities: RK4 integrates the variational equations ``X' = X F^T``
+        beside ``x' = f(x)`` for the extended state ``x = (p, v, w)`` (``w' = 0``),
+        ``F = [[0, I, 0], [da/dp, da/dv, da/dw]]`` with
+        ``da/d(p, v) = w2 diag(1 - h^2) w1 + [0 | -k (|v| I + v v^T / |v|) + [s]_x]`` and
+        ``da/dw = -c_M [v]_x`` (``[u]_x y = u x y``). An explicit RK4 step of the augmented system
+        is the exact derivative of the RK4 step, so row ``1 + j`` is the Jacobian of the
+        discrete flight itself (to rounding), for the cost of one flight and per-point 3 x 9
+        products, where differences fly ``n_free`` more flights.
+        """
+        drag, w1, b1, w2, b2 = self._graybox_terms()
+        B, D = state.shape[0], n_free
+        dtype, device = state.dtype, state.device
+        spin = self._magnus_of(state)
+        E = torch.zeros(3, 3, 3, dtype=dtype, device=device)  # Levi-Civita: [u]_x = u @ E
+        E[0, 2, 1] = E[1, 0, 2] = E[2, 1, 0] = 1.0
+        E[0, 1, 2] = E[1, 2, 0] = E[2, 0, 1] = -1.0
+        E = E.permute(1, 2, 0)                                # E[i, j, k]: ([u]_x)_jk = E_ijk u_i
+        # da/dx = base - (h^2) @ C + drag and spin-rate terms: C[h] = w2[:, h] w1[h, :], so that
+        # w2 diag(1 - h^2) w1 is one (B, H) x (H, 3 * 9) product per stage
+        cols = 9 if D > 6 else 6
+        C = torch.zeros(w1.shape[0], 3, cols, dtype=dtype, device=device)
+        C[..., :6] = w2.T[:, :, None] * w1[:, None, :]
+        base = C.sum(0).expand(B, 3, cols).clone()
+        if spin is not None:
+            base[:, :, 3:6] += (spin @ E.reshape(3, 9)).view(B, 3, 3)
+        spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
+        if D > 6:
+            spin_rate[..., 6:] = -self.magnus.to(state) * E
+        C, base, spin_rate = C.reshape(-1, 3 * cols), base.reshape(B, -1), spin_rate.reshape(3, -1)
+        tiny = torch.finfo(dtype).tiny
+
+        def deriv(y: torch.Tensor) -> torch.Tensor:
+            x, X = y[:, 0], y[:, 1:]                                   # (B, 6), (B, D, 6)
+            v = x[:, 3:]
+            h = torch.tanh(nn.functional.linear(x, w1, b1))            # (B, H)
+            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, 1)
+            a = torch.addcmul(nn.functional.linear(h, w2, b2), drag * speed, v, value=-1.0)
+            if spin is not None:
+                a = a + torch.linalg.cross(spin.expand_as(v), v)
+            jac = torch.addmm(base, h * h, C, alpha=-1.0)              # (B, 3 * cols)
+            if D > 6:
+                jac = jac.addmm_(v, spin_rate)
+            jac = jac.view(B, 3, cols)
+            # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
+            dv = v[:, :, None] * (v / speed.clamp_min(tiny))[:, None, :]
+            dv.diagonal(dim1=1, dim2=2).add_(speed)
+            jac[:, :, 3:6] -= drag * dv
+            out = torch.empty_like(y)
+            out[:, 0, :3], out[:, 0, 3:], out[:, 1:, :3] = v, a, X[..., 3:]
+            out[:, 1:, 3:] = torch.bmm(X, jac[:, :, :6].transpose(1, 2))
+            if D > 6:  # the spin rows' tangent is the unit vector of their spin column
+                out[:, 7:, 3:] += jac[:, :, 6:].transpose(1, 2)
+            return out
+
+        eye = torch.eye(D, 6, dtype=dtype, device=device)
+        y0 = torch.cat([state[:, None, :6], eye.expand(B, -1, -1)], 1)  # (B, 1 + D, 6)
+        return rk4(deriv, y0, n_steps, self.dt)
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
@@ -596,24 +660,45 @@ class WorldModel(nn.Module):
             return torch.cat([x, held.expand(*x.shape[:-1], -1)], -1)
 
         n_steps = self._steps_for(tr.amax(-1))
+        # perception (chord) on the graybox: forward-mode sensitivities instead of differences
+        exact = chord and self.kind == "graybox"
+        if exact:
+            shared = bool((tr == tr[:1]).all())
+            interp = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
+            interp = interp.transpose(-1, -2)
+
+            def at_obs(y: torch.Tensor) -> torch.Tensor:
+                """Samples ``(B, R, S, 6)`` -> positions at ``tr`` as ``(B, R, 3, T)``."""
+                R = y.shape[1]
+                cols = y.view(B, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(B, R * 3, -1)
+                return torch.matmul(cols, interp).view(B, R, 3, -1)
         H0 = lu = None
         for it in range(max(n_iter, 1)):
             if it == 0 or not chord:
-                eps = torch.finfo(s.dtype).eps
-                step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())           # (B, D)
-                delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step  # (nd, B, D)
-                states = self._flights(full(torch.cat([s[None], s + delta])), n_steps, self.dt)
-                out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
-                jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
-                    (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])  # (D, B, T, 3)
-                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                if exact:  # the flight and its exact sensitivities, one batched product
+                    out = at_obs(self._flights_tangent(full(s), D, n_steps))  # (B, 1+D, 3, T)
+                    fit = out[:, 0].transpose(1, 2)
+                    J = (out[:, 1:].permute(0, 3, 2, 1) * w[:, :, None, None]).reshape(B, -1, D)
+                else:
+                    eps = torch.finfo(s.dtype).eps
+                    step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())       # (B, D)
+                    delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step
+                    states = self._flights(full(torch.cat([s[None], s + delta])), n_steps,
+                                           self.dt)
+                    out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
+                    jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
+                        (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
+                    J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                    fit = out[0]
                 H = J.transpose(-1, -2) @ J + torch.diag(prior)
                 H0 = H if H0 is None else H0
                 if n_iter == 0:
                     break
                 damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
                 lu = torch.linalg.lu_factor(H + damp * eye)
-                fit = out[0]
+            elif exact:
+                fit = at_obs(self._flights(full(s), n_steps, self.dt)[:, None])[:, 0]
+                fit = fit.transpose(1, 2)
             else:
                 fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
             r = (pos - fit) * w[..., None]                                      # (B, T, 3)
@@ -801,8 +886,7 @@ class WorldModel(nn.Module):
                 samples.append(self._flights(last, steps + 1, self.dt)[:, 1:])
                 k += steps
             flights = torch.cat(samples, 1) if len(samples) > 1 else samples[0]  # (B, k, 6)
-            dist = torch.stack([((flights[..., :3] - base_t) * n).sum(-1),
-                                (flights[..., 3:6] * n).sum(-1)], -1)  # (B, k, 2): d, d'
+            dist = torch.stack([flights[..., :3] @ n - base_t @ n, flights[..., 3:6] @ n], -1)
             if k < n_total:  # cheap test first: is every flight's last sample across the plane?
                 side = hermite(dist, self.dt, tq[:, :1], dim=1)[:, 0, 0] > 0
                 if not bool((side != (dist[:, -1, 0] > 0)).all()):
