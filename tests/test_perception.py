@@ -314,6 +314,7 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         assert torch.allclose(fast.point, ref.point, atol=1e-12)
         assert torch.equal(torch.isinf(fast.time), torch.isinf(ref.time))
         assert torch.allclose(fast.time[ref.crossed], ref.time[ref.crossed], atol=1e-12)
+        assert torch.allclose(fast.velocity, ref.velocity, atol=1e-9)   # the soft catch's
     with pytest.raises(ValueError, match="t_query"):
         wm.catch_point(obs.times, obs.pos, t_q.flip(0))
     with pytest.raises(ValueError, match="normal"):

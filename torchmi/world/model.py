@@ -21,7 +21,7 @@ from .._validation import (
     check_positive,
     check_seconds,
 )
-from ..errors import NotFittedError, ShapeError
+from ..errors import NonFiniteError, NotFittedError, ShapeError
 from ..history import FitHistory
 from ._integrate import hermite, hermite_matrix, rk4
 from .regression import BallRegression, CatchPoint, _plane, _times_like, catch_point
@@ -594,9 +594,14 @@ class WorldModel(nn.Module):
             err = 0.0
             for frac in fractions:
                 obs = data.head(frac)
-                pred = self.predict(obs.times, obs.pos, data.end_times[:, None], mask=obs.mask)
+                try:
+                    pred = self.predict(obs.times, obs.pos, data.end_times[:, None],
+                                        mask=obs.mask)
+                except NonFiniteError:  # this scale's state estimates diverged: not a candidate
+                    err = math.inf
+                    break
                 err += float((pred[:, 0] - data.end_points).norm(dim=-1).mean()) / len(fractions)
-            errors.append(err)
+            errors.append(err if math.isfinite(err) else math.inf)
         best = min(range(len(candidates)), key=lambda i: errors[i] + 1e-9 * i)
         use(*candidates[best][1:])
         hist.events.append(f"spin: EM c_M {c_em:.4g} 1/s; kept {candidates[best][0]} (end-point "
@@ -703,7 +708,10 @@ class WorldModel(nn.Module):
                 fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
             r = (pos - fit) * w[..., None]                                      # (B, T, 3)
             grad = J.transpose(-1, -2) @ r.reshape(B, -1, 1) - (prior * s)[..., None]
-            s = s + torch.linalg.lu_solve(*lu, grad)[..., 0]
+            step_s = s + torch.linalg.lu_solve(*lu, grad)[..., 0]
+            # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
+            # finite iterate rather than turning NaN; well-behaved throws are untouched
+            s = torch.where(torch.isfinite(step_s).all(-1, keepdim=True), step_s, s)
         return (full(s), H0) if return_hessian else full(s)
 
     @torch.no_grad()
@@ -909,4 +917,6 @@ class WorldModel(nn.Module):
                           .reshape(*batch, 3),
                           torch.where(crossed, cp.time, torch.full_like(cp.time, math.inf))
                           .reshape(batch), crossed.reshape(batch),
-                          (cp.reachable & found).reshape(batch))
+                          (cp.reachable & found).reshape(batch),
+                          torch.where(crossed[:, None], cp.velocity, torch.zeros_like(cp.velocity))
+                          .reshape(*batch, 3))
