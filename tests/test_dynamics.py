@@ -231,6 +231,60 @@ def test_self_model_fitted_on_20_executions_predicts_held_out_hand_within_a_cent
     assert abs(float(model.servo.delay) - 0.01) < 0.006  # latency: truth 10 ms, guess 20 ms
 
 
+
+# ---------------------------------------------------------------------- the self-model's residual
+class SpringArm(tm.ArmDynamics):
+    """A body outside the parametric family: an unmodelled joint spring ``k sin 2q`` (a cable
+    or gas spring) that neither the rigid body nor the friction model can express."""
+
+    def forward_dynamics(self, q, qd, tau):
+        return super().forward_dynamics(q, qd, tau - 30.0 * torch.sin(2 * q))
+
+
+def test_zero_residual_is_the_rigid_body_and_a_residual_is_a_joint_torque():
+    rigid = body64()
+    res = body64(residual=8, learn=("residual",))
+    q_ref = torch.linspace(0, 1, 30, dtype=D)[:, None] * torch.tensor([1.2, -0.8], dtype=D)
+    assert torch.equal(res.simulate(q_ref, 0.01)[0], rigid.simulate(q_ref, 0.01)[0])
+    assert rigid.residual is None and not any("residual" in k for k in rigid.state_dict())
+    # a non-zero residual r enters as a torque: forward dynamics = the rigid body's under tau - r
+    with torch.no_grad():
+        res.residual.w2.normal_(generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(1)
+    q, qd, tau = (torch.randn(5, 2, generator=g, dtype=D) * s for s in (1.0, 3.0, 50.0))
+    torch.testing.assert_close(res.forward_dynamics(q, qd, tau),
+                               rigid.forward_dynamics(q, qd, tau - res.residual(q, qd, tau)))
+    fixed = body64(residual=8)                # not in learn: buffers, a fixed body model
+    assert not list(fixed.parameters()) and fixed.config()["residual"] == 8
+    with pytest.raises(ValueError, match="learn"):
+        body64(learn=("residual",))
+    with pytest.raises(ValueError, match="residual"):
+        body64(residual=0)
+    with pytest.raises(ValueError, match="inverse_dynamics"):
+        res.inverse_dynamics(q, qd, tau)
+
+
+def test_residual_self_model_fits_an_unmodelled_effect_better_than_the_parameters_alone():
+    arm = tm.default_arm()
+    task = tm.CatchingTask(arm, tm.BallPhysics(), body=SpringArm(arm))
+    momp, g = tm.catching_momp(), torch.Generator().manual_seed(0)
+    _, seen = task.run(momp, 10, generator=g, explore=True)
+    _, held = task.run(momp, 60, generator=g, explore=True)
+    T = 31
+
+    def held_out_error(model):  # median executed hand error on held-out explored executions
+        with torch.no_grad():
+            q, _ = model.simulate(held.q_ref[:, :T], task.phase_step * held.tau)
+        return float((arm.fk(q) - arm.fk(held.q[:, :T])).norm(dim=-1).median())
+
+    errors = {}
+    for residual in (None, 8):
+        model = tm.nominal_body(arm, residual=residual)
+        model.fit(seen.q_ref[:, :T], seen.q[:, :T], task.phase_step * seen.tau, n_iter=8)
+        errors[residual] = held_out_error(model)
+    assert errors[8] < 0.5 * errors[None]   # measured 0.44-0.73 cm vs 1.7-1.8 cm, seeds 0-2
+    assert errors[None] < held_out_error(tm.nominal_body(arm))   # the parameters do help
+
 def test_mental_training_imagines_through_the_frozen_body_model():
     arm = tm.default_arm()
     task = tm.CatchingTask(arm, tm.BallPhysics(), body=tm.ArmDynamics(arm))

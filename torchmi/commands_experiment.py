@@ -49,7 +49,11 @@ def _parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("which", choices=("catching", "ratio", "misspecified", "perception", "body"))
     p.add_argument("--seeds", type=int, default=None,
-                   help="number of seeds, run as seeds 0, 1, ... (default: 3; 'perception': 2)")
+                   help="number of seeds, run as seeds --first-seed, +1, ... (default: 3; "
+                        "'perception': 2)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first seed (default 0), so that further seeds can run as separate "
+                        "processes")
     p.add_argument("--perception", choices=("regression", "world_model"), default="regression",
                    help="'catching': how the robot predicts the catch point (default: "
                         "regression, the seed's setting)")
@@ -76,6 +80,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", default=None,
                    choices=("learned", "no-drag", "drag-x3", "wrong-body"),
                    help="'misspecified': which models in the robot's head (default: all)")
+    p.add_argument("--adapt", nargs="+", choices=("off", "on"), default=["off", "on"],
+                   help="'misspecified': the validation's ratio adaptation off and/or on "
+                        "(default: both)")
     p.add_argument("--imagined-noise", default="0", type=_noise,
                    help="'ratio': capture noise of imagined observations in metres, or "
                         "'estimate' (from the world model's fit residual); default 0")
@@ -94,8 +101,8 @@ def experiment(argv: list[str]) -> int:
 
     args = _parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    seeds = tuple(range(args.seeds if args.seeds is not None
-                        else 2 if args.which == "perception" else 3))
+    n_seeds = args.seeds if args.seeds is not None else 2 if args.which == "perception" else 3
+    seeds = tuple(range(args.first_seed, args.first_seed + n_seeds))
     _progress(f"torchmi experiment {args.which}: {len(seeds)} seed(s); progress below, the "
               f"table on stdout at the end")
     if args.kinematic and args.world == "mujoco":
@@ -146,7 +153,8 @@ def experiment(argv: list[str]) -> int:
         n_eval = 300 if args.n_eval is None else args.n_eval
         rows = ex.misspecified_experiment(seeds=seeds, n_eval=n_eval,
                                           max_budget=args.max_budget, eta=args.eta,
-                                          progress=_progress, models=args.models, **setting)
+                                          progress=_progress, models=args.models,
+                                          adapt=[a == "on" for a in args.adapt], **setting)
         print("| world model | validation adapts ratio | seed | success | divergence "
               "detected in cycles | imagined throws |\n|---|---|---|---|---|---|")
         for r in rows:

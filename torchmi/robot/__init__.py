@@ -3,7 +3,7 @@ and path length."""
 
 from .collision import clearance, collides, collision_penalty, path_length
 from .control import JointServo, track
-from .dynamics import ArmDynamics, nominal_body
+from .dynamics import ArmDynamics, JointResidual, nominal_body
 from .ik import dls_ik
 from .obstacles import Box, Circle, Obstacle
 from .obstacles3d import Cuboid, Sphere
@@ -14,6 +14,7 @@ from .serial_dynamics import IIWA_ARMATURE, SerialDynamics, iiwa_servo
 __all__ = ["Box", "Circle", "Obstacle", "PlanarArm", "SerialArm", "clearance", "collides",
            "collision_penalty", "path_length",
            "ArmDynamics",
+           "JointResidual",
            "JointServo",
            "track",
            "nominal_body",

@@ -29,7 +29,61 @@ from ._checks import finite
 from .control import JointServo, _positive, register_positive, track
 from .planar import PlanarArm
 
-_LEARNABLE = ("masses", "com", "inertias", "friction", "gains", "delay")
+_LEARNABLE = ("masses", "com", "inertias", "friction", "gains", "delay", "residual")
+
+
+class JointResidual(nn.Module):
+    """A small learned joint torque ``r(q, q', tau)`` that a rigid-body model lacks (the
+    self-model's unmodelled effects: nonlinear friction, stiction, actuator quirks).
+
+    One tanh hidden layer on scaled inputs, scaled back to torques::
+
+        r = c s_tau o (W_2 tanh(W_1 [q, q' / s_v, tau / s_tau] + b_1) + b_2)
+
+    with ``s_tau`` the servo's torque limit and ``s_v`` its velocity limit, so every input is
+    of order one whatever the arm, and ``c`` (``scale``) the residual's torque unit as a share
+    of the limit: a small correction. ``c = 0.1`` fitted an unmodelled joint spring about
+    twice as well as ``c = 1`` or ``0.01`` in the same L-BFGS budget (L-BFGS' first steps are
+    not scale-invariant, and its weights share them with the physical parameters).
+    ``W_2, b_2`` start at zero: an untrained residual is exactly zero and the model starts as
+    its rigid body (``W_1, b_1``: PyTorch's default uniform init from a generator seeded with
+    ``seed``, so a body model is reproducible).
+
+    Args:
+        n_joints: joints ``n``; hidden: width of the hidden layer (> 0).
+        torque_scale, velocity_scale: ``(n,)`` ``s_tau`` (N m) and ``s_v`` (rad/s), > 0.
+        scale: ``c`` above, > 0.
+        learn: whether the weights are ``nn.Parameter``s (else buffers); seed: of the hidden
+            layer's init.
+    """
+
+    def __init__(self, n_joints: int, hidden: int, torque_scale: Tensor, velocity_scale: Tensor,
+                 scale: float = 0.1, learn: bool = True, seed: int = 0) -> None:
+        super().__init__()
+        self.hidden = check_int(hidden, "residual", minimum=1)
+        self.scale = check_positive(scale, "scale")
+        dtype = torque_scale.dtype
+        self.register_buffer("torque_scale", torque_scale.detach().clone())
+        self.register_buffer("velocity_scale", velocity_scale.detach().clone())
+        g = torch.Generator().manual_seed(seed)
+        bound = 1.0 / math.sqrt(3 * n_joints)   # nn.Linear's default init, seeded
+        init = {"w1": (torch.rand(self.hidden, 3 * n_joints, generator=g, dtype=dtype) * 2 - 1)
+                * bound,
+                "b1": (torch.rand(self.hidden, generator=g, dtype=dtype) * 2 - 1) * bound,
+                "w2": torch.zeros(n_joints, self.hidden, dtype=dtype),
+                "b2": torch.zeros(n_joints, dtype=dtype)}
+        for name, value in init.items():  # a fixed residual holds buffers, like ArmDynamics
+            if learn:
+                self.register_parameter(name, nn.Parameter(value))
+            else:
+                self.register_buffer(name, value)
+
+    def forward(self, q: Tensor, qd: Tensor, tau: Tensor) -> Tensor:
+        """``(..., n)`` state and drive torque -> ``(..., n)`` residual torque (N m)."""
+        s_tau, s_v = self.torque_scale.to(q), self.velocity_scale.to(q)
+        x = torch.cat((q, qd / s_v, tau / s_tau), -1)
+        h = torch.tanh(x @ self.w1.to(q).mT + self.b1.to(q))
+        return self.scale * s_tau * (h @ self.w2.to(q).mT + self.b2.to(q))
 
 
 class ArmDynamics(nn.Module):
@@ -53,7 +107,12 @@ class ArmDynamics(nn.Module):
         servo: the joint drive (default: :class:`JointServo` with its defaults), or a dict of
             its keyword arguments.
         learn: which quantities are learnable ``nn.Parameter``s (for a self-model): any of
-            ``"masses", "com", "inertias", "friction", "gains", "delay"``.
+            ``"masses", "com", "inertias", "friction", "gains", "delay", "residual"``.
+        residual: ``None`` (default: the rigid body only) or the hidden width of a
+            :class:`JointResidual` torque ``r(q, q', tau)`` added to the friction, so that
+            ``tau = M q'' + c + g + f(q') + r(q, q', tau)``; it starts at zero and is learnable
+            with ``"residual"`` in ``learn`` (fitted with the physical parameters by
+            :meth:`fit`). ``residual_seed``: its init.
     """
 
     def __init__(self, arm: PlanarArm, masses: float | Sequence[float] = (4.0, 2.5),
@@ -61,7 +120,8 @@ class ArmDynamics(nn.Module):
                  inertias: float | Sequence[float] | None = None,
                  viscous: float | Sequence[float] = 1.0, coulomb: float | Sequence[float] = 0.5,
                  coulomb_velocity: float = 0.05, gravity: float = 9.81,
-                 servo: JointServo | dict | None = None, learn: Sequence[str] = ()) -> None:
+                 servo: JointServo | dict | None = None, learn: Sequence[str] = (),
+                 residual: int | None = None, residual_seed: int = 0) -> None:
         super().__init__()
         if not isinstance(arm, PlanarArm):
             raise TypeError(f"arm: expected a tm.PlanarArm, got {type(arm).__name__}")
@@ -95,6 +155,13 @@ class ArmDynamics(nn.Module):
         if servo.n_joints != n:
             raise ValueError(f"servo: drives {servo.n_joints} joints, the arm has {n}")
         self.servo = servo
+        if residual is None and "residual" in learn:
+            raise ValueError("learn: 'residual' needs a residual (residual=<hidden width>)")
+        self.residual = None if residual is None else JointResidual(
+            n, residual, servo.torque_limit.detach().to(lengths.dtype),
+            servo.velocity_limit.detach().to(lengths.dtype), learn="residual" in learn,
+            seed=residual_seed)
+        self.residual_seed = int(residual_seed)
         self.learn = tuple(learn)
         self._cache: tuple[Tensor, Tensor] | None = None
 
@@ -115,7 +182,9 @@ class ArmDynamics(nn.Module):
                 "coulomb": self.coulomb.tolist(), "coulomb_velocity": self.coulomb_velocity,
                 "gravity": self.gravity, "servo": {k: v for k, v in self.servo.config().items()
                                                    if k != "n_joints"},
-                "learn": list(self.learn)}
+                "learn": list(self.learn),
+                "residual": None if self.residual is None else self.residual.hidden,
+                "residual_seed": self.residual_seed}
 
     # ------------------------------------------------------------------------------ terms
     def _coefficients(self, like: Tensor) -> tuple[Tensor, Tensor]:
@@ -167,7 +236,11 @@ class ArmDynamics(nn.Module):
         return m_abs, centrifugal + self.gravity * w * torch.cos(phi)
 
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
-        """Joint torques ``tau = M(q) q'' + c(q, q') + g(q) + f(q')``, all ``(..., n)``."""
+        """Joint torques ``tau = M(q) q'' + c(q, q') + g(q) + f(q')``, all ``(..., n)``
+        (without a residual: a residual depending on ``tau`` makes it implicit)."""
+        if self.residual is not None:
+            raise ValueError("inverse_dynamics: not defined with a residual (r(q, q', tau) "
+                             "depends on the torque it would return); use residual=None")
         q, qd, qdd = self._state(q), self._state(qd, "qd"), self._state(qdd, "qdd")
         m_abs, bias = self._bias(q, qd)
         phidd = qdd.cumsum(-1)
@@ -175,13 +248,16 @@ class ArmDynamics(nn.Module):
         return _upper_sum(generalised) + self.friction(qd)
 
     def forward_dynamics(self, q: Tensor, qd: Tensor, tau: Tensor) -> Tensor:
-        """Joint accelerations ``q'' = M(q)^-1 (tau - c - g - f)``, all ``(..., n)``.
+        """Joint accelerations ``q'' = M(q)^-1 (tau - c - g - f - r)``, all ``(..., n)``
+        (``r``: the residual torque, 0 without one).
 
         Solved in absolute coordinates: ``(D o cos) phi'' = S^-T (tau - f) - bias``, then
         ``q'' = S^-1 phi''`` (differences of consecutive absolute accelerations).
         """
         m_abs, bias = self._bias(q, qd)
         rhs = tau - self.friction(qd)
+        if self.residual is not None:
+            rhs = rhs - self.residual(q, qd, tau)
         # S^-T x: x_j - x_{j+1}
         rhs = rhs - torch.cat((rhs[..., 1:], torch.zeros_like(rhs[..., :1])), -1) - bias
         phidd = _solve(m_abs, rhs)
@@ -279,14 +355,19 @@ class ArmDynamics(nn.Module):
 
 
 def nominal_body(arm: PlanarArm, learn: Sequence[str] = ("masses", "inertias", "friction",
-                                                         "delay"), **kwargs) -> ArmDynamics:
+                                                         "delay"),
+                 residual: int | None = None, **kwargs) -> ArmDynamics:
     """The robot's first guess of its own body, before any execution was observed: 2 kg
     links, uniform-rod inertias, light friction, 20 ms latency; the servo's gains and limits
     are the robot's own settings (:class:`JointServo` defaults). ``learn`` names what
-    :meth:`ArmDynamics.fit` may change; ``kwargs`` override the guesses."""
+    :meth:`ArmDynamics.fit` may change; ``residual``: the hidden width of a learnable
+    :class:`JointResidual` (zero at first, fitted with the parameters; default none);
+    ``kwargs`` override the guesses."""
     guess = {"masses": (2.0, 2.0), "viscous": 0.3, "coulomb": 0.1,
              "servo": {"delay": 0.02}} | kwargs
-    return ArmDynamics(arm, learn=learn, **guess)
+    if residual is not None:
+        learn = (*learn, "residual")
+    return ArmDynamics(arm, learn=learn, residual=residual, **guess)
 
 
 def _upper_sum(x: Tensor) -> Tensor:
@@ -315,4 +396,4 @@ def check_body(body) -> None:
                         f"{type(body).__name__}")
 
 
-__all__ = ["ArmDynamics", "check_body", "nominal_body"]
+__all__ = ["ArmDynamics", "JointResidual", "check_body", "nominal_body"]

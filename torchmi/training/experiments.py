@@ -171,6 +171,7 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
                             seeds: Sequence[int] = (0, 1, 2), n_eval: int = 300,
                             world: str = "torch", body: bool = True,
                             models: Sequence[str] | None = None,
+                            adapt: Sequence[bool] = (False, True),
                             progress: Callable[[str], None] | None = None) -> list[dict]:
     """Heavy imagery in a wrong world or body model: learned vs mis-specified, validation on/off.
 
@@ -183,7 +184,8 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
     imagery of its lag (the learned world model, imagined arm = the true body).
 
     ``models`` selects some of ``"learned"``, ``"no-drag"``, ``"drag-x3"``, ``"wrong-body"``
-    (default: all that apply).
+    (default: all that apply); ``adapt``: the validation's ratio adaptation off and/or on (the
+    validation detects a divergence either way; on, it also cuts the imagined share).
 
     Returns:
         one row per (model, adapt_ratio, seed): final held-out success, the cycles whose
@@ -205,16 +207,16 @@ def misspecified_experiment(share: float = 0.9, max_budget: int = 40, eta: int =
         raise ValueError(f"models: unknown {sorted(unknown)}; expected some of {list(table)}")
     for key in (table if models is None else models):
         label, make, body_model = table[key]
-        for adapt in (False, True):
+        for adapt_ratio in adapt:
             for seed in seeds:
                 mt = _mental_run(share, max_budget, eta, make, False, n_eval, 30, 1.0, seed,
-                                 adapt_ratio=adapt, world=world, body=body,
+                                 adapt_ratio=adapt_ratio, world=world, body=body,
                                  body_model=body_model)
                 hist = mt.run(seed=seed)
                 if progress is not None:
-                    progress(f"{label}, adapt_ratio={adapt}, seed {seed}: success "
+                    progress(f"{label}, adapt_ratio={adapt_ratio}, seed {seed}: success "
                              f"{hist.final_success:.3f}")
-                rows.append({"model": label, "adapt_ratio": adapt, "seed": seed,
+                rows.append({"model": label, "adapt_ratio": adapt_ratio, "seed": seed,
                              "success": hist.final_success,
                              "detected": [c.cycle for c in hist.cycles if c.diverged],
                              "imagined_throws": hist.cycles[-1].imagined_throws})
@@ -359,6 +361,7 @@ def body_experiment(n: int = 1000, n_fit: int = 20, fit_iter: int = 20, eval_see
         q_t, _ = truth.simulate(plan.q_ref, dt)
     gap = (arm.fk(q_mj) - arm.fk(q_t)).norm(dim=-1).amax(-1)
     out["mujoco"] = {"max_hand_gap_quantiles_m": _quantiles(gap)}
+    return out
 
 
 PERCEPTION_SETTINGS = ((0.02, 0.0, 0.001), (0.0, 0.0, 0.001), (0.12, 0.0, 0.003),
