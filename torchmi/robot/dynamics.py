@@ -42,9 +42,10 @@ class JointResidual(nn.Module):
 
     with ``s_tau`` the servo's torque limit and ``s_v`` its velocity limit, so every input is
     of order one whatever the arm, and ``c`` (``scale``) the residual's torque unit as a share
-    of the limit: a small correction. ``c = 0.1`` fitted an unmodelled joint spring about
-    twice as well as ``c = 1`` or ``0.01`` in the same L-BFGS budget (L-BFGS' first steps are
-    not scale-invariant, and its weights share them with the physical parameters).
+    of the limit: a small correction. With ``c = 0.1`` the fit of an unmodelled joint spring
+    (15 L-BFGS iterations, one run) reached a held-out hand error of 0.7 cm, against 1.2 cm with
+    ``c = 1`` and 2.3 cm with ``c = 0.01`` (L-BFGS' first steps are not scale-invariant, and
+    the residual's weights share them with the physical parameters).
     ``W_2, b_2`` start at zero: an untrained residual is exactly zero and the model starts as
     its rigid body (``W_1, b_1``: PyTorch's default uniform init from a generator seeded with
     ``seed``, so a body model is reproducible).
