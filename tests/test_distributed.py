@@ -214,7 +214,7 @@ def test_two_processes_equal_one(two_process_results, name):
 
 def _rows_round_alike() -> bool:
     """Whether this CPU's matrix products give a row the same bits in a batch of 2 as of 5
-    (so that a rank's block of episodes rounds like the whole batch): true on the Intel CPU the
+    (so that a rank's block of episodes rounds like the whole batch): true on the machine the
     suite first ran on, false on an AMD EPYC, whose BLAS picks kernels by batch size."""
     g = torch.Generator().manual_seed(0)
     x, w = torch.randn(5, 9, generator=g), torch.randn(32, 9, generator=g)
