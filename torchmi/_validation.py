@@ -17,8 +17,9 @@ def as_tensor(value, name: str, *, dtype: torch.dtype | None = None,
     if isinstance(value, torch.Tensor):
         t = value
     else:
-        try:
-            t = torch.as_tensor(value)
+        try:  # straight into a float dtype: a Python float must not round through float32
+            t = torch.as_tensor(value, dtype=dtype if dtype is not None and dtype.is_floating_point
+                                else None)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise TypeError(f"{name}: expected a tensor or array-like of numbers, "
                             f"got {type(value).__name__}") from exc
