@@ -103,4 +103,5 @@ def test_arm_obstacle_avoidance_is_minus_the_gradient_of_the_link_potential():
     assert torch.allclose(got, -fd, rtol=1e-5, atol=1e-8)
     assert got.abs().max() > 0
     capped = tm.ArmObstacleAvoidance(arm, [circle], gain=gain, distance=d0, max_accel=0.01)
-    assert capped(torch.zeros(()), y, torch.zeros_like(y)).norm(dim=-1).max() <= 0.01
+    norm = capped(torch.zeros(()), y, torch.zeros_like(y)).norm(dim=-1)
+    assert norm.max() <= 0.01 * (1 + 1e-12)  # the cap, to float64 rounding
