@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._validation import as_tensor, check_int, check_positive
-from ..robot import ArmDynamics, PlanarArm
+from .._validation import as_tensor, check_finite, check_int, check_positive
+from ..robot import ArmDynamics, JointServo, PlanarArm
 from ..robot.control import check_reference
 from ..world import AimedRelease, BallTrajectories
 
@@ -123,8 +123,9 @@ class _Rollouts:
         return state[..., self.iq], state[..., self.iv]
 
 
-class MujocoArm:
-    """The planar arm in MuJoCo, executing joint references like :meth:`ArmDynamics.simulate`.
+class ServoDrivenArm:
+    """An arm in MuJoCo (its MJCF ``xml``, one position servo per joint), executing joint
+    references like :meth:`ArmDynamics.simulate` / :meth:`SerialDynamics.simulate`.
 
     The servo's set-point stream (delayed reference, speed limit, ``ctrl = r + (K_d/K_p) r'``) is
     computed here in torch on MuJoCo's fixed control ticks (``timestep``); PD, gravity
@@ -132,33 +133,33 @@ class MujocoArm:
     differentiable (a physical arm).
     """
 
-    def __init__(self, mujoco, dynamics: ArmDynamics, timestep: float):
-        self.dynamics = dynamics
-        self.servo = dynamics.servo
+    def __init__(self, mujoco, xml: str, servo: JointServo, timestep: float) -> None:
+        self.servo = servo
         self.timestep = float(timestep)
-        self.xml = arm_mjcf(dynamics, self.timestep)
-        self._sim = _Rollouts(mujoco, self.xml)
-        self.n_joints = dynamics.n_joints
+        self.xml = xml
+        self._sim = _Rollouts(mujoco, xml)
+        self.n_joints = servo.n_joints
 
     def simulate(self, q_ref: Tensor, dt: float | Tensor, q0: Tensor | None = None,
                  qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Executed ``q, qd (..., T, n)`` for a reference ``q_ref (..., T, n)`` sampled every
         ``dt`` (a float or per trajectory), from ``q0`` (default ``q_ref[..., 0, :]``) and
-        ``qd0`` (default rest); samples between MuJoCo ticks are interpolated linearly."""
+        ``qd0`` (default rest); MuJoCo's ticks are interpolated linearly onto the reference
+        samples."""
         n = self.n_joints
         q_ref, dt, batch = check_reference(q_ref, dt, n)
         T = q_ref.shape[-2]
-        ref = q_ref.expand(*batch, T, n).reshape(-1, T, n)
-        dt = dt.expand(batch).reshape(-1)
+        ref = q_ref.detach().expand(*batch, T, n).reshape(-1, T, n)
+        dt = dt.detach().expand(batch).reshape(-1)
         h = self.timestep
         nstep = max(1, math.ceil(float(dt.max()) * (T - 1) / h - 1e-9))
         with torch.no_grad():
             ticks = torch.arange(nstep, dtype=ref.dtype, device=ref.device) * h
-            target = _interp(ref, ((ticks - self.servo.delay.to(ref)) / dt[:, None]))
+            target = _interp(ref, (ticks - self.servo.delay.to(ref)) / dt[:, None])
             hv = torch.full_like(dt, h)
             r = target[:, 0]
-            ctrl = []
             gain = (self.servo.kd / self.servo.kp).to(ref)
+            ctrl = []
             for j in range(nstep):  # the drive's set-point recurrence, sequential in time
                 r_new = self.servo.slew(r, target[:, j], hv)
                 ctrl.append(r_new + gain * (r_new - r) / h)
@@ -166,17 +167,25 @@ class MujocoArm:
             ctrl = torch.stack(ctrl, 1)
         first = ref[:, 0] if q0 is None else as_tensor(q0, "q0").to(ref).expand(*batch, n)
         first = first.reshape(-1, n)
-        vel = torch.zeros_like(first) if qd0 is None else \
-            as_tensor(qd0, "qd0").to(ref).expand(*batch, n).reshape(-1, n)
-        qpos, qvel = self._sim.run(first.detach().cpu().double().numpy(),
-                                   vel.detach().cpu().double().numpy(), nstep,
-                                   ctrl.cpu().double().numpy())
+        vel = (torch.zeros_like(first) if qd0 is None
+               else as_tensor(qd0, "qd0").to(ref).expand(*batch, n).reshape(-1, n))
+        check_finite(first, "q0")
+        check_finite(vel, "qd0")
+        qpos, qvel = self._sim.run(first.cpu().double().numpy(), vel.cpu().double().numpy(),
+                                   nstep, ctrl.cpu().double().numpy())
         like = {"dtype": ref.dtype, "device": ref.device}
         qs = torch.cat([first[:, None], torch.as_tensor(qpos, **like)], 1)     # (B, nstep+1, n)
         qds = torch.cat([vel[:, None], torch.as_tensor(qvel, **like)], 1)
         at = torch.arange(T, **like) * dt[:, None] / h                        # (B, T) in ticks
-        q, qd = _interp(qs, at), _interp(qds, at)
-        return q.reshape(*batch, T, n), qd.reshape(*batch, T, n)
+        return _interp(qs, at).reshape(*batch, T, n), _interp(qds, at).reshape(*batch, T, n)
+
+
+class MujocoArm(ServoDrivenArm):
+    """The planar arm ``dynamics`` (its links, masses, friction and servo) built in MuJoCo."""
+
+    def __init__(self, mujoco, dynamics: ArmDynamics, timestep: float):
+        self.dynamics = dynamics
+        super().__init__(mujoco, arm_mjcf(dynamics, float(timestep)), dynamics.servo, timestep)
 
 
 def _interp(y: Tensor, index: Tensor) -> Tensor:

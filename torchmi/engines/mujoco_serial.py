@@ -14,7 +14,6 @@ never reads the engine's parameters.
 
 from __future__ import annotations
 
-import math
 import os
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -22,14 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor
 
-from .._validation import as_tensor, check_finite, check_int, check_positive
+from .._validation import check_int, check_positive
 from ..robot import JointServo, SerialArm, robot_path
-from ..robot.control import check_reference
 from ..robot.serial_dynamics import IIWA_ARMATURE, iiwa_servo
 from ..world import AimedRelease, BallTrajectories
-from .mujoco import _import_mujoco, _interp, _Rollouts, ball_mjcf
+from .mujoco import ServoDrivenArm, _import_mujoco, _Rollouts, ball_mjcf
 
 
 def servo_mjcf(mjcf: str, servo: JointServo, armature: Sequence[float], timestep: float,
@@ -74,59 +71,10 @@ def servo_mjcf(mjcf: str, servo: JointServo, armature: Sequence[float], timestep
     return ET.tostring(root, encoding="unicode")
 
 
-class MujocoSerialArm:
-    """The arm in MuJoCo, executing joint references like :meth:`SerialDynamics.simulate`.
-
-    The set-point stream (delayed reference, speed limit, ``ctrl = r + (K_d/K_p) r'``) is
-    computed in torch on MuJoCo's control ticks (``timestep``); PD, gravity compensation, torque
-    limits, damping and the rigid-body dynamics are MuJoCo's. Not differentiable (the physical
-    arm).
-    """
-
-    def __init__(self, mujoco, xml: str, servo: JointServo, timestep: float) -> None:
-        self.servo = servo
-        self.timestep = float(timestep)
-        self.xml = xml
-        self._sim = _Rollouts(mujoco, xml)
-        self.n_joints = servo.n_joints
-
-    def simulate(self, q_ref: Tensor, dt: float | Tensor, q0: Tensor | None = None,
-                 qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Executed ``q, qd (..., T, n)`` for ``q_ref (..., T, n)`` sampled every ``dt`` (a float
-        or per trajectory), from ``q0`` (default ``q_ref[..., 0, :]``) and ``qd0`` (default
-        rest); MuJoCo's ticks are interpolated linearly onto the reference samples."""
-        n = self.n_joints
-        q_ref, dt, batch = check_reference(q_ref, dt, n)
-        T = q_ref.shape[-2]
-        ref = q_ref.detach().expand(*batch, T, n).reshape(-1, T, n)
-        dt = dt.detach().expand(batch).reshape(-1)
-        h = self.timestep
-        nstep = max(1, math.ceil(float(dt.max()) * (T - 1) / h - 1e-9))
-        with torch.no_grad():
-            ticks = torch.arange(nstep, dtype=ref.dtype, device=ref.device) * h
-            target = _interp(ref, (ticks - self.servo.delay.to(ref)) / dt[:, None])
-            hv = torch.full_like(dt, h)
-            r = target[:, 0]
-            gain = (self.servo.kd / self.servo.kp).to(ref)
-            ctrl = []
-            for j in range(nstep):               # the drive's set-point recurrence, in time
-                r_new = self.servo.slew(r, target[:, j], hv)
-                ctrl.append(r_new + gain * (r_new - r) / h)
-                r = r_new
-            ctrl = torch.stack(ctrl, 1)
-        first = ref[:, 0] if q0 is None else as_tensor(q0, "q0").to(ref).expand(*batch, n)
-        first = first.reshape(-1, n)
-        vel = (torch.zeros_like(first) if qd0 is None
-               else as_tensor(qd0, "qd0").to(ref).expand(*batch, n).reshape(-1, n))
-        check_finite(first, "q0")
-        check_finite(vel, "qd0")
-        qpos, qvel = self._sim.run(first.cpu().double().numpy(), vel.cpu().double().numpy(),
-                                   nstep, ctrl.cpu().double().numpy())
-        like = {"dtype": ref.dtype, "device": ref.device}
-        qs = torch.cat([first[:, None], torch.as_tensor(qpos, **like)], 1)     # (B, nstep+1, n)
-        qds = torch.cat([vel[:, None], torch.as_tensor(qvel, **like)], 1)
-        at = torch.arange(T, **like) * dt[:, None] / h
-        return (_interp(qs, at).reshape(*batch, T, n), _interp(qds, at).reshape(*batch, T, n))
+class MujocoSerialArm(ServoDrivenArm):
+    """The serial arm of an MJCF ``xml`` (with its servos, :func:`servo_mjcf`) in MuJoCo,
+    executing joint references like :meth:`SerialDynamics.simulate`; PD, gravity compensation,
+    torque limits, damping and the rigid-body dynamics are MuJoCo's."""
 
 
 def iiwa_release() -> AimedRelease:
