@@ -387,8 +387,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer repeats and throws")
     args = parser.parse_args()
     repeat = 1 if args.quick else 3
-    print(f"torch {torch.__version__}, 1 thread; times: best of {repeat} after a warm-up\n")
-    bench_promp(repeat, 50, 200)
+    # the small ProMP call takes milliseconds: a scheduler tick on a shared machine is a large
+    # part of one call, so its best is taken over more calls (for every library alike)
+    small = 3 if args.quick else 20
+    print(f"torch {torch.__version__}, 1 thread; times: best of {repeat} after a warm-up "
+          f"(the small ProMP: best of {small})\n")
+    bench_promp(small, 50, 200)
     bench_promp(repeat, 200, 1000)
     bench_prodmp(repeat)
     bench_cartesian(5 if args.quick else 20, repeat)
