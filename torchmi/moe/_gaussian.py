@@ -93,6 +93,25 @@ def shifted_exp_(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return total, total.log().add_(top)
 
 
+def bounded_exp_(s: torch.Tensor, margin: float = 60.0
+                 ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """In place: ``s`` (K, N), log-terms minus an upper bound of them (so ``s <= 0``), becomes
+    ``exp(s)``; returns its column sums (N,) and their logs, as :func:`shifted_exp_` but
+    without its pass for the column maxima and its subtraction.
+
+    The same floor as :func:`shifted_exp_` keeps ``exp`` out of the subnormals; it costs
+    nothing as long as every column's largest term is ``margin`` above it (the floored terms
+    then change the sum by less than ``K exp(-margin)`` relative). A column below that (a
+    point far from every component) returns None: shift by the column maxima instead.
+    """
+    floor = math.log(torch.finfo(s.dtype).tiny) + 8.0
+    s.clamp_min_(floor).exp_()
+    total = s.sum(0)
+    if bool(total.amin() < s.shape[0] * math.exp(floor + margin)):
+        return None
+    return total, total.log()
+
+
 def whitener(chol: torch.Tensor) -> torch.Tensor:
     """Inverse Cholesky factors ``L^-1`` (K, d, d): ``|L^-1 (v - m)|^2`` is Mahalanobis."""
     eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device).expand_as(chol)

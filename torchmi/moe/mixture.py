@@ -78,18 +78,25 @@ def mixture_mean(gate: torch.Tensor, weight: torch.Tensor, phi: torch.Tensor) ->
 class _EMData:
     """What every E-step of one fit reuses, component-major (K on dim 0, N contiguous).
 
-    ``ut`` (P, N): the joint features ``u = [phi(x), t]``, P = F + O, transposed; ``outer``
-    (N, P(P+1)/2): ``u u^T`` per point (:func:`joint_outer`), whose responsibility-weighted
-    sums hold every statistic of the M-step, a view of the contiguous ``outer_t``
-    (P(P+1)/2, N) (``outer_t @ resp^T`` runs twice as fast as ``resp @ outer`` point-major);
-    ``resp`` (K, N) and ``ll``, ``cond`` (N,): the last E-step's responsibilities and
-    per-point log-likelihoods; preallocated buffers of one block of ``block`` points for the
-    whitened gate (R*K, n), whitened residuals (O*K, n) and the gate's log-density table
-    (K, n) (refilling them costs no page faults).
+    The E-step's log-densities are quadratic forms in the joint features ``u = [phi(x), t]``
+    (P = F + O), so they are linear in the products ``u'_a u'_b`` (a <= b) of the centred
+    features ``u' = u - u_bar`` (``u_bar`` the shard's mean, 0 in the constant feature, so
+    ``u'_0 = 1``): ``outer_t`` (Q, N), Q = P(P+1)/2, holds these products once per fit, the
+    pairs in the order ``a, b`` (:meth:`order`): first the pairs within ``[1, x]`` (the
+    Gaussian gate's quadratic form; its first 1 + D rows are ``u'_0 u'_f = [1, x']``), then
+    the other pairs. One E-step block is then two GEMMs (:meth:`MixtureOfExperts._e_step`);
+    the same products, weighted by the responsibilities, are the M-step's moments.
+    Centring keeps the expanded quadratic forms as accurate as the whitened residuals they
+    replace: its terms are of the size of the data's spread, not of its offset.
+
+    ``outer_sum`` (Q,): ``sum_n u_n u_n^T`` (raw, upper triangle in ``triu_indices`` order),
+    for re-initialising a collapsed component; ``resp`` (K, N) and ``ll``, ``cond`` (N,): the
+    last E-step's responsibilities and per-point log-likelihoods; ``log_gate`` (K, block): a
+    preallocated buffer for the gate (refilling it costs no page faults).
 
     The E-step runs block by block (:attr:`BLOCK` points): a pass of one elementwise op over
     the whole (K, N) table streams it through memory (12.8 MB at N = 100k, K = 16, float64),
-    while a block's tables stay in the cache through the dozen ops the E-step makes on them.
+    while a block's tables stay in the cache through the ops the E-step makes on them.
     """
 
     BLOCK = 8192
@@ -98,18 +105,46 @@ class _EMData:
                  block: int | None = None) -> None:
         u = torch.cat([model.features(x), t], 1)
         n, k = x.shape[0], model.n_experts
-        self.ut = u.T.contiguous()
-        self.phit = self.ut[:model.n_features]                   # (F, N)
-        a, b = torch.triu_indices(u.shape[1], u.shape[1], device=u.device)
-        self.outer_t = self.ut[a] * self.ut[b]
-        self.outer = self.outer_t.T
+        self.a, self.b = self.order(model.in_dim, model.n_features, u.shape[1], u.device)
+        self.center = u.mean(0)
+        self.center[0] = 0.0
+        ut = (u - self.center).T.contiguous()
+        self.outer_t = ut[self.a] * ut[self.b]                     # (Q, N)
+        self.outer_sum = self.raw_moments(self.outer_t.sum(1)[None])[0]
         self.block = max(1, min(n, self.BLOCK if block is None else block))
-        rows_gate = model.in_dim if model.gate_type == "gaussian" else 1
-        self.gate = u.new_empty(rows_gate * k, self.block)
-        self.expert = u.new_empty(model.out_dim * k, self.block)
         self.log_gate = u.new_empty(k, self.block)
         self.resp = u.new_empty(k, n)
         self.ll, self.cond = u.new_empty(n), u.new_empty(n)
+
+    @staticmethod
+    def order(d: int, f: int, p: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pairs ``a <= b`` of the P joint features (Q each), those within the first 1 + D
+        (``[1, x]``) first, then those within phi, then the rest, each group in
+        ``triu_indices`` order; ``(0, f)`` is pair f for f <= D."""
+        a, b = torch.triu_indices(p, p, device=device)
+        group = (b > d).long() + (b >= f).long()
+        keep = torch.argsort(group, stable=True)
+        return a[keep], b[keep]
+
+    def phi_rows(self, f: int) -> list[int]:
+        """Rows of ``outer_t`` that hold the centred features ``u'_0 u'_i = phi'_i``, i < F."""
+        first = ((self.a == 0) & (self.b < f)).nonzero().flatten()
+        return first[torch.argsort(self.b[first])].tolist()
+
+    def raw_moments(self, packed: torch.Tensor) -> torch.Tensor:
+        """Moments of the raw features from those of the centred ones, both (K, Q) (input in
+        :meth:`order`, output in ``triu_indices`` order): with ``m = sum r u'`` (the pairs
+        ``(0, a)``) and ``n = sum r``, ``sum r u u^T = sum r u' u'^T + m u_bar^T + u_bar m^T
+        + n u_bar u_bar^T``."""
+        p = self.center.shape[0]
+        sym = packed.new_empty(packed.shape[0], p, p)
+        sym[:, self.a, self.b] = packed
+        sym[:, self.b, self.a] = packed
+        first, c = sym[:, :, 0], self.center
+        sym += (first[:, :, None] * c + c[:, None] * first[:, None, :]
+                + sym[:, :1, :1] * (c[:, None] * c))
+        ta, tb = torch.triu_indices(p, p, device=packed.device)
+        return sym[:, ta, tb]
 
 
 def joint_outer(u: torch.Tensor) -> torch.Tensor:
@@ -474,21 +509,22 @@ class MixtureOfExperts(nn.Module):
                 break
         self.gate_weight.copy_(weight)
 
-    def _reinit_collapsed(self, x: torch.Tensor, outer: torch.Tensor, nk: torch.Tensor,
+    def _reinit_collapsed(self, x: torch.Tensor, outer_sum: torch.Tensor, nk: torch.Tensor,
                           point_ll: torch.Tensor, min_count: float, reg_covar: float,
                           hold_noise: bool, comm: Collective | None = None) -> list[int]:
         """Re-initialise components whose responsibility mass ``nk`` (K,) fell below ``min_count``.
 
         A collapsed component is moved onto the worst-explained points (lowest ``point_ll``,
         (N,)) with the global data covariance and the global least-squares expert (the M-step
-        of all points with weight 1: ``outer`` (N, P(P+1)/2) summed, over the ranks too), and
-        a prior of 1/K; the others are renormalised. Returns the collapsed indices.
+        of all points with weight 1: ``outer_sum`` (P(P+1)/2,), this rank's ``sum_n u_n u_n^T``
+        (upper triangle), summed over the ranks), and a prior of 1/K; the others are
+        renormalised. Returns the collapsed indices.
         """
         comm = comm or Collective()
         bad = torch.nonzero(nk < min_count).flatten()
         if bad.numel() == 0:
             return []
-        fit = self._closed_form(comm.sum1(outer.sum(0))[None], reg_covar, hold_noise)
+        fit = self._closed_form(comm.sum1(outer_sum)[None], reg_covar, hold_noise)
         self.expert_weight[bad] = fit["expert_weight"][0]
         if not hold_noise:
             self.expert_scale[bad] = fit["expert_scale"][0]
@@ -557,8 +593,8 @@ class MixtureOfExperts(nn.Module):
         outer = joint_outer(torch.cat([self.features(x), t], 1))
         nk = self._m_step(comm.sum1(resp @ outer), x, resp, reg_covar, hold, newton_steps, comm)
         point_ll = self._terms(x, t).cond()
-        bad = self._reinit_collapsed(x, outer, nk, point_ll, self._min_count(), reg_covar, hold,
-                                     comm)
+        bad = self._reinit_collapsed(x, outer.sum(0), nk, point_ll, self._min_count(),
+                                     reg_covar, hold, comm)
         return [f"init: empty component(s) {bad} re-initialised"] if bad else []
 
     def _min_count(self) -> float:
@@ -569,55 +605,120 @@ class MixtureOfExperts(nn.Module):
         cond = terms.cond()
         return (terms.joint() if objective == "joint" else cond), cond
 
+    def _quadratic_rows(self, data: _EMData
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                   tuple[torch.Tensor, torch.Tensor] | None]:
+        """The E-step's log-densities as coefficients on ``data.outer_t``'s centred products.
+
+        With the whitened rows of :meth:`_gate_rows` / :meth:`_expert_rows` moved to the
+        centred features (``w u = w u' + w u_bar``: ``w u_bar`` joins the constant column),
+        ``log a_j N(x | mu_j, S_j) = const_j - u'^T W_j^T W_j u'`` (``W_j`` the rows of
+        component j), the same for each expert, and the softmax gate's logits are linear in
+        ``u'_0 u'_a = u'_a``. Returns ``gate`` (K, Qg), the coefficients of ``log g~_j``
+        on the first Qg products (Gaussian: the pairs within ``[1, x]``; softmax: ``[1, x']``),
+        ``joint`` (K, Q), those of ``s_j = log g~_j + log N(t | A_j phi, Sigma_j)``, ``mix``
+        (O*F, K), the experts' weights on the centred features (``A'_j phi' = A_j phi``), for
+        the conditional mean, and for the Gaussian gate the shifts ``(max_j const_j`` of the
+        gate, that of ``s)``, taken out of the constant columns so that both tables are
+        ``<= 0`` (:func:`~torchmi.moe._gaussian.bounded_exp_`; the E-step adds them back to
+        the log-sums); None for the softmax gate, whose logits have no bound.
+        """
+        k, o, f = self.expert_weight.shape
+        d = self.in_dim
+        center = data.center
+        pair_scale = torch.where(data.a == data.b, -1.0, -2.0).to(center.dtype)
+
+        def quadratic(w: torch.Tensor, const: torch.Tensor, rows: int) -> torch.Tensor:
+            # w (rows*K, p) in G.rows layout: coefficients of const_j - |W_j u'|^2 on the pairs
+            p = w.shape[1]
+            w = w.clone()
+            w[:, 0] += w @ center[:p]
+            wv = w.view(rows, k, p)
+            gram = torch.einsum("rka,rkb->kab", wv, wv)                # W_j^T W_j (K, p, p)
+            q = p * (p + 1) // 2
+            coef = gram[:, data.a[:q], data.b[:q]] * pair_scale[:q]
+            coef[:, 0] += const
+            return coef
+
+        w_gate, c_gate = self._gate_rows()
+        w_expert, c_expert = self._expert_rows()
+        shifts = None
+        if self.gate_type == "gaussian":
+            shifts = c_gate.max(), (c_gate + c_expert).max()
+            gate = quadratic(w_gate[:, :1 + d], c_gate - shifts[0], d)   # [1, x] block only
+            c_expert = c_expert - (shifts[1] - shifts[0])
+        else:
+            gate = w_gate[:, :1 + d] + 0.0
+            gate[:, 0] += w_gate[:, :1 + d] @ center[:1 + d]
+        joint = quadratic(w_expert, c_expert, o)
+        joint[:, :gate.shape[1]] += gate
+        weight = self.expert_weight.clone()
+        weight[:, :, 0] += weight @ center[:f]
+        return gate, joint, weight.reshape(k, o * f).T, shifts
+
     def _e_step(self, data: _EMData, t_true: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """E-step (eq. 2.29) in place in ``data``'s buffers, components on dim 0, and its
         sufficient statistics, block by block (:class:`_EMData`).
 
         With ``s_j = log g~_j(x) + log N(t | A_j phi(x), Sigma_j)``, ``g~_j`` the unnormalised gate
-        (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), one in-place softmax over
-        j gives ``log sum_j exp s_j`` and the responsibilities; a shifted exp of the gate gives
-        ``log sum_j g~_j`` and the gate up to its column sum, which is divided out of the
+        (``a_j N(x | mu_j, S_j)``, or ``exp`` of the softmax logit), both quadratic forms in the
+        centred joint features, a block's ``log g~`` and ``s`` are two GEMMs on the products
+        ``data.outer_t`` (:meth:`_quadratic_rows`), up to a constant shift; one in-place
+        softmax over j gives ``log sum_j exp s_j`` and the responsibilities; an exp of the gate
+        gives ``log sum_j g~_j`` and the gate up to its column sum, which is divided out of the
         conditional mean (O values per point) only. ``log p(t|x)`` is the difference.
 
-        Returns this process's moments ``resp @ outer`` (K, P(P+1)/2), sums [objective,
-        ``log p(t|x)``, squared error of the conditional mean against ``t_true`` (N, O), count]
-        (4,), the objective per point (N,) (``log p(x, t)`` for the Gaussian gate,
-        ``log p(t|x)`` for softmax) and the responsibilities (K, N) (``data.ll`` and
+        Returns this process's moments ``resp @ joint_outer(u)`` (K, P(P+1)/2), sums
+        [objective, ``log p(t|x)``, squared error of the conditional mean against ``t_true``
+        (N, O), count] (4,), the objective per point (N,) (``log p(x, t)`` for the Gaussian
+        gate, ``log p(t|x)`` for softmax) and the responsibilities (K, N) (``data.ll`` and
         ``data.resp``, valid until the next E-step).
         """
         k, o, f = self.expert_weight.shape
-        w_gate, c_gate = self._gate_rows()
-        w_expert, c_expert = self._expert_rows()
-        mix = self.expert_weight.reshape(k, o * f).T                  # (O*F, K)
-        c_gate, c_expert = c_gate[:, None], c_expert[:, None]
+        gate_coef, joint_coef, mix, shifts = self._quadratic_rows(data)
+        q_gate = gate_coef.shape[1]
+        phi_rows = data.phi_rows(f)
+        target = t_true.T.contiguous()                                # (O, N)
         gaussian = self.gate_type == "gaussian"
         n = data.resp.shape[1]
         packed_t = data.outer_t.new_zeros(data.outer_t.shape[0], k)
         sq_err = data.outer_t.new_zeros(())
+
+        def exp_table(coef: torch.Tensor, rows: torch.Tensor, out: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+            """``out = exp(coef @ rows - shift)`` (K, m) in place (shift 0 unless the table
+            is bounded, then the column maxima), its column sums and log-sum-exp."""
+            torch.mm(coef, rows, out=out)
+            if shifts is not None:
+                got = G.bounded_exp_(out)
+                if got is not None:
+                    return got
+                torch.mm(coef, rows, out=out)   # a point far from every component: redo
+            return G.shifted_exp_(out)
+
         for a in range(0, n, data.block):  # blocks of points (cache), not a loop per point
             b = min(a + data.block, n)
-            m = b - a
-            log_gate, s = data.log_gate[:, :m], data.resp[:, a:b]    # (K, m) each
-            phit, ut = data.phit[:, a:b], data.ut[:, a:b]
-            z = torch.mm(w_gate, phit, out=data.gate[:, :m])          # (R*K, m)
-            if gaussian:
-                G.minus_block_sq(c_gate, z, log_gate)                # log a_j N(x | mu_j, S_j)
-            else:
-                log_gate.copy_(z)
-            z = torch.mm(w_expert, ut, out=data.expert[:, :m])        # (O*K, m)
-            G.minus_block_sq(log_gate, z, s).add_(c_expert)
-            gate_sum, log_norm = G.shifted_exp_(log_gate)             # log_gate: now g * gate_sum
-            resp_sum, log_sum = G.shifted_exp_(s)
-            resp = s.div_(resp_sum)
+            outer = data.outer_t[:, a:b]                               # (Q, m)
+            log_gate, s = data.log_gate[:, :b - a], data.resp[:, a:b]    # (K, m) each
+            gate_sum, log_norm = exp_table(gate_coef, outer[:q_gate], log_gate)   # g * gate_sum
+            resp_sum, log_sum = exp_table(joint_coef, outer, s)
+            resp = s.mul_(resp_sum.reciprocal_())
             torch.sub(log_sum, log_norm, out=data.cond[a:b])
             data.ll[a:b] = log_sum if gaussian else data.cond[a:b]
-            # eq. 2.12 as (sum_j g_j A_j) phi: (O*F, K) x (K, m), then O dot products of length F
-            mean = (mix @ log_gate).view(o, f, -1).mul_(phit).sum(1).div_(gate_sum)   # (O, m)
-            sq_err += mean.sub_(t_true[a:b].T).square_().sum()
-            packed_t.addmm_(data.outer_t[:, a:b], resp.T)
+            # eq. 2.12 as (sum_j g_j A'_j) phi': (O*F, K) x (K, m), then O dot products of
+            # length F with phi' = [1, x', ...] (rows of outer_t)
+            mix_g = (mix @ log_gate).view(o, f, -1)
+            mean = mix_g[:, 0]
+            for i in range(1, f):   # features, not points
+                mean = mean.addcmul(mix_g[:, i], outer[phi_rows[i]])
+            sq_err += mean.div_(gate_sum).sub_(target[:, a:b]).square_().sum()
+            packed_t.addmm_(outer, resp.T)
+        if shifts is not None:   # the constants taken out of the tables
+            data.cond.add_(shifts[1] - shifts[0])
+            data.ll.add_(shifts[1])
         sums = torch.stack([data.ll.sum(), data.cond.sum(), sq_err, sq_err.new_tensor(float(n))])
-        return packed_t.T.contiguous(), sums, data.ll, data.resp
+        return data.raw_moments(packed_t.T), sums, data.ll, data.resp
 
     def _e_stats(self, data: _EMData, t_true: torch.Tensor, comm: Collective
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[float]]:
@@ -659,7 +760,7 @@ class MixtureOfExperts(nn.Module):
         packed, ll, resp, metrics = self._e_stats(data, t, comm)
         hold = self.fixed_variance is not None
         nk = self._m_step(packed, x, resp, reg_covar, hold, newton_steps, comm)
-        bad = self._reinit_collapsed(x, data.outer, nk, ll, self._min_count(), reg_covar, hold,
+        bad = self._reinit_collapsed(x, data.outer_sum, nk, ll, self._min_count(), reg_covar, hold,
                                      comm)
         if bad:
             warnings.warn(f"em_step: component(s) {bad} collapsed, re-initialised", RuntimeWarning)
@@ -731,7 +832,8 @@ class MixtureOfExperts(nn.Module):
         packed, ll, resp, (prev, _, _) = self._e_stats(data, t_true, comm)
         for it in range(1, n_iter + 1):
             nk = self._m_step(packed, x, resp, reg_covar, hold, newton_steps, comm)
-            bad = self._reinit_collapsed(x, data.outer, nk, ll, min_count, reg_covar, hold, comm)
+            bad = self._reinit_collapsed(x, data.outer_sum, nk, ll, min_count, reg_covar, hold,
+                                         comm)
             if bad:
                 hist.events.append(f"iter {it}: component(s) {bad} collapsed "
                                    f"(responsibility mass < {min_count:g}), re-initialised")
@@ -804,7 +906,7 @@ class MixtureOfExperts(nn.Module):
         prev = float(sums[0] / sums[3])
         for it in range(1, n_iter + 1):
             nk = self._m_step(packed, worst[1], None, reg_covar, hold, 0, comm)
-            bad = self._reinit_collapsed(worst[1], outer_sum[None], nk, worst[0],
+            bad = self._reinit_collapsed(worst[1], outer_sum, nk, worst[0],
                                          self._min_count(), reg_covar, hold, comm)
             if bad:
                 hist.events.append(f"iter {it}: component(s) {bad} collapsed, re-initialised")
@@ -838,7 +940,7 @@ class MixtureOfExperts(nn.Module):
                 p, s, data, ll, x = self._chunk_stats(x, t)
                 packed = p if packed is None else packed.add_(p)
                 sums = s if sums is None else sums.add_(s)
-                o = data.outer.sum(0)
+                o = data.outer_sum
                 outer_sum = o if outer_sum is None else outer_sum.add_(o)
                 low = torch.topk(ll, min(self.n_experts, ll.shape[0]), largest=False)
                 cand_ll = low.values if worst_ll is None else torch.cat([worst_ll, low.values])
