@@ -89,8 +89,9 @@ class _EMData:
     Centring keeps the expanded quadratic forms as accurate as the whitened residuals they
     replace: its terms are of the size of the data's spread, not of its offset.
 
-    ``outer_sum`` (Q,): ``sum_n u_n u_n^T`` (raw, upper triangle in ``triu_indices`` order),
-    for re-initialising a collapsed component; ``resp`` (K, N) and ``ll``, ``cond`` (N,): the
+    ``phi_rows``: the rows ``u'_0 u'_i = phi'_i`` (i < F) of ``outer_t``; ``outer_sum``
+    (Q,): ``sum_n u_n u_n^T`` (raw, upper triangle in ``triu_indices`` order), for
+    re-initialising a collapsed component; ``resp`` (K, N) and ``ll``, ``cond`` (N,): the
     last E-step's responsibilities and per-point log-likelihoods; ``log_gate`` (K, block): a
     preallocated buffer for the gate (refilling it costs no page faults).
 
@@ -106,6 +107,9 @@ class _EMData:
         u = torch.cat([model.features(x), t], 1)
         n, k = x.shape[0], model.n_experts
         self.a, self.b = self.order(model.in_dim, model.n_features, u.shape[1], u.device)
+        first = ((self.a == 0) & (self.b < model.n_features)).nonzero().flatten()
+        self.phi_rows = first[torch.argsort(self.b[first])].tolist()   # outer_t rows of phi'
+        self.pair_scale = torch.where(self.a == self.b, -1.0, -2.0).to(u.dtype)
         self.center = u.mean(0)
         self.center[0] = 0.0
         ut = (u - self.center).T.contiguous()
@@ -125,11 +129,6 @@ class _EMData:
         group = (b > d).long() + (b >= f).long()
         keep = torch.argsort(group, stable=True)
         return a[keep], b[keep]
-
-    def phi_rows(self, f: int) -> list[int]:
-        """Rows of ``outer_t`` that hold the centred features ``u'_0 u'_i = phi'_i``, i < F."""
-        first = ((self.a == 0) & (self.b < f)).nonzero().flatten()
-        return first[torch.argsort(self.b[first])].tolist()
 
     def raw_moments(self, packed: torch.Tensor) -> torch.Tensor:
         """Moments of the raw features from those of the centred ones, both (K, Q) (input in
@@ -626,17 +625,17 @@ class MixtureOfExperts(nn.Module):
         k, o, f = self.expert_weight.shape
         d = self.in_dim
         center = data.center
-        pair_scale = torch.where(data.a == data.b, -1.0, -2.0).to(center.dtype)
 
         def quadratic(w: torch.Tensor, const: torch.Tensor, rows: int) -> torch.Tensor:
-            # w (rows*K, p) in G.rows layout: coefficients of const_j - |W_j u'|^2 on the pairs
+            # w (rows*K, p) in G.rows layout: coefficients of const_j - |W_j u'|^2 on the
+            # pairs a <= b within the first p features: -(W_j^T W_j)_ab, twice off the diagonal
             p = w.shape[1]
+            q = p * (p + 1) // 2
             w = w.clone()
             w[:, 0] += w @ center[:p]
             wv = w.view(rows, k, p)
-            gram = torch.einsum("rka,rkb->kab", wv, wv)                # W_j^T W_j (K, p, p)
-            q = p * (p + 1) // 2
-            coef = gram[:, data.a[:q], data.b[:q]] * pair_scale[:q]
+            coef = (wv[:, :, data.a[:q]] * wv[:, :, data.b[:q]]).sum(0).mul_(
+                data.pair_scale[:q])
             coef[:, 0] += const
             return coef
 
@@ -678,7 +677,7 @@ class MixtureOfExperts(nn.Module):
         k, o, f = self.expert_weight.shape
         gate_coef, joint_coef, mix, shifts = self._quadratic_rows(data)
         q_gate = gate_coef.shape[1]
-        phi_rows = data.phi_rows(f)
+        phi_rows = data.phi_rows
         target = t_true.T.contiguous()                                # (O, N)
         gaussian = self.gate_type == "gaussian"
         n = data.resp.shape[1]
