@@ -425,6 +425,30 @@ def test_blocked_e_step_equals_the_direct_computation(gate, monkeypatch):
     assert fits[0][1].loglik == pytest.approx(fits[1][1].loglik, rel=1e-12)
 
 
+@pytest.mark.parametrize("gate", ["gaussian", "softmax"])
+def test_e_step_exact_far_from_the_origin_and_far_from_every_component(gate):
+    """The E-step's expanded quadratic forms against the whitened log_prob path where
+    expanding would lose digits: data offset by 1e4 (centring keeps the terms at the data's
+    spread), and a point so far from every component that each of its log-terms is below
+    exp's floor relative to the tables' bound (the block falls back to column maxima)."""
+    from torchmi.moe.mixture import _EMData
+
+    x, t = random_data(n=300)
+    x, t = x + 1e4, t - 5e3
+    x[250], t[250] = x[250] + 10.0, t[250] - 40.0    # ~80 sigma from every expert
+    m = tm.MixtureOfExperts(2, 2, 4, gate=gate).double()
+    m.initialize(x[:200], t[:200], "kmeans", generator=gen(0))
+    with torch.no_grad():
+        packed, sums, ll, resp = m._e_step(_EMData(m, x, t, block=64), t)
+        cond = m.log_prob(x, t)
+        obj = m.joint_log_prob(x, t) if gate == "gaussian" else cond
+        r = m.responsibilities(x, t)
+    assert float(obj[250]) < obj.median() - 1000     # the far point is far
+    assert torch.allclose(ll, obj, rtol=1e-12)
+    assert torch.allclose(sums[1], cond.sum(), rtol=1e-12)
+    assert torch.allclose(resp, r.T, rtol=1e-9, atol=1e-12)
+
+
 # ---------------------------------------------------------------- initialisers, collapse
 def test_initialisers_are_seeded_and_kmeans_finds_clusters():
     g = gen(0)
