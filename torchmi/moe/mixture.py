@@ -113,7 +113,9 @@ class _EMData:
         self.center = u.mean(0)
         self.center[0] = 0.0
         ut = (u - self.center).T.contiguous()
-        self.outer_t = ut[self.a] * ut[self.b]                     # (Q, N)
+        self.outer_t = u.new_empty(self.a.shape[0], n)               # (Q, N)
+        for row, (i, j) in enumerate(zip(self.a.tolist(), self.b.tolist(), strict=True)):
+            torch.mul(ut[i], ut[j], out=self.outer_t[row])   # pairs of features: no temporaries
         self.outer_sum = self.raw_moments(self.outer_t.sum(1)[None])[0]
         self.block = max(1, min(n, self.BLOCK if block is None else block))
         self.log_gate = u.new_empty(k, self.block)
