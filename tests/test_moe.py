@@ -390,15 +390,17 @@ def test_em_step_equals_weighted_moments_of_responsibilities(expert_cov):
         assert torch.allclose(cov(m.expert_scale), sig, rtol=1e-7, atol=1e-12)
 
 
-@pytest.mark.parametrize("gate", ["gaussian", "softmax"])
-def test_blocked_e_step_equals_the_direct_computation(gate, monkeypatch):
+@pytest.mark.parametrize("gate,degree", [("gaussian", 1), ("softmax", 1), ("gaussian", 3),
+                                         ("softmax", 2)])
+def test_blocked_e_step_equals_the_direct_computation(gate, degree, monkeypatch):
     """The E-step's blocks (here 37 points, the last one short) against the log-sum-exp path
-    of log_prob / responsibilities / predict on all points at once, and the fit with one
-    block against the fit with many."""
+    of log_prob / responsibilities / predict on all points at once (also with polynomial
+    features, whose products the gate's quadratic form skips), and the fit with one block
+    against the fit with many."""
     from torchmi.moe.mixture import _EMData, joint_outer
 
     x, t = random_data(n=300)
-    m = tm.MixtureOfExperts(2, 2, 4, gate=gate).double()
+    m = tm.MixtureOfExperts(2, 2, 4, gate=gate, degree=degree).double()
     m.initialize(x, t, "kmeans", generator=gen(0))
     with torch.no_grad():
         packed, sums, ll, resp = m._e_step(_EMData(m, x, t, block=37), t)

@@ -65,39 +65,26 @@ def block_sq_sum(z: torch.Tensor, a: int) -> torch.Tensor:
     return z.square().unflatten(-1, (a, -1)).sum(-2)
 
 
-def minus_block_sq(base: torch.Tensor, z: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """``out[j] = base[j] - sum_r z[r*K + j]^2``: ``out`` (K, N), ``base`` broadcast to it, ``z``
-    (a*K, N) laid out as by :func:`rows`.
-
-    One fused multiply-add per block (a loop over the a dimensions), no squaring pass over z.
-    """
-    blocks = z.view(-1, *out.shape)
-    torch.addcmul(base, blocks[0], blocks[0], value=-1.0, out=out)
-    for block in blocks[1:]:
-        out.addcmul_(block, block, value=-1.0)
-    return out
-
-
 def shifted_exp_(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """In place: ``s`` (K, N) becomes ``exp(s - max_j s)``; returns its column sums (N,) and
-    ``logsumexp(s, 0)`` (N,). Dividing by the sums gives ``softmax(s, 0)``.
+    """In place: ``s`` (..., K, N) becomes ``exp(s - max_j s)``; returns its column sums
+    (..., N) and ``logsumexp(s, -2)`` (..., N). Dividing by the sums gives ``softmax(s, -2)``.
 
     Log-ratios to the column maximum are floored 8 above the log of the smallest normal number
     (-700.4 in float64: exp = 3e-305): near and below it ``exp`` goes through subnormals, 15-250x
     slower, and any sum that also holds the column maximum (1) ignores such terms anyway.
     """
     floor = math.log(torch.finfo(s.dtype).tiny) + 8.0
-    top = s.amax(0)
+    top = s.amax(-2, keepdim=True)
     s.sub_(top).clamp_min_(floor).exp_()
-    total = s.sum(0)
-    return total, total.log().add_(top)
+    total = s.sum(-2)
+    return total, total.log().add_(top.squeeze(-2))
 
 
 def bounded_exp_(s: torch.Tensor, margin: float = 60.0
                  ) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """In place: ``s`` (K, N), log-terms minus an upper bound of them (so ``s <= 0``), becomes
-    ``exp(s)``; returns its column sums (N,) and their logs, as :func:`shifted_exp_` but
-    without its pass for the column maxima and its subtraction.
+    """In place: ``s`` (..., K, N), log-terms minus an upper bound of them (so ``s <= 0``),
+    becomes ``exp(s)``; returns its column sums (..., N) and their logs, as
+    :func:`shifted_exp_` but without its pass for the column maxima and its subtraction.
 
     The same floor as :func:`shifted_exp_` keeps ``exp`` out of the subnormals; it costs
     nothing as long as every column's largest term is ``margin`` above it (the floored terms
@@ -106,8 +93,8 @@ def bounded_exp_(s: torch.Tensor, margin: float = 60.0
     """
     floor = math.log(torch.finfo(s.dtype).tiny) + 8.0
     s.clamp_min_(floor).exp_()
-    total = s.sum(0)
-    if bool(total.amin() < s.shape[0] * math.exp(floor + margin)):
+    total = s.sum(-2)
+    if float(total.amin()) < s.shape[-2] * math.exp(floor + margin):
         return None
     return total, total.log()
 

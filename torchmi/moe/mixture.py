@@ -82,18 +82,19 @@ class _EMData:
     (P = F + O), so they are linear in the products ``u'_a u'_b`` (a <= b) of the centred
     features ``u' = u - u_bar`` (``u_bar`` the shard's mean, 0 in the constant feature, so
     ``u'_0 = 1``): ``outer_t`` (Q, N), Q = P(P+1)/2, holds these products once per fit, the
-    pairs in the order ``a, b`` (:meth:`order`): first the pairs within ``[1, x]`` (the
-    Gaussian gate's quadratic form; its first 1 + D rows are ``u'_0 u'_f = [1, x']``), then
-    the other pairs. One E-step block is then two GEMMs (:meth:`MixtureOfExperts._e_step`);
-    the same products, weighted by the responsibilities, are the M-step's moments.
+    pairs in the order ``a, b`` (:meth:`order`): first ``u'_0 u'_f = phi'_f`` (f < F), then
+    the pairs within ``x`` (so that the Gaussian gate's quadratic form is in the first
+    ``F + D(D+1)/2`` rows), then the others. One E-step block is then two GEMMs
+    (:meth:`MixtureOfExperts._e_step`); the same products, weighted by the responsibilities,
+    are the M-step's moments.
     Centring keeps the expanded quadratic forms as accurate as the whitened residuals they
     replace: its terms are of the size of the data's spread, not of its offset.
 
-    ``phi_rows``: the rows ``u'_0 u'_i = phi'_i`` (i < F) of ``outer_t``; ``outer_sum``
-    (Q,): ``sum_n u_n u_n^T`` (raw, upper triangle in ``triu_indices`` order), for
+    ``outer_sum`` (Q,): ``sum_n u_n u_n^T`` (raw, upper triangle in ``triu_indices`` order), for
     re-initialising a collapsed component; ``resp`` (K, N) and ``ll``, ``cond`` (N,): the
-    last E-step's responsibilities and per-point log-likelihoods; ``log_gate`` (K, block): a
-    preallocated buffer for the gate (refilling it costs no page faults).
+    last E-step's responsibilities and per-point log-likelihoods; ``tables`` (2, K, block): a
+    preallocated buffer for a block's gate and joint log-terms (refilling it costs no page
+    faults).
 
     The E-step runs block by block (:attr:`BLOCK` points): a pass of one elementwise op over
     the whole (K, N) table streams it through memory (12.8 MB at N = 100k, K = 16, float64),
@@ -107,8 +108,6 @@ class _EMData:
         u = torch.cat([model.features(x), t], 1)
         n, k = x.shape[0], model.n_experts
         self.a, self.b = self.order(model.in_dim, model.n_features, u.shape[1], u.device)
-        first = ((self.a == 0) & (self.b < model.n_features)).nonzero().flatten()
-        self.phi_rows = first[torch.argsort(self.b[first])].tolist()   # outer_t rows of phi'
         self.pair_scale = torch.where(self.a == self.b, -1.0, -2.0).to(u.dtype)
         self.center = u.mean(0)
         self.center[0] = 0.0
@@ -118,17 +117,17 @@ class _EMData:
             torch.mul(ut[i], ut[j], out=self.outer_t[row])   # pairs of features: no temporaries
         self.outer_sum = self.raw_moments(self.outer_t.sum(1)[None])[0]
         self.block = max(1, min(n, self.BLOCK if block is None else block))
-        self.log_gate = u.new_empty(k, self.block)
+        self.tables = u.new_empty(2, k, self.block)
         self.resp = u.new_empty(k, n)
         self.ll, self.cond = u.new_empty(n), u.new_empty(n)
 
     @staticmethod
     def order(d: int, f: int, p: int, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """The pairs ``a <= b`` of the P joint features (Q each), those within the first 1 + D
-        (``[1, x]``) first, then those within phi, then the rest, each group in
-        ``triu_indices`` order; ``(0, f)`` is pair f for f <= D."""
+        """The pairs ``a <= b`` of the P joint features (Q each): ``(0, f)`` for f < F (pair
+        f), then those within ``x`` (``1 <= a <= b <= D``), then the rest, each group in
+        ``triu_indices`` order."""
         a, b = torch.triu_indices(p, p, device=device)
-        group = (b > d).long() + (b >= f).long()
+        group = torch.where((a == 0) & (b < f), 0, torch.where((a >= 1) & (b <= d), 1, 2))
         keep = torch.argsort(group, stable=True)
         return a[keep], b[keep]
 
@@ -616,7 +615,8 @@ class MixtureOfExperts(nn.Module):
         ``log a_j N(x | mu_j, S_j) = const_j - u'^T W_j^T W_j u'`` (``W_j`` the rows of
         component j), the same for each expert, and the softmax gate's logits are linear in
         ``u'_0 u'_a = u'_a``. Returns ``gate`` (K, Qg), the coefficients of ``log g~_j``
-        on the first Qg products (Gaussian: the pairs within ``[1, x]``; softmax: ``[1, x']``),
+        on the first Qg products (Gaussian: ``phi'`` and the pairs within ``x``; softmax:
+        ``phi'``),
         ``joint`` (K, Q), those of ``s_j = log g~_j + log N(t | A_j phi, Sigma_j)``, ``mix``
         (O*F, K), the experts' weights on the centred features (``A'_j phi' = A_j phi``), for
         the conditional mean, and for the Gaussian gate the shifts ``(max_j const_j`` of the
@@ -628,11 +628,10 @@ class MixtureOfExperts(nn.Module):
         d = self.in_dim
         center = data.center
 
-        def quadratic(w: torch.Tensor, const: torch.Tensor, rows: int) -> torch.Tensor:
+        def quadratic(w: torch.Tensor, const: torch.Tensor, rows: int, q: int) -> torch.Tensor:
             # w (rows*K, p) in G.rows layout: coefficients of const_j - |W_j u'|^2 on the
-            # pairs a <= b within the first p features: -(W_j^T W_j)_ab, twice off the diagonal
+            # first q pairs (all within the first p features): -(W_j^T W_j)_ab, twice for a < b
             p = w.shape[1]
-            q = p * (p + 1) // 2
             w = w.clone()
             w[:, 0] += w @ center[:p]
             wv = w.view(rows, k, p)
@@ -646,12 +645,12 @@ class MixtureOfExperts(nn.Module):
         shifts = None
         if self.gate_type == "gaussian":
             shifts = c_gate.max(), (c_gate + c_expert).max()
-            gate = quadratic(w_gate[:, :1 + d], c_gate - shifts[0], d)   # [1, x] block only
+            gate = quadratic(w_gate, c_gate - shifts[0], d, f + d * (d + 1) // 2)
             c_expert = c_expert - (shifts[1] - shifts[0])
         else:
-            gate = w_gate[:, :1 + d] + 0.0
-            gate[:, 0] += w_gate[:, :1 + d] @ center[:1 + d]
-        joint = quadratic(w_expert, c_expert, o)
+            gate = w_gate + 0.0                                     # linear: pairs (0, f)
+            gate[:, 0] += w_gate @ center[:f]
+        joint = quadratic(w_expert, c_expert, o, data.a.shape[0])
         joint[:, :gate.shape[1]] += gate
         weight = self.expert_weight.clone()
         weight[:, :, 0] += weight @ center[:f]
@@ -679,40 +678,29 @@ class MixtureOfExperts(nn.Module):
         k, o, f = self.expert_weight.shape
         gate_coef, joint_coef, mix, shifts = self._quadratic_rows(data)
         q_gate = gate_coef.shape[1]
-        phi_rows = data.phi_rows
         target = t_true.T.contiguous()                                # (O, N)
         gaussian = self.gate_type == "gaussian"
         n = data.resp.shape[1]
         packed_t = data.outer_t.new_zeros(data.outer_t.shape[0], k)
         sq_err = data.outer_t.new_zeros(())
-
-        def exp_table(coef: torch.Tensor, rows: torch.Tensor, out: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-            """``out = exp(coef @ rows - shift)`` (K, m) in place (shift 0 unless the table
-            is bounded, then the column maxima), its column sums and log-sum-exp."""
-            torch.mm(coef, rows, out=out)
-            if shifts is not None:
-                got = G.bounded_exp_(out)
-                if got is not None:
-                    return got
-                torch.mm(coef, rows, out=out)   # a point far from every component: redo
-            return G.shifted_exp_(out)
-
         for a in range(0, n, data.block):  # blocks of points (cache), not a loop per point
             b = min(a + data.block, n)
-            outer = data.outer_t[:, a:b]                               # (Q, m)
-            log_gate, s = data.log_gate[:, :b - a], data.resp[:, a:b]    # (K, m) each
-            gate_sum, log_norm = exp_table(gate_coef, outer[:q_gate], log_gate)   # g * gate_sum
-            resp_sum, log_sum = exp_table(joint_coef, outer, s)
-            resp = s.mul_(resp_sum.reciprocal_())
+            outer, tables = data.outer_t[:, a:b], data.tables[:, :, :b - a]   # (Q, m), (2, K, m)
+            bounded = shifts is not None
+            while True:
+                torch.mm(gate_coef, outer[:q_gate], out=tables[0])    # log g~ (shifted)
+                torch.mm(joint_coef, outer, out=tables[1])            # s (shifted)
+                got = G.bounded_exp_(tables) if bounded else G.shifted_exp_(tables)
+                if got is not None:
+                    break
+                bounded = False  # a point far from every component: shift by column maxima
+            (gate_sum, resp_sum), (log_norm, log_sum) = got           # tables[0]: g * gate_sum
+            resp = torch.mul(tables[1], resp_sum.reciprocal_(), out=data.resp[:, a:b])
             torch.sub(log_sum, log_norm, out=data.cond[a:b])
             data.ll[a:b] = log_sum if gaussian else data.cond[a:b]
             # eq. 2.12 as (sum_j g_j A'_j) phi': (O*F, K) x (K, m), then O dot products of
-            # length F with phi' = [1, x', ...] (rows of outer_t)
-            mix_g = (mix @ log_gate).view(o, f, -1)
-            mean = mix_g[:, 0]
-            for i in range(1, f):   # features, not points
-                mean = mean.addcmul(mix_g[:, i], outer[phi_rows[i]])
+            # length F with phi' = [1, x', ...] (the first F rows of outer_t)
+            mean = (mix @ tables[0]).view(o, f, -1).mul_(outer[:f]).sum(1)
             sq_err += mean.div_(gate_sum).sub_(target[:, a:b]).square_().sum()
             packed_t.addmm_(outer, resp.T)
         if shifts is not None:   # the constants taken out of the tables
