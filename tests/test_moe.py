@@ -390,15 +390,17 @@ def test_em_step_equals_weighted_moments_of_responsibilities(expert_cov):
         assert torch.allclose(cov(m.expert_scale), sig, rtol=1e-7, atol=1e-12)
 
 
-@pytest.mark.parametrize("gate", ["gaussian", "softmax"])
-def test_blocked_e_step_equals_the_direct_computation(gate, monkeypatch):
+@pytest.mark.parametrize("gate,degree", [("gaussian", 1), ("softmax", 1), ("gaussian", 3),
+                                         ("softmax", 2)])
+def test_blocked_e_step_equals_the_direct_computation(gate, degree, monkeypatch):
     """The E-step's blocks (here 37 points, the last one short) against the log-sum-exp path
-    of log_prob / responsibilities / predict on all points at once, and the fit with one
-    block against the fit with many."""
+    of log_prob / responsibilities / predict on all points at once (also with polynomial
+    features, whose products the gate's quadratic form skips), and the fit with one block
+    against the fit with many."""
     from torchmi.moe.mixture import _EMData, joint_outer
 
     x, t = random_data(n=300)
-    m = tm.MixtureOfExperts(2, 2, 4, gate=gate).double()
+    m = tm.MixtureOfExperts(2, 2, 4, gate=gate, degree=degree).double()
     m.initialize(x, t, "kmeans", generator=gen(0))
     with torch.no_grad():
         packed, sums, ll, resp = m._e_step(_EMData(m, x, t, block=37), t)
@@ -423,6 +425,30 @@ def test_blocked_e_step_equals_the_direct_computation(gate, monkeypatch):
     for key, a in fits[0][0].state_dict().items():
         assert torch.allclose(a, fits[1][0].state_dict()[key], rtol=1e-9, atol=1e-12), key
     assert fits[0][1].loglik == pytest.approx(fits[1][1].loglik, rel=1e-12)
+
+
+@pytest.mark.parametrize("gate", ["gaussian", "softmax"])
+def test_e_step_exact_far_from_the_origin_and_far_from_every_component(gate):
+    """The E-step's expanded quadratic forms against the whitened log_prob path where
+    expanding would lose digits: data offset by 1e4 (centring keeps the terms at the data's
+    spread), and a point so far from every component that each of its log-terms is below
+    exp's floor relative to the tables' bound (the block falls back to column maxima)."""
+    from torchmi.moe.mixture import _EMData
+
+    x, t = random_data(n=300)
+    x, t = x + 1e4, t - 5e3
+    x[250], t[250] = x[250] + 10.0, t[250] - 40.0    # ~80 sigma from every expert
+    m = tm.MixtureOfExperts(2, 2, 4, gate=gate).double()
+    m.initialize(x[:200], t[:200], "kmeans", generator=gen(0))
+    with torch.no_grad():
+        packed, sums, ll, resp = m._e_step(_EMData(m, x, t, block=64), t)
+        cond = m.log_prob(x, t)
+        obj = m.joint_log_prob(x, t) if gate == "gaussian" else cond
+        r = m.responsibilities(x, t)
+    assert float(obj[250]) < obj.median() - 1000     # the far point is far
+    assert torch.allclose(ll, obj, rtol=1e-12)
+    assert torch.allclose(sums[1], cond.sum(), rtol=1e-12)
+    assert torch.allclose(resp, r.T, rtol=1e-9, atol=1e-12)
 
 
 # ---------------------------------------------------------------- initialisers, collapse
