@@ -319,3 +319,30 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         wm.catch_point(obs.times, obs.pos, t_q.flip(0))
     with pytest.raises(ValueError, match="normal"):
         wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))
+
+
+def test_float32_perception_fast_path_equals_a_converged_fine_float64_reference():
+    """The fast path as the catching task runs it (float32; the window not flown again, the
+    crossing searched only near the plane) against the same estimate computed the slow way:
+    the same chord steps in float64, the flight integrated at dt / 8 and crossed on the whole
+    grid. Tolerance 5e-5 m: float32 rounding of the chord's least squares (on the catching
+    benchmark's model: 1.2e-5 m max before the fast path, 0.9e-5 m with it)."""
+    wm = _spun_model()
+    wm32 = tm.WorldModel(**wm.config()).float()
+    wm32.load_state_dict(wm.float().state_dict())
+    wm.double()
+    balls = tm.BallPhysics(drag=0.05, spin_std=0.3, noise_std=0.002).throw(150, generator=gen(7))
+    obs, obs64 = balls.head(26), balls.to(torch.float64).head(26)
+    t_q = torch.arange(0.25, 2.0, 0.005)
+    fast = wm32.catch_point(obs.times, obs.pos, t_q, mask=obs.mask)
+    state, _ = wm.estimate_state(obs64.times, obs64.pos, obs64.mask)
+    h = wm.dt / 8
+    with torch.no_grad():
+        flights = wm._flights(state, int(2.0 / h) + 2, h)
+    ref = tm.catch_point(t_q.double(), tm.world._integrate.hermite(flights, h, t_q.double()
+                                                                   .expand(len(balls), -1)))
+    assert torch.equal(fast.crossed, ref.crossed) and torch.equal(fast.reachable, ref.reachable)
+    assert int(ref.crossed.sum()) > 100
+    err = (fast.point.double() - ref.point).norm(dim=-1)[ref.crossed]
+    assert float(err.max()) < 5e-5
+    assert float((fast.time.double() - ref.time)[ref.crossed].abs().max()) < 1e-5

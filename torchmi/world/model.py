@@ -382,9 +382,22 @@ class WorldModel(nn.Module):
 
     def _initial_guess(self, tr: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor,
                        degrees: tuple[int, int, int]) -> torch.Tensor:
-        """Release state ``(B, state_dim)`` from a polynomial fit (spin ``w = 0``)."""
-        reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
+        """Release state ``(B, state_dim)`` from a polynomial fit (spin ``w = 0``).
+
+        The fit's position and velocity at 0 are linear in the positions; where every throw
+        shares the clock and mask (perception's common case) the weights are fitted once, to
+        the ``T`` unit impulses, and applied as one product ``(B, T, 3) x (T, 3)``.
+        """
         zero = tr.new_zeros(*tr.shape[:-1], 1)
+        if len(tr) > tr.shape[-1] and bool((tr == tr[:1]).all()) and bool((mask == mask[:1]).all()):
+            T = tr.shape[-1]
+            impulses = torch.eye(T, dtype=pos.dtype, device=pos.device)[..., None].expand(T, T, 3)
+            reg = BallRegression(degrees=degrees).to(pos).fit(tr[:1].expand(T, T), impulses,
+                                                             mask[:1].expand(T, T))
+            weights = torch.cat([reg.predict(zero[:T]), reg.velocity(zero[:T])], -1)[:, 0]
+            state = torch.einsum("btc,tc->bc", pos.repeat(1, 1, 2), weights)
+            return self._full_state(state)
+        reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
         return self._full_state(torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :])
 
     def fit(self, trajectories: BallTrajectories, n_iter: int = 30, lr: float = 1.0,
@@ -629,7 +642,8 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def _gauss_newton(self, s: torch.Tensor, tr: torch.Tensor, pos: torch.Tensor,
                       w: torch.Tensor, n_iter: int, return_hessian: bool = False,
-                      chord: bool = False, n_free: int | None = None):
+                      chord: bool = False, n_free: int | None = None,
+                      return_samples: bool = False):
         """``n_iter`` Gauss-Newton steps on the (MAP) state-estimation least squares.
 
         ``min_s sum_k w_k |rollout(s)(tr_k) - p_k|^2 + sigma^2 |w_spin|^2`` for ``s (B, D)``,
@@ -648,13 +662,17 @@ class WorldModel(nn.Module):
         Returns:
             ``s (B, D)``; with ``return_hessian`` also ``H = J^T W J + P (B, D, D)`` at the input
             (the posterior precision times ``sigma^2``). ``n_free``: estimate only the first
-            ``n_free`` columns (6: position and velocity, the spin held).
+            ``n_free`` columns (6: position and velocity, the spin held). ``return_samples``
+            (chord on the graybox): ``(s, samples)`` instead, ``samples (B, S, 6)`` the RK4
+            flight of the returned ``s`` at ``k dt`` over the observation window (``S`` samples,
+            the last at or just past the last observation), from the last flight and the chord's
+            sensitivities (None for the other kinds).
         """
         B, D_all = s.shape
         D = D_all if n_free is None else n_free
         s_all, s = s, s[:, :D]
         if n_iter == 0 and not return_hessian:
-            return s_all
+            return (s_all, None) if return_samples else s_all
         eye = torch.eye(D, dtype=s.dtype, device=s.device)
         prior = torch.zeros(D, dtype=s.dtype, device=s.device)
         if self.spin:
@@ -664,26 +682,41 @@ class WorldModel(nn.Module):
         def full(x: torch.Tensor) -> torch.Tensor:
             return torch.cat([x, held.expand(*x.shape[:-1], -1)], -1)
 
-        n_steps = self._steps_for(tr.amax(-1))
         # perception (chord) on the graybox: forward-mode sensitivities instead of differences
         exact = chord and self.kind == "graybox"
+        n_steps = self._steps_for(tr.amax(-1))
         if exact:
+            # the samples the observations need and no spare one (an observation up to 1e-6 of
+            # a step past the last sample, float rounding of the clock, is read at that sample)
+            n_steps = max(2, int(math.ceil(float(tr.max()) / self.dt - 1e-6)) + 1)
             shared = bool((tr == tr[:1]).all())
-            interp = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
-            interp = interp.transpose(-1, -2)
+            M = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
+            # the observations enter only through M: with J = W M Z^T for the samples' tangent
+            # Z, J^T J = Z G Z^T with G = M^T W M (2S x 2S), and the residual of a flight f_k
+            # is that of the first flight less its change, J^T r_k = Z (e_0 - G (f_k - f_0)),
+            # e_0 = M^T W r_0 (the difference keeps float32 from cancelling two large sums)
+            same_w = bool((w == w[:1]).all())
+            G = (M.transpose(-1, -2) * (w[:1] if same_w else w)[:, None, :]) @ M   # (B?, 2S, 2S)
+            if same_w and G.ndim == 3:
+                G = G[0]
 
-            def at_obs(y: torch.Tensor) -> torch.Tensor:
-                """Samples ``(B, R, S, 6)`` -> positions at ``tr`` as ``(B, R, 3, T)``."""
+            def cols(y: torch.Tensor) -> torch.Tensor:
+                """Samples ``(B, R, S, 6)`` -> ``(B, R, 3, 2S)``: per axis, the positions then
+                the velocities (the columns of ``M``)."""
                 R = y.shape[1]
-                cols = y.view(B, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(B, R * 3, -1)
-                return torch.matmul(cols, interp).view(B, R, 3, -1)
+                return y.view(B, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(B, R, 3, -1)
         H0 = lu = None
+        flight = tangent = s_flown = None
         for it in range(max(n_iter, 1)):
             if it == 0 or not chord:
                 if exact:  # the flight and its exact sensitivities, one batched product
-                    out = at_obs(self._flights_tangent(full(s), D, n_steps))  # (B, 1+D, 3, T)
-                    fit = out[:, 0].transpose(1, 2)
-                    J = (out[:, 1:].permute(0, 3, 2, 1) * w[:, :, None, None]).reshape(B, -1, D)
+                    tangent = self._flights_tangent(full(s), D, n_steps)     # (B, 1+D, S, 6)
+                    flight, s_flown = tangent[:, 0], s
+                    Z = cols(tangent[:, 1:])                                  # (B, D, 3, 2S)
+                    Z = Z.reshape(B, D, -1)
+                    ZG = (Z.view(B, D, 3, -1) @ (G if G.ndim == 2 else G[:, None])
+                          ).reshape(B, D, -1)
+                    H = ZG @ Z.transpose(1, 2) + torch.diag(prior)
                 else:
                     eps = torch.finfo(s.dtype).eps
                     step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())       # (B, D)
@@ -695,23 +728,45 @@ class WorldModel(nn.Module):
                         (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
                     J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
                     fit = out[0]
-                H = J.transpose(-1, -2) @ J + torch.diag(prior)
+                    H = J.transpose(-1, -2) @ J + torch.diag(prior)
                 H0 = H if H0 is None else H0
                 if n_iter == 0:
                     break
                 damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
                 lu = torch.linalg.lu_factor(H + damp * eye)
             elif exact:
-                fit = at_obs(self._flights(full(s), n_steps, self.dt)[:, None])[:, 0]
-                fit = fit.transpose(1, 2)
+                flight, s_flown = self._flights(full(s), n_steps, self.dt), s
             else:
                 fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
-            r = (pos - fit) * w[..., None]                                      # (B, T, 3)
-            grad = J.transpose(-1, -2) @ r.reshape(B, -1, 1) - (prior * s)[..., None]
+            if exact:
+                f = cols(flight[:, None])[:, 0]                                 # (B, 3, 2S)
+                if it == 0:
+                    f0, r0 = f, (pos.transpose(1, 2) - f @ M.transpose(-1, -2)) * w[:, None]
+                    e0 = r0 @ M                                                 # (B, 3, 2S)
+                e = e0 if it == 0 else e0 - (f - f0) @ G                        # G symmetric
+                grad = ((Z * e.reshape(B, 1, -1)).sum(-1) - prior * s)[..., None]
+            else:
+                r = (pos - fit) * w[..., None]                                  # (B, T, 3)
+                grad = J.transpose(-1, -2) @ r.reshape(B, -1, 1) - (prior * s)[..., None]
             step_s = s + torch.linalg.lu_solve(*lu, grad)[..., 0]
             # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
             # finite iterate rather than turning NaN; well-behaved throws are untouched
             s = torch.where(torch.isfinite(step_s).all(-1, keepdim=True), step_s, s)
+        if return_samples:
+            if not (exact and n_iter > 0):
+                return full(s), None
+            # the flight of the final s over the window, without flying it again: the last
+            # flight moved along the chord's sensitivities, x_k(s) = x_k(s') + Phi_k (s - s'),
+            # off by ~ |Phi(s') - Phi(s_0)| |s - s'|, a fraction (the chord's contraction) of
+            # the move; throws whose last step moved the flight by more than 64 eps m (the
+            # chord has not converged to float rounding) are flown again instead
+            move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
+            flight = flight + move
+            again = (move[..., :3].abs().amax((-1, -2)) > 64 * torch.finfo(s.dtype).eps
+                     ).nonzero()[:, 0]
+            if again.numel():
+                flight[again] = self._flights(full(s)[again], n_steps, self.dt)
+            return full(s), flight
         return (full(s), H0) if return_hessian else full(s)
 
     @torch.no_grad()
@@ -777,6 +832,14 @@ class WorldModel(nn.Module):
             graybox, the latent spin ``w``; :meth:`magnus_vector` turns it into 1/s) at the first
             valid time ``t0``.
         """
+        state, t0, _ = self._estimate(t_obs, p_obs, mask, n_iter)
+        return state, t0
+
+    def _estimate(self, t_obs, p_obs, mask, n_iter: int = 4
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:meth:`estimate_state` plus the flights of the estimates over the observation window
+        at ``k dt`` from ``t0``, ``(prod(...), S, 6)`` (graybox; None for the other kinds), which
+        :meth:`catch_point` flies on from instead of flying the window again."""
         if not bool(self.fitted):
             raise NotFittedError("WorldModel: call fit(trajectories) before estimate_state/"
                                  "predict (an unfitted model would return plausible numbers)")
@@ -802,14 +865,16 @@ class WorldModel(nn.Module):
         deg = (1, 1, 2) if int(m.sum(-1).min()) >= 3 else (1, 1, 1)
         with torch.no_grad():
             s = self._initial_guess(tr, p_obs, m, deg)
-            s = self._gauss_newton(s, tr, p_obs, w, n_iter, chord=True)
-        return s.reshape(*batch, self.state_dim), t0.reshape(batch)
+            s, samples = self._gauss_newton(s, tr, p_obs, w, n_iter, chord=True,
+                                            return_samples=True)
+        return s.reshape(*batch, self.state_dim), t0.reshape(batch), samples
 
     def _query(self, t_obs, p_obs, t_query, mask) -> tuple[torch.Tensor, torch.Tensor,
-                                                           torch.Tensor, int]:
+                                                           torch.Tensor, int, torch.Tensor | None]:
         """Checked :meth:`predict` inputs: state ``(..., D)``, ``t0 (...)``, query times
-        relative to ``t0`` ``(..., Tq)`` (clamped to >= 0) and the RK4 samples they need."""
-        state, t0 = self.estimate_state(t_obs, p_obs, mask)
+        relative to ``t0`` ``(..., Tq)`` (clamped to >= 0), the RK4 samples they need, and the
+        window's flights (:meth:`_estimate`)."""
+        state, t0, window = self._estimate(t_obs, p_obs, mask)
         tq = as_tensor(t_query, "t_query").to(state)
         check_finite(tq, "t_query")
         check_ndim(tq, "t_query", range(1, 64), "(Tq,) or (..., Tq)")
@@ -824,7 +889,7 @@ class WorldModel(nn.Module):
                              f"WorldModel flies balls for at most MAX_HORIZON = "
                              f"{self.MAX_HORIZON:g} s (are the times in seconds?)")
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
-        return state, t0, tq, n_steps
+        return state, t0, tq, n_steps, window
 
     def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
         """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
@@ -838,7 +903,7 @@ class WorldModel(nn.Module):
         Returns:
             ``(..., Tq, 3)`` predicted positions (and the spread if asked).
         """
-        state, t0, tq, n_steps = self._query(t_obs, p_obs, t_query, mask)
+        state, t0, tq, n_steps, _ = self._query(t_obs, p_obs, t_query, mask)
         with torch.no_grad():
             states = self.rollout_states(state, n_steps)
             pred = hermite(states, self.dt, tq)
@@ -860,10 +925,20 @@ class WorldModel(nn.Module):
         The same crossing as ``tm.catch_point(t_query, self.predict(t_obs, p_obs, t_query,
         mask), base=, normal=, r_min=, r_max=)`` (the first segment of the ``t_query`` grid
         where the signed distance ``d = (p - base) . n`` changes sign, linearly interpolated;
-        equal up to rounding), computed for less: the flights are integrated in blocks of
-        0.25 s only until every one has crossed (a flight that never does flies the whole
-        grid), and the grid holds only ``d`` (Hermite-interpolated from the samples' ``d`` and
-        ``d' = v . n``); positions are interpolated at the two grid times around the crossing.
+        equal up to rounding), computed for less:
+
+        * the observation window is not flown again: the state estimate's last flight, moved
+          along the chord's sensitivities, is the flight of the estimate there
+          (:meth:`_gauss_newton`);
+        * each ball flies on in blocks of 0.1 s only until it is past its crossing;
+        * ``d`` is Hermite-interpolated on the grid only near the crossing: an interval
+          ``[t_m, t_m+1]`` of the RK4 samples whose interpolant ``d(u)`` is bounded away from 0,
+          ``min(d_m, d_m+1) > 4/27 dt (|d'_m| + |d'_m+1|)`` (or ``max < -...``; ``4/27`` bounds
+          the Hermite velocity weights), holds no grid crossing, so the first crossing lies in
+          the grid points from the first other interval on, which are evaluated over 2
+          intervals. A ball whose crossing is not there (it turns back, or grazes the plane)
+          is evaluated on the whole grid, as is every ball where the grid has fewer than 2
+          points.
 
         Args:
             t_obs, p_obs, mask: the observed flights, as :meth:`predict`.
@@ -875,7 +950,7 @@ class WorldModel(nn.Module):
             :class:`~torchmi.world.regression.CatchPoint` batched over the throws ``...``.
         """
         base_t, n, _, _ = _plane(base, normal, r_min, r_max, next(iter(self.buffers())))
-        state, t0, tq, n_total = self._query(t_obs, p_obs, t_query, mask)
+        state, t0, tq, n_total, window = self._query(t_obs, p_obs, t_query, mask)
         batch = t0.shape
         grid = as_tensor(t_query, "t_query").to(state).expand(*batch, tq.shape[-1])
         state, tq = state.reshape(-1, state.shape[-1]), tq.reshape(-1, tq.shape[-1])
@@ -885,32 +960,83 @@ class WorldModel(nn.Module):
                                base=base, normal=normal, r_min=r_min, r_max=r_max)
         if bool((grid[:, 1:] <= grid[:, :-1]).any()):
             raise ValueError("t_query: sample times must increase along the last dimension")
-        block = max(1, round(0.25 / self.dt))
-        samples, k = [state[:, None, :6]], 1
-        while True:
-            if k < n_total:  # the next block of RK4 steps, from the last sample
-                steps = min(block, n_total - k)
-                last = torch.cat([samples[-1][:, -1], state[:, 6:]], -1)
-                samples.append(self._flights(last, steps + 1, self.dt)[:, 1:])
-                k += steps
-            flights = torch.cat(samples, 1) if len(samples) > 1 else samples[0]  # (B, k, 6)
-            dist = torch.stack([flights[..., :3] @ n - base_t @ n, flights[..., 3:6] @ n], -1)
-            if k < n_total:  # cheap test first: is every flight's last sample across the plane?
-                side = hermite(dist, self.dt, tq[:, :1], dim=1)[:, 0, 0] > 0
-                if not bool((side != (dist[:, -1, 0] > 0)).all()):
-                    continue
-            # the grid's first crossing among the grid times the samples reach (there the
-            # interpolant is that of the whole flight); else fly on
-            d = hermite(dist, self.dt, tq, dim=1)[..., 0]                     # (B, Tq)
-            covered = tq <= (k - 1) * self.dt
+        B, Tq, dt = state.shape[0], tq.shape[-1], self.dt
+        if window is None:
+            window = state[:, None, :6]
+        S = max(n_total, window.shape[1])
+        flights = state.new_zeros(B, S, 6)                      # the samples flown, per ball
+        flights[:, :window.shape[1]] = window
+        flown = torch.full((B,), window.shape[1], device=state.device)
+
+        def distance(x: torch.Tensor) -> torch.Tensor:
+            """Samples ``(..., 6)`` -> signed distance to the plane and its rate ``(..., 2)``."""
+            return torch.stack([x[..., :3] @ n - base_t @ n, x[..., 3:6] @ n], -1)
+
+        W = 2                                                    # intervals evaluated
+        first = (tq[:, 0] / dt).floor().clamp(0, S - 2).long()  # the interval of the grid's start
+
+        def near(dist: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+            """First interval from ``start`` whose interpolant may reach 0 (``(b,)``, -1: none)
+            for samples' distances ``dist (b, k, 2)``."""
+            d, rate = dist[..., 0], dist[..., 1].abs() * dt
+            bound = 4 / 27 * (rate[:, :-1] + rate[:, 1:])
+            clear = (torch.minimum(d[:, :-1], d[:, 1:]) > bound) | \
+                (torch.maximum(d[:, :-1], d[:, 1:]) < -bound)
+            idx = torch.arange(clear.shape[1], device=d.device)
+            cand = ~clear & (idx >= start[:, None])
+            return torch.where(cand.any(-1), cand.to(torch.int8).argmax(-1), -1)
+
+        # fly on, in blocks, each ball until its samples cover W intervals from its first
+        # near-zero one (or the grid's end); only the new intervals are examined
+        k = window.shape[1]
+        dist = state.new_zeros(B, S, 2)                          # (d, d') at the samples
+        dist[:, :k] = distance(window)
+        c = near(dist[:, :k], first)
+        block = max(1, round(0.1 / dt))
+        active = ((c < 0) | (c + W > k - 1)).nonzero()[:, 0]
+        last, spin = flights[active, k - 1], state[active, 6:]
+        while active.numel() and k < S:
+            steps = min(block, S - k)
+            new = self._flights(torch.cat([last, spin], -1), steps + 1, dt)[:, 1:]
+            flights[active, k:k + steps] = new
+            dist[active, k:k + steps] = distance(new)
+            c_new = near(dist[active, k - 1:k + steps], first[active] - (k - 1))
+            k += steps
+            flown[active] = k
+            c_a = torch.where((c[active] < 0) & (c_new >= 0), c_new + (k - steps - 1), c[active])
+            c[active] = c_a
+            keep = (c_a < 0) | (c_a + W > k - 1)
+            active, last, spin = active[keep], new[keep, -1], spin[keep]
+        # the grid points from the last one at or before t_c to the first at or after t_c+W
+        t_c = (c.clamp_min(0) * dt).to(tq)[:, None]
+        lo = (torch.searchsorted(tq.contiguous(), t_c, right=True) - 1).clamp(0, Tq - 1)[:, 0]
+        hi = torch.searchsorted(tq.contiguous(), t_c + W * dt).clamp(max=Tq - 1)[:, 0]
+        L = int((hi - lo).max()) + 1
+        idx = lo[:, None] + torch.arange(L, device=state.device)
+        inside = idx <= hi[:, None]
+        idx = idx.clamp(max=Tq - 1)
+        t_loc = tq.gather(-1, idx)
+        covered = inside & (t_loc <= (flown[:, None] - 1) * dt)
+        d = hermite(dist, dt, t_loc, dim=1)[..., 0]              # (B, L)
+        d0, d1 = d[:, :-1], d[:, 1:]
+        seg = covered[:, 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & covered[:, :-1] & \
+            (idx[:, :-1] < Tq - 1)
+        found = seg.any(-1) & (c >= 0)
+        j = idx.gather(-1, seg.to(torch.int8).argmax(-1, keepdim=True))          # (B, 1)
+        # a ball with an interval near 0 but no crossing found there: the whole grid
+        rest = ((c >= 0) & ~found).nonzero()[:, 0]
+        if rest.numel():
+            k0 = int(flown[rest].min())
+            if k0 < S:  # fly them to the grid's end
+                last = torch.cat([flights[rest, k0 - 1], state[rest, 6:]], -1)
+                flights[rest, k0:] = self._flights(last, S - k0 + 1, dt)[:, 1:]
+            d = hermite(distance(flights[rest]), dt, tq[rest], dim=1)[..., 0]
             d0, d1 = d[:, :-1], d[:, 1:]
-            seg = covered[:, 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & covered[:, :-1]
-            found = seg.any(-1)
-            if k >= n_total or bool(found.all()):
-                break
-        j = seg.to(torch.int8).argmax(-1, keepdim=True)                       # (B, 1)
+            seg_r = ((d0 > 0) != (d1 > 0)) | (d0 == 0)
+            found[rest] = seg_r.any(-1)
+            j[rest] = seg_r.to(torch.int8).argmax(-1, keepdim=True)
         pair = torch.cat([j, j + 1], -1)
-        cp = catch_point(grid.gather(-1, pair), hermite(flights, self.dt, tq.gather(-1, pair)),
+        cp = catch_point(grid.gather(-1, pair), hermite(flights, dt, tq.gather(-1, pair)),
                          base=base, normal=normal, r_min=r_min, r_max=r_max)
         crossed = cp.crossed & found
         return CatchPoint(torch.where(crossed[:, None], cp.point, torch.zeros_like(cp.point))
