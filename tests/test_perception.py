@@ -304,7 +304,8 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
     mask[::3, :2] = False            # some throws seen later: their own clocks (t0 > 0)
     t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
     for plane in ({}, {"base": (0.1, 0.3, 0.5), "normal": (0.2, 1.0, -0.1), "r_max": 1.2},
-                  {"base": (0.0, 2.5, 0.0)}):  # the last: a plane most flights never reach
+                  {"base": (0.0, 0.0, 1.8), "normal": (0.0, 0.0, 1.0)},  # some graze it:
+                  {"base": (0.0, 2.5, 0.0)}):  # the whole-grid search; the last: never reached
         fast = wm.catch_point(obs.times, obs.pos, t_q, mask=mask, **plane)
         ref = tm.catch_point(t_q, wm.predict(obs.times, obs.pos, t_q, mask=mask), **plane)
         assert torch.equal(fast.crossed, ref.crossed) and torch.equal(fast.reachable,
