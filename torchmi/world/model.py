@@ -683,7 +683,7 @@ class WorldModel(nn.Module):
             return torch.cat([x, held.expand(*x.shape[:-1], -1)], -1)
 
         # perception (chord) on the graybox: forward-mode sensitivities instead of differences
-        exact = chord and self.kind == "graybox"
+        exact = chord and self.kind == "graybox" and n_iter > 0 and not return_hessian
         n_steps = self._steps_for(tr.amax(-1))
         if exact:
             # the samples the observations need and no spare one (an observation up to 1e-6 of
@@ -691,83 +691,113 @@ class WorldModel(nn.Module):
             n_steps = max(2, int(math.ceil(float(tr.max()) / self.dt - 1e-6)) + 1)
             shared = bool((tr == tr[:1]).all())
             M = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
-            # the observations enter only through M: with J = W M Z^T for the samples' tangent
-            # Z, J^T J = Z G Z^T with G = M^T W M (2S x 2S), and the residual of a flight f_k
-            # is that of the first flight less its change, J^T r_k = Z (e_0 - G (f_k - f_0)),
-            # e_0 = M^T W r_0 (the difference keeps float32 from cancelling two large sums)
+            # G = M^T W M (see _chord), once for all throws where they share clock and mask
             same_w = bool((w == w[:1]).all())
             G = (M.transpose(-1, -2) * (w[:1] if same_w else w)[:, None, :]) @ M   # (B?, 2S, 2S)
-            if same_w and G.ndim == 3:
-                G = G[0]
+            G = G[0] if G.shape[0] == 1 else G
 
             def cols(y: torch.Tensor) -> torch.Tensor:
                 """Samples ``(B, R, S, 6)`` -> ``(B, R, 3, 2S)``: per axis, the positions then
                 the velocities (the columns of ``M``)."""
-                R = y.shape[1]
-                return y.view(B, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(B, R, 3, -1)
+                b, R = y.shape[:2]
+                return y.reshape(b, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(b, R, 3, -1)
+        if exact:
+            return self._chord(s, held, pos, w, n_iter, n_steps, prior, M, G, cols,
+                               return_samples)
         H0 = lu = None
-        flight = tangent = s_flown = None
         for it in range(max(n_iter, 1)):
             if it == 0 or not chord:
-                if exact:  # the flight and its exact sensitivities, one batched product
-                    tangent = self._flights_tangent(full(s), D, n_steps)     # (B, 1+D, S, 6)
-                    flight, s_flown = tangent[:, 0], s
-                    Z = cols(tangent[:, 1:])                                  # (B, D, 3, 2S)
-                    Z = Z.reshape(B, D, -1)
-                    ZG = (Z.view(B, D, 3, -1) @ (G if G.ndim == 2 else G[:, None])
-                          ).reshape(B, D, -1)
-                    H = ZG @ Z.transpose(1, 2) + torch.diag(prior)
-                else:
-                    eps = torch.finfo(s.dtype).eps
-                    step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())       # (B, D)
-                    delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step
-                    states = self._flights(full(torch.cat([s[None], s + delta])), n_steps,
-                                           self.dt)
-                    out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
-                    jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
-                        (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
-                    J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
-                    fit = out[0]
-                    H = J.transpose(-1, -2) @ J + torch.diag(prior)
+                eps = torch.finfo(s.dtype).eps
+                step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())           # (B, D)
+                delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step
+                states = self._flights(full(torch.cat([s[None], s + delta])), n_steps, self.dt)
+                out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
+                jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
+                    (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
+                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                fit = out[0]
+                H = J.transpose(-1, -2) @ J + torch.diag(prior)
                 H0 = H if H0 is None else H0
                 if n_iter == 0:
                     break
                 damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
                 lu = torch.linalg.lu_factor(H + damp * eye)
-            elif exact:
-                flight, s_flown = self._flights(full(s), n_steps, self.dt), s
             else:
                 fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
-            if exact:
-                f = cols(flight[:, None])[:, 0]                                 # (B, 3, 2S)
-                if it == 0:
-                    f0, r0 = f, (pos.transpose(1, 2) - f @ M.transpose(-1, -2)) * w[:, None]
-                    e0 = r0 @ M                                                 # (B, 3, 2S)
-                e = e0 if it == 0 else e0 - (f - f0) @ G                        # G symmetric
-                grad = ((Z * e.reshape(B, 1, -1)).sum(-1) - prior * s)[..., None]
-            else:
-                r = (pos - fit) * w[..., None]                                  # (B, T, 3)
-                grad = J.transpose(-1, -2) @ r.reshape(B, -1, 1) - (prior * s)[..., None]
+            r = (pos - fit) * w[..., None]                                      # (B, T, 3)
+            grad = J.transpose(-1, -2) @ r.reshape(B, -1, 1) - (prior * s)[..., None]
             step_s = s + torch.linalg.lu_solve(*lu, grad)[..., 0]
             # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
             # finite iterate rather than turning NaN; well-behaved throws are untouched
             s = torch.where(torch.isfinite(step_s).all(-1, keepdim=True), step_s, s)
         if return_samples:
-            if not (exact and n_iter > 0):
-                return full(s), None
-            # the flight of the final s over the window, without flying it again: the last
-            # flight moved along the chord's sensitivities, x_k(s) = x_k(s') + Phi_k (s - s'),
-            # off by ~ |Phi(s') - Phi(s_0)| |s - s'|, a fraction (the chord's contraction) of
-            # the move; throws whose last step moved the flight by more than 64 eps m (the
-            # chord has not converged to float rounding) are flown again instead
-            move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
-            flight = flight + move
-            again = (move[..., :3].abs().amax((-1, -2)) > 64 * torch.finfo(s.dtype).eps
-                     ).nonzero()[:, 0]
-            if again.numel():
-                flight[again] = self._flights(full(s)[again], n_steps, self.dt)
-            return full(s), flight
+            return full(s), None
         return (full(s), H0) if return_hessian else full(s)
+
+    def _chord(self, s: torch.Tensor, held: torch.Tensor, pos: torch.Tensor, w: torch.Tensor,
+               n_iter: int, n_steps: int, prior: torch.Tensor, M: torch.Tensor,
+               G: torch.Tensor, cols: Callable, return_samples: bool):
+        """The chord steps of :meth:`_gauss_newton` on the graybox (perception's hot path).
+
+        The Jacobian is the exact one of the first flight (:meth:`_flights_tangent`), kept; the
+        observations enter only through the Hermite weights ``M (B?, T, 2S)``: with the
+        tangent's columns ``Z``, ``J^T J = Z G Z^T``, ``G = M^T W M (B?, 2S, 2S)``, and the
+        residual of flight ``f_k`` is that of the first one less its change,
+        ``J^T r_k = Z (e_0 - G (f_k - f_0))``, ``e_0 = M^T W r_0`` (the difference keeps float32
+        from cancelling two large sums), so nothing of size ``T`` is touched per step. A throw
+        whose step moved its window flight by at most ``64 eps`` m has converged to rounding
+        and is not flown again (its further steps would be smaller still).
+
+        Returns:
+            ``s (B, state_dim)`` (and, with ``return_samples``, the window's flight of it,
+            ``(B, S, 6)``: the last flight moved along the sensitivities,
+            ``x_k(s) = x_k(s') + Phi_k (s - s')``, off by ~ ``|Phi(s') - Phi(s_0)| |s - s'|``, a
+            fraction (the chord's contraction) of a move below ``64 eps``; throws that moved more
+            are flown again).
+        """
+        B, D = s.shape
+        tol = 64 * torch.finfo(s.dtype).eps
+        s = s.clone()
+        tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
+        flight, s_flown = tangent[:, 0].clone(), s.clone()
+        Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
+        H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
+             @ Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
+        Z = Z.reshape(B, D, -1)
+        eye = torch.eye(D, dtype=s.dtype, device=s.device)
+        damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
+        lu, piv = torch.linalg.lu_factor(H + damp * eye)
+        f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
+        e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
+        idx = torch.arange(B, device=s.device)
+        for it in range(n_iter):
+            if it > 0:
+                if idx.numel() == 0:
+                    break
+                flight[idx] = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
+                                            self.dt)
+                s_flown[idx] = s[idx]
+                e = e0[idx] - (cols(flight[idx][:, None])[:, 0] - f0[idx]) @ (
+                    G if G.ndim == 2 else G[idx])                             # G symmetric
+            else:
+                e = e0
+            grad = ((Z[idx] * e.reshape(len(idx), 1, -1)).sum(-1) - prior * s[idx])[..., None]
+            step = s[idx] + torch.linalg.lu_solve(lu[idx], piv[idx], grad)[..., 0]
+            # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
+            # finite iterate rather than turning NaN; well-behaved throws are untouched
+            step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s[idx])
+            move = torch.einsum("bjkc,bj->bkc", tangent[idx, 1:, :, :3], step - s[idx])
+            s[idx] = step
+            idx = idx[move.abs().amax((-1, -2)) > tol]
+        full = torch.cat([s, held], -1)
+        if not return_samples:
+            return full
+        move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
+        flight = flight + move
+        again = (move[..., :3].abs().amax((-1, -2)) > tol).nonzero()[:, 0]
+        if again.numel():
+            flight[again] = self._flights(full[again], n_steps, self.dt)
+        return full, flight
 
     @torch.no_grad()
     def _update_spin_prior(self, s: torch.Tensor, H: torch.Tensor, sse: torch.Tensor,
