@@ -347,3 +347,40 @@ def test_float32_perception_fast_path_equals_a_converged_fine_float64_reference(
     err = (fast.point.double() - ref.point).norm(dim=-1)[ref.crossed]
     assert float(err.max()) < 5e-5
     assert float((fast.time.double() - ref.time)[ref.crossed].abs().max()) < 1e-5
+
+
+def test_catch_bound_is_attained_by_the_true_models_perception_and_bounds_a_regression():
+    """Independent truth: Monte Carlo. Throws drawn from the true model's own prior (release
+    states, spins w ~ N(0, I)), observed 0.25 s with 2 mm noise, perceived by the true model:
+    its mean squared catch-point error equals the linearised Cramér-Rao bound's mean trace within
+    the Monte-Carlo spread (the MAP is efficient here), and a worse estimator (the seed's free
+    quadratic) stays above it."""
+    physics = tm.BallPhysics(drag=0.05, spin_std=0.1, noise_std=0.002, dtype=torch.float64)
+    wm = true_world_model(physics)
+    g = gen(11)
+    n, draws = 150, 8
+    state = torch.cat([physics.release.sample(n, physics.gravity, generator=g),
+                       torch.randn(n, 3, generator=g, dtype=torch.float64)], -1)
+    t_obs = torch.arange(26, dtype=torch.float64) * 0.01
+    point, time, cov = wm.catch_bound(state, t_obs, 0.002)
+    assert bool(torch.isfinite(time).all())
+    with torch.no_grad():
+        clean = tm.world._integrate.hermite(wm._flights(state, 50, wm.dt), wm.dt,
+                                            t_obs.expand(n, -1))
+    t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
+    err2, reg2 = [], []
+    for _ in range(draws):
+        obs = clean + 0.002 * torch.randn(clean.shape, generator=g, dtype=torch.float64)
+        cp = wm.catch_point(t_obs, obs, t_q, r_min=0.0, r_max=100.0)
+        err2.append(((cp.point - point) ** 2).sum(-1))
+        quad = tm.BallRegression().fit(t_obs, obs).predict(t_q)
+        reg2.append(((tm.catch_point(t_q, quad, r_max=100.0).point - point) ** 2).sum(-1))
+    mse, bound = float(torch.stack(err2).mean()), float(cov.diagonal(dim1=-2, dim2=-1).sum(-1)
+                                                         .mean())
+    assert 0.8 < mse / bound < 1.25
+    assert float(torch.stack(reg2).mean()) > 2 * bound
+    assert bool((torch.linalg.eigvalsh(cov) > -1e-12).all())      # a covariance
+    with pytest.raises(ValueError, match="kind"):
+        tm.WorldModel("ballistic").catch_bound(state, t_obs, 0.002)
+    with pytest.raises(ValueError, match="noise_std"):
+        wm.catch_bound(state, t_obs, -1.0)

@@ -470,3 +470,63 @@ def summarise_perception(rows: Sequence[dict]) -> list[dict]:
                     "end_error_30": stat(rs, "end_error_30"),
                     "spin_corr": stat(rs, "spin_corr")})
     return out
+
+
+def perception_bound(settings: Sequence[tuple[float, float, float]] = PERCEPTION_SETTINGS,
+                     windows: Sequence[float] = (0.25,), n_eval: int = 100, seed: int = 0,
+                     graybox_flights: int = 0, n_draws: int = 64) -> list[dict]:
+    """How well any perception could do: the Cramér-Rao bound on the catch point (issue 12).
+
+    For every ``(drag, spin_std, noise_std)`` of ``settings`` and observation window (seconds
+    of flight seen), on the ``n_eval`` held-out throws of :func:`perception_table` (seed
+    ``seed``): the bound :meth:`WorldModel.catch_bound` of the true model, linearised at each
+    throw's true release state and spin (re-drawn from the same generator stream as
+    :meth:`BallPhysics.throw`), as the median of ``|e|`` over ``n_draws`` draws per throw of
+    ``e ~ N(0, C_i)`` restricted to the catch plane, beside the measured median catch-point
+    error of the true model (and, with ``graybox_flights``, of the gray box fitted on that
+    many flights), both through :class:`CatchingTask` with that ``observe_time``; catchable
+    throws only.
+
+    Returns:
+        rows: ``drag, spin_std, noise_std, window, magnus_p90, bound_median, bound_rms,
+        true_median, graybox_median`` (metres; NaN where not measured).
+    """
+    rows = []
+    arm = default_arm()
+    for drag, spin_std, noise in settings:
+        physics = BallPhysics(drag=drag, spin_std=spin_std, noise_std=noise, dtype=torch.float64)
+        gen = torch.Generator().manual_seed(1000 + seed)
+        test = physics.throw(n_eval, generator=gen)
+        gen = torch.Generator().manual_seed(1000 + seed)  # the same stream: the true states
+        state0 = physics.release.sample(n_eval, physics.gravity, generator=gen)
+        z = torch.randn(n_eval, 3, generator=gen, dtype=state0.dtype) if spin_std > 0 else \
+            torch.zeros(n_eval, 3, dtype=state0.dtype)
+        truth = true_world_model(physics)
+        magnus = torch.linalg.cross(test.spin[:, None].expand_as(test.vel), test.vel).norm(dim=-1)
+        p90 = float(magnus.amax(-1).quantile(0.9))
+        models = [("true", truth)]
+        if graybox_flights:
+            train = physics.throw(graybox_flights, generator=torch.Generator().manual_seed(seed))
+            models.append(("graybox", WorldModel(seed=seed).double().fit(train)))
+        for window in windows:
+            t_obs = test.t[test.t <= window + 1e-9]
+            task = CatchingTask(arm, physics, observe_time=window)
+            _, _, catchable = task.true_catch(test)
+            plane = task._plane()
+            _, _, cov = truth.catch_bound(torch.cat([state0, z], -1), t_obs, noise,
+                                          base=plane["base"])
+            cov = cov[catchable][:, [0, 2]][:, :, [0, 2]]                   # in the plane
+            chol = torch.linalg.cholesky(cov + 1e-18 * torch.eye(2, dtype=cov.dtype))
+            draws = chol @ torch.randn(len(cov), 2, n_draws, dtype=cov.dtype,
+                                       generator=torch.Generator().manual_seed(seed))
+            row = {"drag": drag, "spin_std": spin_std, "noise_std": noise, "window": window,
+                   "magnus_p90": p90, "bound_median": float(draws.norm(dim=1).median()),
+                   "bound_rms": float(cov.diagonal(dim1=-2, dim2=-1).sum(-1).mean().sqrt()),
+                   "true_median": math.nan, "graybox_median": math.nan}
+            p_true = task.true_catch(test)[0]
+            for name, wm in models:
+                perceive = CatchingTask(arm, physics, predictor=wm, observe_time=window)
+                err = (perceive.predict_catch(test)[0] - p_true).norm(dim=-1)[catchable]
+                row[f"{name}_median"] = float(err.median())
+            rows.append(row)
+    return rows

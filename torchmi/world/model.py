@@ -364,6 +364,69 @@ class WorldModel(nn.Module):
         """Positions of flights from ``state0 (..., 6)``: ``(..., T, 3)`` at ``t_k = k dt``."""
         return self.rollout_states(state0, n_steps, dt)[..., :3]
 
+    @torch.no_grad()
+    def catch_bound(self, state, t_obs, noise_std: float, horizon: float = 2.0, *,
+                    base: Sequence[float] = (0.0, 0.0, 0.0),
+                    normal: Sequence[float] = (0.0, 1.0, 0.0)
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Cramér-Rao (Bayesian, linearised) bound on the catch point perceived from a window.
+
+        For throws with state ``state (B, state_dim)`` at ``t = 0``, observed at ``t_obs (T,)``
+        with i.i.d. capture noise of std ``noise_std`` per axis, the Fisher information of the
+        state is ``F = J^T J / sigma^2 + P`` with ``J (3T x D)`` the sensitivities of the observed
+        positions (:meth:`_flights_tangent`, exact for the RK4 flight) and ``P`` the prior
+        precision of the latent spin (``w ~ N(0, I)``; zero for the other state columns, whose
+        release distribution is not assumed). Any estimator of the catch point that is unbiased
+        to first order has error covariance at least ``C = g F^-1 g^T`` (van Trees 1968), with
+        ``g`` the crossing's sensitivity: the crossing time ``t*`` moves with the plane distance,
+        ``dt*/ds = -n . Phi_p(t*) / n . v(t*)``, so ``g = Phi_p(t*) - v(t*) n . Phi_p(t*) /
+        n . v(t*)`` (``Phi_p``: position rows of the tangent, Hermite-interpolated at ``t*``;
+        ``v``: the secant over the crossing's 5-ms segment).
+
+        Returns:
+            ``(point (B, 3), time (B,), cov (B, 3, 3))``: the model's noise-free crossing (first
+            sign change of the distance on a 5-ms grid up to ``horizon``), its time (inf where
+            the flight does not cross; ``cov`` is then zero) and the bound's covariance (m^2).
+        """
+        if self.kind != "graybox":
+            raise ValueError(f"kind: catch_bound needs the graybox's exact sensitivities, this "
+                             f"model is {self.kind!r}")
+        state = self._full_state(check_finite(as_tensor(state, "state"), "state"))
+        check_ndim(state, "state", (2,), "(B, state_dim)")
+        ref = next(iter(self.buffers()))
+        state = state.to(ref)
+        t_obs = check_finite(as_tensor(t_obs, "t_obs").to(state), "t_obs")
+        check_ndim(t_obs, "t_obs", (1,), "(T,)")
+        sigma = check_positive(noise_std, "noise_std")
+        horizon = check_seconds(horizon, "horizon", self.MAX_HORIZON)
+        base_t, n, _, _ = _plane(base, normal, 0.0, 0.0, state)
+        B, D = state.shape
+        S = self._steps_for(torch.tensor(max(horizon, float(t_obs.max()))))
+        tangent = self._flights_tangent(state, D, S)                      # (B, 1 + D, S, 6)
+        M = hermite_matrix(self.dt, S, t_obs)                              # (T, 2S)
+        cols = tangent.reshape(B, 1 + D, S, 2, 3).permute(0, 1, 4, 3, 2).reshape(
+            B, 1 + D, 3, 2 * S)                                           # per axis: p then v
+        J = cols[:, 1:] @ M.T                                               # (B, D, 3, T)
+        J = J.reshape(B, D, -1)
+        prior = torch.zeros(D, dtype=state.dtype, device=state.device)
+        if self.spin:
+            prior[6:] = 1.0
+        fisher = J @ J.transpose(1, 2) / sigma**2 + torch.diag(prior)
+        grid = torch.arange(0.0, horizon, 0.005, dtype=state.dtype, device=state.device)
+        cp = catch_point(grid, hermite(tangent[:, 0], self.dt, grid.expand(B, -1)),
+                         base=tuple(base_t.tolist()), normal=tuple(n.tolist()), r_min=0.0,
+                         r_max=0.0)
+        t_star = torch.where(cp.crossed, cp.time, torch.zeros_like(cp.time))[:, None]
+        at = hermite(tangent.reshape(B * (1 + D), S, 6), self.dt,
+                     t_star.repeat_interleave(1 + D, 0)).view(B, 1 + D, 3)
+        vel = cp.velocity                          # the crossing segment's secant, (B, 3)
+        phi = at[:, 1:].transpose(1, 2)                                     # (B, 3, D)
+        rate = (vel @ n)[:, None, None]
+        g = phi - vel[:, :, None] * (n @ phi)[:, None, :] / rate
+        cov = g @ torch.linalg.solve(fisher, g.transpose(1, 2))
+        cov = torch.where(cp.crossed[:, None, None], cov, torch.zeros_like(cov))
+        return cp.point, cp.time, cov
+
     def spread(self, state0, n_steps: int, dt: float | None = None) -> torch.Tensor:
         """Epistemic uncertainty: RMS over axes of the members' position std, ``(..., T)``.
 
