@@ -189,6 +189,28 @@ def test_known_gravity_regression_is_exact_and_bounded_on_short_noisy_observatio
         tm.BallRegression(gravity=(0.0, float("nan"), 1.0))
 
 
+def test_a_short_noisy_observation_never_plans_a_far_catch():
+    """Three samples with 3 mm noise: whatever the free quadratic extrapolates, the task plans
+    a catch only inside the arm's reach (else "no crossing predicted"); the known-gravity fit
+    stays within a bounded distance of the true crossing."""
+    physics = tm.BallPhysics(drag=0.02, noise_std=0.003)
+    balls = physics.throw(300, generator=gen(21))
+    arm = tm.default_arm()
+    r_min, r_max = arm.reach
+    far = {}
+    for name, predictor in (("free", "regression"), ("known", tm.BallRegression(gravity=9.81))):
+        task = tm.CatchingTask(arm, physics, predictor=predictor, observe_time=0.02)
+        point, _, ok = task.predict_catch(balls)
+        r = (point - arm.base).norm(dim=-1)
+        assert bool(((r >= r_min - 1e-6) & (r <= r_max + 1e-6))[ok].all())
+        p_true, _, catchable = task.true_catch(balls)
+        err = (point - p_true).norm(dim=-1)[ok & catchable]
+        far[name] = (float(err.max()), float((~ok & catchable).float().mean()))
+    assert far["known"][0] < 1.5                       # bounded (as the regression's own test)
+    # most of the quadratic's guesses fly far off and are refused; the known-gravity fit's not
+    assert far["free"][1] > 0.5 and far["known"][1] < 0.1
+
+
 # ---------------------------------------------------------------- perception in the task
 def test_task_perceives_through_a_world_model_and_a_known_gravity_regression():
     physics = tm.BallPhysics(drag=0.0, noise_std=0.0, dtype=torch.float64)
