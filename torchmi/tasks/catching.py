@@ -149,8 +149,8 @@ class CatchingTask:
         observe_time: seconds of flight the robot sees before it moves.
         predictor: how the robot perceives the throw: a fitted :class:`WorldModel` (its
             release state, and spin, estimated from the observed samples, then flown through
-            the learned dynamics; 1,000 predictions from 0.25 s of flight: 0.12-0.15 CPU s on
-            one thread, 3.7x the regression, ``benchmarks/bench_world.py``), a
+            the learned dynamics; 1,000 predictions from 0.25 s of flight: 0.12 CPU s on one
+            thread of a loaded machine, ``benchmarks/bench_perception_ab.py``), a
             :class:`BallRegression` (a template: a fresh
             ``BallRegression(**predictor.config())`` is fitted to each batch, e.g.
             ``BallRegression(gravity=9.81)``, only the release state under known gravity), or
