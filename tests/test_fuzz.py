@@ -211,7 +211,8 @@ spec("WorldModel.estimate_state", lambda **kw: world_model().estimate_state(**kw
 spec("WorldModel.catch_bound", lambda **kw: world_model().catch_bound(**kw),
      {"state": torch.tensor([[0.0, 3.0, 1.0, 0.0, -4.0, 3.0]]), "t_obs": torch.linspace(0, 0.2, 5),
       "noise_std": 0.002},
-     state=(1, 6), t_obs=[torch.tensor([0.0, NAN]), torch.zeros(2, 5), "t"], noise_std="pos", horizon=[NAN, -1.0, 0.0, "2", 1e4],
+     state=(1, 6), t_obs=[torch.tensor([0.0, NAN]), torch.zeros(2, 5), "t"], noise_std="pos",
+     horizon=[NAN, -1.0, 0.0, "2", 1e4],
      normal=[(0.0, 0.0, 0.0), "y", (1.0, 2.0)])
 spec("Imagination", tm.Imagination, {"world_model": world_model(), "captured": balls()},
      world_model=[None, "graybox", 3], captured=["balls", torch.rand(3, 5, 3)],
