@@ -717,10 +717,11 @@ class WorldModel(nn.Module):
         steps ~ eps^(1/3) balance truncation and rounding. ``chord=True`` (perception) evaluates
         the Jacobian once, from ``D + 1`` one-sided differences (steps ~ eps^(1/4): the flight is
         nearly linear in the state, and the small effect of a spin step must stand above
-        rounding), and reuses it: each further step costs one rollout. (With a residual left at
-        the optimum the fixed point moves slightly with the Jacobian; measured on 0.25-s
-        observations: median catch-point error 5.58 cm vs 5.55 cm with full central-difference
-        Gauss-Newton, drag 0.05, spin std 0.1 1/s, 2 mm noise.)
+        rounding), and reuses it: each further step costs one rollout; on the graybox the
+        Jacobian is the exact one instead (:meth:`_chord`). With a residual left at the optimum
+        the chord's fixed point is that of its Jacobian, not the MAP: measured on 0.25-s
+        observations (drag 0.05, spin std 0.1 1/s, 2 mm noise, Jacobian at the regression's
+        guess), re-linearising to convergence moves the catch points by median 0.7 mm, max 11 mm.
 
         Returns:
             ``s (B, D)``; with ``return_hessian`` also ``H = J^T W J + P (B, D, D)`` at the input
@@ -911,7 +912,8 @@ class WorldModel(nn.Module):
 
         A quadratic/linear regression gives the first guess; ``n_iter`` Gauss-Newton steps then
         solve the nonlinear least squares ``min_s sum_k |rollout(s)(t_k - t_0) - p_k|^2``
-        through the model (:meth:`_gauss_newton`: finite-difference Jacobian, exact residual).
+        through the model (:meth:`_gauss_newton`: chord steps, the exact Jacobian of the first
+        flight on the graybox, differences otherwise; exact residual).
         The spinning graybox estimates the latent spin too, as the MAP under its learned prior
         (``+ sigma^2 |w|^2``): a short or noisy observation gives a spin shrunk towards the
         throws' mean, never an extrapolated one.
