@@ -344,7 +344,7 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))
 
 
-def test_float32_perception_fast_path_equals_a_converged_fine_float64_reference():
+def test_float32_perception_fast_path_equals_a_fine_float64_reference():
     """The fast path as the catching task runs it (float32; the window not flown again, the
     crossing searched only near the plane) against the same estimate computed the slow way:
     the same chord steps in float64, the flight integrated at dt / 8 and crossed on the whole
