@@ -189,6 +189,28 @@ def test_known_gravity_regression_is_exact_and_bounded_on_short_noisy_observatio
         tm.BallRegression(gravity=(0.0, float("nan"), 1.0))
 
 
+def test_a_short_noisy_observation_never_plans_a_far_catch():
+    """Three samples with 3 mm noise: whatever the free quadratic extrapolates, the task plans
+    a catch only inside the arm's reach (else "no crossing predicted"); the known-gravity fit
+    stays within a bounded distance of the true crossing."""
+    physics = tm.BallPhysics(drag=0.02, noise_std=0.003)
+    balls = physics.throw(300, generator=gen(21))
+    arm = tm.default_arm()
+    r_min, r_max = arm.reach
+    far = {}
+    for name, predictor in (("free", "regression"), ("known", tm.BallRegression(gravity=9.81))):
+        task = tm.CatchingTask(arm, physics, predictor=predictor, observe_time=0.02)
+        point, _, ok = task.predict_catch(balls)
+        r = (point - arm.base).norm(dim=-1)
+        assert bool(((r >= r_min - 1e-6) & (r <= r_max + 1e-6))[ok].all())
+        p_true, _, catchable = task.true_catch(balls)
+        err = (point - p_true).norm(dim=-1)[ok & catchable]
+        far[name] = (float(err.max()), float((~ok & catchable).float().mean()))
+    assert far["known"][0] < 1.5                       # bounded (as the regression's own test)
+    # most of the quadratic's guesses fly far off and are refused; the known-gravity fit's not
+    assert far["free"][1] > 0.5 and far["known"][1] < 0.1
+
+
 # ---------------------------------------------------------------- perception in the task
 def test_task_perceives_through_a_world_model_and_a_known_gravity_regression():
     physics = tm.BallPhysics(drag=0.0, noise_std=0.0, dtype=torch.float64)
@@ -304,7 +326,8 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
     mask[::3, :2] = False            # some throws seen later: their own clocks (t0 > 0)
     t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
     for plane in ({}, {"base": (0.1, 0.3, 0.5), "normal": (0.2, 1.0, -0.1), "r_max": 1.2},
-                  {"base": (0.0, 2.5, 0.0)}):  # the last: a plane most flights never reach
+                  {"base": (0.0, 0.0, 1.8), "normal": (0.0, 0.0, 1.0)},  # some graze it:
+                  {"base": (0.0, 2.5, 0.0)}):  # the whole-grid search; the last: never reached
         fast = wm.catch_point(obs.times, obs.pos, t_q, mask=mask, **plane)
         ref = tm.catch_point(t_q, wm.predict(obs.times, obs.pos, t_q, mask=mask), **plane)
         assert torch.equal(fast.crossed, ref.crossed) and torch.equal(fast.reachable,
@@ -319,3 +342,67 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         wm.catch_point(obs.times, obs.pos, t_q.flip(0))
     with pytest.raises(ValueError, match="normal"):
         wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))
+
+
+def test_float32_perception_fast_path_equals_a_fine_float64_reference():
+    """The fast path as the catching task runs it (float32; the window not flown again, the
+    crossing searched only near the plane) against the same estimate computed the slow way:
+    the same chord steps in float64, the flight integrated at dt / 8 and crossed on the whole
+    grid. Tolerance 5e-5 m: float32 rounding of the chord's least squares (on the catching
+    benchmark's model: 1.2e-5 m max before the fast path, 0.9e-5 m with it)."""
+    wm = _spun_model()
+    wm32 = tm.WorldModel(**wm.config()).float()
+    wm32.load_state_dict(wm.float().state_dict())
+    wm.double()
+    balls = tm.BallPhysics(drag=0.05, spin_std=0.3, noise_std=0.002).throw(150, generator=gen(7))
+    obs, obs64 = balls.head(26), balls.to(torch.float64).head(26)
+    t_q = torch.arange(0.25, 2.0, 0.005)
+    fast = wm32.catch_point(obs.times, obs.pos, t_q, mask=obs.mask)
+    state, _ = wm.estimate_state(obs64.times, obs64.pos, obs64.mask)
+    h = wm.dt / 8
+    with torch.no_grad():
+        flights = wm._flights(state, int(2.0 / h) + 2, h)
+    ref = tm.catch_point(t_q.double(), tm.world._integrate.hermite(flights, h, t_q.double()
+                                                                   .expand(len(balls), -1)))
+    assert torch.equal(fast.crossed, ref.crossed) and torch.equal(fast.reachable, ref.reachable)
+    assert int(ref.crossed.sum()) > 100
+    err = (fast.point.double() - ref.point).norm(dim=-1)[ref.crossed]
+    assert float(err.max()) < 5e-5
+    assert float((fast.time.double() - ref.time)[ref.crossed].abs().max()) < 1e-5
+
+
+def test_catch_bound_is_attained_by_the_true_models_perception_and_bounds_a_regression():
+    """Independent truth: Monte Carlo. Throws drawn from the true model's own prior (release
+    states, spins w ~ N(0, I)), observed 0.25 s with 2 mm noise, perceived by the true model:
+    its mean squared catch-point error equals the linearised Cramér-Rao bound's mean trace within
+    the Monte-Carlo spread (the MAP is efficient here), and a worse estimator (the seed's free
+    quadratic) stays above it."""
+    physics = tm.BallPhysics(drag=0.05, spin_std=0.1, noise_std=0.002, dtype=torch.float64)
+    wm = true_world_model(physics)
+    g = gen(11)
+    n, draws = 150, 8
+    state = torch.cat([physics.release.sample(n, physics.gravity, generator=g),
+                       torch.randn(n, 3, generator=g, dtype=torch.float64)], -1)
+    t_obs = torch.arange(26, dtype=torch.float64) * 0.01
+    point, time, cov = wm.catch_bound(state, t_obs, 0.002)
+    assert bool(torch.isfinite(time).all())
+    with torch.no_grad():
+        clean = tm.world._integrate.hermite(wm._flights(state, 50, wm.dt), wm.dt,
+                                            t_obs.expand(n, -1))
+    t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
+    err2, reg2 = [], []
+    for _ in range(draws):
+        obs = clean + 0.002 * torch.randn(clean.shape, generator=g, dtype=torch.float64)
+        cp = wm.catch_point(t_obs, obs, t_q, r_min=0.0, r_max=100.0)
+        err2.append(((cp.point - point) ** 2).sum(-1))
+        quad = tm.BallRegression().fit(t_obs, obs).predict(t_q)
+        reg2.append(((tm.catch_point(t_q, quad, r_max=100.0).point - point) ** 2).sum(-1))
+    mse, bound = float(torch.stack(err2).mean()), float(cov.diagonal(dim1=-2, dim2=-1).sum(-1)
+                                                         .mean())
+    assert 0.8 < mse / bound < 1.25
+    assert float(torch.stack(reg2).mean()) > 2 * bound
+    assert bool((torch.linalg.eigvalsh(cov) > -1e-12).all())      # a covariance
+    with pytest.raises(ValueError, match="kind"):
+        tm.WorldModel("ballistic").catch_bound(state, t_obs, 0.002)
+    with pytest.raises(ValueError, match="noise_std"):
+        wm.catch_bound(state, t_obs, -1.0)

@@ -364,6 +364,69 @@ class WorldModel(nn.Module):
         """Positions of flights from ``state0 (..., 6)``: ``(..., T, 3)`` at ``t_k = k dt``."""
         return self.rollout_states(state0, n_steps, dt)[..., :3]
 
+    @torch.no_grad()
+    def catch_bound(self, state, t_obs, noise_std: float, horizon: float = 2.0, *,
+                    base: Sequence[float] = (0.0, 0.0, 0.0),
+                    normal: Sequence[float] = (0.0, 1.0, 0.0)
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Cramér-Rao (Bayesian, linearised) bound on the catch point perceived from a window.
+
+        For throws with state ``state (B, state_dim)`` at ``t = 0``, observed at ``t_obs (T,)``
+        with i.i.d. capture noise of std ``noise_std`` per axis, the Fisher information of the
+        state is ``F = J^T J / sigma^2 + P`` with ``J (3T x D)`` the sensitivities of the observed
+        positions (:meth:`_flights_tangent`, exact for the RK4 flight) and ``P`` the prior
+        precision of the latent spin (``w ~ N(0, I)``; zero for the other state columns, whose
+        release distribution is not assumed). Any estimator of the catch point that is unbiased
+        to first order has error covariance at least ``C = g F^-1 g^T`` (van Trees 1968), with
+        ``g`` the crossing's sensitivity: the crossing time ``t*`` moves with the plane distance,
+        ``dt*/ds = -n . Phi_p(t*) / n . v(t*)``, so ``g = Phi_p(t*) - v(t*) n . Phi_p(t*) /
+        n . v(t*)`` (``Phi_p``: position rows of the tangent, Hermite-interpolated at ``t*``;
+        ``v``: the secant over the crossing's 5-ms segment).
+
+        Returns:
+            ``(point (B, 3), time (B,), cov (B, 3, 3))``: the model's noise-free crossing (first
+            sign change of the distance on a 5-ms grid up to ``horizon``), its time (inf where
+            the flight does not cross; ``cov`` is then zero) and the bound's covariance (m^2).
+        """
+        if self.kind != "graybox":
+            raise ValueError(f"kind: catch_bound needs the graybox's exact sensitivities, this "
+                             f"model is {self.kind!r}")
+        state = self._full_state(check_finite(as_tensor(state, "state"), "state"))
+        check_ndim(state, "state", (2,), "(B, state_dim)")
+        ref = next(iter(self.buffers()))
+        state = state.to(ref)
+        t_obs = check_finite(as_tensor(t_obs, "t_obs").to(state), "t_obs")
+        check_ndim(t_obs, "t_obs", (1,), "(T,)")
+        sigma = check_positive(noise_std, "noise_std")
+        horizon = check_seconds(horizon, "horizon", self.MAX_HORIZON)
+        base_t, n, _, _ = _plane(base, normal, 0.0, 0.0, state)
+        B, D = state.shape
+        S = self._steps_for(torch.tensor(max(horizon, float(t_obs.max()))))
+        tangent = self._flights_tangent(state, D, S)                      # (B, 1 + D, S, 6)
+        M = hermite_matrix(self.dt, S, t_obs)                              # (T, 2S)
+        cols = tangent.reshape(B, 1 + D, S, 2, 3).permute(0, 1, 4, 3, 2).reshape(
+            B, 1 + D, 3, 2 * S)                                           # per axis: p then v
+        J = cols[:, 1:] @ M.T                                               # (B, D, 3, T)
+        J = J.reshape(B, D, -1)
+        prior = torch.zeros(D, dtype=state.dtype, device=state.device)
+        if self.spin:
+            prior[6:] = 1.0
+        fisher = J @ J.transpose(1, 2) / sigma**2 + torch.diag(prior)
+        grid = torch.arange(0.0, horizon, 0.005, dtype=state.dtype, device=state.device)
+        cp = catch_point(grid, hermite(tangent[:, 0], self.dt, grid.expand(B, -1)),
+                         base=tuple(base_t.tolist()), normal=tuple(n.tolist()), r_min=0.0,
+                         r_max=0.0)
+        t_star = torch.where(cp.crossed, cp.time, torch.zeros_like(cp.time))[:, None]
+        at = hermite(tangent.reshape(B * (1 + D), S, 6), self.dt,
+                     t_star.repeat_interleave(1 + D, 0)).view(B, 1 + D, 3)
+        vel = cp.velocity                          # the crossing segment's secant, (B, 3)
+        phi = at[:, 1:].transpose(1, 2)                                     # (B, 3, D)
+        rate = (vel @ n)[:, None, None]
+        g = phi - vel[:, :, None] * (n @ phi)[:, None, :] / rate
+        cov = g @ torch.linalg.solve(fisher, g.transpose(1, 2))
+        cov = torch.where(cp.crossed[:, None, None], cov, torch.zeros_like(cov))
+        return cp.point, cp.time, cov
+
     def spread(self, state0, n_steps: int, dt: float | None = None) -> torch.Tensor:
         """Epistemic uncertainty: RMS over axes of the members' position std, ``(..., T)``.
 
@@ -382,9 +445,22 @@ class WorldModel(nn.Module):
 
     def _initial_guess(self, tr: torch.Tensor, pos: torch.Tensor, mask: torch.Tensor,
                        degrees: tuple[int, int, int]) -> torch.Tensor:
-        """Release state ``(B, state_dim)`` from a polynomial fit (spin ``w = 0``)."""
-        reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
+        """Release state ``(B, state_dim)`` from a polynomial fit (spin ``w = 0``).
+
+        The fit's position and velocity at 0 are linear in the positions; where every throw
+        shares the clock and mask (perception's common case) the weights are fitted once, to
+        the ``T`` unit impulses, and applied as one product ``(B, T, 3) x (T, 3)``.
+        """
         zero = tr.new_zeros(*tr.shape[:-1], 1)
+        if len(tr) > tr.shape[-1] and bool((tr == tr[:1]).all()) and bool((mask == mask[:1]).all()):
+            T = tr.shape[-1]
+            impulses = torch.eye(T, dtype=pos.dtype, device=pos.device)[..., None].expand(T, T, 3)
+            reg = BallRegression(degrees=degrees).to(pos).fit(tr[:1].expand(T, T), impulses,
+                                                             mask[:1].expand(T, T))
+            weights = torch.cat([reg.predict(zero[:T]), reg.velocity(zero[:T])], -1)[:, 0]
+            state = torch.einsum("btc,tc->bc", pos.repeat(1, 1, 2), weights)
+            return self._full_state(state)
+        reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
         return self._full_state(torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :])
 
     def fit(self, trajectories: BallTrajectories, n_iter: int = 30, lr: float = 1.0,
@@ -629,7 +705,8 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def _gauss_newton(self, s: torch.Tensor, tr: torch.Tensor, pos: torch.Tensor,
                       w: torch.Tensor, n_iter: int, return_hessian: bool = False,
-                      chord: bool = False, n_free: int | None = None):
+                      chord: bool = False, n_free: int | None = None,
+                      return_samples: bool = False):
         """``n_iter`` Gauss-Newton steps on the (MAP) state-estimation least squares.
 
         ``min_s sum_k w_k |rollout(s)(tr_k) - p_k|^2 + sigma^2 |w_spin|^2`` for ``s (B, D)``,
@@ -640,21 +717,26 @@ class WorldModel(nn.Module):
         steps ~ eps^(1/3) balance truncation and rounding. ``chord=True`` (perception) evaluates
         the Jacobian once, from ``D + 1`` one-sided differences (steps ~ eps^(1/4): the flight is
         nearly linear in the state, and the small effect of a spin step must stand above
-        rounding), and reuses it: each further step costs one rollout. (With a residual left at
-        the optimum the fixed point moves slightly with the Jacobian; measured on 0.25-s
-        observations: median catch-point error 5.58 cm vs 5.55 cm with full central-difference
-        Gauss-Newton, drag 0.05, spin std 0.1 1/s, 2 mm noise.)
+        rounding), and reuses it: each further step costs one rollout; on the graybox the
+        Jacobian is the exact one instead (:meth:`_chord`). With a residual left at the optimum
+        the chord's fixed point is that of its Jacobian, not the MAP: measured on 0.25-s
+        observations (drag 0.05, spin std 0.1 1/s, 2 mm noise, Jacobian at the regression's
+        guess), re-linearising to convergence moves the catch points by median 0.7 mm, max 11 mm.
 
         Returns:
             ``s (B, D)``; with ``return_hessian`` also ``H = J^T W J + P (B, D, D)`` at the input
             (the posterior precision times ``sigma^2``). ``n_free``: estimate only the first
-            ``n_free`` columns (6: position and velocity, the spin held).
+            ``n_free`` columns (6: position and velocity, the spin held). ``return_samples``
+            (chord on the graybox): ``(s, samples)`` instead, ``samples (B, S, 6)`` the RK4
+            flight of the returned ``s`` at ``k dt`` over the observation window (``S`` samples,
+            the last at or just past the last observation), from the last flight and the chord's
+            sensitivities (None for the other kinds).
         """
         B, D_all = s.shape
         D = D_all if n_free is None else n_free
         s_all, s = s, s[:, :D]
         if n_iter == 0 and not return_hessian:
-            return s_all
+            return (s_all, None) if return_samples else s_all
         eye = torch.eye(D, dtype=s.dtype, device=s.device)
         prior = torch.zeros(D, dtype=s.dtype, device=s.device)
         if self.spin:
@@ -664,46 +746,46 @@ class WorldModel(nn.Module):
         def full(x: torch.Tensor) -> torch.Tensor:
             return torch.cat([x, held.expand(*x.shape[:-1], -1)], -1)
 
-        n_steps = self._steps_for(tr.amax(-1))
         # perception (chord) on the graybox: forward-mode sensitivities instead of differences
-        exact = chord and self.kind == "graybox"
+        exact = chord and self.kind == "graybox" and n_iter > 0 and not return_hessian
+        n_steps = self._steps_for(tr.amax(-1))
         if exact:
+            # the samples the observations need and no spare one (an observation up to 1e-6 of
+            # a step past the last sample, float rounding of the clock, is read at that sample)
+            n_steps = max(2, int(math.ceil(float(tr.max()) / self.dt - 1e-6)) + 1)
             shared = bool((tr == tr[:1]).all())
-            interp = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
-            interp = interp.transpose(-1, -2)
+            M = hermite_matrix(self.dt, n_steps, tr[0] if shared else tr)  # (B?, T, 2S)
+            # G = M^T W M (see _chord), once for all throws where they share clock and mask
+            same_w = bool((w == w[:1]).all())
+            G = (M.transpose(-1, -2) * (w[:1] if same_w else w)[:, None, :]) @ M   # (B?, 2S, 2S)
+            G = G[0] if G.shape[0] == 1 else G
 
-            def at_obs(y: torch.Tensor) -> torch.Tensor:
-                """Samples ``(B, R, S, 6)`` -> positions at ``tr`` as ``(B, R, 3, T)``."""
-                R = y.shape[1]
-                cols = y.view(B, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(B, R * 3, -1)
-                return torch.matmul(cols, interp).view(B, R, 3, -1)
+            def cols(y: torch.Tensor) -> torch.Tensor:
+                """Samples ``(B, R, S, 6)`` -> ``(B, R, 3, 2S)``: per axis, the positions then
+                the velocities (the columns of ``M``)."""
+                b, R = y.shape[:2]
+                return y.reshape(b, R, n_steps, 2, 3).permute(0, 1, 4, 3, 2).reshape(b, R, 3, -1)
+        if exact:
+            return self._chord(s, held, pos, w, n_iter, n_steps, prior, M, G, cols,
+                               return_samples)
         H0 = lu = None
         for it in range(max(n_iter, 1)):
             if it == 0 or not chord:
-                if exact:  # the flight and its exact sensitivities, one batched product
-                    out = at_obs(self._flights_tangent(full(s), D, n_steps))  # (B, 1+D, 3, T)
-                    fit = out[:, 0].transpose(1, 2)
-                    J = (out[:, 1:].permute(0, 3, 2, 1) * w[:, :, None, None]).reshape(B, -1, D)
-                else:
-                    eps = torch.finfo(s.dtype).eps
-                    step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())       # (B, D)
-                    delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step
-                    states = self._flights(full(torch.cat([s[None], s + delta])), n_steps,
-                                           self.dt)
-                    out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
-                    jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
-                        (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
-                    J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
-                    fit = out[0]
+                eps = torch.finfo(s.dtype).eps
+                step = eps ** (1 / 4 if chord else 1 / 3) * (1 + s.abs())           # (B, D)
+                delta = (eye if chord else torch.cat([eye, -eye]))[:, None] * step
+                states = self._flights(full(torch.cat([s[None], s + delta])), n_steps, self.dt)
+                out = hermite(states, self.dt, tr.expand(len(delta) + 1, *tr.shape))
+                jac = (out[1:] - out[:1]) / step.T[:, :, None, None] if chord else \
+                    (out[1:D + 1] - out[D + 1:]) / (2 * step.T[:, :, None, None])
+                J = (jac * w[..., None]).permute(1, 2, 3, 0).reshape(B, -1, D)
+                fit = out[0]
                 H = J.transpose(-1, -2) @ J + torch.diag(prior)
                 H0 = H if H0 is None else H0
                 if n_iter == 0:
                     break
                 damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
                 lu = torch.linalg.lu_factor(H + damp * eye)
-            elif exact:
-                fit = at_obs(self._flights(full(s), n_steps, self.dt)[:, None])[:, 0]
-                fit = fit.transpose(1, 2)
             else:
                 fit = hermite(self._flights(full(s), n_steps, self.dt), self.dt, tr)
             r = (pos - fit) * w[..., None]                                      # (B, T, 3)
@@ -712,7 +794,74 @@ class WorldModel(nn.Module):
             # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
             # finite iterate rather than turning NaN; well-behaved throws are untouched
             s = torch.where(torch.isfinite(step_s).all(-1, keepdim=True), step_s, s)
+        if return_samples:
+            return full(s), None
         return (full(s), H0) if return_hessian else full(s)
+
+    def _chord(self, s: torch.Tensor, held: torch.Tensor, pos: torch.Tensor, w: torch.Tensor,
+               n_iter: int, n_steps: int, prior: torch.Tensor, M: torch.Tensor,
+               G: torch.Tensor, cols: Callable, return_samples: bool):
+        """The chord steps of :meth:`_gauss_newton` on the graybox (perception's hot path).
+
+        The Jacobian is the exact one of the first flight (:meth:`_flights_tangent`), kept; the
+        observations enter only through the Hermite weights ``M (B?, T, 2S)``: with the
+        tangent's columns ``Z``, ``J^T J = Z G Z^T``, ``G = M^T W M (B?, 2S, 2S)``, and the
+        residual of flight ``f_k`` is that of the first one less its change,
+        ``J^T r_k = Z (e_0 - G (f_k - f_0))``, ``e_0 = M^T W r_0`` (the difference keeps float32
+        from cancelling two large sums), so nothing of size ``T`` is touched per step. A throw
+        whose step moved its window flight by at most ``64 eps`` m has converged to rounding
+        and is not flown again (its further steps would be smaller still).
+
+        Returns:
+            ``s (B, state_dim)`` (and, with ``return_samples``, the window's flight of it,
+            ``(B, S, 6)``: the last flight moved along the sensitivities,
+            ``x_k(s) = x_k(s') + Phi_k (s - s')``, off by ~ ``|Phi(s') - Phi(s_0)| |s - s'|``, a
+            fraction (the chord's contraction) of a move below ``64 eps``; throws that moved more
+            are flown again).
+        """
+        B, D = s.shape
+        tol = 64 * torch.finfo(s.dtype).eps
+        s = s.clone()
+        tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
+        flight, s_flown = tangent[:, 0].clone(), s.clone()
+        Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
+        H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
+             @ Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
+        Z = Z.reshape(B, D, -1)
+        eye = torch.eye(D, dtype=s.dtype, device=s.device)
+        damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
+        lu, piv = torch.linalg.lu_factor(H + damp * eye)
+        f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
+        e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
+        idx = torch.arange(B, device=s.device)
+        for it in range(n_iter):
+            if it > 0:
+                if idx.numel() == 0:
+                    break
+                flight[idx] = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
+                                            self.dt)
+                s_flown[idx] = s[idx]
+                e = e0[idx] - (cols(flight[idx][:, None])[:, 0] - f0[idx]) @ (
+                    G if G.ndim == 2 else G[idx])                             # G symmetric
+            else:
+                e = e0
+            grad = ((Z[idx] * e.reshape(len(idx), 1, -1)).sum(-1) - prior * s[idx])[..., None]
+            step = s[idx] + torch.linalg.lu_solve(lu[idx], piv[idx], grad)[..., 0]
+            # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
+            # finite iterate rather than turning NaN; well-behaved throws are untouched
+            step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s[idx])
+            move = torch.einsum("bjkc,bj->bkc", tangent[idx, 1:, :, :3], step - s[idx])
+            s[idx] = step
+            idx = idx[move.abs().amax((-1, -2)) > tol]
+        full = torch.cat([s, held], -1)
+        if not return_samples:
+            return full
+        move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
+        flight = flight + move
+        again = (move[..., :3].abs().amax((-1, -2)) > tol).nonzero()[:, 0]
+        if again.numel():
+            flight[again] = self._flights(full[again], n_steps, self.dt)
+        return full, flight
 
     @torch.no_grad()
     def _update_spin_prior(self, s: torch.Tensor, H: torch.Tensor, sse: torch.Tensor,
@@ -763,7 +912,8 @@ class WorldModel(nn.Module):
 
         A quadratic/linear regression gives the first guess; ``n_iter`` Gauss-Newton steps then
         solve the nonlinear least squares ``min_s sum_k |rollout(s)(t_k - t_0) - p_k|^2``
-        through the model (:meth:`_gauss_newton`: finite-difference Jacobian, exact residual).
+        through the model (:meth:`_gauss_newton`: chord steps, the exact Jacobian of the first
+        flight on the graybox, differences otherwise; exact residual).
         The spinning graybox estimates the latent spin too, as the MAP under its learned prior
         (``+ sigma^2 |w|^2``): a short or noisy observation gives a spin shrunk towards the
         throws' mean, never an extrapolated one.
@@ -777,6 +927,14 @@ class WorldModel(nn.Module):
             graybox, the latent spin ``w``; :meth:`magnus_vector` turns it into 1/s) at the first
             valid time ``t0``.
         """
+        state, t0, _ = self._estimate(t_obs, p_obs, mask, n_iter)
+        return state, t0
+
+    def _estimate(self, t_obs, p_obs, mask, n_iter: int = 4
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:meth:`estimate_state` plus the flights of the estimates over the observation window
+        at ``k dt`` from ``t0``, ``(prod(...), S, 6)`` (graybox; None for the other kinds), which
+        :meth:`catch_point` flies on from instead of flying the window again."""
         if not bool(self.fitted):
             raise NotFittedError("WorldModel: call fit(trajectories) before estimate_state/"
                                  "predict (an unfitted model would return plausible numbers)")
@@ -802,14 +960,16 @@ class WorldModel(nn.Module):
         deg = (1, 1, 2) if int(m.sum(-1).min()) >= 3 else (1, 1, 1)
         with torch.no_grad():
             s = self._initial_guess(tr, p_obs, m, deg)
-            s = self._gauss_newton(s, tr, p_obs, w, n_iter, chord=True)
-        return s.reshape(*batch, self.state_dim), t0.reshape(batch)
+            s, samples = self._gauss_newton(s, tr, p_obs, w, n_iter, chord=True,
+                                            return_samples=True)
+        return s.reshape(*batch, self.state_dim), t0.reshape(batch), samples
 
     def _query(self, t_obs, p_obs, t_query, mask) -> tuple[torch.Tensor, torch.Tensor,
-                                                           torch.Tensor, int]:
+                                                           torch.Tensor, int, torch.Tensor | None]:
         """Checked :meth:`predict` inputs: state ``(..., D)``, ``t0 (...)``, query times
-        relative to ``t0`` ``(..., Tq)`` (clamped to >= 0) and the RK4 samples they need."""
-        state, t0 = self.estimate_state(t_obs, p_obs, mask)
+        relative to ``t0`` ``(..., Tq)`` (clamped to >= 0), the RK4 samples they need, and the
+        window's flights (:meth:`_estimate`)."""
+        state, t0, window = self._estimate(t_obs, p_obs, mask)
         tq = as_tensor(t_query, "t_query").to(state)
         check_finite(tq, "t_query")
         check_ndim(tq, "t_query", range(1, 64), "(Tq,) or (..., Tq)")
@@ -824,7 +984,7 @@ class WorldModel(nn.Module):
                              f"WorldModel flies balls for at most MAX_HORIZON = "
                              f"{self.MAX_HORIZON:g} s (are the times in seconds?)")
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
-        return state, t0, tq, n_steps
+        return state, t0, tq, n_steps, window
 
     def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
         """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
@@ -838,7 +998,7 @@ class WorldModel(nn.Module):
         Returns:
             ``(..., Tq, 3)`` predicted positions (and the spread if asked).
         """
-        state, t0, tq, n_steps = self._query(t_obs, p_obs, t_query, mask)
+        state, t0, tq, n_steps, _ = self._query(t_obs, p_obs, t_query, mask)
         with torch.no_grad():
             states = self.rollout_states(state, n_steps)
             pred = hermite(states, self.dt, tq)
@@ -860,10 +1020,20 @@ class WorldModel(nn.Module):
         The same crossing as ``tm.catch_point(t_query, self.predict(t_obs, p_obs, t_query,
         mask), base=, normal=, r_min=, r_max=)`` (the first segment of the ``t_query`` grid
         where the signed distance ``d = (p - base) . n`` changes sign, linearly interpolated;
-        equal up to rounding), computed for less: the flights are integrated in blocks of
-        0.25 s only until every one has crossed (a flight that never does flies the whole
-        grid), and the grid holds only ``d`` (Hermite-interpolated from the samples' ``d`` and
-        ``d' = v . n``); positions are interpolated at the two grid times around the crossing.
+        equal up to rounding), computed for less:
+
+        * the observation window is not flown again: the state estimate's last flight, moved
+          along the chord's sensitivities, is the flight of the estimate there
+          (:meth:`_gauss_newton`);
+        * each ball flies on in blocks of 0.1 s only until it is past its crossing;
+        * ``d`` is Hermite-interpolated on the grid only near the crossing: an interval
+          ``[t_m, t_m+1]`` of the RK4 samples whose interpolant ``d(u)`` is bounded away from 0,
+          ``min(d_m, d_m+1) > 4/27 dt (|d'_m| + |d'_m+1|)`` (or ``max < -...``; ``4/27`` bounds
+          the Hermite velocity weights), holds no grid crossing, so the first crossing lies in
+          the grid points from the first other interval on, which are evaluated over 2
+          intervals. A ball whose crossing is not there (it turns back, or grazes the plane)
+          is evaluated on the whole grid, as is every ball where the grid has fewer than 2
+          points.
 
         Args:
             t_obs, p_obs, mask: the observed flights, as :meth:`predict`.
@@ -875,7 +1045,7 @@ class WorldModel(nn.Module):
             :class:`~torchmi.world.regression.CatchPoint` batched over the throws ``...``.
         """
         base_t, n, _, _ = _plane(base, normal, r_min, r_max, next(iter(self.buffers())))
-        state, t0, tq, n_total = self._query(t_obs, p_obs, t_query, mask)
+        state, t0, tq, n_total, window = self._query(t_obs, p_obs, t_query, mask)
         batch = t0.shape
         grid = as_tensor(t_query, "t_query").to(state).expand(*batch, tq.shape[-1])
         state, tq = state.reshape(-1, state.shape[-1]), tq.reshape(-1, tq.shape[-1])
@@ -885,32 +1055,83 @@ class WorldModel(nn.Module):
                                base=base, normal=normal, r_min=r_min, r_max=r_max)
         if bool((grid[:, 1:] <= grid[:, :-1]).any()):
             raise ValueError("t_query: sample times must increase along the last dimension")
-        block = max(1, round(0.25 / self.dt))
-        samples, k = [state[:, None, :6]], 1
-        while True:
-            if k < n_total:  # the next block of RK4 steps, from the last sample
-                steps = min(block, n_total - k)
-                last = torch.cat([samples[-1][:, -1], state[:, 6:]], -1)
-                samples.append(self._flights(last, steps + 1, self.dt)[:, 1:])
-                k += steps
-            flights = torch.cat(samples, 1) if len(samples) > 1 else samples[0]  # (B, k, 6)
-            dist = torch.stack([flights[..., :3] @ n - base_t @ n, flights[..., 3:6] @ n], -1)
-            if k < n_total:  # cheap test first: is every flight's last sample across the plane?
-                side = hermite(dist, self.dt, tq[:, :1], dim=1)[:, 0, 0] > 0
-                if not bool((side != (dist[:, -1, 0] > 0)).all()):
-                    continue
-            # the grid's first crossing among the grid times the samples reach (there the
-            # interpolant is that of the whole flight); else fly on
-            d = hermite(dist, self.dt, tq, dim=1)[..., 0]                     # (B, Tq)
-            covered = tq <= (k - 1) * self.dt
+        B, Tq, dt = state.shape[0], tq.shape[-1], self.dt
+        if window is None:
+            window = state[:, None, :6]
+        S = max(n_total, window.shape[1])
+        flights = state.new_zeros(B, S, 6)                      # the samples flown, per ball
+        flights[:, :window.shape[1]] = window
+        flown = torch.full((B,), window.shape[1], device=state.device)
+
+        def distance(x: torch.Tensor) -> torch.Tensor:
+            """Samples ``(..., 6)`` -> signed distance to the plane and its rate ``(..., 2)``."""
+            return torch.stack([x[..., :3] @ n - base_t @ n, x[..., 3:6] @ n], -1)
+
+        W = 2                                                    # intervals evaluated
+        first = (tq[:, 0] / dt).floor().clamp(0, S - 2).long()  # the interval of the grid's start
+
+        def near(dist: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+            """First interval from ``start`` whose interpolant may reach 0 (``(b,)``, -1: none)
+            for samples' distances ``dist (b, k, 2)``."""
+            d, rate = dist[..., 0], dist[..., 1].abs() * dt
+            bound = 4 / 27 * (rate[:, :-1] + rate[:, 1:])
+            clear = (torch.minimum(d[:, :-1], d[:, 1:]) > bound) | \
+                (torch.maximum(d[:, :-1], d[:, 1:]) < -bound)
+            idx = torch.arange(clear.shape[1], device=d.device)
+            cand = ~clear & (idx >= start[:, None])
+            return torch.where(cand.any(-1), cand.to(torch.int8).argmax(-1), -1)
+
+        # fly on, in blocks, each ball until its samples cover W intervals from its first
+        # near-zero one (or the grid's end); only the new intervals are examined
+        k = window.shape[1]
+        dist = state.new_zeros(B, S, 2)                          # (d, d') at the samples
+        dist[:, :k] = distance(window)
+        c = near(dist[:, :k], first)
+        block = max(1, round(0.1 / dt))
+        active = ((c < 0) | (c + W > k - 1)).nonzero()[:, 0]
+        last, spin = flights[active, k - 1], state[active, 6:]
+        while active.numel() and k < S:
+            steps = min(block, S - k)
+            new = self._flights(torch.cat([last, spin], -1), steps + 1, dt)[:, 1:]
+            flights[active, k:k + steps] = new
+            dist[active, k:k + steps] = distance(new)
+            c_new = near(dist[active, k - 1:k + steps], first[active] - (k - 1))
+            k += steps
+            flown[active] = k
+            c_a = torch.where((c[active] < 0) & (c_new >= 0), c_new + (k - steps - 1), c[active])
+            c[active] = c_a
+            keep = (c_a < 0) | (c_a + W > k - 1)
+            active, last, spin = active[keep], new[keep, -1], spin[keep]
+        # the grid points from the last one at or before t_c to the first at or after t_c+W
+        t_c = (c.clamp_min(0) * dt).to(tq)[:, None]
+        lo = (torch.searchsorted(tq.contiguous(), t_c, right=True) - 1).clamp(0, Tq - 1)[:, 0]
+        hi = torch.searchsorted(tq.contiguous(), t_c + W * dt).clamp(max=Tq - 1)[:, 0]
+        L = int((hi - lo).max()) + 1
+        idx = lo[:, None] + torch.arange(L, device=state.device)
+        inside = idx <= hi[:, None]
+        idx = idx.clamp(max=Tq - 1)
+        t_loc = tq.gather(-1, idx)
+        covered = inside & (t_loc <= (flown[:, None] - 1) * dt)
+        d = hermite(dist, dt, t_loc, dim=1)[..., 0]              # (B, L)
+        d0, d1 = d[:, :-1], d[:, 1:]
+        seg = covered[:, 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & covered[:, :-1] & \
+            (idx[:, :-1] < Tq - 1)
+        found = seg.any(-1) & (c >= 0)
+        j = idx.gather(-1, seg.to(torch.int8).argmax(-1, keepdim=True))          # (B, 1)
+        # a ball with an interval near 0 but no crossing found there: the whole grid
+        rest = ((c >= 0) & ~found).nonzero()[:, 0]
+        if rest.numel():
+            k0 = int(flown[rest].min())
+            if k0 < S:  # fly them to the grid's end
+                last = torch.cat([flights[rest, k0 - 1], state[rest, 6:]], -1)
+                flights[rest, k0:] = self._flights(last, S - k0 + 1, dt)[:, 1:]
+            d = hermite(distance(flights[rest]), dt, tq[rest], dim=1)[..., 0]
             d0, d1 = d[:, :-1], d[:, 1:]
-            seg = covered[:, 1:] & ((d0 > 0) != (d1 > 0)) | (d0 == 0) & covered[:, :-1]
-            found = seg.any(-1)
-            if k >= n_total or bool(found.all()):
-                break
-        j = seg.to(torch.int8).argmax(-1, keepdim=True)                       # (B, 1)
+            seg_r = ((d0 > 0) != (d1 > 0)) | (d0 == 0)
+            found[rest] = seg_r.any(-1)
+            j[rest] = seg_r.to(torch.int8).argmax(-1, keepdim=True)
         pair = torch.cat([j, j + 1], -1)
-        cp = catch_point(grid.gather(-1, pair), hermite(flights, self.dt, tq.gather(-1, pair)),
+        cp = catch_point(grid.gather(-1, pair), hermite(flights, dt, tq.gather(-1, pair)),
                          base=base, normal=normal, r_min=r_min, r_max=r_max)
         crossed = cp.crossed & found
         return CatchPoint(torch.where(crossed[:, None], cp.point, torch.zeros_like(cp.point))
