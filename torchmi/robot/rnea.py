@@ -274,34 +274,59 @@ def gravity_torque(frames: Frames, moment: Tensor, gravity: Tensor) -> Tensor:
     return (frames.z * _cross(moment, -gravity)).sum(0)
 
 
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    """``a . b`` over the component axis 0."""
+    return (a * b).sum(0)
+
+
+def _double_cross(w: Tensor, ww: Tensor, x: Tensor) -> Tensor:
+    """``w x (w x x) = w (w . x) - x |w|^2`` (``ww = |w|^2``): 4 ops where two crosses take 12."""
+    return torch.addcmul(w * _dot(w, x), x, ww, value=-1)
+
+
 def rnea_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, qd: Tensor,
-               qdd: Tensor | None = None, gravity: Tensor | None = None) -> Tensor:
+               qdd: Tensor | None = None, gravity: Tensor | None = None,
+               u: Tensor | None = None) -> Tensor:
     """Recursive Newton-Euler (module docstring) on :class:`Frames`: ``qd, qdd (n, B)``,
     ``mass (n, 1)``, ``inertia_w`` from :func:`world_inertia`, ``gravity (3, 1, 1)`` (None: the
-    velocity terms only) -> ``tau (n, B)``; ``qdd=None`` is ``q'' = 0`` (the bias ``c (+ g)``)."""
+    velocity terms only) -> ``tau (n, B)``; ``qdd=None`` is ``q'' = 0`` (the bias ``c (+ g)``).
+    ``u = o x z`` (:func:`axis_moments`) if the caller has it.
+
+    Rewritten for fewer ops (the same sums): ``w_{i-1} x z_i qd_i = w_i x z_i qd_i``,
+    ``w x (w x x) = w (w . x) - x |w|^2``, and ``z_i . (o_i x F) = -u_i . F``, so
+    ``tau_i = z_i . sum_{k>=i} (N_k + r_k x F_k) + u_i . sum_{k>=i} F_k``.
+    """
     z, o, d, lever = frames.z, frames.o, frames.d, frames.lever
     zqd = z * qd
     w = zqd.cumsum(1)
-    w_prev = _shift(w)
-    dw = _cross(w_prev, zqd)
+    w_prev = w - zqd
+    dw_rel = _cross(w, zqd)
     if qdd is not None:
-        dw = dw + z * qdd
-    dw = dw.cumsum(1)
-    dv = (_cross(_shift(dw), d) + _cross(w_prev, _cross(w_prev, d))).cumsum(1)
-    acc = dv + _cross(dw, lever) + _cross(w, _cross(w, lever))
+        dw_rel = torch.addcmul(dw_rel, z, qdd)
+    dw = dw_rel.cumsum(1)
+    dw_prev = dw - dw_rel
+    dv = (_cross(dw_prev, d) + _double_cross(w_prev, _dot(w_prev, w_prev), d)).cumsum(1)
+    acc = dv + _cross(dw, lever) + _double_cross(w, _dot(w, w), lever)
     if gravity is not None:
         acc = acc - gravity
     force = mass * acc
     moment = _mv(inertia_w, dw) + _cross(w, _mv(inertia_w, w))
-    total_f = _rcumsum(force, 1)
-    total_n = _rcumsum(moment + _cross(o + lever, force), 1) - _cross(o, total_f)
-    return (z * total_n).sum(0)
+    if u is None:
+        u = axis_moments(frames)
+    total_n = _rcumsum(moment + _cross(o + lever, force), 1)
+    return torch.addcmul(z * total_n, u, _rcumsum(force, 1)).sum(0)
+
+
+def axis_moments(frames: Frames) -> Tensor:
+    """``u_i = o_i x z_i`` ``(3, n, B)``: the linear part of joint ``i``'s motion axis about the
+    world origin (shared by :func:`rnea_terms` and :func:`mass_matrix_terms`)."""
+    return _cross(frames.o, frames.z)
 
 
 def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tensor,
-                      moment: Tensor) -> Tensor:
+                      moment: Tensor, u: Tensor | None = None) -> Tensor:
     """Joint-space inertia by composite rigid bodies, ``(n, n, B)`` (``mr, moment`` from
-    :func:`composite`).
+    :func:`composite`, ``u`` from :func:`axis_moments`).
 
     A unit acceleration of joint ``j`` (at rest, no gravity) turns the composite ``C_j`` of links
     ``k >= j`` about the axis ``z_j`` through ``o_j``: angular velocity ``z_j`` and world-origin
@@ -312,11 +337,12 @@ def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tenso
     """
     z, o = frames.z, frames.o
     r = o + frames.lever
-    eye = torch.eye(3, dtype=r.dtype, device=r.device)[..., None, None]
-    outer = (r * r).sum(0) * eye - r[:, None] * r[None]
-    ibar = _rcumsum(inertia_w + mass * outer, 2)
-    u, p = _cross(o, z), _cross(z, moment)
-    h = _mv(ibar, z) + _cross(mr, u)
+    # Ibar_j z = (sum_{k>=j} J_k - m_k r_k r_k^T) z + (sum_{k>=j} m_k |r_k|^2) z
+    mrk = mass * r
+    ibar = _rcumsum(inertia_w - mrk[:, None] * r[None], 2)
+    u = axis_moments(frames) if u is None else u
+    p = _cross(z, moment)
+    h = torch.addcmul(_mv(ibar, z) + _cross(mr, u), z, _rcumsum(_dot(mrk, r), 0))
     a = z[0, :, None] * h[0, None]                          # a_ij = z_i . h_j + u_i . p_j
     for x, y in ((z[1], h[1]), (z[2], h[2]), (u[0], p[0]), (u[1], p[1]), (u[2], p[2])):
         a = torch.addcmul(a, x[:, None], y[None])           # (n, n, B)

@@ -19,10 +19,17 @@ from .._validation import as_tensor, check_finite, check_last_dim, check_positiv
 from ..errors import ShapeError
 from ..history import FitHistory
 from ._checks import finite
-from .control import JointServo, _positive, fit_execution, register_positive, track
+from .control import (
+    JointServo,
+    _positive,
+    check_reference,
+    fit_execution,
+    register_positive,
+)
 from .rnea import (
     Chain,
     Frames,
+    axis_moments,
     chain_constants,
     chain_frames,
     chain_inertials,
@@ -56,17 +63,19 @@ class _Constants(NamedTuple):
     mass: Tensor             # (n, 1)
     gravity: Tensor          # (3, 1, 1)
     armature: Tensor         # (n, n, 1) diagonal
+    viscous: Tensor          # (n, 1)
+    coulomb: Tensor          # (n, 1)
 
 
 class _State(NamedTuple):
-    """The terms of one joint configuration batch ``(B, n)`` shared by ``g``, ``c`` and ``M``."""
+    """The terms of one batch-last joint configuration ``(n, B)`` shared by ``g``, ``c``, ``M``."""
 
-    const: _Constants
     frames: Frames
     inertia: Tensor          # (3, 3, n, B) world inertias J_i
     mr: Tensor               # (3, n, B) composite mass moments (rnea.composite)
     moment: Tensor
     gravity: Tensor          # (n, B) g(q)
+    u: Tensor                # (3, n, B) o_i x z_i (rnea.axis_moments)
 
 
 # reflected rotor inertia of the iiwa's drives (kg m^2): the links alone give the wrist joints
@@ -171,9 +180,6 @@ class SerialDynamics(nn.Module):
             raise ValueError(f"servo: drives {servo.n_joints} joints, the arm has {n}")
         self.servo = servo
         self.learn = tuple(learn)
-        self._last: tuple[Tensor, _State] | None = None
-        self._const: _Constants | None = None
-        self._simulating = False
 
     @classmethod
     def iiwa(cls, arm: SerialArm | None = None, **kwargs) -> SerialDynamics:
@@ -214,10 +220,8 @@ class SerialDynamics(nn.Module):
         return finite(x, name)
 
     def _constants(self, like: Tensor) -> _Constants:
-        """The chain's constants in ``like``'s dtype/device (inside :meth:`simulate` computed
-        once, not at every step; differentiable w.r.t. the parameters)."""
-        if self._const is not None and self._const.mass.dtype == like.dtype:  # in simulate
-            return self._const
+        """The chain's constants in ``like``'s dtype/device (computed once per :meth:`simulate`,
+        not at every step; differentiable w.r.t. the parameters)."""
         kw = {"dtype": like.dtype, "device": like.device}
         chain = chain_constants(self.origin_rot.to(**kw), self.origin_pos.to(**kw),
                                 self.axis.to(**kw), self.end_rot.to(**kw),
@@ -226,23 +230,31 @@ class SerialDynamics(nn.Module):
         return _Constants(chain, self.inertias.to(**kw).permute(1, 2, 0)[..., None],
                           self.masses.to(**kw)[:, None],
                           like.new_tensor([0.0, 0.0, -self.gravity]).reshape(3, 1, 1),
-                          torch.diag_embed(self.armature.to(**kw)).reshape(n, n, 1))
+                          torch.diag_embed(self.armature.to(**kw)).reshape(n, n, 1),
+                          self.viscous.to(**kw)[:, None], self.coulomb.to(**kw)[:, None])
 
-    def _kinematics(self, q: Tensor) -> _State:
-        """Kinematic terms of ``q (..., n)`` (flattened to a batch-last ``B``); inside
-        :meth:`simulate` remembered for the same tensor (the servo asks for ``g(q)`` and then
-        ``forward_dynamics(q, ...)`` at every step of :func:`track`, whose states are fresh
-        tensors, never changed in place)."""
-        if self._last is not None and self._last[0] is q:
-            return self._last[1]
-        c = self._constants(q)
-        frames = chain_frames(q.reshape(-1, self.n_joints).t(), c.chain)
+    @staticmethod
+    def _terms(q: Tensor, c: _Constants) -> _State:
+        """Kinematic terms of a batch-last ``q (n, B)``, shared by ``g``, ``c`` and ``M``."""
+        frames = chain_frames(q, c.chain)
         mr, moment = composite(frames, c.mass)
-        state = _State(c, frames, world_inertia(frames.rot, c.inertia), mr, moment,
-                       gravity_torque(frames, moment, c.gravity))
-        if self._simulating:
-            self._last = (q, state)
-        return state
+        return _State(frames, world_inertia(frames.rot, c.inertia), mr, moment,
+                      gravity_torque(frames, moment, c.gravity), axis_moments(frames))
+
+    def _kinematics(self, q: Tensor) -> tuple[_Constants, _State]:
+        """Constants and :meth:`_terms` of ``q (..., n)``, flattened to a batch-last ``B``."""
+        c = self._constants(q)
+        return c, self._terms(q.reshape(-1, self.n_joints).t(), c)
+
+    def _acceleration(self, c: _Constants, st: _State, qd: Tensor, tau: Tensor) -> Tensor:
+        """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, batch-last ``(n, B)``."""
+        bias = rnea_terms(st.frames, st.inertia, c.mass, qd, u=st.u) + st.gravity
+        friction = torch.addcmul(c.viscous * qd, c.coulomb,
+                                 torch.tanh(qd / self.coulomb_velocity))
+        mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment,
+                                 u=st.u) + c.armature
+        rhs = tau - bias - friction
+        return torch.linalg.solve(mass.permute(2, 0, 1), rhs.t()).t()
 
     def friction(self, qd: Tensor) -> Tensor:
         """``f(q') = b q' + f_c tanh(q' / v_c)``: ``(..., n) -> (..., n)``."""
@@ -257,45 +269,43 @@ class SerialDynamics(nn.Module):
         """``tau = (M + diag(armature)) q'' + c + g + f(q')`` (RNEA), all ``(..., n)``."""
         q, qd, qdd = self._state(q, "q"), self._state(qd, "qd"), self._state(qdd, "qdd")
         shape = torch.broadcast_shapes(q.shape, qd.shape, qdd.shape)
-        st = self._kinematics(q.expand(shape))
-        c = st.const
+        c, st = self._kinematics(q.expand(shape))
         tau = rnea_terms(st.frames, st.inertia, c.mass, self._batch(qd, shape),
-                         self._batch(qdd, shape), c.gravity).t().reshape(shape)
+                         self._batch(qdd, shape), c.gravity, u=st.u).t().reshape(shape)
         return tau + self.armature.to(q) * qdd + self.friction(qd)
 
     def gravity_torque(self, q: Tensor) -> Tensor:
         """``g(q)``, the static torques ``z_i . (m_i (r_i - o_i) x -g)`` of the composites
         (:func:`~torchmi.robot.rnea.gravity_torque`): ``(..., n) -> (..., n)``."""
-        if not self._simulating:
-            q = self._state(q, "q")
-        return self._kinematics(q).gravity.t().reshape(q.shape)
-
-    def _mass(self, st: _State) -> Tensor:
-        """``M + diag(armature)``, ``(n, n, B)``."""
-        c = st.const
-        return mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment) + c.armature
+        q = self._state(q, "q")
+        return self._kinematics(q)[1].gravity.t().reshape(q.shape)
 
     def mass_matrix(self, q: Tensor) -> Tensor:
         """Joint-space inertia ``M(q) + diag(armature)``: ``(..., n) -> (..., n, n)``."""
         q = self._state(q, "q")
-        mass = self._mass(self._kinematics(q))
+        c, st = self._kinematics(q)
+        mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment,
+                                 u=st.u) + c.armature
         return mass.permute(2, 0, 1).reshape(*q.shape, self.n_joints)
 
     def forward_dynamics(self, q: Tensor, qd: Tensor, tau: Tensor) -> Tensor:
         """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, all ``(..., n)``; ``c + g``
         by RNEA with ``q'' = 0``, ``M`` by composite bodies, on one forward kinematics."""
+        q, qd, tau = self._state(q, "q"), self._state(qd, "qd"), self._state(tau, "tau")
         shape = torch.broadcast_shapes(q.shape, qd.shape, tau.shape)
-        st = self._kinematics(q if q.shape == shape else q.expand(shape))
-        c = st.const
-        bias = rnea_terms(st.frames, st.inertia, c.mass, self._batch(qd, shape)) + st.gravity
-        rhs = self._batch(tau, shape) - bias - self._batch(self.friction(qd), shape)
-        acc = torch.linalg.solve(self._mass(st).permute(2, 0, 1), rhs.t())
-        return acc.reshape(shape)
+        c, st = self._kinematics(q.expand(shape))
+        return self._acceleration(c, st, self._batch(qd, shape),
+                                  self._batch(tau, shape)).t().reshape(shape)
 
     # ---------------------------------------------------------------------------- execution
     def simulate(self, q_ref: Tensor, dt: float | Tensor, q0: Tensor | None = None,
                  qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Execute a joint reference through the servo and the rigid chain (:func:`track`).
+        """Execute a joint reference through the servo and the rigid chain.
+
+        The closed loop of :func:`~torchmi.robot.control.track` (same steps, same equations),
+        run batch-last: the state stays ``(n, B)`` for the whole loop, the servo's gains and
+        limits and the chain's constants are laid out once, and each step computes one forward
+        kinematics shared by the servo's gravity torque, the bias and the mass matrix.
 
         Args:
             q_ref: ``(..., T, n)`` joint reference sampled every ``dt``.
@@ -306,13 +316,47 @@ class SerialDynamics(nn.Module):
             executed ``q, qd`` ``(..., T, n)`` on the same samples, differentiable w.r.t.
             ``q_ref`` and all parameters.
         """
-        self._const = None
-        self._const = self._constants(as_tensor(q_ref, "q_ref"))
-        self._simulating = True
-        try:
-            return track(self, self.servo, q_ref, dt, q0, qd0)
-        finally:
-            self._simulating, self._last, self._const = False, None, None
+        servo, n = self.servo, self.n_joints
+        q_ref, dt, batch = check_reference(q_ref, dt, n)
+        dt = dt.expand(batch)
+        m = servo.substeps(dt)
+        h = (dt / m).reshape(-1)                                      # (B,)
+        target = servo.delayed(q_ref, dt, m)                          # (..., S, n)
+        S = target.shape[-2]
+        target = target.expand(*batch, S, n).reshape(-1, S, n).permute(1, 2, 0)  # (S, n, B)
+        B = h.shape[0]
+
+        def start(x, name, default):
+            if x is None:
+                return default
+            x = as_tensor(x, name).to(q_ref).expand(*batch, n)
+            check_finite(x, name)
+            return x.reshape(B, n).t()
+
+        q = start(q0, "q0", target[0])
+        qd = start(qd0, "qd0", torch.zeros_like(target[0]))
+        c = self._constants(q_ref)
+        kp, kd = servo.kp.to(q_ref)[:, None], servo.kd.to(q_ref)[:, None]
+        lim = servo.torque_limit.to(q_ref)[:, None]
+        slew = servo.velocity_limit.to(q_ref)[:, None] * h            # (n, B) per step
+        r = target[0]
+        qs, qds = [q], [qd]
+        for j in range(S - 1):  # time integration: sequential by nature
+            r_new = r + torch.maximum(torch.minimum(target[j] - r, slew), -slew)
+            st = self._terms(q, c)
+            tau = kp * (r_new - q) + kd * ((r_new - r) / h - qd) + st.gravity
+            tau = torch.maximum(torch.minimum(tau, lim), -lim)
+            r = r_new
+            qd = torch.addcmul(qd, h, self._acceleration(c, st, qd, tau))
+            q = torch.addcmul(q, h, qd)
+            if (j + 1) % m == 0:
+                qs.append(q)
+                qds.append(qd)
+
+        def out(xs):                                  # [(n, B)] * T -> (..., T, n)
+            return torch.stack(xs).permute(2, 0, 1).reshape(*batch, len(xs), n)
+
+        return out(qs), out(qds)
 
     forward = simulate
 
