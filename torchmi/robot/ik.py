@@ -58,9 +58,13 @@ def _uniform_start(low: torch.Tensor, high: torch.Tensor, u: torch.Tensor) -> to
     return lo + (hi - lo) * u
 
 
-def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked):
+def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked, start=None):
     """:func:`dls_ik`'s iterations, batch-last: ``target, a (3, B)``, ``rest, q (n, B)``,
-    ``low, high (n, 1)`` -> ``q (n, B)``, error ``(B,)``.
+    ``low, high (n, 1)`` -> ``q (n, B)``, error ``(B,)`` and ``(q, kinematics of q)``.
+
+    ``start``: such a pair from an earlier solve; its kinematics stand in for the first
+    iteration's when its ``q`` equals this one (a path solved sample after sample,
+    :meth:`SerialArm.follow`, starts each sample where the last one ended).
 
     The kinematics are the closed form of :mod:`torchmi.robot.rnea` (the URDF's numbers, the
     flange Jacobian ``[z_i x (p - o_i); z_i]``), a few fused ops per iteration for the whole
@@ -71,8 +75,10 @@ def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked)
     eps = 1e3 * torch.finfo(q.dtype).eps
     damp = torch.stack((lam * lam * eye_m, eps * eye_m))[:, None]          # (2, 1, m, m)
     done = max(1e-8, 1e2 * torch.finfo(q.dtype).eps)
+    known = start[1] if start is not None and torch.equal(start[0], q) else None
     for _ in range(n_iter):
-        frames, rot = _flange(arm, q)
+        frames, rot = _flange(arm, q) if known is None else known
+        known = None
         err = target - frames.flange
         jt = _cross(frames.z, frames.flange[:, None] - frames.o)             # (3, n, B)
         if a is not None:
@@ -89,12 +95,12 @@ def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked)
         q = torch.minimum(torch.maximum(q + dq, low), high)
         if not tracked and bool(big.amax() < done):
             break                                   # converged: task and posture steps ~ 0
+    frames, rot = _flange(arm, q)
     with torch.no_grad():
-        frames, rot = _flange(arm, q)
         error = ((target - frames.flange) ** 2).sum(0).sqrt()
         if a is not None:
             error = torch.maximum(error, (_axis_error(rot, a) ** 2).sum(0).sqrt())
-    return q, error
+    return q, error, (q, (frames, rot))
 
 
 def dls_ik(arm, p: torch.Tensor, axis: torch.Tensor | None = None, q0: torch.Tensor | None = None,
@@ -126,6 +132,24 @@ def dls_ik(arm, p: torch.Tensor, axis: torch.Tensor | None = None, q0: torch.Ten
     Returns:
         ``q (..., n)`` within ``arm.joint_limits``.
     """
+    q, error, _ = _dls_ik(arm, p, axis, q0, posture, posture_gain, damping, n_iter, max_step,
+                          tol, restarts, generator)
+    if return_error:
+        return q, error
+    bad = error > tol
+    if bool(bad.any()):
+        raise UnreachableError(
+            f"p: {int(bad.sum())} of {bad.numel()} target(s) not reached within tol={tol} "
+            f"(largest error {float(error.max()):.3g}); out of the workspace or the joint "
+            f"limits (return_error=True returns the errors instead)")
+    return q
+
+
+def _dls_ik(arm, p, axis=None, q0=None, posture=None, posture_gain=0.1, damping=0.01, n_iter=200,
+            max_step=0.5, tol=1e-4, restarts=0, generator=None, start=None):
+    """:func:`dls_ik` returning ``(q, error, start)``: ``start`` (or None after restarts) is
+    what :func:`_solve` takes to begin a solve from the returned ``q`` without recomputing its
+    kinematics."""
     n = arm.n_joints
     p = as_tensor(p, "p")
     check_last_dim(p, "p", 3, "flange position (x, y, z)")
@@ -177,33 +201,24 @@ def dls_ik(arm, p: torch.Tensor, axis: torch.Tensor | None = None, q0: torch.Ten
     tracked = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (p, axis, rest, q0))
 
-    def solve(target, a, rest, q):                # batch-first in and out
+    def solve(target, a, rest, q, start=None):   # batch-first in and out
         def last(x):                              # batch-last, contiguous (fast slabs)
             return None if x is None else x.t().contiguous()
 
-        q, error = _solve(arm, last(target), last(a), last(rest), last(q), low[:, None],
-                          high[:, None], gain, lam, step, n_iter, tracked)
-        return q.t(), error
+        q, error, start = _solve(arm, last(target), last(a), last(rest), last(q), low[:, None],
+                                 high[:, None], gain, lam, step, n_iter, tracked, start)
+        return q.t(), error, start
 
-    q, error = solve(target, a, rest_f, q)
+    q, error, start = solve(target, a, rest_f, q, start)
     for _ in range(restarts):
         bad = (error > tol).nonzero()[:, 0]
         if bad.numel() == 0:
             break
         u = torch.rand(bad.numel(), n, generator=generator, dtype=p.dtype, device=p.device)
-        start = _uniform_start(low, high, u)
-        q_b, e_b = solve(target[bad], None if a is None else a[bad], rest_f[bad], start)
+        q_b, e_b, _ = solve(target[bad], None if a is None else a[bad], rest_f[bad],
+                            _uniform_start(low, high, u))
+        start = None                              # q changed where a restart did better
         better = e_b < error[bad]
         q = q.index_put((bad,), torch.where(better[:, None], q_b, q[bad]))
         error = error.index_put((bad,), torch.where(better, e_b, error[bad]))
-    q = q.reshape(*batch, n)
-    error = error.reshape(batch)
-    if return_error:
-        return q, error
-    bad = error > tol
-    if bool(bad.any()):
-        raise UnreachableError(
-            f"p: {int(bad.sum())} of {bad.numel()} target(s) not reached within tol={tol} "
-            f"(largest error {float(error.max()):.3g}); out of the workspace or the joint "
-            f"limits (return_error=True returns the errors instead)")
-    return q
+    return q.reshape(*batch, n), error.reshape(batch), start

@@ -188,7 +188,7 @@ class Chain(NamedTuple):
 
     ``rot0, rotk, rotk2 (3, 3, n, 1)``: ``R0_i + R0_i [a_i]x^2``, ``R0_i [a_i]x``,
     ``R0_i [a_i]x^2`` (the joint's local rotation is ``R0_i Rot(a_i, q_i) = R0_i + sin q_i
-    R0_i [a_i]x + (1 - cos q_i) R0_i [a_i]x^2``, Rodrigues); ``points (1, 3, k, n, 1)``: per
+    R0_i [a_i]x + (1 - cos q_i) R0_i [a_i]x^2``, Rodrigues); ``points (3, k, n, 1)``: per
     link, in its own frame, the axis ``a_i``, the next joint's origin ``p_{i+1}`` (the end link's
     for the last) and optionally the COM ``c_i``; ``base (3, 1, 1)``: the first joint's origin
     ``p_0``; ``end_rot (3, 3, 1)``.
@@ -215,7 +215,7 @@ def chain_constants(origin_rot: Tensor, origin_pos: Tensor, axis: Tensor, end_ro
 
     nxt = torch.cat((origin_pos[1:], end_pos[None]), 0)
     cols = [axis, nxt] + ([] if com is None else [com])
-    points = torch.stack(cols, 0).permute(2, 0, 1)[None, ..., None]       # (1, 3, k, n, 1)
+    points = torch.stack(cols, 0).permute(2, 0, 1)[..., None]             # (3, k, n, 1)
     return Chain(lay(origin_rot + rk @ k), lay(rk), lay(rk @ k), points,
                  origin_pos[0][:, None, None], end_rot[..., None])
 
@@ -238,7 +238,7 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
     """Forward kinematics of all link frames, ``q (n, B)`` -> :class:`Frames`.
 
     ``W_i = W_{i-1} R0_i Rot(a_i, q_i)``; the points of :class:`Chain` are rotated by their
-    link's ``W_i`` in one op, and ``o_i = p_0 + sum_{j<i} W_j p_{j+1}``.
+    link's ``W_i`` for all links at once, and ``o_i = p_0 + sum_{j<i} W_j p_{j+1}``.
     """
     q = q.contiguous()      # batch innermost: every op below then runs on contiguous slabs
     # R0 Rot(a, q) = (R0 + R0 [a]x^2) + sin q R0 [a]x - cos q R0 [a]x^2     (3, 3, n, B)
@@ -248,7 +248,10 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
     for i in range(1, q.shape[0]):                          # the chain: sequential by nature
         rots.append(_mm(rots[-1], local[:, :, i]))
     rot = torch.stack(rots, 2)
-    y = (rot[:, :, None] * chain.points).sum(1)             # (3, k, n, B)
+    # y = W P (3, k, n, B) as three products of W's columns (no (3, 3, k, n, B) temporary)
+    points = chain.points
+    y = torch.addcmul(torch.addcmul(rot[:, 0, None] * points[0], rot[:, 1, None], points[1]),
+                      rot[:, 2, None], points[2])
     z, step = y[:, 0], y[:, 1]
     d = torch.cat((chain.base.expand(3, 1, q.shape[1]), step[:, :-1]), 1)
     o = d.cumsum(1)

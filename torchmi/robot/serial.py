@@ -240,19 +240,21 @@ class SerialArm(nn.Module):
         The first sample is solved in full (:meth:`ik` from ``q0``, default the home posture);
         every later one is warm-started from its predecessor with ``n_iter`` DLS iterations,
         so the joint path stays on one branch and costs a few iterations per sample (time is
-        the only loop). ``kwargs`` go to :func:`~torchmi.robot.ik.dls_ik`.
+        the only loop); each sample's first iteration reuses the kinematics its predecessor
+        ended on. ``kwargs`` go to :func:`~torchmi.robot.ik.dls_ik`.
         """
-        from .ik import dls_ik
+        from .ik import _dls_ik
 
         path = as_tensor(path, "path")
         if path.ndim < 2:
             raise ShapeError(f"path: expected shape (..., T, 3), got {tuple(path.shape)}")
         qs, errs = [], []
-        q_prev = q0
+        q_prev, start = q0, None
         for k in range(path.shape[-2]):           # warm start along the path: sequential
             a = None if axis is None else axis[..., k, :]
-            q_prev, err = dls_ik(self, path[..., k, :], axis=a, q0=q_prev, return_error=True,
-                                 n_iter=200 if k == 0 else n_iter, **kwargs)
+            q_prev, err, start = _dls_ik(self, path[..., k, :], axis=a, q0=q_prev,
+                                         n_iter=200 if k == 0 else n_iter, start=start,
+                                         **kwargs)
             qs.append(q_prev)
             errs.append(err)
         return torch.stack(qs, -2), torch.stack(errs, -1)
