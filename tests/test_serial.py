@@ -161,6 +161,25 @@ def test_ik_resolves_redundancy_towards_the_posture(iiwa):
     assert bool(((q2 - other).norm(dim=-1) < (q - other).norm(dim=-1)).all())
 
 
+def test_follow_is_ik_warm_started_sample_after_sample(iiwa):
+    """``follow`` (which reuses each sample's final kinematics for the next sample's first
+    iteration) equals its definition: :meth:`ik` sample after sample, each from the last."""
+    t = torch.linspace(0.0, 1.0, 6, dtype=F64)[:, None]
+    q_path = iiwa.home + near_home(iiwa, 12, seed=15, radius=0.4)[:, None] * t - iiwa.home * t
+    pose = iiwa.pose(q_path)
+    path, axis = pose[..., :3, 3], pose[..., :3, 2]
+    q, err = iiwa.follow(path, axis=axis, n_iter=4)
+    prev, qs, errs = None, [], []
+    for k in range(6):
+        qk, ek = iiwa.ik(path[:, k], axis=axis[:, k], q0=prev, n_iter=200 if k == 0 else 4,
+                         return_error=True)
+        qs.append(qk)
+        errs.append(ek)
+        prev = qk
+    torch.testing.assert_close(q, torch.stack(qs, 1), atol=1e-12, rtol=0)
+    torch.testing.assert_close(err, torch.stack(errs, 1), atol=1e-12, rtol=0)
+
+
 def test_ik_over_the_workspace_with_restarts(iiwa):
     q_true = random_q(iiwa, (300,), seed=6, spread=0.8)
     p = iiwa.fk(q_true)

@@ -131,6 +131,94 @@ def test_gradcheck_dynamics(body):
     torch.testing.assert_close(learn.inertias, body.inertias, atol=1e-10, rtol=0)
 
 
+def link_frame_newton_euler(urdf: dict, q, qd, qdd, gravity: float = 9.81):
+    """Textbook recursive Newton-Euler in the link frames (Luh, Walker & Paul 1980), one link
+    at a time, batch-first: independent of torchmi's world-frame, batch-last recursions."""
+    n, batch = q.shape[-1], q.shape[0]
+    axis, p0, r0 = urdf["axis"], urdf["origin_pos"], urdf["origin_rot"]
+    eye = torch.eye(3, dtype=F64)
+    rots, w, dw = [], torch.zeros(batch, 3, dtype=F64), torch.zeros(batch, 3, dtype=F64)
+    acc = torch.tensor([0.0, 0.0, gravity], dtype=F64).expand(batch, 3)  # base "accelerates" up
+    forces, moments = [], []
+    for i in range(n):
+        a = axis[i]
+        k = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=F64)
+        s, c = q[:, i, None, None].sin(), q[:, i, None, None].cos()
+        rot = r0[i] @ (eye + s * k + (1 - c) * (k @ k))     # frame i in frame i - 1 (Rodrigues)
+        rots.append(rot)
+        rt = rot.transpose(-1, -2)
+        if i > 0:
+            p = p0[i].expand(batch, 3)
+            acc = acc + torch.linalg.cross(dw, p) + torch.linalg.cross(w, torch.linalg.cross(w, p))
+        acc = (rt @ acc[..., None])[..., 0]
+        w_in = (rt @ w[..., None])[..., 0]
+        w = w_in + a * qd[:, i, None]
+        dw = (rt @ dw[..., None])[..., 0] + a * qdd[:, i, None] + torch.linalg.cross(
+            w_in, a.expand(batch, 3)) * qd[:, i, None]
+        com, inertia = urdf["com"][i].expand(batch, 3), urdf["inertia"][i]
+        acc_c = acc + torch.linalg.cross(dw, com) + torch.linalg.cross(w, torch.linalg.cross(w, com))
+        forces.append(urdf["mass"][i] * acc_c)
+        moments.append(dw @ inertia.T + torch.linalg.cross(w, w @ inertia.T))
+    tau = torch.zeros(batch, n, dtype=F64)
+    f, m = torch.zeros(batch, 3, dtype=F64), torch.zeros(batch, 3, dtype=F64)
+    for i in reversed(range(n)):
+        if i < n - 1:
+            r = rots[i + 1]
+            f_child, m_child = (r @ f[..., None])[..., 0], (r @ m[..., None])[..., 0]
+        else:
+            f_child = m_child = torch.zeros(batch, 3, dtype=F64)
+        m = moments[i] + m_child + torch.linalg.cross(urdf["com"][i].expand(batch, 3), forces[i])
+        if i < n - 1:
+            m = m + torch.linalg.cross(p0[i + 1].expand(batch, 3), f_child)
+        f = forces[i] + f_child
+        tau[:, i] = m @ axis[i]
+    return tau
+
+
+def test_forward_dynamics_and_simulate_equal_independent_references():
+    """The fast paths against references computed independently: ``q'' = M^-1 (tau - h)``
+    with ``h`` and the columns of ``M`` from a link-frame Newton-Euler, and ``simulate`` (the
+    batch-last servo loop) against :func:`tm.track`, the generic closed loop on the public
+    ``gravity_torque`` / ``forward_dynamics``."""
+    from torchmi.robot.rnea import chain_inertials
+
+    body = tm.SerialDynamics.iiwa(viscous=0.3, coulomb=0.5)     # armature, friction, gravity
+    arm = body.arm
+    urdf = chain_inertials(arm.urdf, arm.end_link)
+    q, qd, _ = states(7, 40, seed=11)
+    tau = (2 * torch.rand(40, 7, generator=gen(12), dtype=F64) - 1) * 50
+    zero = torch.zeros_like(q)
+    h = link_frame_newton_euler(urdf, q, qd, zero)
+    # the rigid terms of the reference are the (MuJoCo-checked) inverse dynamics' own
+    torch.testing.assert_close(h + body.friction(qd),
+                               body.inverse_dynamics(q, qd, zero), atol=1e-10, rtol=0)
+    g0 = link_frame_newton_euler(urdf, q, zero, zero)
+    cols = [link_frame_newton_euler(urdf, q, zero, torch.eye(7, dtype=F64)[j].expand(40, 7),
+                                    gravity=0.0) for j in range(7)]
+    mass = torch.stack(cols, -1) + torch.diag(body.armature)
+    rhs = tau - h - body.friction(qd)
+    expected = torch.linalg.solve(mass, rhs)
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(body.forward_dynamics(q, qd, tau), expected, atol=1e-10 * scale,
+                               rtol=0)
+    torch.testing.assert_close(body.mass_matrix(q), mass, atol=1e-10, rtol=0)
+    torch.testing.assert_close(body.gravity_torque(q), g0, atol=1e-10, rtol=0)
+    # the servo loop, per-trajectory dt, a start off the reference and moving
+    t = torch.linspace(0.0, 1.0, 6, dtype=F64)[:, None]
+    amp = (2 * torch.rand(4, 1, 7, generator=gen(13), dtype=F64) - 1) * 0.8
+    q_ref = (arm.home + amp * t).requires_grad_(True)
+    dt = torch.linspace(0.01, 0.02, 4, dtype=F64)
+    q0, qd0 = arm.home + 0.05, torch.full((4, 7), 0.2, dtype=F64)
+    fast = body.simulate(q_ref, dt, q0=q0, qd0=qd0)
+    slow = tm.track(body, body.servo, q_ref, dt, q0=q0, qd0=qd0)
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+    w = torch.rand(fast[0].shape, generator=gen(14), dtype=F64)
+    (g_fast,) = torch.autograd.grad((fast[0] * w).sum(), q_ref)
+    (g_slow,) = torch.autograd.grad((slow[0] * w).sum(), q_ref)
+    torch.testing.assert_close(g_fast, g_slow, atol=1e-10, rtol=0)
+
+
 def test_servo_body_holds_tracks_and_limits():
     body = tm.SerialDynamics.iiwa()
     arm = body.arm

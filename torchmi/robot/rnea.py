@@ -260,8 +260,14 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
 
 
 def world_inertia(rot: Tensor, inertia: Tensor) -> Tensor:
-    """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames)."""
-    return _mm(_mm(rot, inertia), rot.transpose(0, 1))
+    """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames).
+
+    Both products as sums over columns (``A = W I = sum_c W_:c I_c:``, ``J = sum_b A_:b
+    W_:b^T``): three fused multiply-adds each instead of a ``(3, 3, 3, n, B)`` temporary."""
+    a = torch.addcmul(torch.addcmul(rot[:, 0, None] * inertia[0], rot[:, 1, None], inertia[1]),
+                      rot[:, 2, None], inertia[2])
+    return torch.addcmul(torch.addcmul(a[:, 0, None] * rot[None, :, 0], a[:, 1, None],
+                                       rot[None, :, 1]), a[:, 2, None], rot[None, :, 2])
 
 
 def composite(frames: Frames, mass: Tensor) -> tuple[Tensor, Tensor]:
