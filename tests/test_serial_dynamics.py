@@ -156,7 +156,8 @@ def link_frame_newton_euler(urdf: dict, q, qd, qdd, gravity: float = 9.81):
         dw = (rt @ dw[..., None])[..., 0] + a * qdd[:, i, None] + torch.linalg.cross(
             w_in, a.expand(batch, 3)) * qd[:, i, None]
         com, inertia = urdf["com"][i].expand(batch, 3), urdf["inertia"][i]
-        acc_c = acc + torch.linalg.cross(dw, com) + torch.linalg.cross(w, torch.linalg.cross(w, com))
+        acc_c = (acc + torch.linalg.cross(dw, com)
+                 + torch.linalg.cross(w, torch.linalg.cross(w, com)))
         forces.append(urdf["mass"][i] * acc_c)
         moments.append(dw @ inertia.T + torch.linalg.cross(w, w @ inertia.T))
     tau = torch.zeros(batch, n, dtype=F64)
