@@ -339,13 +339,14 @@ class SerialDynamics(nn.Module):
         kp, kd = servo.kp.to(q_ref)[:, None], servo.kd.to(q_ref)[:, None]
         lim = servo.torque_limit.to(q_ref)[:, None]
         slew = servo.velocity_limit.to(q_ref)[:, None] * h            # (n, B) per step
+        low_slew, low_lim = -slew, -lim
         r = target[0]
         qs, qds = [q], [qd]
         for j in range(S - 1):  # time integration: sequential by nature
-            r_new = r + torch.maximum(torch.minimum(target[j] - r, slew), -slew)
+            r_new = r + torch.maximum(torch.minimum(target[j] - r, slew), low_slew)
             st = self._terms(q, c)
             tau = kp * (r_new - q) + kd * ((r_new - r) / h - qd) + st.gravity
-            tau = torch.maximum(torch.minimum(tau, lim), -lim)
+            tau = torch.maximum(torch.minimum(tau, lim), low_lim)
             r = r_new
             qd = torch.addcmul(qd, h, self._acceleration(c, st, qd, tau))
             q = torch.addcmul(q, h, qd)
