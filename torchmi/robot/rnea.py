@@ -188,7 +188,7 @@ class Chain(NamedTuple):
 
     ``rot0, rotk, rotk2 (3, 3, n, 1)``: ``R0_i + R0_i [a_i]x^2``, ``R0_i [a_i]x``,
     ``R0_i [a_i]x^2`` (the joint's local rotation is ``R0_i Rot(a_i, q_i) = R0_i + sin q_i
-    R0_i [a_i]x + (1 - cos q_i) R0_i [a_i]x^2``, Rodrigues); ``points (1, 3, k, n, 1)``: per
+    R0_i [a_i]x + (1 - cos q_i) R0_i [a_i]x^2``, Rodrigues); ``points (3, k, n, 1)``: per
     link, in its own frame, the axis ``a_i``, the next joint's origin ``p_{i+1}`` (the end link's
     for the last) and optionally the COM ``c_i``; ``base (3, 1, 1)``: the first joint's origin
     ``p_0``; ``end_rot (3, 3, 1)``.
@@ -215,7 +215,7 @@ def chain_constants(origin_rot: Tensor, origin_pos: Tensor, axis: Tensor, end_ro
 
     nxt = torch.cat((origin_pos[1:], end_pos[None]), 0)
     cols = [axis, nxt] + ([] if com is None else [com])
-    points = torch.stack(cols, 0).permute(2, 0, 1)[None, ..., None]       # (1, 3, k, n, 1)
+    points = torch.stack(cols, 0).permute(2, 0, 1)[..., None]             # (3, k, n, 1)
     return Chain(lay(origin_rot + rk @ k), lay(rk), lay(rk @ k), points,
                  origin_pos[0][:, None, None], end_rot[..., None])
 
@@ -238,7 +238,7 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
     """Forward kinematics of all link frames, ``q (n, B)`` -> :class:`Frames`.
 
     ``W_i = W_{i-1} R0_i Rot(a_i, q_i)``; the points of :class:`Chain` are rotated by their
-    link's ``W_i`` in one op, and ``o_i = p_0 + sum_{j<i} W_j p_{j+1}``.
+    link's ``W_i`` for all links at once, and ``o_i = p_0 + sum_{j<i} W_j p_{j+1}``.
     """
     q = q.contiguous()      # batch innermost: every op below then runs on contiguous slabs
     # R0 Rot(a, q) = (R0 + R0 [a]x^2) + sin q R0 [a]x - cos q R0 [a]x^2     (3, 3, n, B)
@@ -248,7 +248,10 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
     for i in range(1, q.shape[0]):                          # the chain: sequential by nature
         rots.append(_mm(rots[-1], local[:, :, i]))
     rot = torch.stack(rots, 2)
-    y = (rot[:, :, None] * chain.points).sum(1)             # (3, k, n, B)
+    # y = W P (3, k, n, B) as three products of W's columns (no (3, 3, k, n, B) temporary)
+    points = chain.points
+    y = torch.addcmul(torch.addcmul(rot[:, 0, None] * points[0], rot[:, 1, None], points[1]),
+                      rot[:, 2, None], points[2])
     z, step = y[:, 0], y[:, 1]
     d = torch.cat((chain.base.expand(3, 1, q.shape[1]), step[:, :-1]), 1)
     o = d.cumsum(1)
@@ -257,8 +260,14 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
 
 
 def world_inertia(rot: Tensor, inertia: Tensor) -> Tensor:
-    """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames)."""
-    return _mm(_mm(rot, inertia), rot.transpose(0, 1))
+    """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames).
+
+    Both products as sums over columns (``A = W I = sum_c W_:c I_c:``, ``J = sum_b A_:b
+    W_:b^T``): three fused multiply-adds each instead of a ``(3, 3, 3, n, B)`` temporary."""
+    a = torch.addcmul(torch.addcmul(rot[:, 0, None] * inertia[0], rot[:, 1, None], inertia[1]),
+                      rot[:, 2, None], inertia[2])
+    return torch.addcmul(torch.addcmul(a[:, 0, None] * rot[None, :, 0], a[:, 1, None],
+                                       rot[None, :, 1]), a[:, 2, None], rot[None, :, 2])
 
 
 def composite(frames: Frames, mass: Tensor) -> tuple[Tensor, Tensor]:
@@ -274,34 +283,59 @@ def gravity_torque(frames: Frames, moment: Tensor, gravity: Tensor) -> Tensor:
     return (frames.z * _cross(moment, -gravity)).sum(0)
 
 
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    """``a . b`` over the component axis 0."""
+    return (a * b).sum(0)
+
+
+def _double_cross(w: Tensor, ww: Tensor, x: Tensor) -> Tensor:
+    """``w x (w x x) = w (w . x) - x |w|^2`` (``ww = |w|^2``): 4 ops where two crosses take 12."""
+    return torch.addcmul(w * _dot(w, x), x, ww, value=-1)
+
+
 def rnea_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, qd: Tensor,
-               qdd: Tensor | None = None, gravity: Tensor | None = None) -> Tensor:
+               qdd: Tensor | None = None, gravity: Tensor | None = None,
+               u: Tensor | None = None) -> Tensor:
     """Recursive Newton-Euler (module docstring) on :class:`Frames`: ``qd, qdd (n, B)``,
     ``mass (n, 1)``, ``inertia_w`` from :func:`world_inertia`, ``gravity (3, 1, 1)`` (None: the
-    velocity terms only) -> ``tau (n, B)``; ``qdd=None`` is ``q'' = 0`` (the bias ``c (+ g)``)."""
+    velocity terms only) -> ``tau (n, B)``; ``qdd=None`` is ``q'' = 0`` (the bias ``c (+ g)``).
+    ``u = o x z`` (:func:`axis_moments`) if the caller has it.
+
+    Rewritten for fewer ops (the same sums): ``w_{i-1} x z_i qd_i = w_i x z_i qd_i``,
+    ``w x (w x x) = w (w . x) - x |w|^2``, and ``z_i . (o_i x F) = -u_i . F``, so
+    ``tau_i = z_i . sum_{k>=i} (N_k + r_k x F_k) + u_i . sum_{k>=i} F_k``.
+    """
     z, o, d, lever = frames.z, frames.o, frames.d, frames.lever
     zqd = z * qd
     w = zqd.cumsum(1)
-    w_prev = _shift(w)
-    dw = _cross(w_prev, zqd)
+    w_prev = w - zqd
+    dw_rel = _cross(w, zqd)
     if qdd is not None:
-        dw = dw + z * qdd
-    dw = dw.cumsum(1)
-    dv = (_cross(_shift(dw), d) + _cross(w_prev, _cross(w_prev, d))).cumsum(1)
-    acc = dv + _cross(dw, lever) + _cross(w, _cross(w, lever))
+        dw_rel = torch.addcmul(dw_rel, z, qdd)
+    dw = dw_rel.cumsum(1)
+    dw_prev = dw - dw_rel
+    dv = (_cross(dw_prev, d) + _double_cross(w_prev, _dot(w_prev, w_prev), d)).cumsum(1)
+    acc = dv + _cross(dw, lever) + _double_cross(w, _dot(w, w), lever)
     if gravity is not None:
         acc = acc - gravity
     force = mass * acc
     moment = _mv(inertia_w, dw) + _cross(w, _mv(inertia_w, w))
-    total_f = _rcumsum(force, 1)
-    total_n = _rcumsum(moment + _cross(o + lever, force), 1) - _cross(o, total_f)
-    return (z * total_n).sum(0)
+    if u is None:
+        u = axis_moments(frames)
+    total_n = _rcumsum(moment + _cross(o + lever, force), 1)
+    return torch.addcmul(z * total_n, u, _rcumsum(force, 1)).sum(0)
+
+
+def axis_moments(frames: Frames) -> Tensor:
+    """``u_i = o_i x z_i`` ``(3, n, B)``: the linear part of joint ``i``'s motion axis about the
+    world origin (shared by :func:`rnea_terms` and :func:`mass_matrix_terms`)."""
+    return _cross(frames.o, frames.z)
 
 
 def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tensor,
-                      moment: Tensor) -> Tensor:
+                      moment: Tensor, u: Tensor | None = None) -> Tensor:
     """Joint-space inertia by composite rigid bodies, ``(n, n, B)`` (``mr, moment`` from
-    :func:`composite`).
+    :func:`composite`, ``u`` from :func:`axis_moments`).
 
     A unit acceleration of joint ``j`` (at rest, no gravity) turns the composite ``C_j`` of links
     ``k >= j`` about the axis ``z_j`` through ``o_j``: angular velocity ``z_j`` and world-origin
@@ -312,11 +346,12 @@ def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tenso
     """
     z, o = frames.z, frames.o
     r = o + frames.lever
-    eye = torch.eye(3, dtype=r.dtype, device=r.device)[..., None, None]
-    outer = (r * r).sum(0) * eye - r[:, None] * r[None]
-    ibar = _rcumsum(inertia_w + mass * outer, 2)
-    u, p = _cross(o, z), _cross(z, moment)
-    h = _mv(ibar, z) + _cross(mr, u)
+    # Ibar_j z = (sum_{k>=j} J_k - m_k r_k r_k^T) z + (sum_{k>=j} m_k |r_k|^2) z
+    mrk = mass * r
+    ibar = _rcumsum(inertia_w - mrk[:, None] * r[None], 2)
+    u = axis_moments(frames) if u is None else u
+    p = _cross(z, moment)
+    h = torch.addcmul(_mv(ibar, z) + _cross(mr, u), z, _rcumsum(_dot(mrk, r), 0))
     a = z[0, :, None] * h[0, None]                          # a_ij = z_i . h_j + u_i . p_j
     for x, y in ((z[1], h[1]), (z[2], h[2]), (u[0], p[0]), (u[1], p[1]), (u[2], p[2])):
         a = torch.addcmul(a, x[:, None], y[None])           # (n, n, B)
