@@ -3,8 +3,8 @@ drive inertia, and the joint servo of :mod:`torchmi.robot.control` executing joi
 
 Equations of motion ``tau = (M(q) + diag(armature)) q'' + c(q, q') + g(q) + f(q')`` with the rigid
 terms from recursive Newton-Euler (:func:`torchmi.robot.rnea.rnea_terms`), the reflected rotor
-inertia of the drives ``armature`` and joint friction ``f(q') = b q' + f_c tanh(q' / v_c)`` (viscous from
-the URDF's ``<dynamics damping>``, Coulomb from its ``friction``).
+inertia of the drives ``armature`` and joint friction ``f(q') = b q' + f_c tanh(q' / v_c)``
+(viscous from the URDF's ``<dynamics damping>``, Coulomb from its ``friction``).
 """
 
 from __future__ import annotations
