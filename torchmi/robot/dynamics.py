@@ -26,6 +26,7 @@ from .._validation import as_tensor, check_int, check_last_dim, check_positive
 from ..history import FitHistory
 from ._checks import finite
 from .control import JointServo, _positive, fit_execution, register_positive, track
+from . import two_link
 from .planar import PlanarArm
 
 _LEARNABLE = ("masses", "com", "inertias", "friction", "gains", "delay", "residual")
@@ -292,6 +293,9 @@ class ArmDynamics(nn.Module):
         self._cache = None
         self._cache = self._coefficients(like)
         try:
+            fused = two_link.constants(self, like, dt)
+            if fused is not None:  # the same loop, fused, with its adjoint by hand
+                return two_link.track_two_link(self.servo, fused, q_ref, dt, q0, qd0)
             return track(self, self.servo, q_ref, dt, q0, qd0)
         finally:
             self._cache = None

@@ -1,0 +1,220 @@
+"""The servo loop of a two-link :class:`ArmDynamics` in one fused step, with its adjoint by hand.
+
+:func:`~torchmi.robot.control.track` is the generic closed loop: every fine step calls the
+servo and the body through their public methods (about 70 small tensor ops) and records each
+op for autograd. For the two-link rigid body without a residual, whose parameters are held
+fixed (an imagined episode, ``task.run``), this module runs the *same* semi-implicit Euler
+recursion in closed form on batch-last ``(2, B)`` slabs, and differentiates it by an explicit
+backward loop over time (the adjoint of each step, derived below), as one
+:class:`torch.autograd.Function`: about 45 ops per step forward and 50 backward, none recorded.
+
+One fine step (``h = dt / m``; absolute angles ``phi = S q``, ``psi = S q'``, ``S`` the
+lower-triangular ones; ``D``, ``w`` of :class:`ArmDynamics`' docstring, ``k = D_12 cos q_2``)::
+
+    d   = clip(T_j - r, -v h, v h)                      set-point slew, r' = r + d
+    G   = g w o cos(phi)                                absolute gravity terms, g(q) = S^T G
+    tau = clip(K_p (r' - q) + K_d (d / h - q') + S^T G, -tau_max, tau_max)
+    u   = tau - b q' - f_c tanh(q' / v_c)
+    beta = S^-T u - D_12 sin(q_2) (-psi_2^2, psi_1^2) - G
+    phi'' = M^-1 beta,   M = [[D_11, k], [k, D_22]]     (closed-form 2 x 2 inverse)
+    q'_new = q' + h S^-1 phi'',   q_new = q + h q'_new
+
+Its adjoint (``X^a`` = d loss / d X; the step is run backwards from the last sample that has
+a gradient, since nothing after it can change the loss): ``A = h (V + h Q)`` for ``q''``,
+``B = M^-1 S^-T A`` for ``beta``, ``U = S^-1 B`` for ``u``, ``T^a = [tau unclipped] U``;
+``M^a = -B phi''^T`` gives ``k^a``; the rest is the chain rule through the terms above
+(written out in :func:`_backward_step`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+from .._validation import as_tensor, check_finite
+from .control import JointServo, check_reference
+
+
+@dataclass
+class _Constants:
+    """Per-rollout constants of the fused step, shaped to broadcast against ``(2, B)`` slabs
+    (every one a tensor of the rollout's dtype: a Python number would be re-wrapped as a
+    tensor by every op that uses it, which costs as much as the op)."""
+
+    kp: Tensor          # (2, 1) proportional gains K_p
+    kd: Tensor          # (2, 1) derivative gains K_d
+    kdh: Tensor         # (2, B) K_d / h
+    lim: Tensor         # (2, 1) torque limits, and their negatives
+    nlim: Tensor
+    step: Tensor        # (2, B) slew limits v h, and their negatives
+    nstep: Tensor
+    b: Tensor           # (2, 1) viscous friction
+    fc: Tensor          # (2, 1) Coulomb friction
+    inv_vc: Tensor      # (1, 1) 1 / v_c
+    fric: Tensor        # (2, 1) b + f_c / v_c and -f_c / v_c: d friction / d q' = fric +
+    nfric: Tensor       #         nfric tanh^2
+    gw: Tensor          # (2, 1) g w, and its negative
+    ngw: Tensor
+    d11d22: Tensor      # (1,) D_11 D_22
+    d12: Tensor         # (1,) D_12
+    dsw: Tensor         # (2, 1) (D_22, D_11): the adjugate's diagonal
+    h: Tensor           # (1, B) fine step
+    s: Tensor           # (2, 2) S, S^T, S^-T, S^-1
+    st: Tensor
+    sit: Tensor
+    si: Tensor
+    rot: Tensor         # (2, 2) D_12 [[0, -1], [1, 0]]: the centrifugal terms' pattern
+    rot_a: Tensor       # (2, 2) -2 rot^T: its adjoint through psi^2
+
+
+def constants(body, like: Tensor, dt) -> _Constants | None:
+    """The fused step's parameters of ``body`` (an :class:`ArmDynamics`) in ``like``'s
+    dtype/device, with a unit step size (:func:`track_two_link` sets it); None where the fused
+    step does not apply: not two links, a residual, or (with autograd on) a parameter or ``dt``
+    that needs a gradient, which the fused adjoint does not compute."""
+    if body.n_joints != 2 or body.residual is not None:
+        return None
+    servo = body.servo
+    d, w = body._coefficients(like)
+    col = {"kp": servo.kp, "kd": servo.kd, "lim": servo.torque_limit, "b": body.viscous,
+           "fc": body.coulomb, "step": servo.velocity_limit, "gw": body.gravity * w}
+    col = {k: v.to(like)[:, None] for k, v in col.items()}
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (d, *col.values())) or (
+            isinstance(dt, Tensor) and dt.requires_grad):
+        return None
+    s = torch.tril(torch.ones(2, 2, dtype=like.dtype, device=like.device))
+    si = torch.tensor([[1.0, 0.0], [-1.0, 1.0]], dtype=like.dtype, device=like.device)
+    rot = d[0, 1] * torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=like.dtype,
+                                 device=like.device)
+    inv_vc = like.new_full((1, 1), 1.0 / body.coulomb_velocity)
+    return _Constants(kdh=col["kd"], nlim=-col["lim"], nstep=-col["step"], inv_vc=inv_vc,
+                      fric=col["b"] + col["fc"] * inv_vc, nfric=-col["fc"] * inv_vc,
+                      ngw=-col["gw"], d11d22=(d[0, 0] * d[1, 1]).reshape(1),
+                      d12=d[0, 1].reshape(1), dsw=torch.stack((d[1, 1], d[0, 0]))[:, None],
+                      h=like.new_ones(1, 1), s=s, st=s.mT, sit=si.mT, si=si, rot=rot,
+                      rot_a=-2.0 * rot.mT, **col)
+
+
+def track_two_link(servo: JointServo, c: _Constants, q_ref: Tensor, dt, q0: Tensor | None = None,
+                   qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """:func:`~torchmi.robot.control.track` of a two-link rigid body with fixed parameters
+    ``c`` (:func:`constants`): the same recursion, fused, with the hand-derived adjoint.
+
+    Differentiable w.r.t. ``q_ref`` (and the servo's ``delay``, through
+    :meth:`JointServo.delayed`), ``q0`` and ``qd0``; ``dt`` and the constants are not.
+    Shapes as in :func:`track`: ``q_ref (..., T, 2)`` -> ``q, qd (..., T, 2)``.
+    """
+    q_ref, dt, batch = check_reference(q_ref, dt, 2)
+    dt = dt.expand(batch)
+    m = servo.substeps(dt)
+    target = servo.delayed(q_ref, dt, m)                                   # (..., S, 2)
+    n_samples = q_ref.shape[-2]
+    q = target[..., 0, :] if q0 is None else as_tensor(q0, "q0").to(q_ref).expand(*batch, 2)
+    qd = torch.zeros_like(q) if qd0 is None else as_tensor(qd0, "qd0").to(q_ref).expand(*batch, 2)
+    check_finite(q, "q0")
+    check_finite(qd, "qd0")
+    h = (dt / m).reshape(1, -1)                                           # (1, B)
+    c = replace(c, h=h, kdh=c.kdh / h, step=c.step * h, nstep=c.nstep * h)
+    # batch-last, time-first: every step reads one contiguous (2, B) slab
+    slabs = target.reshape(-1, target.shape[-2], 2).permute(1, 2, 0).contiguous()
+    q, qd = q.reshape(-1, 2).mT, qd.reshape(-1, 2).mT
+    if torch.is_grad_enabled() and (slabs.requires_grad or q.requires_grad or qd.requires_grad):
+        qs, qds = _Rollout.apply(slabs, q, qd, c, m)                       # (T, 2, B)
+    else:
+        qs, qds = _rollout(slabs, q, qd, c, m, None)
+    shape = (*batch, n_samples, 2)
+    return qs.permute(2, 0, 1).reshape(shape), qds.permute(2, 0, 1).reshape(shape)
+
+
+class _Rollout(torch.autograd.Function):
+    """``(target (S, 2, B), q0 (2, B), qd0 (2, B))`` -> ``q, qd (T, 2, B)`` at every
+    ``m``-th fine step (``S = (T - 1) m + 1``)."""
+
+    @staticmethod
+    def forward(ctx, target: Tensor, q: Tensor, qd: Tensor, c: _Constants, m: int):
+        ctx.c, ctx.m, ctx.tape = c, m, []
+        return _rollout(target, q, qd, c, m, ctx.tape)
+
+    @staticmethod
+    def backward(ctx, grad_q: Tensor, grad_qd: Tensor):
+        c, m, tape = ctx.c, ctx.m, ctx.tape
+        # the adjoint is zero after the last sample with a gradient (e.g. the catch): start there
+        live = ((grad_q != 0) | (grad_qd != 0)).flatten(1).any(1).nonzero()
+        last = int(live.max()) if live.numel() else 0
+        qa, va = grad_q[last].clone(), grad_qd[last].clone()
+        ra = torch.zeros_like(qa)
+        grad_target = [torch.zeros_like(qa)] * (len(tape) + 1)
+        for j in range(last * m - 1, -1, -1):
+            qa, va, ra, grad_target[j] = _backward_step(tape[j], qa, va, ra, c)
+            if j % m == 0:
+                qa += grad_q[j // m]
+                va += grad_qd[j // m]
+        grad_target[0] = grad_target[0] + ra        # r_0 = T_0
+        return torch.stack(grad_target), qa, va, None, None
+
+
+def _rollout(target: Tensor, q: Tensor, qd: Tensor, c: _Constants, m: int,
+             tape: list | None) -> tuple[Tensor, Tensor]:
+    """The fused recursion: ``q, qd (T, 2, B)`` at every ``m``-th step; fills ``tape``."""
+    r = target[0]
+    qs, qds = [q], [qd]
+    for j in range(target.shape[0] - 1):  # time integration: sequential by nature
+        q, qd, r = _step(target[j], q, qd, r, c, tape)
+        if (j + 1) % m == 0:
+            qs.append(q)
+            qds.append(qd)
+    return torch.stack(qs), torch.stack(qds)
+
+
+def _step(target: Tensor, q: Tensor, qd: Tensor, r: Tensor, c: _Constants, tape: list | None):
+    """One fine step (module docstring) on ``(2, B)`` slabs; appends what the adjoint needs."""
+    e = target - r
+    d = torch.maximum(torch.minimum(e, c.step), c.nstep)
+    r = r + d
+    phi = c.s @ q
+    grav = c.gw * phi.cos()
+    q2 = q[1]
+    cos2, sin2 = q2.cos(), q2.sin()
+    tau = torch.addmm(torch.addcmul(c.kdh * d, c.kp, r - q).addcmul_(c.kd, qd, value=-1),
+                      c.st, grav)                                  # + g(q) = S^T G
+    tau_c = torch.maximum(torch.minimum(tau, c.lim), c.nlim)
+    th = torch.tanh(qd * c.inv_vc)
+    u = torch.addcmul(tau_c, c.b, qd, value=-1).addcmul_(c.fc, th, value=-1)
+    psi = c.s @ qd
+    cent = c.rot @ (psi * psi)                      # D_12 (-psi_2^2, psi_1^2)
+    beta = torch.addmm(grav, c.sit, u, beta=-1).addcmul_(cent, sin2, value=-1)
+    k = c.d12 * cos2
+    inv = torch.addcmul(c.d11d22, k, k, value=-1).reciprocal_()
+    phidd = torch.addcmul(c.dsw * beta, beta.flip(0), k, value=-1).mul_(inv)
+    qd = torch.addcmul(qd, c.si @ phidd, c.h)
+    q_new = torch.addcmul(q, qd, c.h)
+    if tape is not None:
+        tape.append((d == e, tau_c == tau, phi, cos2, sin2, psi, cent, th, k, inv, phidd))
+    return q_new, qd, r
+
+
+def _backward_step(saved, qa: Tensor, va: Tensor, ra: Tensor, c: _Constants):
+    """Adjoint of :func:`_step`: from the adjoints ``qa, va, ra`` of the step's new
+    ``q, q', r`` to those of its old ones, and of its target sample."""
+    slew, free, phi, cos2, sin2, psi, cent, th, k, inv, phidd = saved
+    vt = torch.addcmul(va, qa, c.h)                       # q_new = q + h q'_new
+    a = c.sit @ (vt * c.h)                                # q'_new = q' + h S^-1 phi''
+    beta_a = torch.addcmul(c.dsw * a, a.flip(0), k, value=-1).mul_(inv)   # M^-1 (symmetric)
+    # q_2 enters through k = D_12 cos q_2 (M^a = -B phi''^T) and sin q_2 (the centrifugal)
+    k_a = torch.linalg.vecdot(beta_a, phidd.flip(0), dim=0)               # -k^a
+    sin2_a = torch.linalg.vecdot(beta_a, cent, dim=0)                     # -sin2^a
+    psi_a = (c.rot_a @ (beta_a * sin2)).mul_(psi)         # through psi^2
+    u_a = c.si @ beta_a                                   # beta = S^-T u - ...
+    tau_a = u_a * free
+    grav_a = torch.addmm(beta_a, c.s, tau_a, beta=-1)     # tau: + S^T G; beta: - G
+    phi_a = (c.ngw * grav_a).mul_(phi.sin())
+    qa = torch.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.st, phi_a)
+    qa[1] += torch.addcmul(k_a * c.d12 * sin2, sin2_a, cos2, value=-1)
+    va = torch.addcmul(vt, c.kd, tau_a, value=-1).addcmul_(
+        torch.addcmul(c.fric, c.nfric, th * th), u_a, value=-1)       # friction
+    va = torch.addmm(va, c.st, psi_a)
+    r_a = torch.addcmul(ra, c.kp, tau_a)                  # adjoint of r' = r + d
+    target_a = torch.addcmul(r_a, c.kdh, tau_a).mul_(slew)
+    return qa, va, r_a - target_a, target_a
