@@ -24,9 +24,9 @@ from torch import Tensor, nn
 
 from .._validation import as_tensor, check_int, check_last_dim, check_positive
 from ..history import FitHistory
+from . import two_link
 from ._checks import finite
 from .control import JointServo, _positive, fit_execution, register_positive, track
-from . import two_link
 from .planar import PlanarArm
 
 _LEARNABLE = ("masses", "com", "inertias", "friction", "gains", "delay", "residual")
