@@ -349,3 +349,65 @@ def test_experiment_command_checks_the_setting():
 def test_empty_reference_gets_a_clear_error():
     with pytest.raises(ValueError, match="q_ref"):
         tm.ArmDynamics(tm.default_arm()).simulate(torch.zeros(0, 10, 2), 0.01)
+
+
+def _references(n_samples: int = 40):
+    """Three two-link references: a smooth fast swing, the same shifted, and a 0.5 rad jump
+    (K_p e = 600 N m > the 300 N m limit, and far above the slew limit v h: both clips
+    active)."""
+    s = torch.linspace(0, 1, n_samples, dtype=D)
+    swing = torch.stack([0.1 + 2.5 * s**2, 0.5 - 3.0 * s**3], -1)
+    jump = torch.stack([0.2 + 0.5 * (s > 0.3), 0.6 - 0.5 * (s > 0.5)], -1).to(D)
+    return torch.stack([swing, swing + 0.4, jump]), torch.tensor([0.004, 0.011, 0.017], dtype=D)
+
+
+def test_fused_two_link_loop_equals_the_generic_loop_and_its_autograd():
+    """ArmDynamics.simulate with fixed parameters runs the two-link loop fused, with a
+    hand-written adjoint; it must equal the generic track() loop (autograd through every op)
+    in value and in the gradient w.r.t. the reference, the initial state and the delay."""
+    from torchmi.robot.control import track
+
+    body = body64(servo={"delay": 0.013, "learn": ["delay"]})
+    q_ref, dt = _references(20)
+    q_ref.requires_grad_(True)
+    q0 = torch.tensor([[0.1, 0.5], [0.5, 0.9], [0.3, 0.5]], dtype=D, requires_grad=True)
+    qd0 = torch.tensor([[0.0, 0.0], [1.0, -2.0], [0.5, 0.0]], dtype=D, requires_grad=True)
+    wq, wv = torch.randn(2, *q_ref.shape, generator=torch.Generator().manual_seed(0), dtype=D)
+    for kw, late in (({}, True), ({"q0": q0, "qd0": qd0}, True), ({}, False)):
+        if not late:  # a loss on the first samples only: the adjoint starts at its last one
+            wq, wv = wq.clone(), torch.zeros_like(wv)
+            wq[:, 12:] = 0
+        inputs = (q_ref, body.servo.log_delay, *kw.values())
+        fused = body.simulate(q_ref, dt, **kw)
+        generic = track(body, body.servo, q_ref, dt, **kw)
+        for a, b in zip(fused, generic, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        grads = [torch.autograd.grad((x * wq).sum() + (v * wv).sum(), inputs)
+                 for x, v in (fused, generic)]
+        for a, b in zip(*grads, strict=True):
+            assert bool(a.abs().sum() > 0)
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_fused_two_link_gradcheck():
+    body = body64()
+    q_ref, dt = _references(12)
+    q_ref = q_ref[:2].requires_grad_(True)
+    qd0 = torch.tensor([[0.3, -0.2], [0.0, 1.0]], dtype=D, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda r, v: body.simulate(r, dt[:2], qd0=v), (q_ref, qd0),
+                                    eps=1e-6, atol=1e-6, fast_mode=True)
+
+
+def test_fused_two_link_loop_only_where_its_adjoint_is_complete():
+    from torchmi.robot.two_link import constants
+
+    q_ref, dt = _references(5)
+    assert constants(body64(), q_ref, dt) is not None
+    assert constants(body64(learn=("masses",)), q_ref, dt) is None      # parameter gradients
+    with torch.no_grad():  # ... are not asked for without autograd
+        assert constants(body64(learn=("masses",)), q_ref, dt) is not None
+    assert constants(body64(residual=4), q_ref, dt) is None
+    three = tm.ArmDynamics(tm.PlanarArm((1.0, 0.8, 0.5)).to(D), masses=(4.0, 2.5, 1.0),
+                          servo={"kp": 500.0, "kd": 50.0, "torque_limit": 200.0})
+    assert constants(three, q_ref, dt) is None
+    assert constants(body64(), q_ref, dt.clone().requires_grad_(True)) is None

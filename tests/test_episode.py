@@ -46,6 +46,8 @@ def _setup(scene: str, seed: int = 0, n: int = 6, body=None):
     obstacles = tm.obstacle_scene() if scene == "obstacle" else []
     task = tm.CatchingTask(arm, tm.BallPhysics(dtype=F64), obstacles=obstacles,
                            preselect=scene == "obstacle")
+    if body == "dynamics":  # the two-link rigid body through its servo (fused, own adjoint)
+        body = tm.ArmDynamics(arm)
     if body is not None:
         task.body = body
     balls = task.world.throw(n, generator=g)
@@ -57,7 +59,8 @@ def _objective(task, momp, balls, **kw) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("scene,body", [("open", None), ("obstacle", None), ("outside", None),
-                                        ("open", FirstOrderLag())])
+                                        ("open", FirstOrderLag()), ("open", "dynamics"),
+                                        ("obstacle", "dynamics")])
 def test_return_gradient_matches_central_differences(scene, body):
     task, momp, balls = _setup(scene, body=body)
     penalties = {"collision_weight": 1.0, "collision_margin": 0.3, "reach_weight": 10.0}

@@ -67,6 +67,7 @@ class _Constants:
     si: Tensor
     rot: Tensor         # (2, 2) D_12 [[0, -1], [1, 0]]: the centrifugal terms' pattern
     rot_a: Tensor       # (2, 2) -2 rot^T: its adjoint through psi^2
+    ones: Tensor        # (1, 2): sums over the joints as a product
 
 
 def constants(body, like: Tensor, dt) -> _Constants | None:
@@ -94,7 +95,7 @@ def constants(body, like: Tensor, dt) -> _Constants | None:
                       ngw=-col["gw"], d11d22=(d[0, 0] * d[1, 1]).reshape(1),
                       d12=d[0, 1].reshape(1), dsw=torch.stack((d[1, 1], d[0, 0]))[:, None],
                       h=like.new_ones(1, 1), s=s, st=s.mT, sit=si.mT, si=si, rot=rot,
-                      rot_a=-2.0 * rot.mT, **col)
+                      rot_a=-2.0 * rot.mT, ones=s[1:], **col)
 
 
 def track_two_link(servo: JointServo, c: _Constants, q_ref: Tensor, dt, q0: Tensor | None = None,
@@ -191,7 +192,9 @@ def _step(target: Tensor, q: Tensor, qd: Tensor, r: Tensor, c: _Constants, tape:
     qd = torch.addcmul(qd, c.si @ phidd, c.h)
     q_new = torch.addcmul(q, qd, c.h)
     if tape is not None:
-        tape.append((d == e, tau_c == tau, phi, cos2, sin2, psi, cent, th, k, inv, phidd))
+        # clip derivatives as 0/1 floats (a bool mask costs a type promotion per use)
+        tape.append((torch.eq(d, e, out=torch.empty_like(d)),
+                     torch.eq(tau_c, tau, out=torch.empty_like(tau)), phi, cos2, sin2, psi, cent, th, k, inv, phidd))
     return q_new, qd, r
 
 
@@ -203,8 +206,8 @@ def _backward_step(saved, qa: Tensor, va: Tensor, ra: Tensor, c: _Constants):
     a = c.sit @ (vt * c.h)                                # q'_new = q' + h S^-1 phi''
     beta_a = torch.addcmul(c.dsw * a, a.flip(0), k, value=-1).mul_(inv)   # M^-1 (symmetric)
     # q_2 enters through k = D_12 cos q_2 (M^a = -B phi''^T) and sin q_2 (the centrifugal)
-    k_a = torch.linalg.vecdot(beta_a, phidd.flip(0), dim=0)               # -k^a
-    sin2_a = torch.linalg.vecdot(beta_a, cent, dim=0)                     # -sin2^a
+    k_a = (c.ones @ (beta_a * phidd.flip(0)))[0]         # -k^a
+    sin2_a = (c.ones @ (beta_a * cent))[0]              # -sin2^a
     psi_a = (c.rot_a @ (beta_a * sin2)).mul_(psi)         # through psi^2
     u_a = c.si @ beta_a                                   # beta = S^-T u - ...
     tau_a = u_a * free
