@@ -5,25 +5,29 @@ servo and the body through their public methods (about 70 small tensor ops) and 
 op for autograd. For the two-link rigid body without a residual, whose parameters are held
 fixed (an imagined episode, ``task.run``), this module runs the *same* semi-implicit Euler
 recursion in closed form on batch-last ``(2, B)`` slabs, and differentiates it by an explicit
-backward loop over time (the adjoint of each step, derived below), as one
-:class:`torch.autograd.Function`: about 45 ops per step forward and 50 backward, none recorded.
+backward loop over time (the adjoint of each step), as one :class:`torch.autograd.Function`:
+about 35 ops per step forward and 35 backward, none recorded. At a batch of 1,000 every op
+costs its dispatch, not its arithmetic, so the count of ops is the cost.
 
 One fine step (``h = dt / m``; absolute angles ``phi = S q``, ``psi = S q'``, ``S`` the
-lower-triangular ones; ``D``, ``w`` of :class:`ArmDynamics`' docstring, ``k = D_12 cos q_2``)::
+lower-triangular ones; ``D``, ``w`` of :class:`ArmDynamics`' docstring; the three angles
+``a = (phi_1, phi_2, q_2)`` have their cosines and sines taken at once)::
 
-    d   = clip(T_j - r, -v h, v h)                      set-point slew, r' = r + d
-    G   = g w o cos(phi)                                absolute gravity terms, g(q) = S^T G
-    tau = clip(K_p (r' - q) + K_d (d / h - q') + S^T G, -tau_max, tau_max)
-    u   = tau - b q' - f_c tanh(q' / v_c)
+    d    = clip(T_j - r, -v h, v h)                     set-point slew, r' = r + d
+    G    = g w o cos(phi)                               absolute gravity terms, g(q) = S^T G
+    tau  = clip(K_p (r' - q) + K_d (d / h - q') + S^T G, -tau_max, tau_max)
+    u    = tau - b q' - f_c tanh(q' / v_c)
     beta = S^-T u - D_12 sin(q_2) (-psi_2^2, psi_1^2) - G
-    phi'' = M^-1 beta,   M = [[D_11, k], [k, D_22]]     (closed-form 2 x 2 inverse)
+    phi'' = M^-1 beta,   M = [[D_11, k], [k, D_22]],  k = D_12 cos(q_2)   (2 x 2 adjugate)
     q'_new = q' + h S^-1 phi'',   q_new = q + h q'_new
 
-Its adjoint (``X^a`` = d loss / d X; the step is run backwards from the last sample that has
-a gradient, since nothing after it can change the loss): ``A = h (V + h Q)`` for ``q''``,
-``B = M^-1 S^-T A`` for ``beta``, ``U = S^-1 B`` for ``u``, ``T^a = [tau unclipped] U``;
-``M^a = -B phi''^T`` gives ``k^a``; the rest is the chain rule through the terms above
-(written out in :func:`_backward_step`).
+Its adjoint (``X^a`` = d loss / d X), run backwards from the last sample that has a gradient
+(nothing after it can change the loss): ``V = V' + h Q'`` for ``q'_new``,
+``A = S^-T h V`` for ``phi''``, ``B = M^-1 A`` for ``beta``, ``k^a = -(B_1 phi''_2 +
+B_2 phi''_1)`` (``M^a = -B phi''^T``), ``U = S^-1 B`` for ``u``, ``T^a = [|tau| <
+tau_max] U``, and the angles' ``a^a = cos(a) o sin(a)^a - sin(a) o cos(a)^a`` collect
+gravity, ``k`` and the centrifugal ``sin q_2`` (:func:`_backward_step`). Tested against
+autograd through :func:`~torchmi.robot.control.track` (``tests/test_dynamics.py``).
 """
 
 from __future__ import annotations
@@ -40,8 +44,8 @@ from .control import JointServo, check_reference
 @dataclass
 class _Constants:
     """Per-rollout constants of the fused step, shaped to broadcast against ``(2, B)`` slabs
-    (every one a tensor of the rollout's dtype: a Python number would be re-wrapped as a
-    tensor by every op that uses it, which costs as much as the op)."""
+    (all tensors of the rollout's dtype: a Python number would be wrapped into a tensor by
+    every op that uses it, which costs as much as the op). Matrices act on the joints (rows)."""
 
     kp: Tensor          # (2, 1) proportional gains K_p
     kd: Tensor          # (2, 1) derivative gains K_d
@@ -54,20 +58,26 @@ class _Constants:
     fc: Tensor          # (2, 1) Coulomb friction
     inv_vc: Tensor      # (1, 1) 1 / v_c
     fric: Tensor        # (2, 1) b + f_c / v_c and -f_c / v_c: d friction / d q' = fric +
-    nfric: Tensor       #         nfric tanh^2
-    gw: Tensor          # (2, 1) g w, and its negative
-    ngw: Tensor
-    d11d22: Tensor      # (1,) D_11 D_22
-    d12: Tensor         # (1,) D_12
+    nfric: Tensor       #        nfric tanh^2
+    d11d22: Tensor      # (1, 1) D_11 D_22
     dsw: Tensor         # (2, 1) (D_22, D_11): the adjugate's diagonal
     h: Tensor           # (1, B) fine step
-    s: Tensor           # (2, 2) S, S^T, S^-T, S^-1
-    st: Tensor
+    angles: Tensor      # (3, 2) q -> (phi_1, phi_2, q_2)
+    angles_t: Tensor    # (2, 3) its transpose
+    gravity: Tensor     # (2, 3) cos(a) -> g(q) = S^T G, and its transpose
+    gravity_t: Tensor
+    absolute: Tensor    # (2, 3) cos(a) -> G, and minus its transpose
+    absolute_t: Tensor
+    coupling: Tensor    # (1, 3) cos(a) -> k, and minus its transpose
+    coupling_t: Tensor
+    sin_t: Tensor       # (3, 1) minus the unit vector of q_2: sin(a)^a from -sin(q_2)^a
+    st: Tensor          # (2, 2) S^T, S^-T, S^-1
     sit: Tensor
     si: Tensor
+    s: Tensor           # (2, 2) S
     rot: Tensor         # (2, 2) D_12 [[0, -1], [1, 0]]: the centrifugal terms' pattern
     rot_a: Tensor       # (2, 2) -2 rot^T: its adjoint through psi^2
-    ones: Tensor        # (1, 2): sums over the joints as a product
+    ones: Tensor        # (1, 2): a sum over the joints as a product
 
 
 def constants(body, like: Tensor, dt) -> _Constants | None:
@@ -80,22 +90,33 @@ def constants(body, like: Tensor, dt) -> _Constants | None:
     servo = body.servo
     d, w = body._coefficients(like)
     col = {"kp": servo.kp, "kd": servo.kd, "lim": servo.torque_limit, "b": body.viscous,
-           "fc": body.coulomb, "step": servo.velocity_limit, "gw": body.gravity * w}
+           "fc": body.coulomb, "step": servo.velocity_limit}
     col = {k: v.to(like)[:, None] for k, v in col.items()}
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (d, *col.values())) or (
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (d, w, *col.values())) or (
             isinstance(dt, Tensor) and dt.requires_grad):
         return None
-    s = torch.tril(torch.ones(2, 2, dtype=like.dtype, device=like.device))
-    si = torch.tensor([[1.0, 0.0], [-1.0, 1.0]], dtype=like.dtype, device=like.device)
-    rot = d[0, 1] * torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=like.dtype,
-                                 device=like.device)
+
+    def mat(rows) -> Tensor:
+        return torch.tensor(rows, dtype=like.dtype, device=like.device)
+
+    gw = body.gravity * w.to(like)
+    zero = gw.new_zeros(())
+    s, si = mat([[1.0, 0.0], [1.0, 1.0]]), mat([[1.0, 0.0], [-1.0, 1.0]])
+    angles = mat([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    absolute = torch.stack((torch.stack((gw[0], zero, zero)), torch.stack((zero, gw[1], zero))))
+    gravity = s.mT @ absolute
+    coupling = torch.stack((zero, zero, d[0, 1]))[None]
+    rot = d[0, 1] * mat([[0.0, -1.0], [1.0, 0.0]])
     inv_vc = like.new_full((1, 1), 1.0 / body.coulomb_velocity)
     return _Constants(kdh=col["kd"], nlim=-col["lim"], nstep=-col["step"], inv_vc=inv_vc,
                       fric=col["b"] + col["fc"] * inv_vc, nfric=-col["fc"] * inv_vc,
-                      ngw=-col["gw"], d11d22=(d[0, 0] * d[1, 1]).reshape(1),
-                      d12=d[0, 1].reshape(1), dsw=torch.stack((d[1, 1], d[0, 0]))[:, None],
-                      h=like.new_ones(1, 1), s=s, st=s.mT, sit=si.mT, si=si, rot=rot,
-                      rot_a=-2.0 * rot.mT, ones=s[1:], **col)
+                      d11d22=(d[0, 0] * d[1, 1]).reshape(1, 1),
+                      dsw=torch.stack((d[1, 1], d[0, 0]))[:, None], h=like.new_ones(1, 1),
+                      angles=angles, angles_t=angles.mT, gravity=gravity,
+                      gravity_t=gravity.mT.contiguous(), absolute=absolute,
+                      absolute_t=-absolute.mT, coupling=coupling, coupling_t=-coupling.mT,
+                      sin_t=mat([[0.0], [0.0], [-1.0]]), st=s.mT, sit=si.mT, si=si, s=s,
+                      rot=rot, rot_a=-2.0 * rot.mT, ones=s[1:], **col)
 
 
 def track_two_link(servo: JointServo, c: _Constants, q_ref: Tensor, dt, q0: Tensor | None = None,
@@ -172,52 +193,54 @@ def _rollout(target: Tensor, q: Tensor, qd: Tensor, c: _Constants, m: int,
 def _step(target: Tensor, q: Tensor, qd: Tensor, r: Tensor, c: _Constants, tape: list | None):
     """One fine step (module docstring) on ``(2, B)`` slabs; appends what the adjoint needs."""
     e = target - r
-    d = torch.maximum(torch.minimum(e, c.step), c.nstep)
+    d = torch.minimum(e, c.step)
+    torch.maximum(d, c.nstep, out=d)
     r = r + d
-    phi = c.s @ q
-    grav = c.gw * phi.cos()
-    q2 = q[1]
-    cos2, sin2 = q2.cos(), q2.sin()
+    a = torch.mm(c.angles, q)
+    cos_a, sin_a = a.cos(), a.sin()                              # (3, B)
+    sin2 = sin_a[2:]
     tau = torch.addmm(torch.addcmul(c.kdh * d, c.kp, r - q).addcmul_(c.kd, qd, value=-1),
-                      c.st, grav)                                  # + g(q) = S^T G
-    tau_c = torch.maximum(torch.minimum(tau, c.lim), c.nlim)
+                      c.gravity, cos_a)                          # + g(q)
+    tau_c = torch.minimum(tau, c.lim)
+    torch.maximum(tau_c, c.nlim, out=tau_c)
     th = torch.tanh(qd * c.inv_vc)
     u = torch.addcmul(tau_c, c.b, qd, value=-1).addcmul_(c.fc, th, value=-1)
-    psi = c.s @ qd
-    cent = c.rot @ (psi * psi)                      # D_12 (-psi_2^2, psi_1^2)
-    beta = torch.addmm(grav, c.sit, u, beta=-1).addcmul_(cent, sin2, value=-1)
-    k = c.d12 * cos2
+    psi = torch.mm(c.s, qd)
+    cent = torch.mm(c.rot, psi * psi)                            # D_12 (-psi_2^2, psi_1^2)
+    beta = torch.addmm(torch.mm(c.absolute, cos_a), c.sit, u, beta=-1).addcmul_(cent, sin2,
+                                                                             value=-1)
+    k = torch.mm(c.coupling, cos_a)                              # (1, B)
     inv = torch.addcmul(c.d11d22, k, k, value=-1).reciprocal_()
     phidd = torch.addcmul(c.dsw * beta, beta.flip(0), k, value=-1).mul_(inv)
-    qd = torch.addcmul(qd, c.si @ phidd, c.h)
+    qd = torch.addcmul(qd, torch.mm(c.si, phidd), c.h)
     q_new = torch.addcmul(q, qd, c.h)
-    if tape is not None:
-        # clip derivatives as 0/1 floats (a bool mask costs a type promotion per use)
+    if tape is not None:  # the clips' derivatives as 0/1 floats (a bool mask would be promoted
+        #                   at every use)
         tape.append((torch.eq(d, e, out=torch.empty_like(d)),
-                     torch.eq(tau_c, tau, out=torch.empty_like(tau)), phi, cos2, sin2, psi, cent, th, k, inv, phidd))
+                     torch.eq(tau_c, tau, out=torch.empty_like(tau)),
+                     cos_a, sin_a, sin2, psi, cent, th, k, inv, phidd))
     return q_new, qd, r
 
 
 def _backward_step(saved, qa: Tensor, va: Tensor, ra: Tensor, c: _Constants):
     """Adjoint of :func:`_step`: from the adjoints ``qa, va, ra`` of the step's new
     ``q, q', r`` to those of its old ones, and of its target sample."""
-    slew, free, phi, cos2, sin2, psi, cent, th, k, inv, phidd = saved
-    vt = torch.addcmul(va, qa, c.h)                       # q_new = q + h q'_new
-    a = c.sit @ (vt * c.h)                                # q'_new = q' + h S^-1 phi''
+    slew, free, cos_a, sin_a, sin2, psi, cent, th, k, inv, phidd = saved
+    vt = torch.addcmul(va, qa, c.h)                        # q_new = q + h q'_new
+    a = torch.mm(c.sit, vt * c.h)                          # q'_new = q' + h S^-1 phi''
     beta_a = torch.addcmul(c.dsw * a, a.flip(0), k, value=-1).mul_(inv)   # M^-1 (symmetric)
-    # q_2 enters through k = D_12 cos q_2 (M^a = -B phi''^T) and sin q_2 (the centrifugal)
-    k_a = (c.ones @ (beta_a * phidd.flip(0)))[0]         # -k^a
-    sin2_a = (c.ones @ (beta_a * cent))[0]              # -sin2^a
-    psi_a = (c.rot_a @ (beta_a * sin2)).mul_(psi)         # through psi^2
-    u_a = c.si @ beta_a                                   # beta = S^-T u - ...
+    k_na = torch.mm(c.ones, beta_a * phidd.flip(0))        # -k^a      (M^a = -B phi''^T)
+    sin2_na = torch.mm(c.ones, beta_a * cent)              # -sin(q_2)^a
+    psi_a = torch.mm(c.rot_a, beta_a * sin2).mul_(psi)     # through psi^2
+    u_a = torch.mm(c.si, beta_a)                           # beta = S^-T u - ...
     tau_a = u_a * free
-    grav_a = torch.addmm(beta_a, c.s, tau_a, beta=-1)     # tau: + S^T G; beta: - G
-    phi_a = (c.ngw * grav_a).mul_(phi.sin())
-    qa = torch.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.st, phi_a)
-    qa[1] += torch.addcmul(k_a * c.d12 * sin2, sin2_a, cos2, value=-1)
+    cos_a_a = torch.addmm(torch.addmm(torch.mm(c.gravity_t, tau_a), c.absolute_t, beta_a),
+                          c.coupling_t, k_na)              # g(q) in tau, -G in beta, k
+    angle_a = (cos_a * torch.mm(c.sin_t, sin2_na)).addcmul_(sin_a, cos_a_a, value=-1)
+    qa = torch.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.angles_t, angle_a)
     va = torch.addcmul(vt, c.kd, tau_a, value=-1).addcmul_(
         torch.addcmul(c.fric, c.nfric, th * th), u_a, value=-1)       # friction
     va = torch.addmm(va, c.st, psi_a)
-    r_a = torch.addcmul(ra, c.kp, tau_a)                  # adjoint of r' = r + d
+    r_a = torch.addcmul(ra, c.kp, tau_a)                   # adjoint of r' = r + d
     target_a = torch.addcmul(r_a, c.kdh, tau_a).mul_(slew)
     return qa, va, r_a - target_a, target_a
