@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import torchmi as tm
+from torchmi.robot.control import track
 
 D = torch.float64
 
@@ -245,7 +246,9 @@ def test_zero_residual_is_the_rigid_body_and_a_residual_is_a_joint_torque():
     rigid = body64()
     res = body64(residual=8, learn=("residual",))
     q_ref = torch.linspace(0, 1, 30, dtype=D)[:, None] * torch.tensor([1.2, -0.8], dtype=D)
-    assert torch.equal(res.simulate(q_ref, 0.01)[0], rigid.simulate(q_ref, 0.01)[0])
+    # bit for bit against the same generic loop (the rigid body's simulate is the fused one,
+    # equal to it to rounding: test_fused_two_link_loop_equals_the_generic_loop...)
+    assert torch.equal(res.simulate(q_ref, 0.01)[0], track(rigid, rigid.servo, q_ref, 0.01)[0])
     assert rigid.residual is None and not any("residual" in k for k in rigid.state_dict())
     # a non-zero residual r enters as a torque: forward dynamics = the rigid body's under tau - r
     with torch.no_grad():
@@ -365,8 +368,6 @@ def test_fused_two_link_loop_equals_the_generic_loop_and_its_autograd():
     """ArmDynamics.simulate with fixed parameters runs the two-link loop fused, with a
     hand-written adjoint; it must equal the generic track() loop (autograd through every op)
     in value and in the gradient w.r.t. the reference, the initial state and the delay."""
-    from torchmi.robot.control import track
-
     body = body64(servo={"delay": 0.013, "learn": ["delay"]})
     q_ref, dt = _references(20)
     q_ref.requires_grad_(True)
@@ -411,3 +412,7 @@ def test_fused_two_link_loop_only_where_its_adjoint_is_complete():
                           servo={"kp": 500.0, "kd": 50.0, "torque_limit": 200.0})
     assert constants(three, q_ref, dt) is None
     assert constants(body64(), q_ref, dt.clone().requires_grad_(True)) is None
+    # a subclass that changes the dynamics keeps the generic loop, which calls its methods
+    spring = SpringArm(tm.PlanarArm((1.0, 0.8)).to(D))
+    torch.testing.assert_close(spring.simulate(q_ref, dt)[0],
+                               track(spring, spring.servo, q_ref, dt)[0], rtol=0, atol=0)

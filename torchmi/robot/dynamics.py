@@ -279,6 +279,11 @@ class ArmDynamics(nn.Module):
                  qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Execute a joint reference through the servo and the rigid body (:func:`track`).
 
+        A two-link body without a residual runs the same loop fused, with a hand-derived
+        adjoint (:mod:`torchmi.robot.two_link`, 4-5x faster with its backward pass), unless
+        autograd needs a gradient w.r.t. its parameters or ``dt`` (fitting a self-model), or a
+        subclass changes the dynamics; otherwise :func:`track`, differentiated by autograd.
+
         Args:
             q_ref: ``(..., T, n)`` joint reference sampled every ``dt``.
             dt: a float, or a tensor broadcastable to ``q_ref.shape[:-2]`` (per-trajectory
@@ -293,7 +298,7 @@ class ArmDynamics(nn.Module):
         self._cache = None
         self._cache = self._coefficients(like)
         try:
-            fused = two_link.constants(self, like, dt)
+            fused = two_link.constants(self, like, dt) if self._rigid_body_as_is() else None
             if fused is not None:  # the same loop, fused, with its adjoint by hand
                 return two_link.track_two_link(self.servo, fused, q_ref, dt, q0, qd0)
             return track(self, self.servo, q_ref, dt, q0, qd0)
@@ -301,6 +306,13 @@ class ArmDynamics(nn.Module):
             self._cache = None
 
     forward = simulate
+
+    def _rigid_body_as_is(self) -> bool:
+        """Whether this class computes the dynamics as ArmDynamics does (a subclass may
+        override them, e.g. to add an effect; the fused two-link loop would skip that)."""
+        return all(getattr(type(self), name) is getattr(ArmDynamics, name)
+                   for name in ("forward_dynamics", "gravity_torque", "friction", "_bias",
+                                "_coefficients"))
 
 
     def fit(self, q_ref: Tensor, q: Tensor, dt: float | Tensor, n_iter: int = 20,
