@@ -192,8 +192,8 @@ class CartesianDMP(nn.Module):
     # ----------------------------------------------------------------------------- rollout
     def rollout(self, y0=None, goal=None, tau=None, n_steps: int | None = None,
                 dt: float | None = None, *, yd0=None, omega0=None, new_goal=None,
-                switch_time: float | None = None, coupling: Coupling | None = None
-                ) -> PoseTrajectory:
+                switch_time: float | None = None, coupling: Coupling | None = None,
+                orientation_offset=None) -> PoseTrajectory:
         """Roll out poses from a start pose to a goal pose.
 
         Args:
@@ -208,6 +208,11 @@ class CartesianDMP(nn.Module):
                 at ``switch_time`` seconds; the movement stays continuous and converges to it.
             coupling: additive acceleration ``C(t, y, yd)`` of the *position* (see
                 :mod:`torchmi.dmp.coupling`).
+            orientation_offset: (..., 3) rotation vector ``delta`` (rad) turning the goal
+                orientation to ``exp(delta / 2) * goal_q`` (and a ``new_goal``'s likewise).
+                The log error stays in the chart of ``goal_q``: the orientation DMP runs to
+                ``xi = -delta`` instead of 0 (``exp(delta / 2) goal_q = exp(-xi / 2) goal_q``),
+                so rollouts with different offsets share one chart (a MoMP mixes them there).
 
         Returns a :class:`PoseTrajectory` ``(..., T, ·)``; quaternions unit to round-off (the
         leading dims of positions and orientations broadcast; ``q``/``omega`` have the full
@@ -229,7 +234,16 @@ class CartesianDMP(nn.Module):
                   else p_dmp._as_vec(omega0, "omega0", None))
         xi0 = quat.rotation_error(qg, q0)
         xid0 = -quat.right_jacobian_inv(xi0, omega0)
-        zero = torch.zeros_like(xi0)
+        if orientation_offset is None:
+            zero = torch.zeros_like(xi0)
+        else:  # the goal exp(delta / 2) g in g's chart: xi = 2 log(g (exp(delta / 2) g)^*)
+            delta = check_finite(as_tensor(orientation_offset, "orientation_offset",
+                                           dtype=ref.dtype, device=ref.device),
+                                 "orientation_offset")
+            if delta.ndim == 0 or delta.shape[-1] != 3:
+                raise ShapeError(f"orientation_offset: expected rotation vectors (..., 3), got "
+                                 f"shape {tuple(delta.shape)}")
+            zero = -delta
         if new_goal is None and coupling is None:
             grid = p_dmp._grid(tau, n_steps, dt)  # both parts share gains, basis and clock
             lin = _closed_form(p_dmp, grid, p0, yd0, pg, tau, dt)
@@ -241,6 +255,8 @@ class CartesianDMP(nn.Module):
                     raise ValueError("switch_time: required (seconds) when new_goal is given")
                 switch_time = check_positive(switch_time, "switch_time", allow_zero=True)
                 pg2, qg2 = _split_pose(new_goal, "new_goal", ref)
+                if orientation_offset is not None:
+                    qg2 = quat.multiply(quat.exp(0.5 * delta), qg2)
                 xig2 = quat.rotation_error(qg, qg2)  # g2 in the chart of g: exp(-xi/2) g = g2
             lin = _stepped(p_dmp, p0, yd0, pg, tau, n_steps, dt, coupling, pg2, switch_time)
             ang = _stepped(o_dmp, xi0, xid0, zero, tau, n_steps, dt, None, xig2, switch_time)

@@ -83,6 +83,59 @@ def rotation_error(goal: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     return 2.0 * log(multiply(goal, conjugate(q)))
 
 
+def rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``q v q^*``: the vectors ``v`` (..., 3) rotated by the unit quaternions ``q`` (..., 4),
+    ``v + 2 w (u x v) + 2 u x (u x v)`` with ``q = (w, u)``."""
+    w, u = q[..., :1], q[..., 1:]
+    c = _cross(u, v)
+    return v + 2.0 * (w * c + _cross(u, c))
+
+
+def from_matrix(rot: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions ``(w, x, y, z)`` with ``w >= 0`` of rotation matrices ``(..., 3, 3)``.
+
+    Shepperd's method (1978): of the four equivalent formulas ``4 w^2 = 1 + tr R``, ``4 x^2 = 1 +
+    R_00 - R_11 - R_22`` etc., each rotation uses the one with the largest square (the best
+    conditioned), so the result is accurate for every rotation, 180-degree turns included.
+    """
+    r = rot
+    r00, r11, r22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+    # the four candidates, each scaled by 4 times its leading component
+    cand = torch.stack([
+        torch.stack([1 + r00 + r11 + r22, r[..., 2, 1] - r[..., 1, 2],
+                     r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1),
+        torch.stack([r[..., 2, 1] - r[..., 1, 2], 1 + r00 - r11 - r22,
+                     r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0]], -1),
+        torch.stack([r[..., 0, 2] - r[..., 2, 0], r[..., 0, 1] + r[..., 1, 0],
+                     1 - r00 + r11 - r22, r[..., 1, 2] + r[..., 2, 1]], -1),
+        torch.stack([r[..., 1, 0] - r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0],
+                     r[..., 1, 2] + r[..., 2, 1], 1 - r00 - r11 + r22], -1)], -2)
+    lead = torch.diagonal(cand, dim1=-2, dim2=-1)                       # (..., 4)
+    best = lead.argmax(-1, keepdim=True)
+    q = torch.take_along_dim(cand, best[..., None], dim=-2)[..., 0, :]
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The minimal rotation taking the unit vectors ``a`` onto ``b`` (..., 3): unit (..., 4).
+
+    ``q = (1 + a.b, a x b) / |.|``, the rotation by ``acos(a.b)`` about ``a x b`` (no turn
+    about ``a`` itself). For opposite vectors (``1 + a.b < 1e-12``) the half turn about an axis
+    perpendicular to ``a`` (``a`` crossed with the coordinate axis least aligned with it).
+    """
+    a, b = torch.broadcast_tensors(a, b)
+    w = 1.0 + (a * b).sum(-1, keepdim=True)
+    v = _cross(a, b)
+    eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    least = eye[a.abs().argmin(-1)]
+    perp = _cross(a, least)
+    perp = perp / torch.linalg.vector_norm(perp, dim=-1, keepdim=True)
+    opposite = w < 1e-12
+    q = torch.where(opposite, torch.cat([torch.zeros_like(w), perp], -1), torch.cat([w, v], -1))
+    return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+
+
 def _jacobian_coefficients(xi: torch.Tensor):
     """``a = (1 - cos t) / t^2``, ``b = (t - sin t) / t^3`` of the SO(3) right Jacobian at the
     rotation vectors ``xi`` (..., 3), with ``da/dt``, ``db/dt`` and ``t = |xi|`` (series below
@@ -134,5 +187,6 @@ def right_jacobian_inv(xi: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return v + 0.5 * c + k * _cross(xi, c)
 
 
-__all__ = ["check_unit", "conjugate", "exp", "log", "multiply", "right_jacobian",
-           "right_jacobian_inv", "right_jacobian_rate", "rotation_error"]
+__all__ = ["between", "check_unit", "conjugate", "exp", "from_matrix", "log", "multiply",
+           "right_jacobian", "right_jacobian_inv", "right_jacobian_rate", "rotate",
+           "rotation_error"]

@@ -9,9 +9,10 @@ Hafner et al. 2020). No exploration noise is needed.
 
 Every parameter is optimised in units of its natural scale, the MoMP's initial exploration
 standard deviation (``weight_std`` for the forcing weights, ``offset_std`` for the goal offsets,
-``timing_std`` for the log duration factors): with ``u = theta / unit``, Adam's step of about
+``orientation_std`` for Cartesian primitives' orientation goal offsets, ``timing_std`` for the
+log duration factors): with ``u = theta / unit``, Adam's step of about
 ``lr`` per coordinate in ``u`` is a step of ``lr * unit`` in ``theta``, so one ``lr`` suits all
-three blocks, and ``max_grad_norm`` clips the gradient in these units.
+blocks, and ``max_grad_norm`` clips the gradient in these units.
 
 ``optimizer="lbfgs"`` replaces Adam by L-BFGS (Nocedal 1980; ``torch.optim.LBFGS`` with a
 strong-Wolfe line search) on the same unit-scaled coordinates ``u``: per batch a fresh L-BFGS
@@ -41,8 +42,9 @@ class GradientLearner:
     """Adam (or L-BFGS) ascent on a differentiable return of a :class:`MoMP`.
 
     Args:
-        momp: the mixture whose forcing weights, goal offsets (if ``learn_offsets``) and duration
-            factors (if ``learn_timing``) are learned.
+        momp: the mixture whose forcing weights, goal offsets (if ``learn_offsets``),
+            orientation goal offsets (if ``learn_orientation_offsets``) and duration factors
+            (if ``learn_timing``) are learned.
         lr: Adam step size in units of each parameter's scale (see the module docstring).
         max_grad_norm: clip the gradient's norm (in those units) to this; None: no clipping.
         steps: ascent steps per batch of episodes (each recomputes the return).
@@ -74,6 +76,8 @@ class GradientLearner:
         groups = [(w, momp.weight_std) for w in momp.weight_tensors()]
         if momp.learn_offsets:
             groups.append((momp.goal_offset, momp.offset_std))
+        if momp.orientation_offset is not None:
+            groups.append((momp.orientation_offset, momp.orientation_std))
         if momp.log_duration is not None:
             groups.append((momp.log_duration, momp.timing_std))
         # a zero exploration scale (e.g. offset_std=0) still needs a unit: fall back to 1

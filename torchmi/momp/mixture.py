@@ -13,6 +13,10 @@ so the combination is a weighted average of K trajectories that all start where 
 Learning is PoWER (:mod:`torchmi.momp.power`) on each primitive's parameters
 ``theta_i = [w_i (D*N), delta_i (D)]`` (forcing weights and goal offset), each primitive's update
 weighted by its gate share of each trial, and the responsibility update of eqs. 2.58-2.60.
+Cartesian primitives (:class:`torchmi.CartesianDMP`) have ``theta_i = [w_pos, w_orient,
+delta_i]`` and, with ``learn_orientation_offsets``, a rotation-vector goal offset ``rho_i`` (3)
+appended: primitive ``i`` turns to ``exp(rho_i / 2) q_goal`` (in the chart of the common
+``q_goal``, so the gate still mixes one log error and the gated orientation stays unit).
 """
 
 from __future__ import annotations
@@ -87,6 +91,12 @@ class MoMP(nn.Module):
             (``self.log_duration``, ``(K,)``, initially 0): primitive ``i`` runs in
             ``tau * exp(log_duration_i)`` (learned by the gradient learner; PoWER leaves it).
         timing_std: the scale of ``log_duration`` (its unit in the gradient learner).
+        learn_orientation_offsets: Cartesian primitives only: give every primitive a learned
+            orientation goal offset ``rho_i`` (``self.orientation_offset``, ``(K, 3)`` rotation
+            vectors, initially 0; primitive ``i``'s goal orientation is ``exp(rho_i / 2) q``
+            for the given goal ``q``), explored and updated by PoWER (the last 3 entries of
+            ``theta_i``) and learned by the gradient learner.
+        orientation_std: initial exploration standard deviation of ``rho`` (rad).
     """
 
     def __init__(self, primitives: DMP | dict, stimuli, bandwidth: float | Sequence[float],
@@ -95,7 +105,8 @@ class MoMP(nn.Module):
                  adapt_exploration: bool = True, min_std_fraction: float = 0.1,
                  memory: int = 200, n_best: int = 20,
                  gate_model: MixtureOfExperts | dict | None = None,
-                 learn_timing: bool = False, timing_std: float = 0.05):
+                 learn_timing: bool = False, timing_std: float = 0.05,
+                 learn_orientation_offsets: bool = False, orientation_std: float = 0.1):
         super().__init__()
         if isinstance(primitives, dict):
             cfg = dict(primitives)
@@ -146,6 +157,16 @@ class MoMP(nn.Module):
         self.register_buffer("stimuli", x.clone())
         self.register_buffer("bandwidth", h)
         self.goal_offset = nn.Parameter(torch.zeros(K, D, dtype=ref.dtype, device=ref.device))
+        self.learn_orientation_offsets = bool(learn_orientation_offsets)
+        if self.learn_orientation_offsets and not self.cartesian:
+            raise ValueError(f"learn_orientation_offsets: needs tm.CartesianDMP primitives, got "
+                             f"{type(primitives).__name__}")
+        self.orientation_std = check_positive(orientation_std, "orientation_std",
+                                              allow_zero=True)
+        # registered only when learned, so that checkpoints without it load unchanged
+        self.orientation_offset = nn.Parameter(torch.zeros(K, 3, dtype=ref.dtype,
+                                                           device=ref.device)) \
+            if self.learn_orientation_offsets else None
         self.learn_timing = bool(learn_timing)
         self.timing_std = check_positive(timing_std, "timing_std")
         # registered only when learned, so that checkpoints without timing load unchanged
@@ -155,8 +176,10 @@ class MoMP(nn.Module):
         self.register_buffer("resp_n", torch.zeros(K, dtype=ref.dtype, device=ref.device))
         self.register_buffer("resp_s", torch.zeros(K, dtype=ref.dtype, device=ref.device))
         self.register_buffer("gamma", torch.ones(K, dtype=ref.dtype, device=ref.device))
-        self.register_buffer("std", torch.tensor([self.weight_std, self.offset_std],
-                                                 dtype=ref.dtype, device=ref.device).repeat(K, 1))
+        scales = [self.weight_std, self.offset_std] + (
+            [self.orientation_std] if self.learn_orientation_offsets else [])
+        self.register_buffer("std", torch.tensor(scales, dtype=ref.dtype,
+                                                 device=ref.device).repeat(K, 1))
         self.power = PoWERMemory(K, self.n_params, memory=memory, n_best=n_best)
         if isinstance(gate_model, dict):
             gate_model = MixtureOfExperts(**gate_model)
@@ -177,6 +200,8 @@ class MoMP(nn.Module):
                 "min_std_fraction": self.min_std_fraction, "memory": self.power.memory,
                 "n_best": self.power.n_best, "learn_timing": self.learn_timing,
                 "timing_std": self.timing_std,
+                "learn_orientation_offsets": self.learn_orientation_offsets,
+                "orientation_std": self.orientation_std,
                 "gate_model": None if self.gate_model is None else self.gate_model.config()}
 
     # --------------------------------------------------------------------- parameters
@@ -193,14 +218,21 @@ class MoMP(nn.Module):
 
     @property
     def n_params(self) -> int:
-        """``P = R*N + D``: forcing weights (``R`` rows: D, or 6 for Cartesian primitives) and
-        goal offset (D; the position's for Cartesian primitives) of one primitive."""
-        return self.weight_rows * self.primitives.n_basis + self.n_dims
+        """``P = R*N + D (+ 3)``: forcing weights (``R`` rows: D, or 6 for Cartesian primitives),
+        goal offset (D; the position's for Cartesian primitives) and, with
+        ``learn_orientation_offsets``, the orientation goal offset (3) of one primitive."""
+        return self.weight_rows * self.primitives.n_basis + self.n_dims + (
+            3 if self.learn_orientation_offsets else 0)
+
+    def _offsets(self) -> list[Tensor]:
+        """The goal offsets in ``theta``'s order: position, then orientation if learned."""
+        return [self.goal_offset] + ([self.orientation_offset]
+                                     if self.orientation_offset is not None else [])
 
     def theta(self) -> Tensor:
-        """``(K, P)`` every primitive's parameter vector ``[w_i.flatten(), delta_i]``."""
+        """``(K, P)`` every primitive's parameter vector ``[w_i.flatten(), delta_i (, rho_i)]``."""
         K = self.n_primitives
-        return torch.cat([w.reshape(K, -1) for w in self.weight_tensors()] + [self.goal_offset],
+        return torch.cat([w.reshape(K, -1) for w in self.weight_tensors()] + self._offsets(),
                          dim=-1)
 
     @torch.no_grad()
@@ -213,17 +245,19 @@ class MoMP(nn.Module):
             raise ShapeError(f"theta: expected shape ({self.n_primitives}, {self.n_params}), got "
                              f"{tuple(theta.shape)}")
         start = 0
-        for w in self.weight_tensors():
+        for w in self.weight_tensors() + self._offsets():
             size = w[0].numel()
             w.copy_(theta[:, start:start + size].reshape(w.shape))
             start += size
-        self.goal_offset.copy_(theta[:, start:])
 
     def _std_vector(self) -> Tensor:
         """``(K, P)`` exploration standard deviation of every parameter."""
         DN = self.weight_rows * self.primitives.n_basis
         off = self.std[:, 1:2] if self.learn_offsets else torch.zeros_like(self.std[:, 1:2])
-        return torch.cat([self.std[:, :1].expand(-1, DN), off.expand(-1, self.n_dims)], dim=-1)
+        blocks = [self.std[:, :1].expand(-1, DN), off.expand(-1, self.n_dims)]
+        if self.learn_orientation_offsets:
+            blocks.append(self.std[:, 2:3].expand(-1, 3))
+        return torch.cat(blocks, dim=-1)
 
     def explore(self, x, generator: torch.Generator | None = None,
                 noise: Tensor | None = None) -> Tensor:
@@ -352,15 +386,17 @@ class MoMP(nn.Module):
         check_last_dim(y0, "y0", width, meaning)
         check_last_dim(goal, "goal", width, meaning)
         tau = as_tensor(tau, "tau", dtype=ref.dtype, device=ref.device)
-        goals = goal[..., None, :self.n_dims] + theta[..., DN:]
+        goals = goal[..., None, :self.n_dims] + theta[..., DN:DN + self.n_dims]
+        extra = {}
         if self.cartesian:  # the offset moves the goal position; the orientation goal is kept
             rot = goal[..., None, 3:]
             shape = torch.broadcast_shapes(goals.shape[:-1], rot.shape[:-1])
             goals = torch.cat([goals.expand(*shape, 3), rot.expand(*shape, 4)], -1)
+            if self.learn_orientation_offsets:   # ... and turned by exp(rho_i / 2), same chart
+                extra["orientation_offset"] = theta[..., DN + 3:]
         tau = tau[..., None]
         if self.log_duration is not None:
             tau = tau * self.log_duration.exp()                          # (..., K)
-        extra = {}
         if coupling is not None and isinstance(self.primitives, FinalVelocityDMP):
             raise TypeError("coupling: tm.FinalVelocityDMP primitives take no coupling term")
         if goal_velocity is not None:
@@ -483,17 +519,25 @@ class MoMP(nn.Module):
         self.set_theta(new_theta)
         if self.adapt_exploration:
             DN = self.weight_rows * self.primitives.n_basis
-            init = torch.tensor([self.weight_std, self.offset_std], dtype=var.dtype,
-                                device=var.device)
+            D = self.n_dims
+            init = torch.tensor([self.weight_std, self.offset_std] + (
+                [self.orientation_std] if self.learn_orientation_offsets else []),
+                dtype=var.dtype, device=var.device)
             # One scale per block: the weight block's variance averaged over its D*N entries.
-            block = torch.stack([var[:, :DN].mean(-1), var[:, DN:].mean(-1)], dim=-1).sqrt()
+            blocks = [var[:, :DN].mean(-1), var[:, DN:DN + D].mean(-1)]
+            if self.learn_orientation_offsets:
+                blocks.append(var[:, DN + D:].mean(-1))
+            block = torch.stack(blocks, dim=-1).sqrt()
             block = torch.maximum(block, self.min_std_fraction * init)
             block = torch.minimum(block, init)
             self.std.copy_(torch.where(ok[:, None], block, self.std))
         if responsibilities:
             self.update_responsibilities(x, r, weight)
-        return {"reward": float(r.mean()), "weight_std": float(self.std[:, 0].mean()),
-                "offset_std": float(self.std[:, 1].mean())}
+        out = {"reward": float(r.mean()), "weight_std": float(self.std[:, 0].mean()),
+               "offset_std": float(self.std[:, 1].mean())}
+        if self.learn_orientation_offsets:
+            out["orientation_std"] = float(self.std[:, 2].mean())
+        return out
 
     # ------------------------------------------------------------------------ checks
     def _check_rewards(self, rewards, name: str) -> Tensor:

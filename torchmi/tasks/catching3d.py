@@ -10,11 +10,17 @@ predicted 3-D flight. One episode, batched over ``n`` throws:
    earliest predicted point at least ``min_duration`` after the observation that lies in the
    dexterous workspace (a shell ``r_min <= |p - shoulder| <= r_max`` above ``z_min``);
    the hand's axis there faces the incoming ball, ``a = -v / |v|``;
-3. the MoMP (primitives in task space: 3-D position DMPs) plans the hand's path from its rest
-   position to the interception point, lasting until the interception time (stimulus = the
-   interception point), the cup axis turning from its rest direction to ``a`` on the way;
+3. the MoMP plans the hand's path from its rest pose to the interception point, lasting until
+   the interception time (stimulus = the interception point). With 3-D position DMPs
+   (:func:`serial_catching_momp`) the cup axis turns from its rest direction to ``a`` on the
+   way (normalised linear blend in the phase); with :class:`CartesianDMP` primitives
+   (``serial_catching_momp(orientation=True)``) the primitives plan the flange orientation
+   too, from the rest orientation to the goal :meth:`SerialCatchingTask.catch_orientation`
+   (the minimal rotation of the rest pose that points the cup axis along ``a``), and the cup
+   axis is the planned quaternion's (``R(q) e_z``);
 4. the path becomes a joint reference by warm-started DLS IK (:meth:`SerialArm.follow`: limits,
-   null-space posture) and is executed by the body: ``world.body`` (MuJoCo) when the world has
+   null-space posture; position and cup axis, the roll about the cup axis left to the
+   posture) and is executed by the body: ``world.body`` (MuJoCo) when the world has
    one, else the task's ``body`` (e.g. a learned :class:`SerialDynamics` self-model in imagined
    trials), else kinematically;
 5. reward ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the executed hand and the
@@ -34,6 +40,7 @@ import torch
 from torch import Tensor
 
 from .._validation import check_positive
+from ..dmp import quaternion as quat
 from ..momp import MoMP
 from ..robot import Obstacle, SerialArm, collides
 from ..world import BallRegression, BallTrajectories, WorldModel
@@ -121,6 +128,7 @@ class SerialCatchingTask(CatchingTask):
             pose = arm.pose(self.rest_q)
             self.rest = pose[:3, 3]                        # the hand's start (MoMP y0)
             self.rest_axis = pose[:3, 2]
+            self.rest_quat = quat.from_matrix(pose[:3, :3])   # its orientation (Cartesian y0)
             sh = (arm.joint_positions(self.rest_q)[2] if shoulder is None
                   else torch.as_tensor(shoulder, dtype=torch.float64))
         self.shoulder = sh
@@ -167,6 +175,14 @@ class SerialCatchingTask(CatchingTask):
         axis = -vel / vel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         return point, time, axis, ok
 
+    def catch_orientation(self, axis: Tensor) -> Tensor:
+        """The flange orientation that points the cup along ``axis`` (..., 3) (unit):
+        ``between(rest_axis, axis) * q_rest`` (..., 4), the rest orientation turned by the
+        minimal rotation taking the rest cup axis onto ``axis``; so the free roll about the cup
+        axis is chosen consistently (no turn about it) and ``R(q) e_z = axis``."""
+        rest_q = self.rest_quat.to(axis)
+        return quat.multiply(quat.between(self.rest_axis.to(axis), axis), rest_q)
+
     def true_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
         """First true sample inside the workspace in time: ``point (n, 3)``, ``time (n,)``,
         ``catchable (n,)``."""
@@ -192,12 +208,24 @@ class SerialCatchingTask(CatchingTask):
         # y(t / tau; 1)); the interception is at s = 1
         n_steps = int(round(self.plan_span / self.phase_step)) + 1
         one = torch.ones((), dtype=tau.dtype, device=tau.device)
-        plan = policy.plan(goal, rest, goal, one, n_steps=n_steps, dt=self.phase_step, eps=eps)
+        if getattr(policy, "cartesian", False):
+            # poses: the planned orientation gives the cup axis (a bad prediction plans rest)
+            rest_q = self.rest_quat.to(ref)
+            q_goal = torch.where(pred_ok[:, None], self.catch_orientation(axis),
+                                 rest_q.expand(n, 4))
+            plan = policy.plan(goal, torch.cat([rest, rest_q]), torch.cat([goal, q_goal], -1),
+                               one, n_steps=n_steps, dt=self.phase_step, eps=eps)
+            z = torch.zeros(3, dtype=ref.dtype, device=ref.device)
+            z[2] = 1.0
+            cup = quat.rotate(plan.movement.q, z)                          # (n, T, 3)
+        else:
+            plan = policy.plan(goal, rest, goal, one, n_steps=n_steps, dt=self.phase_step,
+                               eps=eps)
+            s = (torch.arange(n_steps, dtype=ref.dtype, device=ref.device) * self.phase_step)
+            blend = s.clamp(max=1.0)[:, None]
+            cup = (1 - blend) * self.rest_axis.to(ref) + blend * axis[:, None, :]
+            cup = cup / cup.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         movement, shares = plan.movement.y, plan.gate                    # (n, T, 3), (n, K)
-        s = (torch.arange(n_steps, dtype=ref.dtype, device=ref.device) * self.phase_step)
-        blend = s.clamp(max=1.0)[:, None]
-        cup = (1 - blend) * self.rest_axis.to(ref) + blend * axis[:, None, :]
-        cup = cup / cup.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         q_ref, err = self.arm.follow(movement, axis=cup, q0=self.rest_q.to(ref))
         unreachable = ~pred_ok | (err.amax(-1) > self.ik_error)
         body = getattr(self.world, "body", None) or self.body
@@ -220,15 +248,30 @@ class SerialCatchingTask(CatchingTask):
 
 
 def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories, n_primitives: int = 4,
-                         n_basis: int = 10, bandwidth: float = 0.25, weight_std: float = 20.0,
-                         offset_std: float = 0.02, **momp_kwargs) -> MoMP:
-    """A MoMP of ``n_primitives`` 3-D position DMPs for ``task``, before any practice.
+                         n_basis: int = 10, bandwidth: float = 0.25,
+                         weight_std: float | None = None, offset_std: float = 0.02,
+                         orientation: bool = False,
+                         **momp_kwargs) -> MoMP:
+    """A MoMP of ``n_primitives`` task-space primitives for ``task``, before any practice.
 
-    Each primitive imitates a minimum-jerk straight reach from the hand's rest position to one
-    stimulus; the stimuli are the predicted interception points of the first catchable throws of
-    ``balls`` (e.g. a few demonstration throws), so the gate covers where balls will be caught.
+    Each primitive imitates a minimum-jerk straight reach ``s(u) = 10u^3 - 15u^4 + 6u^5`` from
+    the hand's rest position to one stimulus; the stimuli are the predicted interception points
+    of the first catchable throws of ``balls`` (e.g. a few demonstration throws), so the gate
+    covers where balls will be caught.
+
+    ``orientation=False``: 3-D position DMPs (Ijspeert's form for these reaches; the cup axis
+    is blended by the task), ``weight_std`` default 20.
+    ``orientation=True``: :class:`CartesianDMP` primitives (position + unit quaternion); the
+    demonstrated orientation turns with the same profile from the rest orientation ``q_r`` to
+    the throw's catch orientation ``q_g = task.catch_orientation(a)`` (cup facing the predicted
+    ball), ``q(u) = exp(s(u) r / 2) q_r`` with ``r = 2 log(q_g q_r^*)`` (the geodesic), and the
+    MoMP learns orientation goal offsets by default (``learn_orientation_offsets=True``,
+    ``orientation_std`` 0.1 rad; override through ``momp_kwargs``). Their weights are in
+    Hoffmann's form (metres and radians, forcing ``K phi.w``), so ``weight_std`` defaults to
+    0.05: the forcing noise ``K 0.05 = 7.8`` that 20 Ijspeert units give a 0.4 m reach
+    (``20 x 0.4 = 8``; ``K = alpha_z beta_z = 156``).
     """
-    point, _, _, ok = task.predict_catch(balls)
+    point, _, axis, ok = task.predict_catch(balls)
     stimuli = point[ok][:n_primitives]
     if stimuli.shape[0] == 0:
         raise ValueError("balls: no throw's predicted flight enters the task's workspace")
@@ -237,9 +280,22 @@ def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories, n_pr
     mj = 10 * s**3 - 15 * s**4 + 6 * s**5
     rest = task.rest.to(stimuli)
     demos = rest + mj * (stimuli[:, None, :] - rest)                    # (K, T, 3)
-    from ..dmp import DMP
+    K = stimuli.shape[0]
+    if orientation:
+        from ..dmp import CartesianDMP
 
-    dmp = DMP(3, n_basis, batch_shape=(stimuli.shape[0],)).to(stimuli.dtype)
-    dmp.imitate(demos, dt=1.0 / (T - 1))
-    return MoMP(dmp, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
+        rest_q = task.rest_quat.to(stimuli)
+        turn = quat.rotation_error(task.catch_orientation(axis[ok][:n_primitives]), rest_q)
+        q = quat.multiply(quat.exp(0.5 * mj * turn[:, None, :]), rest_q)  # (K, T, 4)
+        prims = CartesianDMP(n_basis, batch_shape=(K,)).to(stimuli.dtype)
+        prims.imitate((demos, q), dt=1.0 / (T - 1))
+        momp_kwargs = {"learn_orientation_offsets": True, **momp_kwargs}
+        weight_std = 0.05 if weight_std is None else weight_std
+    else:
+        from ..dmp import DMP
+
+        prims = DMP(3, n_basis, batch_shape=(K,)).to(stimuli.dtype)
+        prims.imitate(demos, dt=1.0 / (T - 1))
+        weight_std = 20.0 if weight_std is None else weight_std
+    return MoMP(prims, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
                 **momp_kwargs)
