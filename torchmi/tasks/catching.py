@@ -97,6 +97,8 @@ class CatchInfo:
             the in-plane impact velocity of the catch.
         goal_velocity: ``(n, 2)`` the hand velocity the plan prescribed at the predicted
             crossing (with ``velocity_match``; None otherwise).
+        orientation: ``(n, T, 4)`` the planned hand orientation (unit quaternions ``(w, x, y,
+            z)``) of a 3-D task with :class:`~torchmi.CartesianDMP` primitives; None otherwise.
     """
 
     balls: BallTrajectories
@@ -124,6 +126,7 @@ class CatchInfo:
     hand_velocity: Tensor | None = None
     ball_velocity: Tensor | None = None
     goal_velocity: Tensor | None = None
+    orientation: Tensor | None = None
 
     def success_rate(self) -> float:
         """Share of the catchable throws that were caught (NaN if none was catchable)."""

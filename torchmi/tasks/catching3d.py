@@ -217,7 +217,8 @@ class SerialCatchingTask(CatchingTask):
                                one, n_steps=n_steps, dt=self.phase_step, eps=eps)
             z = torch.zeros(3, dtype=ref.dtype, device=ref.device)
             z[2] = 1.0
-            cup = quat.rotate(plan.movement.q, z)                          # (n, T, 3)
+            orientation = plan.movement.q                                  # (n, T, 4)
+            cup = quat.rotate(orientation, z)                              # (n, T, 3)
         else:
             plan = policy.plan(goal, rest, goal, one, n_steps=n_steps, dt=self.phase_step,
                                eps=eps)
@@ -225,6 +226,7 @@ class SerialCatchingTask(CatchingTask):
             blend = s.clamp(max=1.0)[:, None]
             cup = (1 - blend) * self.rest_axis.to(ref) + blend * axis[:, None, :]
             cup = cup / cup.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            orientation = None
         movement, shares = plan.movement.y, plan.gate                    # (n, T, 3), (n, K)
         q_ref, err = self.arm.follow(movement, axis=cup, q0=self.rest_q.to(ref))
         unreachable = ~pred_ok | (err.amax(-1) > self.ik_error)
@@ -243,7 +245,7 @@ class SerialCatchingTask(CatchingTask):
                          distance=distance, collided=collided, unreachable=unreachable,
                          success=catchable & (reward > self.success_threshold), tau=tau, eps=eps,
                          shares=shares, chosen=None, variation=None, movement=movement, q=q,
-                         q_ref=q_ref)
+                         q_ref=q_ref, orientation=orientation)
         return reward, info
 
 
@@ -297,5 +299,8 @@ def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories, n_pr
         prims = DMP(3, n_basis, batch_shape=(K,)).to(stimuli.dtype)
         prims.imitate(demos, dt=1.0 / (T - 1))
         weight_std = 20.0 if weight_std is None else weight_std
-    return MoMP(prims, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
+    momp = MoMP(prims, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
                 **momp_kwargs)
+    # one dtype for the whole module (PoWER memory included), so tm.load restores it exactly;
+    # the position-only MoMP keeps its float32 PoWER memory (unchanged results)
+    return momp.to(stimuli.dtype) if orientation else momp
