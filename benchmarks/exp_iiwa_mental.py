@@ -15,8 +15,18 @@ MuJoCo (:class:`SerialMujocoWorld`, whose arm executes every physical catch), in
 
 Held-out physical success (100 MuJoCo throws per seed, never practised on) before and after,
 and the self-model's joint RMSE on the last 20 MuJoCo executions: the nominal guess vs the
-fitted model. Run: ``python benchmarks/exp_iiwa_mental.py [--seeds 0 1 2] [--eta 20] [--chi 60]
-[--cycles 3] [--conditions physical mental] [--figure docs/figures/iiwa_imagined_catches.png]``.
+fitted model; on the held-out throws also the share of unreachable plans and the angle between
+the executed cup axis and the predicted facing axis at the interception.
+
+``--orientation``: the MoMP's primitives are Cartesian DMPs (position + unit quaternion,
+``serial_catching_momp(orientation=True)``: the cup orientation is planned by the primitives,
+orientation goal offsets learned by PoWER) instead of 3-D position DMPs with the cup axis
+blended by the task. ``--world torch``: the physical world is torchmi's ball physics with the
+iiwa's release distribution, executed by the torch body ``SerialDynamics.iiwa`` (no MuJoCo).
+
+Run: ``python benchmarks/exp_iiwa_mental.py [--seeds 0 1 2] [--eta 20] [--chi 60] [--cycles 3]
+[--conditions physical mental] [--orientation] [--world mujoco|torch]
+[--figure docs/figures/iiwa_imagined_catches.png]``.
 """
 from __future__ import annotations
 
@@ -63,25 +73,48 @@ def figure(path: str, task, mind, momp, generator: torch.Generator) -> None:
     fig.savefig(path, dpi=120)
 
 
+def held_out(mental) -> dict:
+    """Unreachable share and the cup's facing error (degrees: executed cup axis vs the predicted
+    facing axis at the interception, over the reachable catchable throws) on the held-out
+    throws."""
+    task = mental.perceiving(mental.task)
+    with torch.no_grad():
+        _, info = task.run(mental.momp, mental.n_eval, balls=mental.eval_balls)
+        _, _, axis, _ = task.predict_catch(info.balls)
+        k = int(round(1.0 / task.phase_step))
+        cup = task.arm.pose(info.q[:, k])[:, :3, 2]
+    keep = info.catchable & ~info.unreachable
+    angle = torch.acos((cup * axis).sum(-1).clamp(-1.0, 1.0)).rad2deg()[keep]
+    return {"unreachable": float(info.unreachable[info.catchable].double().mean()),
+            "facing_deg": float(angle.mean()) if angle.numel() else float("nan")}
+
+
 def run(seed: int, eta: int, chi: int, cycles: int, n_eval: int, fit_iter: int,
-        body_fit_iter: int, figure_path: str | None = None) -> dict:
-    world = tm.SerialMujocoWorld(dtype=torch.float64)
-    arm = world.arm
+        body_fit_iter: int, figure_path: str | None = None, orientation: bool = False,
+        world_kind: str = "mujoco") -> dict:
+    if world_kind == "mujoco":
+        world = tm.SerialMujocoWorld(dtype=torch.float64)
+        arm = world.arm
+    else:
+        world = tm.BallPhysics(release=tm.iiwa_release(), dtype=torch.float64)
+        arm = tm.SerialArm.iiwa()
     # the torch body marks the task as embodied (executions are stored for the self-model);
-    # physical trials are executed by MuJoCo's arm (world.body)
+    # physical trials are executed by MuJoCo's arm (world.body), in the torch world by it
     task = tm.SerialCatchingTask(arm, world, body=tm.SerialDynamics.iiwa(arm))
     g = torch.Generator().manual_seed(seed)
-    momp = tm.serial_catching_momp(task, world.throw(10, generator=g))
+    momp = tm.serial_catching_momp(task, world.throw(10, generator=g), orientation=orientation)
     mental = tm.MentalTraining(
         task, momp, world_model=tm.WorldModel(kind="graybox", seed=seed), eta=eta, chi=chi,
         cycles=cycles, n_eval=n_eval, eval_seed=10_000 + seed, fit_iter=fit_iter,
         body_model="learned" if chi else None, body_fit_iter=body_fit_iter)
     before = mental.evaluate()
+    stats_before = held_out(mental)
     cpu = time.process_time()
     hist = mental.run(generator=g)
     cpu = time.process_time() - cpu
     out = {"before": before, "after": hist.cycles[-1].eval_success, "cpu": cpu,
-           "curve": [c.eval_success for c in hist.cycles]}
+           "curve": [c.eval_success for c in hist.cycles],
+           "held_out": (stats_before, held_out(mental))}
     body = mental.body_model
     if chi:   # the self-model on the last 20 executions: the nominal guess vs the fitted one
         q_ref, q, dt = (torch.cat([e[k] for e in mental.executions])[-20:] for k in range(3))
@@ -111,6 +144,9 @@ def main() -> None:
     ap.add_argument("--body-fit-iter", type=int, default=5, help="self-model L-BFGS iterations")
     ap.add_argument("--conditions", nargs="+", default=["physical", "mental"],
                     choices=["physical", "mental"])
+    ap.add_argument("--orientation", action="store_true",
+                    help="Cartesian DMP primitives (position + orientation)")
+    ap.add_argument("--world", default="mujoco", choices=["mujoco", "torch"])
     ap.add_argument("--figure", default=None,
                     help="PNG path: imagined catches after mental training (first seed)")
     args = ap.parse_args()
@@ -120,14 +156,19 @@ def main() -> None:
         rows = []
         for s in args.seeds:
             r = run(s, args.eta, chi, args.cycles, args.n_eval, args.fit_iter,
-                    args.body_fit_iter, args.figure if s == args.seeds[0] else None)
+                    args.body_fit_iter, args.figure if s == args.seeds[0] else None,
+                    args.orientation, args.world)
             rows.append(r)
             extra = (f", self-model rmse {r['body_rmse'][0]:.4f} -> {r['body_rmse'][1]:.4f} rad,"
                      f" delay {r['delay'] * 1e3:.1f} ms" if "body_rmse" in r else "")
+            h0, h1 = r["held_out"]
             print(f"  {name} seed {s}: success {r['before']:.2f} -> {r['curve']}{extra}; "
+                  f"unreachable {h0['unreachable']:.2f} -> {h1['unreachable']:.2f}, cup facing "
+                  f"error {h0['facing_deg']:.1f} -> {h1['facing_deg']:.1f} deg; "
                   f"cpu {r['cpu']:.0f} s", flush=True)
         after = [r["after"] for r in rows]
-        print(f"{name:>8}: {args.cycles * args.eta} physical"
+        prims = "Cartesian" if args.orientation else "position"
+        print(f"{name:>8} ({prims} primitives, {args.world}): {args.cycles * args.eta} physical"
               f"{f' + {args.cycles * chi} imagined' if chi else ''} throws; held-out "
               f"success before {[round(r['before'], 2) for r in rows]} -> after "
               f"{[round(a, 2) for a in after]} (mean {statistics.mean(after):.2f}, sd "

@@ -213,3 +213,28 @@ def test_practice_learns_orientation_offsets_and_round_trips(setup, tmp_path):
     task.practice(momp, 10, batch_size=10, generator=gen(6))
     task.practice(back, 10, batch_size=10, generator=gen(6))
     assert torch.equal(momp.theta(), back.theta())
+
+
+def test_primitives_from_recorded_hand_paths(setup):
+    """demos=: two recorded pose paths (an arc, turning the cup) become the primitives; the MoMP
+    planned at a demo's own end, from its start, replays it (one-hot gate)."""
+    _, _, task, _ = setup
+    t = torch.linspace(0, 1, 51, dtype=F64)[:, None]
+    s = 10 * t**3 - 15 * t**4 + 6 * t**5                 # recorded at rest at both ends
+    ends = torch.tensor([[0.5, 0.2, 0.7], [0.45, -0.25, 0.6]], dtype=F64)
+    rest = task.rest
+    pos = rest + s * (ends[:, None] - rest) + 0.1 * torch.sin(math.pi * s) * EZ
+    turn = torch.tensor([[0.0, 0.5, 0.3], [0.2, -0.6, 0.0]], dtype=F64)
+    q = Q.multiply(Q.exp(0.5 * s * turn[:, None]), task.rest_quat)
+    momp = tm.serial_catching_momp(task, None, demos=torch.cat([pos, q], -1), orientation=True,
+                                   bandwidth=1e-3)
+    torch.testing.assert_close(momp.stimuli, ends)
+    with torch.no_grad():
+        plan = momp.plan(ends, torch.cat([pos[:, 0], q[:, 0]], -1),
+                         torch.cat([pos[:, -1], q[:, -1]], -1), 1.0, n_steps=51, dt=0.02).movement
+    assert float((plan.y - pos).norm(dim=-1).max()) < 5e-3
+    assert float(Q.rotation_error(q, plan.q).norm(dim=-1).max()) < 5e-3
+    with pytest.raises(ValueError, match="demos"):
+        tm.serial_catching_momp(task, None, demos=pos, orientation=True)
+    with pytest.raises(ValueError, match="balls"):
+        tm.serial_catching_momp(task, None)

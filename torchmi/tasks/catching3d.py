@@ -39,8 +39,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .._validation import check_positive
+from .._validation import as_tensor, check_finite, check_positive
 from ..dmp import quaternion as quat
+from ..errors import ShapeError
 from ..momp import MoMP
 from ..robot import Obstacle, SerialArm, collides
 from ..world import BallRegression, BallTrajectories, WorldModel
@@ -249,10 +250,10 @@ class SerialCatchingTask(CatchingTask):
         return reward, info
 
 
-def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories, n_primitives: int = 4,
-                         n_basis: int = 10, bandwidth: float = 0.25,
+def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories | None,
+                         n_primitives: int = 4, n_basis: int = 10, bandwidth: float = 0.25,
                          weight_std: float | None = None, offset_std: float = 0.02,
-                         orientation: bool = False,
+                         orientation: bool = False, demos: Tensor | None = None,
                          **momp_kwargs) -> MoMP:
     """A MoMP of ``n_primitives`` task-space primitives for ``task``, before any practice.
 
@@ -272,32 +273,51 @@ def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories, n_pr
     Hoffmann's form (metres and radians, forcing ``K phi.w``), so ``weight_std`` defaults to
     0.05: the forcing noise ``K 0.05 = 7.8`` that 20 Ijspeert units give a 0.4 m reach
     (``20 x 0.4 = 8``; ``K = alpha_z beta_z = 156``).
+
+    ``demos``: recorded hand paths instead of the minimum-jerk reaches, one per primitive,
+    ``(K, T, 7)`` poses ``[x, y, z, qw, qx, qy, qz]`` (``orientation=True``) or ``(K, T, 3)``
+    positions, sampled uniformly in normalised time from the start (``s = 0``) to the
+    interception (``s = 1``); the stimuli are their final positions and ``balls`` is not used
+    (may be None).
     """
-    point, _, axis, ok = task.predict_catch(balls)
-    stimuli = point[ok][:n_primitives]
-    if stimuli.shape[0] == 0:
-        raise ValueError("balls: no throw's predicted flight enters the task's workspace")
-    T = 101
-    s = torch.linspace(0.0, 1.0, T, dtype=stimuli.dtype)[:, None]
-    mj = 10 * s**3 - 15 * s**4 + 6 * s**5
-    rest = task.rest.to(stimuli)
-    demos = rest + mj * (stimuli[:, None, :] - rest)                    # (K, T, 3)
-    K = stimuli.shape[0]
+    if demos is None:
+        if balls is None:
+            raise ValueError("balls: required (demonstration throws) when no demos are given")
+        point, _, axis, ok = task.predict_catch(balls)
+        stimuli = point[ok][:n_primitives]
+        if stimuli.shape[0] == 0:
+            raise ValueError("balls: no throw's predicted flight enters the task's workspace")
+        T = 101
+        s = torch.linspace(0.0, 1.0, T, dtype=stimuli.dtype)[:, None]
+        mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+        rest = task.rest.to(stimuli)
+        path = rest + mj * (stimuli[:, None, :] - rest)                 # (K, T, 3)
+        if orientation:
+            rest_q = task.rest_quat.to(stimuli)
+            turn = quat.rotation_error(task.catch_orientation(axis[ok][:n_primitives]), rest_q)
+            q = quat.multiply(quat.exp(0.5 * mj * turn[:, None, :]), rest_q)  # (K, T, 4)
+            path = torch.cat([path, q], -1)
+    else:
+        width = 7 if orientation else 3
+        path = check_finite(as_tensor(demos, "demos", dtype=torch.float64), "demos")
+        if path.ndim != 3 or path.shape[-1] != width or path.shape[1] < 3:
+            raise ShapeError(f"demos: expected hand paths (K, T >= 3, {width}) "
+                             f"({'poses' if orientation else 'positions'}), got shape "
+                             f"{tuple(path.shape)}")
+        stimuli = path[:, -1, :3]
+    K, T = path.shape[:2]
     if orientation:
         from ..dmp import CartesianDMP
 
-        rest_q = task.rest_quat.to(stimuli)
-        turn = quat.rotation_error(task.catch_orientation(axis[ok][:n_primitives]), rest_q)
-        q = quat.multiply(quat.exp(0.5 * mj * turn[:, None, :]), rest_q)  # (K, T, 4)
         prims = CartesianDMP(n_basis, batch_shape=(K,)).to(stimuli.dtype)
-        prims.imitate((demos, q), dt=1.0 / (T - 1))
+        prims.imitate(path, dt=1.0 / (T - 1))
         momp_kwargs = {"learn_orientation_offsets": True, **momp_kwargs}
         weight_std = 0.05 if weight_std is None else weight_std
     else:
         from ..dmp import DMP
 
         prims = DMP(3, n_basis, batch_shape=(K,)).to(stimuli.dtype)
-        prims.imitate(demos, dt=1.0 / (T - 1))
+        prims.imitate(path, dt=1.0 / (T - 1))
         weight_std = 20.0 if weight_std is None else weight_std
     momp = MoMP(prims, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
                 **momp_kwargs)
