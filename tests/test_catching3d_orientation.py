@@ -238,3 +238,29 @@ def test_primitives_from_recorded_hand_paths(setup):
         tm.serial_catching_momp(task, None, demos=pos, orientation=True)
     with pytest.raises(ValueError, match="balls"):
         tm.serial_catching_momp(task, None)
+
+
+def test_a_cartesian_iiwa_skill_projects_onto_the_plane(setup):
+    """Serial -> planar transfer of a Cartesian skill: the plane keeps the position part, each
+    planar primitive the projection of the iiwa primitive's position path (any 3-D goal)."""
+    world, _, task, _ = setup
+    g = gen(7)
+    own = tm.serial_catching_momp(task, world.throw(8, generator=gen(1)), orientation=True)
+    with torch.no_grad():
+        own.goal_offset.add_(0.03 * torch.randn(own.goal_offset.shape, generator=g, dtype=F64))
+        own.orientation_offset.add_(0.2 * torch.randn(own.n_primitives, 3, generator=g,
+                                                      dtype=F64))
+    planar_task = tm.CatchingTask(tm.default_arm(), tm.BallPhysics(dtype=F64))
+    moved = tm.transfer_skill(tm.Skill.from_task(task, own), planar_task)
+    frame = tm.TaskFrame(**moved.info["frame"])
+    planar = moved.policy(planar_task)
+    assert type(planar.primitives) is tm.DMP and planar.n_params == 2 * own.primitives.n_basis + 2
+    goal = task.rest + torch.rand(5, 3, dtype=F64, generator=g) * 0.4
+    one = torch.ones((), dtype=F64)
+    y0 = torch.cat([task.rest, task.rest_quat])
+    q_goal = task.catch_orientation(-goal / goal.norm(dim=-1, keepdim=True))
+    with torch.no_grad():
+        r3 = own.rollouts(y0, torch.cat([goal, q_goal], -1), one, n_steps=31, dt=0.04).y
+        r2 = planar.rollouts(frame.project(task.rest), frame.project(goal), one, n_steps=31,
+                             dt=0.04).y
+    assert torch.allclose(r2, frame.project(r3), atol=1e-12, rtol=0)

@@ -245,7 +245,10 @@ def map_momp(momp: MoMP, frame: TaskFrame, direction: str) -> MoMP:
     Primitives by :func:`map_primitives`; stimuli as points; the isotropic bandwidth, goal
     offsets and offset exploration scale by ``s`` (``1/s`` projecting); the weight exploration by
     the same forcing perturbation in the new weights' units; responsibilities and timing kept;
-    the PoWER memory starts empty (see the module docstring).
+    the PoWER memory starts empty (see the module docstring). Cartesian primitives (position +
+    orientation, ``serial_catching_momp(orientation=True)``) are projected by their position
+    part; the orientation (weights, orientation goal offsets, their scale) has no image in the
+    plane and is dropped.
 
     Raises:
         ValueError: a fitted MoE gate, an anisotropic bandwidth, stimuli that are not task-space
@@ -270,12 +273,14 @@ def map_momp(momp: MoMP, frame: TaskFrame, direction: str) -> MoMP:
     ref = momp.stimuli
     L, b = L.to(ref), b.to(ref)
     gain = frame.scale if direction == "embed" else 1.0 / frame.scale
-    prim = map_primitives(momp.primitives, L, b)
+    # Cartesian primitives (the iiwa's with orientation) project by their position part: the
+    # plane has no orientation to carry the cup's (its weights, offsets, scale are dropped)
+    old = momp.primitives.position if momp.cartesian else momp.primitives
+    prim = map_primitives(old, L, b)
     # weight exploration: the same forcing perturbation in the new weights' units. Per old
     # dimension one unit of weight noise moves the new weights by gain * c_d / K (feature
     # scaling, see map_primitives; c_d = K or the demo's amplitude), else by the gain (Hoffmann)
     # or 1 (Ijspeert: its weights carry over).
-    old = momp.primitives
     k = old.alpha_z * old.beta_z
     if old.feature_scaling:
         c = torch.where(old.hoffmann_dims, torch.full_like(old.demo_y0, k),
