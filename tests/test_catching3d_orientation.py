@@ -264,3 +264,31 @@ def test_a_cartesian_iiwa_skill_projects_onto_the_plane(setup):
         r2 = planar.rollouts(frame.project(task.rest), frame.project(goal), one, n_steps=31,
                              dt=0.04).y
     assert torch.allclose(r2, frame.project(r3), atol=1e-12, rtol=0)
+
+
+def test_facing_reward_multiplies_by_the_cup_angle(setup):
+    """facing_sigma: the reward is the distance reward times exp(-theta^2 / (2 sigma^2)), theta
+    the executed cup axis' angle to the ball's true incoming direction -v/|v| (here from the
+    drag-free flight's own velocities, linear in time)."""
+    world, arm, task, momp = setup
+    facing = tm.SerialCatchingTask(arm, world, facing_sigma=0.1)
+    balls = world.throw(6, generator=gen(8))
+    r0, info = task.run(momp, 6, balls=balls)
+    r1, info1 = facing.run(momp, 6, balls=balls)
+    assert torch.equal(info.q, info1.q)
+    k = int(round(1.0 / task.phase_step))
+    t = info.true_time
+    times = balls.times
+    j = (times <= t[:, None]).sum(-1) - 1
+    rows = torch.arange(6)
+    frac = ((t - times[rows, j]) / (times[rows, j + 1] - times[rows, j]))[:, None]
+    v = balls.vel[rows, j] * (1 - frac) + balls.vel[rows, j + 1] * frac
+    cup = arm.pose(info.q[:, k])[:, :3, 2]
+    theta = torch.acos((cup * -v / v.norm(dim=-1, keepdim=True)).sum(-1).clamp(-1, 1))
+    torch.testing.assert_close(task.facing_error(balls, t, info.q[:, k]), theta, atol=2e-3,
+                               rtol=0)
+    want = r0 * torch.exp(-0.5 * (task.facing_error(balls, t, info.q[:, k]) / 0.1) ** 2)
+    torch.testing.assert_close(r1, want, atol=1e-12, rtol=0)
+    assert bool((r1 < r0)[r0 > 0].all())
+    with pytest.raises(ValueError, match="facing_sigma"):
+        tm.SerialCatchingTask(arm, world, facing_sigma=-1.0)

@@ -24,7 +24,9 @@ predicted 3-D flight. One episode, batched over ``n`` throws:
    one, else the task's ``body`` (e.g. a learned :class:`SerialDynamics` self-model in imagined
    trials), else kinematically;
 5. reward ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance between the executed hand and the
-   ball at the interception time; 0 on a collision (whole-arm capsules against 3-D obstacles) or
+   ball at the interception time (with ``facing_sigma``, times ``exp(-theta^2 / (2
+   facing_sigma^2))`` for the cup's angle ``theta`` to the ball's true incoming direction); 0
+   on a collision (whole-arm capsules against 3-D obstacles) or
    an unreachable plan. Throws whose true flight never enters the dexterous workspace after
    ``observe_time + min_duration`` are not catchable (reported, reward 0, not learned from).
 
@@ -103,6 +105,10 @@ class SerialCatchingTask(CatchingTask):
             origin at ``arm.home``, 0.35-0.8 m, above 0.15 m).
         link_radius: capsule radius of the links for the collision check.
         ik_error: largest accepted IK error along the path (m), else the plan is unreachable.
+        facing_sigma: None (default): the reward is the hand-to-ball distance's alone. A
+            number (rad): the cup must also face the ball, the reward is multiplied by
+            ``exp(-theta^2 / (2 facing_sigma^2))`` with ``theta`` :meth:`facing_error` at the
+            interception (a cup turned away does not catch).
     """
 
     def __init__(self, arm: SerialArm, world, body=None,
@@ -112,7 +118,8 @@ class SerialCatchingTask(CatchingTask):
                  r_max: float = 0.8, z_min: float = 0.15, reward_sigma: float = 0.05,
                  success_threshold: float = 0.5, control_dt: float = 0.01,
                  phase_step: float = 0.04, plan_span: float = 1.2, min_duration: float = 0.3,
-                 link_radius: float = 0.06, ik_error: float = 1e-3) -> None:
+                 link_radius: float = 0.06, ik_error: float = 1e-3,
+                 facing_sigma: float | None = None) -> None:
         if not isinstance(arm, SerialArm):
             raise TypeError(f"arm: expected a tm.SerialArm, got {type(arm).__name__}")
         if not hasattr(world, "throw"):
@@ -145,6 +152,8 @@ class SerialCatchingTask(CatchingTask):
         self.min_duration = check_positive(min_duration, "min_duration")
         self.link_radius = check_positive(link_radius, "link_radius", allow_zero=True)
         self.ik_error = check_positive(ik_error, "ik_error")
+        self.facing_sigma = None if facing_sigma is None else check_positive(facing_sigma,
+                                                                             "facing_sigma")
         self.preselect = False
 
     # ----------------------------------------------------------------------- perception
@@ -183,6 +192,16 @@ class SerialCatchingTask(CatchingTask):
         axis is chosen consistently (no turn about it) and ``R(q) e_z = axis``."""
         rest_q = self.rest_quat.to(axis)
         return quat.multiply(quat.between(self.rest_axis.to(axis), axis), rest_q)
+
+    def facing_error(self, balls: BallTrajectories, time: Tensor, q: Tensor) -> Tensor:
+        """Angle (rad) between the cup axis of the arm at ``q (n, n_joints)`` and the direction
+        the ball truly comes from at ``time (n,)``, ``-v / |v|`` with ``v`` the central difference
+        of the true flight over ``+-control_dt``: ``(n,)``."""
+        h = self.control_dt
+        v = (_true_at(balls, time + h) - _true_at(balls, time - h)) / (2 * h)
+        come = -v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        cup = self.arm.pose(q)[..., :3, 2]
+        return torch.acos((cup * come).sum(-1).clamp(-1.0, 1.0))
 
     def true_catch(self, balls: BallTrajectories) -> tuple[Tensor, Tensor, Tensor]:
         """First true sample inside the workspace in time: ``point (n, 3)``, ``time (n,)``,
@@ -241,6 +260,9 @@ class SerialCatchingTask(CatchingTask):
         ball = _true_at(balls, t0 + tau)
         reward, distance = catch_reward(hand, ball, catchable & ~collided & ~unreachable,
                                         self.reward_sigma, catchable)
+        if self.facing_sigma is not None:
+            angle = self.facing_error(balls, t0 + tau, q[:, k_catch])
+            reward = reward * torch.exp(-0.5 * (angle / self.facing_sigma) ** 2)
         info = CatchInfo(balls=balls, catchable=catchable, stimulus=goal, predicted_point=point,
                          predicted_time=t_pred, true_point=ball, true_time=t0 + tau, hand=hand,
                          distance=distance, collided=collided, unreachable=unreachable,
