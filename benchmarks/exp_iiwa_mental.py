@@ -23,9 +23,14 @@ the executed cup axis and the predicted facing axis at the interception.
 orientation goal offsets learned by PoWER) instead of 3-D position DMPs with the cup axis
 blended by the task. ``--world torch``: the physical world is torchmi's ball physics with the
 iiwa's release distribution, executed by the torch body ``SerialDynamics.iiwa`` (no MuJoCo).
+``--hoffmann``: position DMPs in Hoffmann's form (``weight_std`` 0.05), the Cartesian
+primitives' position part, with the cup axis blended by the task (a control for
+``--orientation``). ``--facing-sigma S``: the cup must face the ball,
+``SerialCatchingTask(facing_sigma=S)`` (rad).
 
 Run: ``python benchmarks/exp_iiwa_mental.py [--seeds 0 1 2] [--eta 20] [--chi 60] [--cycles 3]
-[--conditions physical mental] [--orientation] [--world mujoco|torch]
+[--conditions physical mental] [--orientation | --hoffmann] [--world mujoco|torch]
+[--facing-sigma S]
 [--figure docs/figures/iiwa_imagined_catches.png]``.
 """
 from __future__ import annotations
@@ -91,7 +96,8 @@ def held_out(mental) -> dict:
 
 def run(seed: int, eta: int, chi: int, cycles: int, n_eval: int, fit_iter: int,
         body_fit_iter: int, figure_path: str | None = None, orientation: bool = False,
-        world_kind: str = "mujoco") -> dict:
+        world_kind: str = "mujoco", facing_sigma: float | None = None,
+        formulation: str = "auto") -> dict:
     if world_kind == "mujoco":
         world = tm.SerialMujocoWorld(dtype=torch.float64)
         arm = world.arm
@@ -100,9 +106,11 @@ def run(seed: int, eta: int, chi: int, cycles: int, n_eval: int, fit_iter: int,
         arm = tm.SerialArm.iiwa()
     # the torch body marks the task as embodied (executions are stored for the self-model);
     # physical trials are executed by MuJoCo's arm (world.body), in the torch world by it
-    task = tm.SerialCatchingTask(arm, world, body=tm.SerialDynamics.iiwa(arm))
+    task = tm.SerialCatchingTask(arm, world, body=tm.SerialDynamics.iiwa(arm),
+                                 facing_sigma=facing_sigma)
     g = torch.Generator().manual_seed(seed)
-    momp = tm.serial_catching_momp(task, world.throw(10, generator=g), orientation=orientation)
+    momp = tm.serial_catching_momp(task, world.throw(10, generator=g), orientation=orientation,
+                                   formulation=formulation)
     mental = tm.MentalTraining(
         task, momp, world_model=tm.WorldModel(kind="graybox", seed=seed), eta=eta, chi=chi,
         cycles=cycles, n_eval=n_eval, eval_seed=10_000 + seed, fit_iter=fit_iter,
@@ -146,7 +154,11 @@ def main() -> None:
                     choices=["physical", "mental"])
     ap.add_argument("--orientation", action="store_true",
                     help="Cartesian DMP primitives (position + orientation)")
+    ap.add_argument("--hoffmann", action="store_true",
+                    help="position DMPs in Hoffmann's form (control for --orientation)")
     ap.add_argument("--world", default="mujoco", choices=["mujoco", "torch"])
+    ap.add_argument("--facing-sigma", type=float, default=None,
+                    help="rad: the reward also needs the cup to face the ball")
     ap.add_argument("--figure", default=None,
                     help="PNG path: imagined catches after mental training (first seed)")
     args = ap.parse_args()
@@ -157,7 +169,8 @@ def main() -> None:
         for s in args.seeds:
             r = run(s, args.eta, chi, args.cycles, args.n_eval, args.fit_iter,
                     args.body_fit_iter, args.figure if s == args.seeds[0] else None,
-                    args.orientation, args.world)
+                    args.orientation, args.world, args.facing_sigma,
+                    "hoffmann" if args.hoffmann else "auto")
             rows.append(r)
             extra = (f", self-model rmse {r['body_rmse'][0]:.4f} -> {r['body_rmse'][1]:.4f} rad,"
                      f" delay {r['delay'] * 1e3:.1f} ms" if "body_rmse" in r else "")
@@ -167,8 +180,11 @@ def main() -> None:
                   f"error {h0['facing_deg']:.1f} -> {h1['facing_deg']:.1f} deg; "
                   f"cpu {r['cpu']:.0f} s", flush=True)
         after = [r["after"] for r in rows]
-        prims = "Cartesian" if args.orientation else "position"
-        print(f"{name:>8} ({prims} primitives, {args.world}): {args.cycles * args.eta} physical"
+        prims = ("Cartesian" if args.orientation else
+                 "position (Hoffmann)" if args.hoffmann else "position")
+        facing = "" if args.facing_sigma is None else f", facing_sigma {args.facing_sigma}"
+        print(f"{name:>8} ({prims} primitives, {args.world}{facing}): "
+              f"{args.cycles * args.eta} physical"
               f"{f' + {args.cycles * chi} imagined' if chi else ''} throws; held-out "
               f"success before {[round(r['before'], 2) for r in rows]} -> after "
               f"{[round(a, 2) for a in after]} (mean {statistics.mean(after):.2f}, sd "

@@ -276,7 +276,7 @@ def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories | Non
                          n_primitives: int = 4, n_basis: int = 10, bandwidth: float = 0.25,
                          weight_std: float | None = None, offset_std: float = 0.02,
                          orientation: bool = False, demos: Tensor | None = None,
-                         **momp_kwargs) -> MoMP:
+                         formulation: str = "auto", **momp_kwargs) -> MoMP:
     """A MoMP of ``n_primitives`` task-space primitives for ``task``, before any practice.
 
     Each primitive imitates a minimum-jerk straight reach ``s(u) = 10u^3 - 15u^4 + 6u^5`` from
@@ -284,8 +284,9 @@ def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories | Non
     of the first catchable throws of ``balls`` (e.g. a few demonstration throws), so the gate
     covers where balls will be caught.
 
-    ``orientation=False``: 3-D position DMPs (Ijspeert's form for these reaches; the cup axis
-    is blended by the task), ``weight_std`` default 20.
+    ``orientation=False``: 3-D position DMPs (``formulation="auto"``: Ijspeert's form for these
+    reaches; the cup axis is blended by the task), ``weight_std`` default 20 (0.05 with
+    ``formulation="hoffmann"``, the Cartesian primitives' position form: see below).
     ``orientation=True``: :class:`CartesianDMP` primitives (position + unit quaternion); the
     demonstrated orientation turns with the same profile from the rest orientation ``q_r`` to
     the throw's catch orientation ``q_g = task.catch_orientation(a)`` (cup facing the predicted
@@ -338,9 +339,10 @@ def serial_catching_momp(task: SerialCatchingTask, balls: BallTrajectories | Non
     else:
         from ..dmp import DMP
 
-        prims = DMP(3, n_basis, batch_shape=(K,)).to(stimuli.dtype)
+        prims = DMP(3, n_basis, batch_shape=(K,), formulation=formulation).to(stimuli.dtype)
         prims.imitate(path, dt=1.0 / (T - 1))
-        weight_std = 20.0 if weight_std is None else weight_std
+        if weight_std is None:
+            weight_std = 0.05 if formulation == "hoffmann" else 20.0
     momp = MoMP(prims, stimuli, bandwidth, weight_std=weight_std, offset_std=offset_std,
                 **momp_kwargs)
     # one dtype for the whole module (PoWER memory included), so tm.load restores it exactly;
