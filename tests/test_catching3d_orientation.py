@@ -292,3 +292,20 @@ def test_facing_reward_multiplies_by_the_cup_angle(setup):
     assert bool((r1 < r0)[r0 > 0].all())
     with pytest.raises(ValueError, match="facing_sigma"):
         tm.SerialCatchingTask(arm, world, facing_sigma=-1.0)
+
+
+def test_cartesian_rollout_orientation_offset_also_turns_a_switched_goal():
+    t = torch.linspace(0, 1, 101, dtype=F64)
+    s = (10 * t**3 - 15 * t**4 + 6 * t**5)[:, None]
+    q = Q.exp(0.5 * s * torch.tensor([0.3, 0.2, 0.1], dtype=F64))
+    dmp = tm.CartesianDMP(10).double().imitate((s * torch.ones(3, dtype=F64), q), dt=0.01)
+    g = _pose(torch.ones(3, dtype=F64), Q.exp(torch.tensor([0.1, 0.2, 0.3], dtype=F64)))
+    g2 = _pose(torch.full((3,), 0.5, dtype=F64), Q.exp(torch.tensor([-0.2, 0.1, 0.4],
+                                                                     dtype=F64)))
+    d = torch.tensor([0.2, -0.1, 0.05], dtype=F64)
+    for goal, kw in ((g, {}), (g2, {"new_goal": g2, "switch_time": 0.3})):
+        end = dmp.rollout(goal=g, n_steps=601, orientation_offset=d, **kw).q[-1].detach()
+        err = Q.rotation_error(Q.multiply(Q.exp(0.5 * d), goal[3:]), end)
+        assert float(err.norm()) < 1e-9
+    with pytest.raises(ValueError, match="orientation_offset"):
+        dmp.rollout(goal=g, orientation_offset=torch.zeros(2, dtype=F64))

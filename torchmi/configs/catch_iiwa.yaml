@@ -1,6 +1,7 @@
 # The 3-D catching run (`torchmi catch --config catch_iiwa`): the 7-DoF KUKA iiwa (shipped URDF
 # and MJCF) learns to catch balls thrown in MuJoCo (tm.SerialMujocoWorld) with a MoMP of 4 3-D
-# position DMPs (tm.serial_catching_momp), by mental training: per cycle 20 physical throws in
+# position DMPs (tm.serial_catching_momp; --model.init_args.momp '{"orientation": true}' for
+# Cartesian position + orientation DMPs), by mental training: per cycle 20 physical throws in
 # MuJoCo, capture (a gray-box world model of every flight so far, and the self-model: the nominal
 # tm.nominal_body guess fitted to the MuJoCo executions), then 60 imagined throws executed by that
 # learned self-model; 3 cycles, one per epoch.
