@@ -223,8 +223,9 @@ def _rows_round_alike() -> bool:
 
 
 def test_mental_training_across_two_processes_is_bit_identical(two_process_results):
-    # bit for bit where batch size does not change a row's rounding; elsewhere the cycle
-    # records and the world model still are, and the MoMP agrees to float32 rounding
+    # bit for bit where batch size does not change a row's rounding; elsewhere the world model
+    # still is, the cycle records' counts and flags are, and their rewards and the MoMP agree to
+    # float32 rounding
     exact = _rows_round_alike()
     state, records = mental_fit(1)
     # imagined practice ran in both cycles (validation may halve it after cycle 1)
@@ -239,7 +240,17 @@ def test_mental_training_across_two_processes_is_bit_identical(two_process_resul
                 torch.testing.assert_close(d_state[key], value, rtol=1e-5,
                                            atol=1e-6 * (1 + float(value.abs().max())),
                                            msg=f"{key} differs on rank {rank}")
-        assert str(d_records) == str(records)   # NaN-safe comparison of the cycle records
+        if exact:
+            assert str(d_records) == str(records)   # NaN-safe comparison of the cycle records
+        else:  # the same cycles, counts and flags; rewards to float32 rounding of the split
+            assert [r.keys() for r in d_records] == [r.keys() for r in records]
+            for got, want in zip(d_records, records, strict=True):
+                for key, value in want.items():
+                    if isinstance(value, float):
+                        assert got[key] == pytest.approx(value, rel=1e-5, abs=1e-6,
+                                                         nan_ok=True), key
+                    else:
+                        assert got[key] == value, key
 
 
 def test_bad_shard_stops_every_rank_naming_it(two_process_results):

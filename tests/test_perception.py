@@ -344,6 +344,22 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))
 
 
+@pytest.mark.parametrize("kind", ["ballistic", "ensemble"])
+def test_catch_point_of_models_without_a_window_is_the_catch_point_of_their_prediction(kind):
+    # kinds with no state-estimation window fly on from the estimated state itself (one sample)
+    physics = tm.BallPhysics(noise_std=0.001, dtype=torch.float64)
+    wm = tm.WorldModel(kind=kind, seed=0, **({"n_members": 2} if kind == "ensemble" else {}))
+    wm = wm.double().fit(physics.throw(10, generator=gen(3)), n_iter=10)
+    obs = physics.throw(20, generator=gen(4)).head(26)
+    t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
+    fast = wm.catch_point(obs.times, obs.pos, t_q, mask=obs.mask)
+    ref = tm.catch_point(t_q, wm.predict(obs.times, obs.pos, t_q, mask=obs.mask))
+    assert bool(ref.crossed.any()) and torch.equal(fast.crossed, ref.crossed)
+    assert torch.allclose(fast.point, ref.point, atol=1e-9)
+    assert torch.allclose(fast.time[ref.crossed], ref.time[ref.crossed], atol=1e-9)
+
+
+
 def test_float32_perception_fast_path_equals_a_fine_float64_reference():
     """The fast path as the catching task runs it (float32; the window not flown again, the
     crossing searched only near the plane) against the same estimate computed the slow way:

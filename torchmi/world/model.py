@@ -1077,6 +1077,8 @@ class WorldModel(nn.Module):
             bound = 4 / 27 * (rate[:, :-1] + rate[:, 1:])
             clear = (torch.minimum(d[:, :-1], d[:, 1:]) > bound) | \
                 (torch.maximum(d[:, :-1], d[:, 1:]) < -bound)
+            if clear.shape[1] == 0:                              # one sample: no interval yet
+                return torch.full_like(start, -1)
             idx = torch.arange(clear.shape[1], device=d.device)
             cand = ~clear & (idx >= start[:, None])
             return torch.where(cand.any(-1), cand.to(torch.int8).argmax(-1), -1)
