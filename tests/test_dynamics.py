@@ -416,3 +416,13 @@ def test_fused_two_link_loop_only_where_its_adjoint_is_complete():
     spring = SpringArm(tm.PlanarArm((1.0, 0.8)).to(D))
     torch.testing.assert_close(spring.simulate(q_ref, dt)[0],
                                track(spring, spring.servo, q_ref, dt)[0], rtol=0, atol=0)
+    # ... and so does a servo whose law is not JointServo's (here a softer drive)
+
+    class SoftServo(tm.JointServo):
+        def torque(self, q, qd, r, rd, gravity):
+            return 0.5 * super().torque(q, qd, r, rd, gravity)
+
+    soft = body64(servo=SoftServo(2))
+    torch.testing.assert_close(soft.simulate(q_ref, dt)[0], track(soft, soft.servo, q_ref, dt)[0],
+                               rtol=0, atol=0)
+    assert not torch.allclose(soft.simulate(q_ref, dt)[0], body64().simulate(q_ref, dt)[0])

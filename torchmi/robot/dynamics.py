@@ -308,12 +308,14 @@ class ArmDynamics(nn.Module):
     forward = simulate
 
     def _rigid_body_as_is(self) -> bool:
-        """Whether this class computes the dynamics as ArmDynamics does (a subclass may
-        override them, e.g. to add an effect; the fused two-link loop would skip that)."""
+        """Whether this class and its servo compute the dynamics and the servo law as
+        ArmDynamics and JointServo do (a subclass may override them, e.g. to add an effect;
+        the fused two-link loop, which writes both out, would skip that)."""
         return all(getattr(type(self), name) is getattr(ArmDynamics, name)
                    for name in ("forward_dynamics", "gravity_torque", "friction", "_bias",
-                                "_coefficients"))
-
+                                "_coefficients")) and \
+            all(getattr(type(self.servo), name) is getattr(JointServo, name)
+                for name in ("substeps", "delayed", "slew", "torque"))
 
     def fit(self, q_ref: Tensor, q: Tensor, dt: float | Tensor, n_iter: int = 20,
             lr: float = 1.0) -> FitHistory:

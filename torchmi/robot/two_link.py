@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from .._validation import as_tensor, check_finite
 from .control import JointServo, check_reference
@@ -160,6 +161,7 @@ class _Rollout(torch.autograd.Function):
         return _rollout(target, q, qd, c, m, ctx.tape)
 
     @staticmethod
+    @once_differentiable  # the adjoint's own ops are not recorded: no second derivatives
     def backward(ctx, grad_q: Tensor, grad_qd: Tensor):
         c, m, tape = ctx.c, ctx.m, ctx.tape
         # the adjoint is zero after the last sample with a gradient (e.g. the catch): start there
