@@ -340,6 +340,9 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         assert torch.allclose(fast.velocity, ref.velocity, atol=1e-9)   # the soft catch's
     with pytest.raises(ValueError, match="t_query"):
         wm.catch_point(obs.times, obs.pos, t_q.flip(0))
+    for call in (wm.predict, wm.catch_point):  # no throws: named, not a reduction error
+        with pytest.raises(ValueError, match="p_obs: expected at least one throw"):
+            call(obs.times[:0], obs.pos[:0], t_q)
     with pytest.raises(ValueError, match="normal"):
         wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))
 

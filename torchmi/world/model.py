@@ -948,6 +948,9 @@ class WorldModel(nn.Module):
         t_obs = _times_like(t_obs, p_obs, "t_obs")
         batch = p_obs.shape[:-2]
         T = p_obs.shape[-2]
+        if p_obs.numel() == 0:
+            raise ValueError(f"p_obs: expected at least one throw with samples, got shape "
+                             f"{tuple(p_obs.shape)}")
         t_obs, p_obs = t_obs.reshape(-1, T), p_obs.reshape(-1, T, 3)
         m = torch.ones_like(t_obs, dtype=torch.bool) if mask is None else \
             check_mask(mask, (*batch, T)).to(p_obs.device).reshape(-1, T)
