@@ -16,14 +16,13 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
-import math  # noqa: E402
 import resource  # noqa: E402
-import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from bench_robot import best  # noqa: E402  (run as a script from the repo root)
 
 import torchmi as tm  # noqa: E402
 from torchmi.dmp.examples import minimum_jerk_demo, nonrest_demo  # noqa: E402
@@ -33,17 +32,6 @@ warnings.filterwarnings("ignore")
 
 N_BASIS, T_DEMO = 50, 1000
 N_ROLL, T_ROLL, DT_ROLL = 1000, 500, 0.002
-
-
-def best_of(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
-    """Best CPU and wall seconds of ``repeat`` calls (after one warm-up call)."""
-    fn()
-    cpu, wall = math.inf, math.inf
-    for _ in range(repeat):
-        c, w = time.process_time(), time.perf_counter()
-        fn()
-        cpu, wall = min(cpu, time.process_time() - c), min(wall, time.perf_counter() - w)
-    return cpu, wall
 
 
 def extra_memory_mb(fn: Callable[[], object]) -> float:
@@ -269,7 +257,7 @@ def main() -> None:
     for lib in libs:
         row = {"library": lib.name}
         if getattr(lib, "imitate", None) is not None and not isinstance(lib, TorchEuler):
-            row["a_cpu"], row["a_wall"] = best_of(lambda lib=lib: lib.imitate(*demo("rest")),
+            row["a_cpu"], row["a_wall"] = best(lambda lib=lib: lib.imitate(*demo("rest")),
                                                   repeat)
         if getattr(lib, "reproduce", None) is not None:
             for kind in ("rest", "nonrest"):
@@ -282,11 +270,11 @@ def main() -> None:
                     row["b_goal"] = float(np.abs(out[len(y) - 1] - y[-1]).max())
         lib.setup_rollouts(g)
         scale = N_ROLL / getattr(lib, "loop_subset", N_ROLL)
-        cpu, wall = best_of(lib.rollouts, 1 if scale > 1 else repeat)
+        cpu, wall = best(lib.rollouts, 1 if scale > 1 else repeat)
         row["c_cpu"], row["c_wall"] = cpu * scale, wall * scale
         row["c_note"] = f"loop, {lib.loop_subset} timed x{scale:.0f}" if scale > 1 else "batched"
         if hasattr(lib, "rollouts_backward") and not isinstance(lib, TorchEuler):
-            row["c_bwd_cpu"], _ = best_of(lib.rollouts_backward, repeat)
+            row["c_bwd_cpu"], _ = best(lib.rollouts_backward, repeat)
         if scale == 1:
             row["d_mb"] = extra_memory_mb(lib.rollouts)
         rows.append(row)

@@ -18,26 +18,13 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
-import math  # noqa: E402
-import time  # noqa: E402
 
 import torch  # noqa: E402
+from bench_robot import best  # noqa: E402  (run as a script from the repo root)
 
 import torchmi as tm  # noqa: E402
 
 N = 1000
-
-
-def best(fn, repeats: int) -> tuple[float, float]:
-    """Best (cpu seconds, wall seconds) of ``repeats`` calls after one warm-up call."""
-    fn()
-    cpu, wall = math.inf, math.inf
-    for _ in range(repeats):
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn()
-        cpu = min(cpu, time.process_time() - c0)
-        wall = min(wall, time.perf_counter() - w0)
-    return cpu, wall
 
 
 def bench_scene(scene: str, mind, balls, g: torch.Generator, repeats: int, body: bool = False):

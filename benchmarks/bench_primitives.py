@@ -48,6 +48,7 @@ from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from bench_robot import best  # noqa: E402  (run as a script from the repo root)
 
 import torchmi as tm  # noqa: E402
 from torchmi.dmp import quaternion as Q  # noqa: E402
@@ -55,17 +56,6 @@ from torchmi.dmp import quaternion as Q  # noqa: E402
 torch.set_num_threads(1)
 warnings.filterwarnings("ignore")
 F64 = torch.float64
-
-
-def best_of(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
-    """Best CPU and wall seconds of ``repeat`` calls (after one warm-up call)."""
-    fn()
-    cpu, wall = math.inf, math.inf
-    for _ in range(repeat):
-        c, w = time.process_time(), time.perf_counter()
-        fn()
-        cpu, wall = min(cpu, time.process_time() - c), min(wall, time.perf_counter() - w)
-    return cpu, wall
 
 
 def _status_kb(field: str) -> int:
@@ -177,11 +167,11 @@ def bench_promp(repeat: int, n_demos: int, n_t: int) -> None:
           f"{d_fit:.1e}, of the conditioned ProMP {d_cond:.1e}")
     print(f"  mp_pytorch basis (bandwidth matched) differs by {d_basis_pt:.1e}; fit "
           f"{d_fit_pt:.1e}, conditioned {d_cond_pt:.1e}")
-    cpu, wall = best_of(ours, repeat)
+    cpu, wall = best(ours, repeat)
     row("torchmi ProMP", cpu, wall)
     for name, fn in (("movement_primitives ProMP", movement_primitives),
                      ("mp_pytorch ProMP", mp_pytorch)):
-        c2, w2 = best_of(fn, repeat)
+        c2, w2 = best(fn, repeat)
         print(f"  {name:34s} cpu {c2 * 1e3:10.2f} ms  wall {w2 * 1e3:10.2f} ms "
               f"{c2 / cpu:10.1f}x slower")
 
@@ -222,8 +212,8 @@ def bench_prodmp(repeat: int) -> None:
                              init_vel=torch.zeros(N_ROLL, 2))
             return mp.get_trajs(get_pos=True, get_vel=True)
 
-    cpu, wall = best_of(ours, repeat)
-    c2, w2 = best_of(theirs, repeat)
+    cpu, wall = best(ours, repeat)
+    c2, w2 = best(theirs, repeat)
     m1, m2 = extra_memory_mb(ours), extra_memory_mb(theirs)
     row("torchmi ProDMP (float32, + ydd)", cpu, wall, extra=f"extra RSS {m1:7.1f} MB")
     print(f"  {'mp_pytorch ProDMP (float32)':34s} cpu {c2 * 1e3:10.2f} ms  wall "
@@ -279,7 +269,7 @@ def bench_cartesian(n_loop: int, repeat: int) -> None:
 
     ours = tm.CartesianDMP(N_BASIS_CART).double()
     yt = torch.as_tensor(y)
-    fit_cpu, fit_wall = best_of(lambda: ours.imitate(yt, DT_CART), repeat)
+    fit_cpu, fit_wall = best(lambda: ours.imitate(yt, DT_CART), repeat)
     with torch.no_grad():
         rep = ours.rollout()
     e_pos = float(np.sqrt(((rep.y.numpy() - y[:, :3]) ** 2).mean()))
@@ -287,7 +277,7 @@ def bench_cartesian(n_loop: int, repeat: int) -> None:
 
     mp = MPCartesian(execution_time=1.0, dt=DT_CART, n_weights_per_dim=N_BASIS_CART,
                      int_dt=DT_CART)
-    mfit_cpu, mfit_wall = best_of(lambda: mp.imitate(t, y), repeat)
+    mfit_cpu, mfit_wall = best(lambda: mp.imitate(t, y), repeat)
     _, yr = mp.open_loop()
     m_pos = float(np.sqrt(((yr[:, :3] - y[:, :3]) ** 2).mean()))
     m_rot = orientation_rmse(yr[:, 3:], y[:, 3:])
@@ -309,8 +299,8 @@ def bench_cartesian(n_loop: int, repeat: int) -> None:
             mp.configure(goal_y=goals[k])
             mp.open_loop()
 
-    cpu, wall = best_of(batched, repeat)
-    c2, w2 = best_of(looped, 1)
+    cpu, wall = best(batched, repeat)
+    c2, w2 = best(looped, 1)
     scale = N_ROLL / n_loop
     row("torchmi 1,000 rollouts (batched)", cpu, wall)
     print(f"  {'movement_primitives (loop, scaled)':34s} cpu {c2 * scale * 1e3:10.2f} ms  wall "
