@@ -90,6 +90,30 @@ def test_practice_updates_and_bodies(setup):
         tm.SerialCatchingTask(arm, world, r_min=0.5, r_max=0.4)
 
 
+def test_float32_body_simulation_executes_like_float64(setup):
+    """body_dtype=torch.float32 runs the self-model's servo simulation in single precision: the
+    executed joints (returned in float64) match the float64 simulation's to single-precision
+    accuracy, not bit for bit, and the catches come out alike; the plan and IK are untouched."""
+    world, arm, _, momp = setup
+    body = tm.SerialDynamics.iiwa(arm)
+    double = tm.SerialCatchingTask(arm, world, body=body)
+    single = tm.SerialCatchingTask(arm, world, body=body, body_dtype="float32")
+    assert single.body_dtype is torch.float32 and double.body_dtype is None
+    balls = world.throw(6, generator=gen(7))
+    r64, i64 = double.run(momp, 6, balls=balls)
+    r32, i32 = single.run(momp, 6, balls=balls)
+    assert i32.q.dtype == F64 and r32.dtype == F64
+    torch.testing.assert_close(i32.q_ref, i64.q_ref, rtol=0, atol=0)      # same plan and IK
+    gap = float((i32.q - i64.q).abs().max())
+    assert 0 < gap < 1e-4                                # float32 ran: rounding, not a drift
+    assert torch.equal(i32.success, i64.success)
+    torch.testing.assert_close(r32, r64, rtol=0, atol=1e-4)
+    with pytest.raises(TypeError, match="body_dtype"):
+        tm.SerialCatchingTask(arm, world, body=body, body_dtype=torch.int32)
+    with pytest.raises(TypeError, match="body_dtype"):
+        tm.SerialCatchingTask(arm, world, body=body, body_dtype="half precision")
+
+
 def test_mental_training_drives_the_3d_task(setup):
     """MentalTraining's loop (physical trials, capture, imagined trials) runs on the 3-D task
     unchanged: the imagined task flies balls through the learned world model."""

@@ -78,6 +78,16 @@ def first_inside(t: Tensor, pos: Tensor, valid: Tensor, centre: Tensor, r_min: f
     return pos[rows, idx], times[rows, idx], vel, ok
 
 
+def _floating_dtype(dtype, name: str) -> torch.dtype | None:
+    """``None``, a floating ``torch.dtype`` or its name (``"float32"``) -> the dtype."""
+    if isinstance(dtype, str):
+        dtype = getattr(torch, dtype, dtype)
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"{name}: expected None or a floating torch.dtype (e.g. torch.float32, "
+                        f"'float32'), got {dtype!r}")
+    return dtype
+
+
 def _true_at(balls: BallTrajectories, time: Tensor) -> Tensor:
     """The flights' positions at ``time (n,)`` (linear interpolation): ``(n, 3)``."""
     times = balls.times
@@ -109,6 +119,13 @@ class SerialCatchingTask(CatchingTask):
             number (rad): the cup must also face the ball, the reward is multiplied by
             ``exp(-theta^2 / (2 facing_sigma^2))`` with ``theta`` :meth:`facing_error` at the
             interception (a cup turned away does not catch).
+        body_dtype: the floating dtype (or its name, ``"float32"``) the task's ``body``
+            simulates in; None (default): the plan's (float64). ``torch.float32`` is for imagery
+            through a self-model (mental rehearsal needs no float64): the 7-DoF servo simulation
+            runs ~1.3x faster, the executed joints stay within ~1e-5 rad of float64's and the
+            benchmark's 1,000 imagined catches succeed and fail alike (README, 7-DoF
+            benchmark). The planning, IK and reward stay in the plan's dtype; a world's own
+            body (MuJoCo) is not affected.
     """
 
     def __init__(self, arm: SerialArm, world, body=None,
@@ -119,7 +136,8 @@ class SerialCatchingTask(CatchingTask):
                  success_threshold: float = 0.5, control_dt: float = 0.01,
                  phase_step: float = 0.04, plan_span: float = 1.2, min_duration: float = 0.3,
                  link_radius: float = 0.06, ik_error: float = 1e-3,
-                 facing_sigma: float | None = None) -> None:
+                 facing_sigma: float | None = None,
+                 body_dtype: torch.dtype | str | None = None) -> None:
         if not isinstance(arm, SerialArm):
             raise TypeError(f"arm: expected a tm.SerialArm, got {type(arm).__name__}")
         if not hasattr(world, "throw"):
@@ -154,6 +172,7 @@ class SerialCatchingTask(CatchingTask):
         self.ik_error = check_positive(ik_error, "ik_error")
         self.facing_sigma = None if facing_sigma is None else check_positive(facing_sigma,
                                                                              "facing_sigma")
+        self.body_dtype = _floating_dtype(body_dtype, "body_dtype")
         self.preselect = False
 
     # ----------------------------------------------------------------------- perception
@@ -212,6 +231,20 @@ class SerialCatchingTask(CatchingTask):
         return point, time, ok
 
     # ------------------------------------------------------------------------- episodes
+    def _execute(self, q_ref: Tensor, dt: Tensor) -> Tensor:
+        """The executed joints ``(n, T, n_joints)`` of the references ``q_ref`` sampled every
+        ``dt (n,)``: the world's body, else the task's (in :attr:`body_dtype`), else
+        kinematic (``q = q_ref``)."""
+        world_body = getattr(self.world, "body", None)
+        if world_body is not None:
+            return world_body.simulate(q_ref, dt, q0=q_ref[:, 0])[0]
+        if self.body is None:
+            return q_ref
+        if self.body_dtype is None or self.body_dtype == q_ref.dtype:
+            return self.body.simulate(q_ref, dt, q0=q_ref[:, 0])[0]
+        low = q_ref.to(self.body_dtype)
+        return self.body.simulate(low, dt.to(self.body_dtype), q0=low[:, 0])[0].to(q_ref.dtype)
+
     def _episodes(self, policy: MoMP, balls: BallTrajectories, generator, explore: bool
                   ) -> tuple[Tensor, CatchInfo]:
         n = len(balls)
@@ -250,9 +283,7 @@ class SerialCatchingTask(CatchingTask):
         movement, shares = plan.movement.y, plan.gate                    # (n, T, 3), (n, K)
         q_ref, err = self.arm.follow(movement, axis=cup, q0=self.rest_q.to(ref))
         unreachable = ~pred_ok | (err.amax(-1) > self.ik_error)
-        body = getattr(self.world, "body", None) or self.body
-        q = q_ref if body is None else body.simulate(q_ref, self.phase_step * tau,
-                                                     q0=q_ref[:, 0])[0]
+        q = self._execute(q_ref, self.phase_step * tau)
         collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
             if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)
         k_catch = int(round(1.0 / self.phase_step))
