@@ -106,6 +106,10 @@ def main() -> None:
     imagined = mind.throw(N, generator=g)
     rows.append(("1000 imagined 3-D catches", "target 2 s", best(
         lambda: task.run(momp, N, balls=imagined), 1), (2.0, 2.0)))
+    # the same episodes with the self-model simulating in float32 (imagery's option)
+    single = tm.SerialCatchingTask(arm, mind, body=servo_body, body_dtype=torch.float32)
+    rows.append(("... float32 body sim", "target 2 s", best(
+        lambda: single.run(momp, N, balls=imagined), 1), (2.0, 2.0)))
     kin = tm.SerialCatchingTask(arm, mind)
     rows.append(("... kinematic execution", "target 2 s", best(
         lambda: kin.run(momp, N, balls=imagined), 1), (2.0, 2.0)))

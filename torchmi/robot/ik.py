@@ -85,12 +85,7 @@ def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked,
             err = torch.cat((err, _axis_error(rot, a)))
             jt = torch.cat((jt, (rot[:, :2, None] * frames.z[:, None]).sum(0)))
         rq = rest - q
-        # J J^T as a sum over the joints of outer products of J's columns: (m, m, B) temporaries
-        # only (one (m, m, n, B) product costs more than the n fused multiply-adds)
-        jjt = jt[:, None, 0] * jt[None, :, 0]
-        for j in range(1, jt.shape[1]):
-            jjt = torch.addcmul(jjt, jt[:, None, j], jt[None, :, j])
-        jjt = jjt.permute(2, 0, 1)                                          # (B, m, m)
+        jjt = (jt[:, None] * jt[None]).sum(2).permute(2, 0, 1)              # (B, m, m)
         rhs = torch.stack((err.t(), (jt * rq).sum(1).t()))                  # (2, B, m)
         x = torch.linalg.solve(jjt + damp, rhs).permute(0, 2, 1)            # (2, m, B)
         jtx = (x[:, :, None] * jt).sum(1)                                   # (2, n, B)
