@@ -30,6 +30,12 @@ from .trajectories import BallTrajectories
 _KINDS = ("graybox", "ensemble", "ballistic")
 
 
+def _speed(v: torch.Tensor) -> torch.Tensor:
+    """``|v|`` of velocities ``(3, N)`` -> ``(N,)`` (a norm over the first axis is a slow strided
+    reduction; three multiply-adds are not)."""
+    return torch.addcmul(torch.addcmul(v[0] * v[0], v[1], v[1]), v[2], v[2]).sqrt_()
+
+
 class WorldModel(nn.Module):
     """Ball dynamics ``p'' = a_theta(p, v)`` learned from observed positions.
 
@@ -236,6 +242,38 @@ class WorldModel(nn.Module):
                 self.residual_scale * lin2.weight,
                 self.residual_scale * lin2.bias + self.gravity)
 
+    @torch.no_grad()
+    def _graybox_columns(self, state: torch.Tensor) -> tuple:
+        """No-grad graybox terms in the batch-last layout of :meth:`_flights_fast` and
+        :meth:`_flights_tangent`: ``(k, w1, b1, w2, b2, s)`` with ``tanh(z) = 2 sigmoid(2 z) - 1``
+        folded into the layers (``w1, b1`` doubled; ``w2`` doubled, ``b2 - w2 1``: one sigmoid
+        kernel is half the cost of tanh's on this CPU), ``b1 (H, 1)``, ``b2 (3, 1)`` and the
+        Magnus vectors ``s (3, N)`` of the flattened states (None without spin)."""
+        drag, w1, b1, w2, b2 = self._graybox_terms()
+        spin = self._magnus_of(state)
+        spin = None if spin is None else spin.reshape(-1, 3).T.contiguous()
+        return (float(drag), 2 * w1, 2 * b1[:, None], 2 * w2, (b2 - w2.sum(1))[:, None], spin)
+
+    def _flights_fast(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
+        """:meth:`_flights` of the graybox without autograd (the same RK4, equal to rounding):
+        the balls along the last axis (``(6, N)`` states, so that each term is one kernel over
+        all balls and the layers are ``(H, 6) x (6, N)`` products) and the tanh as a sigmoid
+        (:meth:`_graybox_columns`). ``state (..., state_dim)`` -> ``(..., T, 6)``."""
+        k, w1, b1, w2, b2, spin = self._graybox_columns(state)
+
+        def deriv(x: torch.Tensor) -> torch.Tensor:
+            v = x[3:]
+            a = torch.addmm(b2, w2, torch.sigmoid(torch.addmm(b1, w1, x)))
+            a.addcmul_(v, _speed(v), value=-k)                      # - k |v| v
+            if spin is not None:
+                a.add_(torch.linalg.cross(spin, v, dim=0))
+            return torch.cat([v, a])
+
+        x0 = state[..., :6].reshape(-1, 6).T.contiguous()
+        out = rk4(deriv, x0, n_steps, dt)                           # (6, T, N)
+        return out.permute(2, 1, 0).reshape(*state.shape[:-1], n_steps, 6)
+
+    @torch.no_grad()
     def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
                          ) -> torch.Tensor:
         """Graybox flights of ``state (B, state_dim)`` with their exact sensitivities to the
@@ -249,56 +287,68 @@ class WorldModel(nn.Module):
         ``da/dw = -c_M [v]_x`` (``[u]_x y = u x y``). An explicit RK4 step of the augmented system
         is the exact derivative of the RK4 step, so row ``1 + j`` is the Jacobian of the
         discrete flight itself (to rounding), for the cost of one flight and per-point 3 x 9
-        products, where differences fly ``n_free`` more flights.
+        products, where differences fly ``n_free`` more flights. Integrated batch-last, as
+        :meth:`_flights_fast` (``(1 + n_free, 6, B)``; the per-ball ``3 x 6`` products are six
+        broadcast multiply-adds, where a batched matmul of tiny matrices is slow on CPU), with
+        ``1 - h^2 = 4 q (1 - q)`` of the sigmoid ``q``.
         """
-        drag, w1, b1, w2, b2 = self._graybox_terms()
+        lin1, lin2 = self.residual[0], self.residual[2]
+        k, w1, b1, w2, b2, spin = self._graybox_columns(state)
         B, D = state.shape[0], n_free
         dtype, device = state.dtype, state.device
-        spin = self._magnus_of(state)
         E = torch.zeros(3, 3, 3, dtype=dtype, device=device)  # Levi-Civita: [u]_x = u @ E
         E[0, 2, 1] = E[1, 0, 2] = E[2, 1, 0] = 1.0
         E[0, 1, 2] = E[1, 2, 0] = E[2, 0, 1] = -1.0
         E = E.permute(1, 2, 0)                                # E[i, j, k]: ([u]_x)_jk = E_ijk u_i
-        # da/dx = base - (h^2) @ C + drag and spin-rate terms: C[h] = w2[:, h] w1[h, :], so that
-        # w2 diag(1 - h^2) w1 is one (B, H) x (H, 3 * 9) product per stage
+        # da/dx = 4 q(1 - q) C + drag and spin terms: C[:, h] = w2[:, h] w1[h, :] (the residual's
+        # own weights, w1 with the input normalisation folded in), one (3 cols, H) x (H, B)
+        # product per stage
         cols = 9 if D > 6 else 6
-        C = torch.zeros(w1.shape[0], 3, cols, dtype=dtype, device=device)
-        C[..., :6] = w2.T[:, :, None] * w1[:, None, :]
-        base = C.sum(0).expand(B, 3, cols).clone()
+        w1_raw = lin1.weight / self.in_std
+        C = torch.zeros(3, cols, w1.shape[0], dtype=dtype, device=device)
+        C[:, :6] = 4 * self.residual_scale * lin2.weight[:, None, :] * w1_raw.T[None]
+        C = C.reshape(3 * cols, -1)
+        base = torch.zeros(3, cols, B, dtype=dtype, device=device)
         if spin is not None:
-            base[:, :, 3:6] += (spin @ E.reshape(3, 9)).view(B, 3, 3)
-        spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
+            base[:, 3:6] = (E.reshape(3, 9).T @ spin).view(3, 3, B)
+        base = base.reshape(3 * cols, B)
+        spin_rate = None
         if D > 6:
+            spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
             spin_rate[..., 6:] = -self.magnus.to(state) * E
-        C, base, spin_rate = C.reshape(-1, 3 * cols), base.reshape(B, -1), spin_rate.reshape(3, -1)
+            spin_rate = spin_rate.reshape(3, -1).T.contiguous()      # (3 cols, 3)
         tiny = torch.finfo(dtype).tiny
 
         def deriv(y: torch.Tensor) -> torch.Tensor:
-            x, X = y[:, 0], y[:, 1:]                                   # (B, 6), (B, D, 6)
-            v = x[:, 3:]
-            h = torch.tanh(nn.functional.linear(x, w1, b1))            # (B, H)
-            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, 1)
-            a = torch.addcmul(nn.functional.linear(h, w2, b2), drag * speed, v, value=-1.0)
+            x, X = y[0], y[1:]                                         # (6, B), (D, 6, B)
+            v = x[3:]
+            q = torch.sigmoid(torch.addmm(b1, w1, x))                  # (H, B)
+            speed = _speed(v)                                          # (B,)
+            a = torch.addmm(b2, w2, q).addcmul_(v, speed, value=-k)
             if spin is not None:
-                a = a + torch.linalg.cross(spin.expand_as(v), v)
-            jac = torch.addmm(base, h * h, C, alpha=-1.0)              # (B, 3 * cols)
-            if D > 6:
-                jac = jac.addmm_(v, spin_rate)
-            jac = jac.view(B, 3, cols)
+                a.add_(torch.linalg.cross(spin, v, dim=0))
+            jac = torch.addmm(base, C, torch.addcmul(q, q, q, value=-1.0))  # (3 cols, B)
+            if spin_rate is not None:
+                jac.addmm_(spin_rate, v)
+            jac = jac.view(3, cols, B)
             # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
-            dv = v[:, :, None] * (v / speed.clamp_min(tiny))[:, None, :]
-            dv.diagonal(dim1=1, dim2=2).add_(speed)
-            jac[:, :, 3:6] -= drag * dv
+            jv = jac[:, 3:6]
+            jv.sub_(v[:, None] * (v / speed.clamp_min(tiny))[None], alpha=k)
+            jv.diagonal(dim1=0, dim2=1).sub_(speed[:, None], alpha=k)
             out = torch.empty_like(y)
-            out[:, 0, :3], out[:, 0, 3:], out[:, 1:, :3] = v, a, X[..., 3:]
-            out[:, 1:, 3:] = torch.bmm(X, jac[:, :, :6].transpose(1, 2))
+            out[0, :3], out[0, 3:], out[1:, :3] = v, a, X[:, 3:]
+            dv = out[1:, 3:]                                           # (D, 3, B) = X jac^T
+            dv.copy_(X[:, :1] * jac[None, :, 0])
+            for c in range(1, 6):
+                dv.addcmul_(X[:, c:c + 1], jac[None, :, c])
             if D > 6:  # the spin rows' tangent is the unit vector of their spin column
-                out[:, 7:, 3:] += jac[:, :, 6:].transpose(1, 2)
+                out[7:, 3:] += jac[:, 6:].transpose(0, 1)
             return out
 
-        eye = torch.eye(D, 6, dtype=dtype, device=device)
-        y0 = torch.cat([state[:, None, :6], eye.expand(B, -1, -1)], 1)  # (B, 1 + D, 6)
-        return rk4(deriv, y0, n_steps, self.dt)
+        y0 = torch.zeros(1 + D, 6, B, dtype=dtype, device=device)
+        y0[0] = state[:, :6].T
+        y0[1:] = torch.eye(D, 6, dtype=dtype, device=device)[..., None]
+        return rk4(deriv, y0, n_steps, self.dt).permute(3, 0, 2, 1).contiguous()
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
@@ -326,6 +376,8 @@ class WorldModel(nn.Module):
 
     def _flights(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
         """RK4 flights of full states ``(..., state_dim)`` -> ``(..., T, 6)`` (mean model)."""
+        if self.kind == "graybox" and not torch.is_grad_enabled():
+            return self._flights_fast(state, n_steps, dt)
         return rk4(self._deriv_fn(magnus=self._magnus_of(state)), state[..., :6], n_steps, dt)
 
     def _full_state(self, state: torch.Tensor) -> torch.Tensor:
