@@ -885,30 +885,40 @@ class WorldModel(nn.Module):
         lu, piv = torch.linalg.lu_factor(H + damp * eye)
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
         e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
-        idx = torch.arange(B, device=s.device)
+        P = tangent[:, 1:, :, :3].reshape(B, D, -1)            # position sensitivities
+        idx = None                                             # the throws iterating (None: all)
+
+        def take(x: torch.Tensor) -> torch.Tensor:
+            return x if idx is None else x[idx]
+
         for it in range(n_iter):
             if it > 0:
                 if idx.numel() == 0:
                     break
-                flight[idx] = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
-                                            self.dt)
+                flight[idx] = f = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
+                                                self.dt)
                 s_flown[idx] = s[idx]
-                e = e0[idx] - (cols(flight[idx][:, None])[:, 0] - f0[idx]) @ (
+                e = e0[idx] - (cols(f[:, None])[:, 0] - f0[idx]) @ (
                     G if G.ndim == 2 else G[idx])                             # G symmetric
             else:
                 e = e0
-            grad = ((Z[idx] * e.reshape(len(idx), 1, -1)).sum(-1) - prior * s[idx])[..., None]
-            step = s[idx] + torch.linalg.lu_solve(lu[idx], piv[idx], grad)[..., 0]
+            s_i = take(s)
+            grad = ((take(Z) * e.reshape(len(s_i), 1, -1)).sum(-1) - prior * s_i)[..., None]
+            step = s_i + torch.linalg.lu_solve(take(lu), take(piv), grad)[..., 0]
             # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
             # finite iterate rather than turning NaN; well-behaved throws are untouched
-            step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s[idx])
-            move = torch.einsum("bjkc,bj->bkc", tangent[idx, 1:, :, :3], step - s[idx])
-            s[idx] = step
-            idx = idx[move.abs().amax((-1, -2)) > tol]
+            step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s_i)
+            move = (take(P) * (step - s_i)[..., None]).sum(1)            # (b, 3S)
+            moving = move.abs().amax(-1) > tol
+            if idx is None:
+                s, idx = step, moving.nonzero()[:, 0]
+            else:
+                s[idx] = step
+                idx = idx[moving]
         full = torch.cat([s, held], -1)
         if not return_samples:
             return full
-        move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
+        move = (tangent[:, 1:] * (s - s_flown)[..., None, None]).sum(1)     # (B, S, 6)
         flight = flight + move
         again = (move[..., :3].abs().amax((-1, -2)) > tol).nonzero()[:, 0]
         if again.numel():
