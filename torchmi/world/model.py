@@ -1158,7 +1158,13 @@ class WorldModel(nn.Module):
         active = ((c < 0) | (c + W > k - 1)).nonzero()[:, 0]
         last, spin = flights[active, k - 1], state[active, 6:]
         while active.numel() and k < S:
-            steps = min(block, S - k)
+            # the block is at least 0.1 s and, while every ball still flies towards the plane, as
+            # long as the first of them needs to come near it at its present rate (a guess: a
+            # longer block only flies some balls further than needed, the result is the same)
+            d_k = dist[active, k - 1]
+            ahead = d_k[:, 0] / -d_k[:, 1]                       # s to the plane, at this rate
+            ahead = float(torch.where(ahead > 0, ahead, math.inf).amin()) / dt - 1
+            steps = min(max(block, int(ahead) if math.isfinite(ahead) else block), S - k)
             new = self._flights(torch.cat([last, spin], -1), steps + 1, dt)[:, 1:]
             flights[active, k:k + steps] = new
             dist[active, k:k + steps] = distance(new)
