@@ -33,6 +33,37 @@ def rk4(deriv: Deriv, state0: torch.Tensor, n_steps: int, dt: float,
     return torch.stack(out, -2)
 
 
+def rk4_into(make_deriv: Callable[[torch.Tensor, torch.Tensor], Callable[[], None]],
+             state0: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
+    """The RK4 of :func:`rk4` (no substeps) in preallocated buffers, without autograd:
+    ``(T, *state0.shape)`` samples at ``t_k = k dt``.
+
+    ``make_deriv(src, dst)`` returns a callable that writes ``deriv(src)`` into ``dst`` (both
+    fixed buffers of ``state0``'s shape), so that a derivative made of many small kernels
+    builds its views of the buffers once, not at each of the ``4 (T - 1)`` stages; the stages
+    are ``x + c k`` into one buffer and ``k1 + 2 k2 + 2 k3 + k4`` accumulated in another.
+    """
+    h = dt
+    x, xs, k, acc = state0.clone(), torch.empty_like(state0), torch.empty_like(state0), \
+        torch.empty_like(state0)
+    out = state0.new_empty(n_steps, *state0.shape)
+    out[0] = x
+    first, later = make_deriv(x, acc), make_deriv(xs, k)
+    for i in range(n_steps - 1):
+        first()
+        torch.add(x, acc, alpha=0.5 * h, out=xs)
+        later()
+        acc.add_(k, alpha=2.0)
+        torch.add(x, k, alpha=0.5 * h, out=xs)
+        later()
+        acc.add_(k, alpha=2.0)
+        torch.add(x, k, alpha=h, out=xs)
+        later()
+        x.add_(acc.add_(k), alpha=h / 6.0)
+        out[i + 1] = x
+    return out
+
+
 def second_order(accel: Accel) -> Deriv:
     """``x = (p, v)`` -> ``x' = (v, a(p, v))`` for ``p, v (..., 3)``."""
     return lambda x: torch.cat([x[..., 3:], accel(x[..., :3], x[..., 3:])], -1)

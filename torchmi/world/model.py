@@ -23,7 +23,7 @@ from .._validation import (
 )
 from ..errors import NonFiniteError, NotFittedError, ShapeError
 from ..history import FitHistory
-from ._integrate import hermite, hermite_matrix, rk4
+from ._integrate import hermite, hermite_matrix, rk4, rk4_into
 from .regression import BallRegression, CatchPoint, _plane, _times_like, catch_point
 from .trajectories import BallTrajectories
 
@@ -261,17 +261,20 @@ class WorldModel(nn.Module):
         (:meth:`_graybox_columns`). ``state (..., state_dim)`` -> ``(..., T, 6)``."""
         k, w1, b1, w2, b2, spin = self._graybox_columns(state)
 
-        def deriv(x: torch.Tensor) -> torch.Tensor:
-            v = x[3:]
-            a = torch.addmm(b2, w2, torch.sigmoid(torch.addmm(b1, w1, x)))
-            a.addcmul_(v, _speed(v), value=-k)                      # - k |v| v
-            if spin is not None:
-                a.add_(torch.linalg.cross(spin, v, dim=0))
-            return torch.cat([v, a])
+        def make(x: torch.Tensor, dx: torch.Tensor) -> Callable[[], None]:
+            v, dp, a = x[3:], dx[:3], dx[3:]
+
+            def deriv() -> None:
+                dp.copy_(v)
+                torch.addmm(b2, w2, torch.addmm(b1, w1, x).sigmoid_(), out=a)
+                a.addcmul_(v, _speed(v), value=-k)                  # - k |v| v
+                if spin is not None:
+                    a.add_(torch.linalg.cross(spin, v, dim=0))
+            return deriv
 
         x0 = state[..., :6].reshape(-1, 6).T.contiguous()
-        out = rk4(deriv, x0, n_steps, dt)                           # (6, T, N)
-        return out.permute(2, 1, 0).reshape(*state.shape[:-1], n_steps, 6)
+        out = rk4_into(make, x0, n_steps, dt)                       # (T, 6, N)
+        return out.permute(2, 0, 1).reshape(*state.shape[:-1], n_steps, 6)
 
     @torch.no_grad()
     def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
@@ -319,36 +322,41 @@ class WorldModel(nn.Module):
             spin_rate = spin_rate.reshape(3, -1).T.contiguous()      # (3 cols, 3)
         tiny = torch.finfo(dtype).tiny
 
-        def deriv(y: torch.Tensor) -> torch.Tensor:
-            x, X = y[0], y[1:]                                         # (6, B), (D, 6, B)
-            v = x[3:]
-            q = torch.sigmoid(torch.addmm(b1, w1, x))                  # (H, B)
-            speed = _speed(v)                                          # (B,)
-            a = torch.addmm(b2, w2, q).addcmul_(v, speed, value=-k)
-            if spin is not None:
-                a.add_(torch.linalg.cross(spin, v, dim=0))
-            jac = torch.addmm(base, C, torch.addcmul(q, q, q, value=-1.0))  # (3 cols, B)
-            if spin_rate is not None:
-                jac.addmm_(spin_rate, v)
-            jac = jac.view(3, cols, B)
-            # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
-            jv = jac[:, 3:6]
-            jv.sub_(v[:, None] * (v / speed.clamp_min(tiny))[None], alpha=k)
-            jv.diagonal(dim1=0, dim2=1).sub_(speed[:, None], alpha=k)
-            out = torch.empty_like(y)
-            out[0, :3], out[0, 3:], out[1:, :3] = v, a, X[:, 3:]
-            dv = out[1:, 3:]                                           # (D, 3, B) = X jac^T
-            dv.copy_(X[:, :1] * jac[None, :, 0])
-            for c in range(1, 6):
-                dv.addcmul_(X[:, c:c + 1], jac[None, :, c])
-            if D > 6:  # the spin rows' tangent is the unit vector of their spin column
-                out[7:, 3:] += jac[:, 6:].transpose(0, 1)
-            return out
+        def make(y: torch.Tensor, dy: torch.Tensor) -> Callable[[], None]:
+            x, v, X_v = y[0], y[0, 3:], y[1:, 3:]                      # (6, B), (3, B), (D, 3, B)
+            X_c = [y[1:, c:c + 1] for c in range(6)]                   # (D, 1, B) each
+            dp, a, dX_p, dX_v = dy[0, :3], dy[0, 3:], dy[1:, :3], dy[1:, 3:]
+            dX_w = dy[7:, 3:] if D > 6 else None
+            jac = torch.empty(3, cols, B, dtype=dtype, device=device)
+            jac_c = [jac[None, :, c] for c in range(6)]                # (1, 3, B) each
+            jac_v, jac_w = jac[:, 3:6], jac[:, 6:].transpose(0, 1)
+            jac_diag, jac_flat = jac_v.diagonal(dim1=0, dim2=1), jac.view(3 * cols, B)
+
+            def deriv() -> None:
+                q = torch.addmm(b1, w1, x).sigmoid_()                  # (H, B)
+                speed = _speed(v)                                      # (B,)
+                dp.copy_(v)
+                torch.addmm(b2, w2, q, out=a).addcmul_(v, speed, value=-k)
+                if spin is not None:
+                    a.add_(torch.linalg.cross(spin, v, dim=0))
+                torch.addmm(base, C, torch.addcmul(q, q, q, value=-1.0), out=jac_flat)
+                if spin_rate is not None:
+                    jac_flat.addmm_(spin_rate, v)
+                # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
+                jac_v.sub_(v[:, None] * (v / speed.clamp_min(tiny))[None], alpha=k)
+                jac_diag.sub_(speed[:, None], alpha=k)
+                dX_p.copy_(X_v)
+                torch.mul(X_c[0], jac_c[0], out=dX_v)                  # X jac^T, (D, 3, B)
+                for c in range(1, 6):
+                    dX_v.addcmul_(X_c[c], jac_c[c])
+                if dX_w is not None:  # the spin rows' tangent is the unit vector of their column
+                    dX_w.add_(jac_w)
+            return deriv
 
         y0 = torch.zeros(1 + D, 6, B, dtype=dtype, device=device)
         y0[0] = state[:, :6].T
         y0[1:] = torch.eye(D, 6, dtype=dtype, device=device)[..., None]
-        return rk4(deriv, y0, n_steps, self.dt).permute(3, 0, 2, 1).contiguous()
+        return rk4_into(make, y0, n_steps, self.dt).permute(3, 1, 0, 2).contiguous()
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
