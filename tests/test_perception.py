@@ -296,6 +296,30 @@ def test_chord_sensitivities_are_the_discrete_flights_jacobian():
     assert float(ref[:, 7:].abs().max()) > 1e-3  # the spin columns act
 
 
+def test_no_grad_graybox_flight_is_the_autograd_rk4_flight():
+    """The no-grad flight (balls along the last axis, tanh as a folded sigmoid, RK4 in
+    preallocated buffers: :func:`rk4_into`) against the generic RK4 of the model's derivative
+    that training differentiates, with drag, residual, mean and per-throw spin acting."""
+    wm = _spun_model()
+    s = torch.cat([torch.randn(2, 3, 3, dtype=torch.float64, generator=gen(1)),
+                   torch.randn(2, 3, 3, dtype=torch.float64, generator=gen(2)) * 5,
+                   torch.randn(2, 3, 3, dtype=torch.float64, generator=gen(3))], -1)
+    ref = wm._flights(s, 12, wm.dt).detach()                   # autograd path: generic rk4
+    with torch.no_grad():
+        fast = wm._flights(s, 12, wm.dt)
+        spinless = wm._flights(torch.cat([s[..., :6], torch.zeros_like(s[..., 6:])], -1), 12,
+                               wm.dt)
+    assert fast.shape == ref.shape == (2, 3, 12, 6)
+    assert torch.allclose(fast, ref, rtol=1e-12, atol=1e-12)
+    assert float((fast - spinless).abs().max()) > 1e-3        # the per-throw spin acts
+    wm32 = tm.WorldModel(**wm.config())
+    wm32.load_state_dict(wm.state_dict())
+    with torch.no_grad():  # float32 (as perception runs it): within 8 ulps of the largest sample
+        fast32 = wm32.float()._flights(s.float(), 12, wm.dt)
+    ulp = torch.finfo(torch.float32).eps * float(ref.abs().max())
+    assert float((fast32.double() - ref).abs().max()) < 8 * ulp
+
+
 def test_chord_state_estimate_nearly_minimises_the_map_objective():
     """The chord steps with the exact Jacobian land next to the MAP that Gauss-Newton with
     central differences reaches when iterated to convergence (an independent computation)."""
