@@ -1098,7 +1098,8 @@ class WorldModel(nn.Module):
         * the observation window is not flown again: the state estimate's last flight, moved
           along the chord's sensitivities, is the flight of the estimate there
           (:meth:`_gauss_newton`);
-        * each ball flies on in blocks of 0.1 s only until it is past its crossing;
+        * each ball flies on in blocks only until it is past its crossing (the first block as
+          long as the nearest ball needs to approach the plane at its rate, then 0.1 s);
         * ``d`` is Hermite-interpolated on the grid only near the crossing: an interval
           ``[t_m, t_m+1]`` of the RK4 samples whose interpolant ``d(u)`` is bounded away from 0,
           ``min(d_m, d_m+1) > 4/27 dt (|d'_m| + |d'_m+1|)`` (or ``max < -...``; ``4/27`` bounds
