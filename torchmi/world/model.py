@@ -23,11 +23,17 @@ from .._validation import (
 )
 from ..errors import NonFiniteError, NotFittedError, ShapeError
 from ..history import FitHistory
-from ._integrate import hermite, hermite_matrix, rk4
+from ._integrate import hermite, hermite_matrix, rk4, rk4_into
 from .regression import BallRegression, CatchPoint, _plane, _times_like, catch_point
 from .trajectories import BallTrajectories
 
 _KINDS = ("graybox", "ensemble", "ballistic")
+
+
+def _speed(v: torch.Tensor) -> torch.Tensor:
+    """``|v|`` of velocities ``(3, N)`` -> ``(N,)`` (``vector_norm`` over the first axis is a
+    strided reduction, 15x slower on 1,000 balls)."""
+    return (v * v).sum(0).sqrt_()
 
 
 class WorldModel(nn.Module):
@@ -236,6 +242,41 @@ class WorldModel(nn.Module):
                 self.residual_scale * lin2.weight,
                 self.residual_scale * lin2.bias + self.gravity)
 
+    @torch.no_grad()
+    def _graybox_columns(self, state: torch.Tensor) -> tuple:
+        """No-grad graybox terms in the batch-last layout of :meth:`_flights_fast` and
+        :meth:`_flights_tangent`: ``(k, w1, b1, w2, b2, s)`` with ``tanh(z) = 2 sigmoid(2 z) - 1``
+        folded into the layers (``w1, b1`` doubled; ``w2`` doubled, ``b2 - w2 1``: one sigmoid
+        kernel is half the cost of tanh's on this CPU), ``b1 (H, 1)``, ``b2 (3, 1)`` and the
+        Magnus vectors ``s (3, N)`` of the flattened states (None without spin)."""
+        drag, w1, b1, w2, b2 = self._graybox_terms()
+        spin = self._magnus_of(state)
+        spin = None if spin is None else spin.reshape(-1, 3).T.contiguous()
+        return (float(drag), 2 * w1, 2 * b1[:, None], 2 * w2, (b2 - w2.sum(1))[:, None], spin)
+
+    def _flights_fast(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
+        """:meth:`_flights` of the graybox without autograd (the same RK4, equal to rounding):
+        the balls along the last axis (``(6, N)`` states, so that each term is one kernel over
+        all balls and the layers are ``(H, 6) x (6, N)`` products) and the tanh as a sigmoid
+        (:meth:`_graybox_columns`). ``state (..., state_dim)`` -> ``(..., T, 6)``."""
+        k, w1, b1, w2, b2, spin = self._graybox_columns(state)
+
+        def make(x: torch.Tensor, dx: torch.Tensor) -> Callable[[], None]:
+            v, dp, a = x[3:], dx[:3], dx[3:]
+
+            def deriv() -> None:
+                dp.copy_(v)
+                torch.addmm(b2, w2, torch.addmm(b1, w1, x).sigmoid_(), out=a)
+                a.addcmul_(v, _speed(v), value=-k)                  # - k |v| v
+                if spin is not None:
+                    a.add_(torch.linalg.cross(spin, v, dim=0))
+            return deriv
+
+        x0 = state[..., :6].reshape(-1, 6).T.contiguous()
+        out = rk4_into(make, x0, n_steps, dt)                       # (T, 6, N)
+        return out.permute(2, 0, 1).reshape(*state.shape[:-1], n_steps, 6)
+
+    @torch.no_grad()
     def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
                          ) -> torch.Tensor:
         """Graybox flights of ``state (B, state_dim)`` with their exact sensitivities to the
@@ -249,56 +290,73 @@ class WorldModel(nn.Module):
         ``da/dw = -c_M [v]_x`` (``[u]_x y = u x y``). An explicit RK4 step of the augmented system
         is the exact derivative of the RK4 step, so row ``1 + j`` is the Jacobian of the
         discrete flight itself (to rounding), for the cost of one flight and per-point 3 x 9
-        products, where differences fly ``n_free`` more flights.
+        products, where differences fly ``n_free`` more flights. Integrated batch-last, as
+        :meth:`_flights_fast` (``(1 + n_free, 6, B)``; the per-ball ``3 x 6`` products are six
+        broadcast multiply-adds, where a batched matmul of tiny matrices is slow on CPU), with
+        ``1 - h^2 = 4 q (1 - q)`` of the sigmoid ``q``.
         """
-        drag, w1, b1, w2, b2 = self._graybox_terms()
+        lin1, lin2 = self.residual[0], self.residual[2]
+        k, w1, b1, w2, b2, spin = self._graybox_columns(state)
         B, D = state.shape[0], n_free
         dtype, device = state.dtype, state.device
-        spin = self._magnus_of(state)
         E = torch.zeros(3, 3, 3, dtype=dtype, device=device)  # Levi-Civita: [u]_x = u @ E
         E[0, 2, 1] = E[1, 0, 2] = E[2, 1, 0] = 1.0
         E[0, 1, 2] = E[1, 2, 0] = E[2, 0, 1] = -1.0
         E = E.permute(1, 2, 0)                                # E[i, j, k]: ([u]_x)_jk = E_ijk u_i
-        # da/dx = base - (h^2) @ C + drag and spin-rate terms: C[h] = w2[:, h] w1[h, :], so that
-        # w2 diag(1 - h^2) w1 is one (B, H) x (H, 3 * 9) product per stage
+        # da/dx = 4 q(1 - q) C + drag and spin terms: C[:, h] = w2[:, h] w1[h, :] (the residual's
+        # own weights, w1 with the input normalisation folded in), one (3 cols, H) x (H, B)
+        # product per stage
         cols = 9 if D > 6 else 6
-        C = torch.zeros(w1.shape[0], 3, cols, dtype=dtype, device=device)
-        C[..., :6] = w2.T[:, :, None] * w1[:, None, :]
-        base = C.sum(0).expand(B, 3, cols).clone()
+        w1_raw = lin1.weight / self.in_std
+        C = torch.zeros(3, cols, w1.shape[0], dtype=dtype, device=device)
+        C[:, :6] = 4 * self.residual_scale * lin2.weight[:, None, :] * w1_raw.T[None]
+        C = C.reshape(3 * cols, -1)
+        base = torch.zeros(3, cols, B, dtype=dtype, device=device)
         if spin is not None:
-            base[:, :, 3:6] += (spin @ E.reshape(3, 9)).view(B, 3, 3)
-        spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
+            base[:, 3:6] = (E.reshape(3, 9).T @ spin).view(3, 3, B)
+        base = base.reshape(3 * cols, B)
+        spin_rate = None
         if D > 6:
+            spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
             spin_rate[..., 6:] = -self.magnus.to(state) * E
-        C, base, spin_rate = C.reshape(-1, 3 * cols), base.reshape(B, -1), spin_rate.reshape(3, -1)
+            spin_rate = spin_rate.reshape(3, -1).T.contiguous()      # (3 cols, 3)
         tiny = torch.finfo(dtype).tiny
 
-        def deriv(y: torch.Tensor) -> torch.Tensor:
-            x, X = y[:, 0], y[:, 1:]                                   # (B, 6), (B, D, 6)
-            v = x[:, 3:]
-            h = torch.tanh(nn.functional.linear(x, w1, b1))            # (B, H)
-            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, 1)
-            a = torch.addcmul(nn.functional.linear(h, w2, b2), drag * speed, v, value=-1.0)
-            if spin is not None:
-                a = a + torch.linalg.cross(spin.expand_as(v), v)
-            jac = torch.addmm(base, h * h, C, alpha=-1.0)              # (B, 3 * cols)
-            if D > 6:
-                jac = jac.addmm_(v, spin_rate)
-            jac = jac.view(B, 3, cols)
-            # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
-            dv = v[:, :, None] * (v / speed.clamp_min(tiny))[:, None, :]
-            dv.diagonal(dim1=1, dim2=2).add_(speed)
-            jac[:, :, 3:6] -= drag * dv
-            out = torch.empty_like(y)
-            out[:, 0, :3], out[:, 0, 3:], out[:, 1:, :3] = v, a, X[..., 3:]
-            out[:, 1:, 3:] = torch.bmm(X, jac[:, :, :6].transpose(1, 2))
-            if D > 6:  # the spin rows' tangent is the unit vector of their spin column
-                out[:, 7:, 3:] += jac[:, :, 6:].transpose(1, 2)
-            return out
+        def make(y: torch.Tensor, dy: torch.Tensor) -> Callable[[], None]:
+            x, v, X_v = y[0], y[0, 3:], y[1:, 3:]                      # (6, B), (3, B), (D, 3, B)
+            X_c = [y[1:, c:c + 1] for c in range(6)]                   # (D, 1, B) each
+            dp, a, dX_p, dX_v = dy[0, :3], dy[0, 3:], dy[1:, :3], dy[1:, 3:]
+            dX_w = dy[7:, 3:] if D > 6 else None
+            jac = torch.empty(3, cols, B, dtype=dtype, device=device)
+            jac_c = [jac[None, :, c] for c in range(6)]                # (1, 3, B) each
+            jac_v, jac_w = jac[:, 3:6], jac[:, 6:].transpose(0, 1)
+            jac_diag, jac_flat = jac_v.diagonal(dim1=0, dim2=1), jac.view(3 * cols, B)
 
-        eye = torch.eye(D, 6, dtype=dtype, device=device)
-        y0 = torch.cat([state[:, None, :6], eye.expand(B, -1, -1)], 1)  # (B, 1 + D, 6)
-        return rk4(deriv, y0, n_steps, self.dt)
+            def deriv() -> None:
+                q = torch.addmm(b1, w1, x).sigmoid_()                  # (H, B)
+                speed = _speed(v)                                      # (B,)
+                dp.copy_(v)
+                torch.addmm(b2, w2, q, out=a).addcmul_(v, speed, value=-k)
+                if spin is not None:
+                    a.add_(torch.linalg.cross(spin, v, dim=0))
+                torch.addmm(base, C, torch.addcmul(q, q, q, value=-1.0), out=jac_flat)
+                if spin_rate is not None:
+                    jac_flat.addmm_(spin_rate, v)
+                # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
+                jac_v.sub_(v[:, None] * (v / speed.clamp_min(tiny))[None], alpha=k)
+                jac_diag.sub_(speed[:, None], alpha=k)
+                dX_p.copy_(X_v)
+                torch.mul(X_c[0], jac_c[0], out=dX_v)                  # X jac^T, (D, 3, B)
+                for c in range(1, 6):
+                    dX_v.addcmul_(X_c[c], jac_c[c])
+                if dX_w is not None:  # the spin rows' tangent is the unit vector of their column
+                    dX_w.add_(jac_w)
+            return deriv
+
+        y0 = torch.zeros(1 + D, 6, B, dtype=dtype, device=device)
+        y0[0] = state[:, :6].T
+        y0[1:] = torch.eye(D, 6, dtype=dtype, device=device)[..., None]
+        return rk4_into(make, y0, n_steps, self.dt).permute(3, 1, 0, 2).contiguous()
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
@@ -326,6 +384,8 @@ class WorldModel(nn.Module):
 
     def _flights(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
         """RK4 flights of full states ``(..., state_dim)`` -> ``(..., T, 6)`` (mean model)."""
+        if self.kind == "graybox" and not torch.is_grad_enabled():
+            return self._flights_fast(state, n_steps, dt)
         return rk4(self._deriv_fn(magnus=self._magnus_of(state)), state[..., :6], n_steps, dt)
 
     def _full_state(self, state: torch.Tensor) -> torch.Tensor:
@@ -833,30 +893,40 @@ class WorldModel(nn.Module):
         lu, piv = torch.linalg.lu_factor(H + damp * eye)
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
         e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
-        idx = torch.arange(B, device=s.device)
+        P = tangent[:, 1:, :, :3].reshape(B, D, -1)            # position sensitivities
+        idx = None                                             # the throws iterating (None: all)
+
+        def take(x: torch.Tensor) -> torch.Tensor:
+            return x if idx is None else x[idx]
+
         for it in range(n_iter):
             if it > 0:
                 if idx.numel() == 0:
                     break
-                flight[idx] = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
-                                            self.dt)
+                flight[idx] = f = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
+                                                self.dt)
                 s_flown[idx] = s[idx]
-                e = e0[idx] - (cols(flight[idx][:, None])[:, 0] - f0[idx]) @ (
+                e = e0[idx] - (cols(f[:, None])[:, 0] - f0[idx]) @ (
                     G if G.ndim == 2 else G[idx])                             # G symmetric
             else:
                 e = e0
-            grad = ((Z[idx] * e.reshape(len(idx), 1, -1)).sum(-1) - prior * s[idx])[..., None]
-            step = s[idx] + torch.linalg.lu_solve(lu[idx], piv[idx], grad)[..., 0]
+            s_i = take(s)
+            grad = ((take(Z) * e.reshape(len(s_i), 1, -1)).sum(-1) - prior * s_i)[..., None]
+            step = s_i + torch.linalg.lu_solve(take(lu), take(piv), grad)[..., 0]
             # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
             # finite iterate rather than turning NaN; well-behaved throws are untouched
-            step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s[idx])
-            move = torch.einsum("bjkc,bj->bkc", tangent[idx, 1:, :, :3], step - s[idx])
-            s[idx] = step
-            idx = idx[move.abs().amax((-1, -2)) > tol]
+            step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s_i)
+            move = (take(P) * (step - s_i)[..., None]).sum(1)            # (b, 3S)
+            moving = move.abs().amax(-1) > tol
+            if idx is None:
+                s, idx = step, moving.nonzero()[:, 0]
+            else:
+                s[idx] = step
+                idx = idx[moving]
         full = torch.cat([s, held], -1)
         if not return_samples:
             return full
-        move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
+        move = (tangent[:, 1:] * (s - s_flown)[..., None, None]).sum(1)     # (B, S, 6)
         flight = flight + move
         again = (move[..., :3].abs().amax((-1, -2)) > tol).nonzero()[:, 0]
         if again.numel():
@@ -1028,7 +1098,8 @@ class WorldModel(nn.Module):
         * the observation window is not flown again: the state estimate's last flight, moved
           along the chord's sensitivities, is the flight of the estimate there
           (:meth:`_gauss_newton`);
-        * each ball flies on in blocks of 0.1 s only until it is past its crossing;
+        * each ball flies on in blocks only until it is past its crossing (the first block as
+          long as the nearest ball needs to approach the plane at its rate, then 0.1 s);
         * ``d`` is Hermite-interpolated on the grid only near the crossing: an interval
           ``[t_m, t_m+1]`` of the RK4 samples whose interpolant ``d(u)`` is bounded away from 0,
           ``min(d_m, d_m+1) > 4/27 dt (|d'_m| + |d'_m+1|)`` (or ``max < -...``; ``4/27`` bounds
@@ -1096,7 +1167,13 @@ class WorldModel(nn.Module):
         active = ((c < 0) | (c + W > k - 1)).nonzero()[:, 0]
         last, spin = flights[active, k - 1], state[active, 6:]
         while active.numel() and k < S:
-            steps = min(block, S - k)
+            # the block is at least 0.1 s and, while every ball still flies towards the plane, as
+            # long as the first of them needs to come near it at its present rate (a guess: a
+            # longer block only flies some balls further than needed, the result is the same)
+            d_k = dist[active, k - 1]
+            ahead = d_k[:, 0] / -d_k[:, 1]                       # s to the plane, at this rate
+            ahead = float(torch.where(ahead > 0, ahead, math.inf).amin()) / dt - 1
+            steps = min(max(block, int(ahead) if math.isfinite(ahead) else block), S - k)
             new = self._flights(torch.cat([last, spin], -1), steps + 1, dt)[:, 1:]
             flights[active, k:k + steps] = new
             dist[active, k:k + steps] = distance(new)
