@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call
 
+from .. import _rowwise as rowwise
 from .._validation import (
     as_tensor,
     check_finite,
@@ -270,7 +271,7 @@ class MoMP(nn.Module):
         distributed run draws a whole batch's on every rank and keeps its own trials' rows).
         """
         check_generator(generator)
-        std = self.gate(x) @ self._std_vector()                       # (J, P)
+        std = rowwise.matmul(self.gate(x), self._std_vector())         # (J, P)
         if noise is None:
             noise = torch.randn(std.shape, generator=generator, dtype=std.dtype,
                                 device=std.device)

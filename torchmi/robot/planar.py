@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
+from .. import _rowwise as rowwise
 from .._validation import as_tensor, check_finite, check_int, check_last_dim, check_positive
 from ..errors import ShapeError, UnreachableError
 from ._checks import finite
@@ -262,9 +263,10 @@ class PlanarArm(nn.Module):
         c = ((r2 - l1 * l1 - l2 * l2) / (2 * l1 * l2)).clamp(-1.0, 1.0)
         # the floor keeps the gradient finite where the arm is fully stretched or folded
         s = torch.sqrt((1 - c * c).clamp_min(torch.finfo(d.dtype).eps ** 2))
-        theta2 = torch.atan2(s if elbow == "down" else -s, c)
-        gamma = torch.atan2(l2 * torch.sin(theta2), l1 + l2 * torch.cos(theta2))
-        theta1 = torch.atan2(d[..., 1], d[..., 0]) - gamma
+        # batch-invariant atan2: a target's angles do not depend on the batch around it
+        theta2 = rowwise.atan2(s if elbow == "down" else -s, c)
+        gamma = rowwise.atan2(l2 * torch.sin(theta2), l1 + l2 * torch.cos(theta2))
+        theta1 = rowwise.atan2(d[..., 1], d[..., 0]) - gamma
         theta1 = torch.remainder(theta1 + math.pi, 2 * math.pi) - math.pi
         return torch.stack((theta1, theta2), dim=-1)
 

@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
+from .. import _rowwise as rowwise
 from .._validation import (
     as_tensor,
     check_choice,
@@ -217,9 +218,9 @@ class WorldModel(nn.Module):
 
             def accel(x: torch.Tensor) -> torch.Tensor:
                 v = x[..., 3:]
-                h = torch.tanh(nn.functional.linear(x, w1, b1))
-                # fused: the RK4 loop calls this 4 times per step, mostly on small batches
-                a = torch.addcmul(nn.functional.linear(h, w2, b2),
+                # batch-invariant products: a flight's bits do not depend on the others'
+                h = torch.tanh(rowwise.linear(x, w1, b1))
+                a = torch.addcmul(rowwise.linear(h, w2, b2),
                                   drag * torch.linalg.vector_norm(v, dim=-1, keepdim=True), v,
                                   value=-1.0)
                 return a if spin is None else a + torch.linalg.cross(spin.expand_as(v), v)
@@ -266,7 +267,7 @@ class WorldModel(nn.Module):
         C[..., :6] = w2.T[:, :, None] * w1[:, None, :]
         base = C.sum(0).expand(B, 3, cols).clone()
         if spin is not None:
-            base[:, :, 3:6] += (spin @ E.reshape(3, 9)).view(B, 3, 3)
+            base[:, :, 3:6] += rowwise.matmul(spin, E.reshape(3, 9)).view(B, 3, 3)
         spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
         if D > 6:
             spin_rate[..., 6:] = -self.magnus.to(state) * E
@@ -276,14 +277,14 @@ class WorldModel(nn.Module):
         def deriv(y: torch.Tensor) -> torch.Tensor:
             x, X = y[:, 0], y[:, 1:]                                   # (B, 6), (B, D, 6)
             v = x[:, 3:]
-            h = torch.tanh(nn.functional.linear(x, w1, b1))            # (B, H)
+            h = torch.tanh(rowwise.linear(x, w1, b1))                  # (B, H)
             speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, 1)
-            a = torch.addcmul(nn.functional.linear(h, w2, b2), drag * speed, v, value=-1.0)
+            a = torch.addcmul(rowwise.linear(h, w2, b2), drag * speed, v, value=-1.0)
             if spin is not None:
                 a = a + torch.linalg.cross(spin.expand_as(v), v)
-            jac = torch.addmm(base, h * h, C, alpha=-1.0)              # (B, 3 * cols)
+            jac = base - rowwise.matmul(h * h, C)                     # (B, 3 * cols)
             if D > 6:
-                jac = jac.addmm_(v, spin_rate)
+                jac = jac + rowwise.matmul(v, spin_rate)
             jac = jac.view(B, 3, cols)
             # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
             dv = v[:, :, None] * (v / speed.clamp_min(tiny))[:, None, :]
@@ -291,7 +292,7 @@ class WorldModel(nn.Module):
             jac[:, :, 3:6] -= drag * dv
             out = torch.empty_like(y)
             out[:, 0, :3], out[:, 0, 3:], out[:, 1:, :3] = v, a, X[..., 3:]
-            out[:, 1:, 3:] = torch.bmm(X, jac[:, :, :6].transpose(1, 2))
+            out[:, 1:, 3:] = rowwise.matmul(X, jac[:, None, :, :6].transpose(-1, -2))
             if D > 6:  # the spin rows' tangent is the unit vector of their spin column
                 out[:, 7:, 3:] += jac[:, :, 6:].transpose(1, 2)
             return out
@@ -825,14 +826,19 @@ class WorldModel(nn.Module):
         tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
         flight, s_flown = tangent[:, 0].clone(), s.clone()
         Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
-        H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
-             @ Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
+        # batch-invariant products (a throw's estimate does not depend on the batch around it;
+        # a distributed run splits batches of episodes), and G, M broadcast over the rows
+        Gb = G if G.ndim == 2 else G[:, None, None]
+        Mt = M.mT if M.ndim == 2 else M.mT[:, None]
+        H = rowwise.matmul(rowwise.matmul(Z, Gb).reshape(B, D, -1),
+                           Z.reshape(B, 1, D, -1).mT) + torch.diag(prior)
         Z = Z.reshape(B, D, -1)
         eye = torch.eye(D, dtype=s.dtype, device=s.device)
         damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
         lu, piv = torch.linalg.lu_factor(H + damp * eye)
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
-        e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
+        e0 = rowwise.matmul((pos.transpose(1, 2) - rowwise.matmul(f0, Mt)) * w[:, None],
+                            M if M.ndim == 2 else M[:, None])
         idx = torch.arange(B, device=s.device)
         for it in range(n_iter):
             if it > 0:
@@ -841,8 +847,8 @@ class WorldModel(nn.Module):
                 flight[idx] = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
                                             self.dt)
                 s_flown[idx] = s[idx]
-                e = e0[idx] - (cols(flight[idx][:, None])[:, 0] - f0[idx]) @ (
-                    G if G.ndim == 2 else G[idx])                             # G symmetric
+                e = e0[idx] - rowwise.matmul(cols(flight[idx][:, None])[:, 0] - f0[idx],
+                                             G if G.ndim == 2 else G[idx, None])  # symmetric
             else:
                 e = e0
             grad = ((Z[idx] * e.reshape(len(idx), 1, -1)).sum(-1) - prior * s[idx])[..., None]
@@ -850,13 +856,13 @@ class WorldModel(nn.Module):
             # a throw whose step overflowed (a far-off spin under a large c_M) keeps its last
             # finite iterate rather than turning NaN; well-behaved throws are untouched
             step = torch.where(torch.isfinite(step).all(-1, keepdim=True), step, s[idx])
-            move = torch.einsum("bjkc,bj->bkc", tangent[idx, 1:, :, :3], step - s[idx])
+            move = (tangent[idx, 1:, :, :3] * (step - s[idx])[:, :, None, None]).sum(1)
             s[idx] = step
             idx = idx[move.abs().amax((-1, -2)) > tol]
         full = torch.cat([s, held], -1)
         if not return_samples:
             return full
-        move = torch.einsum("bjkc,bj->bkc", tangent[:, 1:], s - s_flown)
+        move = (tangent[:, 1:] * (s - s_flown)[:, :, None, None]).sum(1)
         flight = flight + move
         again = (move[..., :3].abs().amax((-1, -2)) > tol).nonzero()[:, 0]
         if again.numel():
