@@ -212,21 +212,11 @@ def test_two_processes_equal_one(two_process_results, name):
                                    atol=0)
 
 
-def _rows_round_alike() -> bool:
-    """Whether this CPU's matrix products give a row the same bits in a batch of 2 as of 5
-    (so that a rank's block of episodes rounds like the whole batch): true on the machine the
-    suite first ran on, false on an AMD EPYC, whose BLAS picks kernels by batch size."""
-    g = torch.Generator().manual_seed(0)
-    x, w = torch.randn(5, 9, generator=g), torch.randn(32, 9, generator=g)
-    return all(torch.equal((x.to(d) @ w.to(d).T)[:2], x[:2].to(d) @ w.to(d).T)
-               for d in (torch.float32, torch.float64))
-
-
 def test_mental_training_across_two_processes_is_bit_identical(two_process_results):
-    # bit for bit where batch size does not change a row's rounding; elsewhere the world model
-    # still is, the cycle records' counts and flags are, and their rewards and the MoMP agree to
-    # float32 rounding
-    exact = _rows_round_alike()
+    # bit for bit: each rank's block of a batch's episodes rounds as in the whole batch (the
+    # episode path's products and atan2 are batch-invariant, tests/test_tasks.py), so the
+    # gathered trials, the PoWER updates and the world model fitted on the gathered flights
+    # equal the one-process run's
     state, records = mental_fit(1)
     # imagined practice ran in both cycles (validation may halve it after cycle 1)
     assert all(r["imagined_throws"] > 0 for r in records)
@@ -234,23 +224,8 @@ def test_mental_training_across_two_processes_is_bit_identical(two_process_resul
         d_state, d_records = two_process_results[rank]["mental"]
         assert d_state.keys() == state.keys()
         for key, value in state.items():
-            if exact or key.startswith("world_model.") or not value.is_floating_point():
-                assert torch.equal(d_state[key], value), f"{key} differs on rank {rank}"
-            else:  # rounding of the split episodes' matrix products, nothing more
-                torch.testing.assert_close(d_state[key], value, rtol=1e-5,
-                                           atol=1e-6 * (1 + float(value.abs().max())),
-                                           msg=f"{key} differs on rank {rank}")
-        if exact:
-            assert str(d_records) == str(records)   # NaN-safe comparison of the cycle records
-        else:  # the same cycles, counts and flags; rewards to float32 rounding of the split
-            assert [r.keys() for r in d_records] == [r.keys() for r in records]
-            for got, want in zip(d_records, records, strict=True):
-                for key, value in want.items():
-                    if isinstance(value, float):
-                        assert got[key] == pytest.approx(value, rel=1e-5, abs=1e-6,
-                                                         nan_ok=True), key
-                    else:
-                        assert got[key] == value, key
+            assert torch.equal(d_state[key], value), f"{key} differs on rank {rank}"
+        assert str(d_records) == str(records)   # NaN-safe comparison of the cycle records
 
 
 def test_bad_shard_stops_every_rank_naming_it(two_process_results):

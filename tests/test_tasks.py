@@ -157,3 +157,44 @@ def test_goal_variations_are_used_only_when_the_exact_goal_is_blocked(momp, arm)
     assert not bool(i1.collided[i1.chosen >= 0].any())
     off = (i1.movement[rescued, -1] - i1.predicted_point[rescued]).norm(dim=-1)
     torch.testing.assert_close(off, torch.full_like(off, 0.03), atol=2e-3, rtol=0)
+
+
+
+@pytest.fixture(scope="module")
+def fitted_world_model():
+    """A graybox world model briefly fitted to 8 throws (float64; a float32 copy by dtype)."""
+    world = tm.BallPhysics(dtype=torch.float64)
+    return tm.WorldModel(seed=0).double().fit(world.throw(8, generator=torch.Generator()
+                                                          .manual_seed(0)), n_iter=3,
+                                              n_physics=3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_an_episode_does_not_depend_on_the_batch_around_it(fitted_world_model, dtype):
+    # A distributed practice runs each rank's block of a batch's episodes (ShardedCatchingTask)
+    # and must equal the one-process run bit for bit: every block of a batch, of any size and
+    # anywhere, gives the batch's rows exactly, through world-model perception, exploration,
+    # the gated plan, IK and reward (CPU BLAS and atan2 kernels round by batch size otherwise)
+    from torchmi.training.experiments import catching_setting
+    from torchmi.training.lightning import _PresetExploration
+
+    wm = tm.WorldModel(**fitted_world_model.config()).to(dtype)
+    wm.load_state_dict(fitted_world_model.state_dict())
+    task = catching_setting(body=False, physics={"dtype": dtype}, predictor=wm)
+    momp = tm.catching_momp().to(dtype)
+    g = torch.Generator().manual_seed(1)
+    n = 9
+    balls = task.world.throw(n, generator=g)
+    noise = torch.randn(n, momp.n_params, generator=g, dtype=dtype)
+
+    def episodes(rows: slice) -> dict:
+        reward, info = task.run(_PresetExploration(momp, noise[rows]), rows.stop - rows.start,
+                                balls=balls[rows], explore=True)
+        return {"reward": reward, **{k: v for k, v in vars(info).items()
+                                     if isinstance(v, torch.Tensor) and v.ndim}}
+
+    whole = episodes(slice(0, n))
+    assert bool(whole["catchable"].any())
+    for rows in (slice(0, 1), slice(4, 5), slice(8, 9), slice(1, 3), slice(6, 8), slice(3, 7)):
+        for key, value in episodes(rows).items():
+            assert torch.equal(value.nan_to_num(), whole[key][rows].nan_to_num()), (key, rows)

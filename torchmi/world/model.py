@@ -1117,7 +1117,9 @@ class WorldModel(nn.Module):
         t_c = (c.clamp_min(0) * dt).to(tq)[:, None]
         lo = (torch.searchsorted(tq.contiguous(), t_c, right=True) - 1).clamp(0, Tq - 1)[:, 0]
         hi = torch.searchsorted(tq.contiguous(), t_c + W * dt).clamp(max=Tq - 1)[:, 0]
-        L = int((hi - lo).max()) + 1
+        # at least one segment: a lone ball whose window is the grid's last point (hi == lo)
+        # has none to cross, as in a batch where other balls widen the window
+        L = max(int((hi - lo).max()) + 1, 2)
         idx = lo[:, None] + torch.arange(L, device=state.device)
         inside = idx <= hi[:, None]
         idx = idx.clamp(max=Tq - 1)
