@@ -175,6 +175,7 @@ def test_an_episode_does_not_depend_on_the_batch_around_it(fitted_world_model, d
     # and must equal the one-process run bit for bit: every block of a batch, of any size and
     # anywhere, gives the batch's rows exactly, through world-model perception, exploration,
     # the gated plan, IK and reward (CPU BLAS and atan2 kernels round by batch size otherwise)
+    from torchmi._rowwise import batch_invariant
     from torchmi.training.experiments import catching_setting
     from torchmi.training.lightning import _PresetExploration
 
@@ -188,8 +189,9 @@ def test_an_episode_does_not_depend_on_the_batch_around_it(fitted_world_model, d
     noise = torch.randn(n, momp.n_params, generator=g, dtype=dtype)
 
     def episodes(rows: slice) -> dict:
-        reward, info = task.run(_PresetExploration(momp, noise[rows]), rows.stop - rows.start,
-                                balls=balls[rows], explore=True)
+        with batch_invariant():  # as CatchingTask.practice runs them
+            reward, info = task.run(_PresetExploration(momp, noise[rows]),
+                                    rows.stop - rows.start, balls=balls[rows], explore=True)
         return {"reward": reward, **{k: v for k, v in vars(info).items()
                                      if isinstance(v, torch.Tensor) and v.ndim}}
 

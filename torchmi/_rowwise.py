@@ -9,15 +9,24 @@ which path depends on the batch size. A distributed run that splits a batch of e
 processes (:class:`torchmi.training.lightning.ShardedCatchingTask`) equals the one-process run
 bit for bit only if the episode path uses neither: it calls these instead.
 
-``matmul`` contracts by an elementwise product and a sum over ``K`` (not the innermost
-dimension), whose order is per output element and fixed; ``atan2`` pads the flattened
-operands to whole chunks, so that every element takes SLEEF's path. Both cost a few
-microseconds more than the plain op per call; use them on the small matrices of an episode.
+``matmul`` and ``linear`` contract by an elementwise product and a sum over ``K``, whose
+order is per output element and fixed; ``atan2`` pads the flattened operands to whole chunks,
+so that every element takes SLEEF's path. They cost a few microseconds more than the plain op
+per call (and a temporary of the product's size): the cheap ones (MoMP exploration, two-link
+IK) are always used, the world model's perception (most of an episode's products) uses them
+only within :func:`batch_invariant`, which :meth:`torchmi.CatchingTask.practice` enters (the
+only episodes a distributed run splits).
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
+from collections.abc import Iterator
+
 import torch
+
+_MODE = threading.local()
 
 # elements per chunk: a multiple of ATen's unrolled vector loop on any CPU (2 AVX-512 registers
 # of 16 floats = 32; of 8 doubles = 16)
@@ -33,9 +42,27 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
            ) -> torch.Tensor:
     """``nn.functional.linear`` batch-invariantly: ``x (..., I)``, ``weight (O, I)``,
-    ``bias (O,)`` -> ``x W^T + b (..., O)``."""
-    out = matmul(x, weight.T)
+    ``bias (O,)`` -> ``x W^T + b (..., O)`` (summed along ``I``, the innermost dimension: the
+    faster form for few outputs; many outputs: :func:`matmul` with a contiguous ``W^T``)."""
+    out = (x[..., None, :] * weight).sum(-1)
     return out if bias is None else out + bias
+
+
+@contextlib.contextmanager
+def batch_invariant() -> Iterator[None]:
+    """Within: :func:`active` is true (this thread), and the world model's flights and state
+    estimates compute with this module's batch-invariant products."""
+    before = active()
+    _MODE.on = True
+    try:
+        yield
+    finally:
+        _MODE.on = before
+
+
+def active() -> bool:
+    """Whether this thread is within :func:`batch_invariant`."""
+    return getattr(_MODE, "on", False)
 
 
 def atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .. import _rowwise as rowwise
 from .._validation import (
     as_tensor,
     check_choice,
@@ -481,7 +482,10 @@ class CatchingTask:
         stats = []
         for start in range(0, n_trials, batch_size):  # sequential by nature: learn, then act
             n = min(batch_size, n_trials - start)
-            reward, info = self.run(policy, n, generator=generator, explore=True)
+            # batch-invariant episodes: a distributed practice (ShardedCatchingTask) that runs
+            # each rank's block of the batch gives the same bits as this
+            with rowwise.batch_invariant():
+                reward, info = self.run(policy, n, generator=generator, explore=True)
             c = info.catchable
             if bool(c.any()) and weight > 0:
                 policy.update(info.stimulus[c], info.eps[c], reward[c], shares=info.shares[c],

@@ -25,6 +25,7 @@ from lightning.fabric.utilities.cloud_io import get_filesystem
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from torch import nn
 
+from .. import _rowwise as rowwise
 from .._distributed import Collective, world_group
 from ..dmp import DMP
 from ..io import atomic_save, model_record
@@ -522,8 +523,10 @@ class ShardedCatchingTask(CatchingTask):
             rows = slice(comm.rank * n // comm.world_size, (comm.rank + 1) * n // comm.world_size)
             mine, runs = ref.new_zeros(0, 5 + k + p), None
             if rows.stop > rows.start:
-                reward, info = self.run(_PresetExploration(policy, noise[rows]),
-                                        rows.stop - rows.start, balls=balls[rows], explore=True)
+                with rowwise.batch_invariant():  # the block rounds as in the whole batch
+                    reward, info = self.run(_PresetExploration(policy, noise[rows]),
+                                            rows.stop - rows.start, balls=balls[rows],
+                                            explore=True)
                 mine = torch.cat([reward[:, None], info.catchable[:, None].to(ref),
                                   info.success[:, None].to(ref), info.stimulus, info.shares,
                                   info.eps], 1)

@@ -184,8 +184,8 @@ class WorldModel(nn.Module):
         out = torch.baddbmm(b3, h, w3).reshape(*shape[:-1], 6)
         return out[..., :3], self.acc_std**2 * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
 
-    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None
-                  ) -> Callable[[torch.Tensor], torch.Tensor]:
+    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None,
+                  invariant: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
         """State derivative ``x = (p, v) (..., 6) -> (v, a(p, v))`` with the parameter transforms
         computed once (the RK4 loop calls it 4 times per step).
 
@@ -211,6 +211,13 @@ class WorldModel(nn.Module):
                 return g - drag * v.norm(dim=-1, keepdim=True) * v
         else:
             drag, w1, b1, w2, b2 = self._graybox_terms()
+            if invariant:  # a flight's bits do not depend on the batch around it
+                w1t = w1.T.contiguous()
+
+                def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+                    return rowwise.matmul(x, w1t) + b if w is w1 else rowwise.linear(x, w, b)
+            else:
+                linear = nn.functional.linear
 
             spin = None
             if self.spin:
@@ -218,9 +225,9 @@ class WorldModel(nn.Module):
 
             def accel(x: torch.Tensor) -> torch.Tensor:
                 v = x[..., 3:]
-                # batch-invariant products: a flight's bits do not depend on the others'
-                h = torch.tanh(rowwise.linear(x, w1, b1))
-                a = torch.addcmul(rowwise.linear(h, w2, b2),
+                h = torch.tanh(linear(x, w1, b1))
+                # fused: the RK4 loop calls this 4 times per step, mostly on small batches
+                a = torch.addcmul(linear(h, w2, b2),
                                   drag * torch.linalg.vector_norm(v, dim=-1, keepdim=True), v,
                                   value=-1.0)
                 return a if spin is None else a + torch.linalg.cross(spin.expand_as(v), v)
@@ -266,25 +273,38 @@ class WorldModel(nn.Module):
         C = torch.zeros(w1.shape[0], 3, cols, dtype=dtype, device=device)
         C[..., :6] = w2.T[:, :, None] * w1[:, None, :]
         base = C.sum(0).expand(B, 3, cols).clone()
+        invariant = rowwise.active()  # a flight's bits do not depend on the batch around it
         if spin is not None:
-            base[:, :, 3:6] += rowwise.matmul(spin, E.reshape(3, 9)).view(B, 3, 3)
+            base[:, :, 3:6] += (rowwise.matmul(spin, E.reshape(3, 9)) if invariant
+                                else spin @ E.reshape(3, 9)).view(B, 3, 3)
         spin_rate = torch.zeros(3, 3, cols, dtype=dtype, device=device)
         if D > 6:
             spin_rate[..., 6:] = -self.magnus.to(state) * E
         C, base, spin_rate = C.reshape(-1, 3 * cols), base.reshape(B, -1), spin_rate.reshape(3, -1)
+        w1t = w1.T.contiguous()
         tiny = torch.finfo(dtype).tiny
 
         def deriv(y: torch.Tensor) -> torch.Tensor:
             x, X = y[:, 0], y[:, 1:]                                   # (B, 6), (B, D, 6)
             v = x[:, 3:]
-            h = torch.tanh(rowwise.linear(x, w1, b1))                  # (B, H)
+            if invariant:
+                h = torch.tanh(rowwise.matmul(x, w1t) + b1)            # (B, H)
+                out2 = rowwise.linear(h, w2, b2)
+            else:
+                h = torch.tanh(nn.functional.linear(x, w1, b1))
+                out2 = nn.functional.linear(h, w2, b2)
             speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # (B, 1)
-            a = torch.addcmul(rowwise.linear(h, w2, b2), drag * speed, v, value=-1.0)
+            a = torch.addcmul(out2, drag * speed, v, value=-1.0)
             if spin is not None:
                 a = a + torch.linalg.cross(spin.expand_as(v), v)
-            jac = base - rowwise.matmul(h * h, C)                     # (B, 3 * cols)
-            if D > 6:
-                jac = jac + rowwise.matmul(v, spin_rate)
+            if invariant:
+                jac = base - rowwise.matmul(h * h, C)                 # (B, 3 * cols)
+                if D > 6:
+                    jac = jac + rowwise.matmul(v, spin_rate)
+            else:
+                jac = torch.addmm(base, h * h, C, alpha=-1.0)
+                if D > 6:
+                    jac = jac.addmm_(v, spin_rate)
             jac = jac.view(B, 3, cols)
             # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
             dv = v[:, :, None] * (v / speed.clamp_min(tiny))[:, None, :]
@@ -292,7 +312,8 @@ class WorldModel(nn.Module):
             jac[:, :, 3:6] -= drag * dv
             out = torch.empty_like(y)
             out[:, 0, :3], out[:, 0, 3:], out[:, 1:, :3] = v, a, X[..., 3:]
-            out[:, 1:, 3:] = rowwise.matmul(X, jac[:, None, :, :6].transpose(-1, -2))
+            out[:, 1:, 3:] = rowwise.matmul(X, jac[:, None, :, :6].transpose(-1, -2)) \
+                if invariant else torch.bmm(X, jac[:, :, :6].transpose(1, 2))
             if D > 6:  # the spin rows' tangent is the unit vector of their spin column
                 out[:, 7:, 3:] += jac[:, :, 6:].transpose(1, 2)
             return out
@@ -326,8 +347,11 @@ class WorldModel(nn.Module):
         return self.magnus_vector(state) if self.spin else None
 
     def _flights(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
-        """RK4 flights of full states ``(..., state_dim)`` -> ``(..., T, 6)`` (mean model)."""
-        return rk4(self._deriv_fn(magnus=self._magnus_of(state)), state[..., :6], n_steps, dt)
+        """RK4 flights of full states ``(..., state_dim)`` -> ``(..., T, 6)`` (mean model);
+        within :func:`torchmi._rowwise.batch_invariant` a flight's bits do not depend on the
+        batch around it (the graybox's products by :mod:`torchmi._rowwise`)."""
+        return rk4(self._deriv_fn(magnus=self._magnus_of(state), invariant=rowwise.active()),
+                   state[..., :6], n_steps, dt)
 
     def _full_state(self, state: torch.Tensor) -> torch.Tensor:
         """``(..., 6)`` or ``(..., state_dim)`` -> ``(..., state_dim)`` (no spin given: w = 0)."""
@@ -826,19 +850,26 @@ class WorldModel(nn.Module):
         tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
         flight, s_flown = tangent[:, 0].clone(), s.clone()
         Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
-        # batch-invariant products (a throw's estimate does not depend on the batch around it;
-        # a distributed run splits batches of episodes), and G, M broadcast over the rows
-        Gb = G if G.ndim == 2 else G[:, None, None]
-        Mt = M.mT if M.ndim == 2 else M.mT[:, None]
-        H = rowwise.matmul(rowwise.matmul(Z, Gb).reshape(B, D, -1),
-                           Z.reshape(B, 1, D, -1).mT) + torch.diag(prior)
+        invariant = rowwise.active()
+        if invariant:  # a throw's estimate does not depend on the batch around it (slower)
+            Gb = G if G.ndim == 2 else G[:, None, None]
+            H = rowwise.matmul(rowwise.matmul(Z, Gb).reshape(B, D, -1),
+                               Z.reshape(B, 1, D, -1).mT)
+        else:
+            H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
+                 @ Z.reshape(B, D, -1).transpose(1, 2))
+        H = H + torch.diag(prior)
         Z = Z.reshape(B, D, -1)
         eye = torch.eye(D, dtype=s.dtype, device=s.device)
         damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
         lu, piv = torch.linalg.lu_factor(H + damp * eye)
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
-        e0 = rowwise.matmul((pos.transpose(1, 2) - rowwise.matmul(f0, Mt)) * w[:, None],
-                            M if M.ndim == 2 else M[:, None])
+        if invariant:
+            Mt = M.mT if M.ndim == 2 else M.mT[:, None]
+            e0 = rowwise.matmul((pos.transpose(1, 2) - rowwise.matmul(f0, Mt)) * w[:, None],
+                                M if M.ndim == 2 else M[:, None])
+        else:
+            e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
         idx = torch.arange(B, device=s.device)
         for it in range(n_iter):
             if it > 0:
@@ -847,8 +878,9 @@ class WorldModel(nn.Module):
                 flight[idx] = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
                                             self.dt)
                 s_flown[idx] = s[idx]
-                e = e0[idx] - rowwise.matmul(cols(flight[idx][:, None])[:, 0] - f0[idx],
-                                             G if G.ndim == 2 else G[idx, None])  # symmetric
+                change = cols(flight[idx][:, None])[:, 0] - f0[idx]
+                e = e0[idx] - (rowwise.matmul(change, G if G.ndim == 2 else G[idx, None])
+                               if invariant else change @ (G if G.ndim == 2 else G[idx]))
             else:
                 e = e0
             grad = ((Z[idx] * e.reshape(len(idx), 1, -1)).sum(-1) - prior * s[idx])[..., None]
