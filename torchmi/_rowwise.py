@@ -2,7 +2,8 @@
 
 Two CPU kernels give a row of a batch other bits than the same row alone or in a smaller
 batch: BLAS picks its GEMM kernel by the matrix sizes (MKL on an AMD EPYC: a row of an
-``(M, K) @ (K, N)`` product rounds differently for ``M = 1``, 2, 4...), and ATen computes a
+``(M, K) @ (K, N)`` product rounds otherwise for ``M`` of 1-3 than for 4 or more, and in
+float64 also between other ``M``), and ATen computes a
 binary transcendental op such as ``atan2`` with SLEEF on whole chunks of vector registers and
 with the scalar libm function on the last ``numel % chunk`` elements, so which elements take
 which path depends on the batch size. A distributed run that splits a batch of episodes across
