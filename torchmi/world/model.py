@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
+from .. import _rowwise as rowwise
 from .._validation import (
     as_tensor,
     check_choice,
@@ -189,8 +190,8 @@ class WorldModel(nn.Module):
         out = torch.baddbmm(b3, h, w3).reshape(*shape[:-1], 6)
         return out[..., :3], self.acc_std**2 * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
 
-    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None
-                  ) -> Callable[[torch.Tensor], torch.Tensor]:
+    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None,
+                  invariant: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
         """State derivative ``x = (p, v) (..., 6) -> (v, a(p, v))`` with the parameter transforms
         computed once (the RK4 loop calls it 4 times per step).
 
@@ -216,6 +217,13 @@ class WorldModel(nn.Module):
                 return g - drag * v.norm(dim=-1, keepdim=True) * v
         else:
             drag, w1, b1, w2, b2 = self._graybox_terms()
+            if invariant:  # a flight's bits do not depend on the batch around it
+                w1t = w1.T.contiguous()
+
+                def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+                    return rowwise.matmul(x, w1t) + b if w is w1 else rowwise.linear(x, w, b)
+            else:
+                linear = nn.functional.linear
 
             spin = None
             if self.spin:
@@ -223,9 +231,9 @@ class WorldModel(nn.Module):
 
             def accel(x: torch.Tensor) -> torch.Tensor:
                 v = x[..., 3:]
-                h = torch.tanh(nn.functional.linear(x, w1, b1))
+                h = torch.tanh(linear(x, w1, b1))
                 # fused: the RK4 loop calls this 4 times per step, mostly on small batches
-                a = torch.addcmul(nn.functional.linear(h, w2, b2),
+                a = torch.addcmul(linear(h, w2, b2),
                                   drag * torch.linalg.vector_norm(v, dim=-1, keepdim=True), v,
                                   value=-1.0)
                 return a if spin is None else a + torch.linalg.cross(spin.expand_as(v), v)
@@ -266,7 +274,7 @@ class WorldModel(nn.Module):
 
             def deriv() -> None:
                 dp.copy_(v)
-                torch.addmm(b2, w2, torch.addmm(b1, w1, x).sigmoid_(), out=a)
+                rowwise.addmm(b2, w2, rowwise.addmm(b1, w1, x).sigmoid_(), out=a)
                 a.addcmul_(v, _speed(v), value=-k)                  # - k |v| v
                 if spin is not None:
                     a.add_(torch.linalg.cross(spin, v, dim=0))
@@ -313,7 +321,8 @@ class WorldModel(nn.Module):
         C = C.reshape(3 * cols, -1)
         base = torch.zeros(3, cols, B, dtype=dtype, device=device)
         if spin is not None:
-            base[:, 3:6] = (E.reshape(3, 9).T @ spin).view(3, 3, B)
+            # [s]_x columns as a multiply-sum: a ball's bits do not depend on the batch
+            base[:, 3:6] = (E.reshape(3, 9).T[:, :, None] * spin[None]).sum(1).view(3, 3, B)
         base = base.reshape(3 * cols, B)
         spin_rate = None
         if D > 6:
@@ -333,15 +342,15 @@ class WorldModel(nn.Module):
             jac_diag, jac_flat = jac_v.diagonal(dim1=0, dim2=1), jac.view(3 * cols, B)
 
             def deriv() -> None:
-                q = torch.addmm(b1, w1, x).sigmoid_()                  # (H, B)
+                q = rowwise.addmm(b1, w1, x).sigmoid_()                # (H, B)
                 speed = _speed(v)                                      # (B,)
                 dp.copy_(v)
-                torch.addmm(b2, w2, q, out=a).addcmul_(v, speed, value=-k)
+                rowwise.addmm(b2, w2, q, out=a).addcmul_(v, speed, value=-k)
                 if spin is not None:
                     a.add_(torch.linalg.cross(spin, v, dim=0))
-                torch.addmm(base, C, torch.addcmul(q, q, q, value=-1.0), out=jac_flat)
+                rowwise.addmm(base, C, torch.addcmul(q, q, q, value=-1.0), out=jac_flat)
                 if spin_rate is not None:
-                    jac_flat.addmm_(spin_rate, v)
+                    rowwise.addmm(jac_flat, spin_rate, v, out=jac_flat)
                 # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
                 jac_v.sub_(v[:, None] * (v / speed.clamp_min(tiny))[None], alpha=k)
                 jac_diag.sub_(speed[:, None], alpha=k)
@@ -885,14 +894,26 @@ class WorldModel(nn.Module):
         tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
         flight, s_flown = tangent[:, 0].clone(), s.clone()
         Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
-        H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
-             @ Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
+        invariant = rowwise.active()
+        if invariant:  # a throw's estimate does not depend on the batch around it (slower)
+            Gb = G if G.ndim == 2 else G[:, None, None]
+            H = rowwise.matmul(rowwise.matmul(Z, Gb).reshape(B, D, -1),
+                               Z.reshape(B, 1, D, -1).mT)
+        else:
+            H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
+                 @ Z.reshape(B, D, -1).transpose(1, 2))
+        H = H + torch.diag(prior)
         Z = Z.reshape(B, D, -1)
         eye = torch.eye(D, dtype=s.dtype, device=s.device)
         damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
         lu, piv = torch.linalg.lu_factor(H + damp * eye)
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
-        e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
+        if invariant:
+            Mt = M.mT if M.ndim == 2 else M.mT[:, None]
+            e0 = rowwise.matmul((pos.transpose(1, 2) - rowwise.matmul(f0, Mt)) * w[:, None],
+                                M if M.ndim == 2 else M[:, None])
+        else:
+            e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
         P = tangent[:, 1:, :, :3].reshape(B, D, -1)            # position sensitivities
         idx = None                                             # the throws iterating (None: all)
 
@@ -906,8 +927,9 @@ class WorldModel(nn.Module):
                 flight[idx] = f = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
                                                 self.dt)
                 s_flown[idx] = s[idx]
-                e = e0[idx] - (cols(f[:, None])[:, 0] - f0[idx]) @ (
-                    G if G.ndim == 2 else G[idx])                             # G symmetric
+                change = cols(f[:, None])[:, 0] - f0[idx]               # G symmetric
+                e = e0[idx] - (rowwise.matmul(change, G if G.ndim == 2 else G[idx, None])
+                               if invariant else change @ (G if G.ndim == 2 else G[idx]))
             else:
                 e = e0
             s_i = take(s)
@@ -1188,7 +1210,9 @@ class WorldModel(nn.Module):
         t_c = (c.clamp_min(0) * dt).to(tq)[:, None]
         lo = (torch.searchsorted(tq.contiguous(), t_c, right=True) - 1).clamp(0, Tq - 1)[:, 0]
         hi = torch.searchsorted(tq.contiguous(), t_c + W * dt).clamp(max=Tq - 1)[:, 0]
-        L = int((hi - lo).max()) + 1
+        # at least one segment: a lone ball whose window is the grid's last point (hi == lo)
+        # has none to cross, as in a batch where other balls widen the window
+        L = max(int((hi - lo).max()) + 1, 2)
         idx = lo[:, None] + torch.arange(L, device=state.device)
         inside = idx <= hi[:, None]
         idx = idx.clamp(max=Tq - 1)
