@@ -268,13 +268,14 @@ class WorldModel(nn.Module):
         all balls and the layers are ``(H, 6) x (6, N)`` products) and the tanh as a sigmoid
         (:meth:`_graybox_columns`). ``state (..., state_dim)`` -> ``(..., T, 6)``."""
         k, w1, b1, w2, b2, spin = self._graybox_columns(state)
+        addmm = rowwise.addmm if rowwise.active() else torch.addmm   # the mode, once a flight
 
         def make(x: torch.Tensor, dx: torch.Tensor) -> Callable[[], None]:
             v, dp, a = x[3:], dx[:3], dx[3:]
 
             def deriv() -> None:
                 dp.copy_(v)
-                rowwise.addmm(b2, w2, rowwise.addmm(b1, w1, x).sigmoid_(), out=a)
+                addmm(b2, w2, addmm(b1, w1, x).sigmoid_(), out=a)
                 a.addcmul_(v, _speed(v), value=-k)                  # - k |v| v
                 if spin is not None:
                     a.add_(torch.linalg.cross(spin, v, dim=0))
@@ -319,10 +320,10 @@ class WorldModel(nn.Module):
         C = torch.zeros(3, cols, w1.shape[0], dtype=dtype, device=device)
         C[:, :6] = 4 * self.residual_scale * lin2.weight[:, None, :] * w1_raw.T[None]
         C = C.reshape(3 * cols, -1)
+        addmm = rowwise.addmm if rowwise.active() else torch.addmm   # the mode, once a flight
         base = torch.zeros(3, cols, B, dtype=dtype, device=device)
-        if spin is not None:
-            # [s]_x columns as a multiply-sum: a ball's bits do not depend on the batch
-            base[:, 3:6] = (E.reshape(3, 9).T[:, :, None] * spin[None]).sum(1).view(3, 3, B)
+        if spin is not None:                                  # [s]_x, (9, 3) x (3, B)
+            base[:, 3:6] = addmm(base.new_zeros(9, 1), E.reshape(3, 9).T, spin).view(3, 3, B)
         base = base.reshape(3 * cols, B)
         spin_rate = None
         if D > 6:
@@ -342,15 +343,15 @@ class WorldModel(nn.Module):
             jac_diag, jac_flat = jac_v.diagonal(dim1=0, dim2=1), jac.view(3 * cols, B)
 
             def deriv() -> None:
-                q = rowwise.addmm(b1, w1, x).sigmoid_()                # (H, B)
+                q = addmm(b1, w1, x).sigmoid_()                        # (H, B)
                 speed = _speed(v)                                      # (B,)
                 dp.copy_(v)
-                rowwise.addmm(b2, w2, q, out=a).addcmul_(v, speed, value=-k)
+                addmm(b2, w2, q, out=a).addcmul_(v, speed, value=-k)
                 if spin is not None:
                     a.add_(torch.linalg.cross(spin, v, dim=0))
-                rowwise.addmm(base, C, torch.addcmul(q, q, q, value=-1.0), out=jac_flat)
+                addmm(base, C, torch.addcmul(q, q, q, value=-1.0), out=jac_flat)
                 if spin_rate is not None:
-                    rowwise.addmm(jac_flat, spin_rate, v, out=jac_flat)
+                    addmm(jac_flat, spin_rate, v, out=jac_flat)
                 # d(|v| v)/dv = |v| I + v v^T / |v| (-> 0 as v -> 0)
                 jac_v.sub_(v[:, None] * (v / speed.clamp_min(tiny))[None], alpha=k)
                 jac_diag.sub_(speed[:, None], alpha=k)
