@@ -10,8 +10,10 @@ which path depends on the batch size. A distributed run that splits a batch of e
 processes (:class:`torchmi.training.lightning.ShardedCatchingTask`) equals the one-process run
 bit for bit only if the episode path uses neither: it calls these instead.
 
-``matmul`` and ``linear`` contract by an elementwise product and a sum over ``K``, whose
-order is per output element and fixed; ``atan2`` pads the flattened operands to whole chunks,
+``matmul``, ``linear`` and ``addmm`` contract by an elementwise product and a sum over ``K``,
+whose order depends on ``K`` and the product's layout only (so the product is made contiguous
+with the batch leading: a batch-last or strided product can turn the sum into another kind of
+reduction for one or a few rows); ``atan2`` pads the flattened operands to whole chunks,
 so that every element takes SLEEF's path. They cost a few microseconds more than the plain op
 per call (and a temporary of the product's size): the cheap ones (MoMP exploration, two-link
 IK) are always used, the world model's perception (most of an episode's products) uses them
@@ -55,8 +57,8 @@ def addmm(bias: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
           out: torch.Tensor | None = None) -> torch.Tensor:
     """``torch.addmm(bias, a (R, K), b (K, N))`` -> ``bias + a b (R, N)``, the batch along
     ``N`` (the batch-last layout of the world model's no-grad flights); within
-    :func:`batch_invariant` each output element is summed in the order ``k = 0, 1, ...``
-    whatever ``N`` (BLAS otherwise)."""
+    :func:`batch_invariant` each output element is summed in an order fixed by ``K`` alone,
+    whatever ``N`` (through :func:`linear`, batch-first; BLAS otherwise)."""
     if not active():
         return torch.addmm(bias, a, b, out=out)
     # the batch as the product's leading dimension, the sum over the innermost: a batch-last
