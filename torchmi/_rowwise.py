@@ -37,9 +37,17 @@ _CHUNK = 64
 
 
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a (..., K) @ b (..., K, N) -> (..., N)`` (``b`` broadcasts), each output element
-    ``sum_k a_k b_kn`` summed in the order ``k = 0, 1, ...`` whatever the batch."""
-    return (a[..., :, None] * b).contiguous().sum(-2)   # canonical layout, as in linear
+    """``a (..., M, K) @ b (..., K, N) -> (..., M, N)`` (batch dimensions broadcast, as
+    ``torch.matmul``), each output element ``sum_k a_mk b_kn`` summed in the order
+    ``k = 0, 1, ...`` whatever the batch."""
+    # canonical layout, as in linear
+    return (a[..., :, :, None] * b[..., None, :, :]).contiguous().sum(-2)
+
+
+def mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` (``a (..., M, K)``, ``b (..., K, N)``): :func:`matmul` within
+    :func:`batch_invariant`, BLAS otherwise."""
+    return matmul(a, b) if active() else a @ b
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None

@@ -190,8 +190,8 @@ class WorldModel(nn.Module):
         out = torch.baddbmm(b3, h, w3).reshape(*shape[:-1], 6)
         return out[..., :3], self.acc_std**2 * torch.exp(out[..., 3:].clamp(-20.0, 5.0))
 
-    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None,
-                  invariant: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
+    def _deriv_fn(self, members: bool = False, magnus: torch.Tensor | None = None
+                  ) -> Callable[[torch.Tensor], torch.Tensor]:
         """State derivative ``x = (p, v) (..., 6) -> (v, a(p, v))`` with the parameter transforms
         computed once (the RK4 loop calls it 4 times per step).
 
@@ -217,13 +217,6 @@ class WorldModel(nn.Module):
                 return g - drag * v.norm(dim=-1, keepdim=True) * v
         else:
             drag, w1, b1, w2, b2 = self._graybox_terms()
-            if invariant:  # a flight's bits do not depend on the batch around it
-                w1t = w1.T.contiguous()
-
-                def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-                    return rowwise.matmul(x, w1t) + b if w is w1 else rowwise.linear(x, w, b)
-            else:
-                linear = nn.functional.linear
 
             spin = None
             if self.spin:
@@ -231,9 +224,9 @@ class WorldModel(nn.Module):
 
             def accel(x: torch.Tensor) -> torch.Tensor:
                 v = x[..., 3:]
-                h = torch.tanh(linear(x, w1, b1))
+                h = torch.tanh(nn.functional.linear(x, w1, b1))
                 # fused: the RK4 loop calls this 4 times per step, mostly on small batches
-                a = torch.addcmul(linear(h, w2, b2),
+                a = torch.addcmul(nn.functional.linear(h, w2, b2),
                                   drag * torch.linalg.vector_norm(v, dim=-1, keepdim=True), v,
                                   value=-1.0)
                 return a if spin is None else a + torch.linalg.cross(spin.expand_as(v), v)
@@ -895,26 +888,15 @@ class WorldModel(nn.Module):
         tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
         flight, s_flown = tangent[:, 0].clone(), s.clone()
         Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
-        invariant = rowwise.active()
-        if invariant:  # a throw's estimate does not depend on the batch around it (slower)
-            Gb = G if G.ndim == 2 else G[:, None, None]
-            H = rowwise.matmul(rowwise.matmul(Z, Gb).reshape(B, D, -1),
-                               Z.reshape(B, 1, D, -1).mT)
-        else:
-            H = ((Z @ (G if G.ndim == 2 else G[:, None])).reshape(B, D, -1)
-                 @ Z.reshape(B, D, -1).transpose(1, 2))
-        H = H + torch.diag(prior)
+        mm = rowwise.mm   # batch-invariant in practice episodes (a throw's bits alone)
+        H = mm(mm(Z, G if G.ndim == 2 else G[:, None]).reshape(B, D, -1),
+               Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
         Z = Z.reshape(B, D, -1)
         eye = torch.eye(D, dtype=s.dtype, device=s.device)
         damp = 1e-9 * H.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] + 1e-12
         lu, piv = torch.linalg.lu_factor(H + damp * eye)
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
-        if invariant:
-            Mt = M.mT if M.ndim == 2 else M.mT[:, None]
-            e0 = rowwise.matmul((pos.transpose(1, 2) - rowwise.matmul(f0, Mt)) * w[:, None],
-                                M if M.ndim == 2 else M[:, None])
-        else:
-            e0 = ((pos.transpose(1, 2) - f0 @ M.transpose(-1, -2)) * w[:, None]) @ M
+        e0 = mm((pos.transpose(1, 2) - mm(f0, M.transpose(-1, -2))) * w[:, None], M)
         P = tangent[:, 1:, :, :3].reshape(B, D, -1)            # position sensitivities
         idx = None                                             # the throws iterating (None: all)
 
@@ -928,9 +910,8 @@ class WorldModel(nn.Module):
                 flight[idx] = f = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
                                                 self.dt)
                 s_flown[idx] = s[idx]
-                change = cols(f[:, None])[:, 0] - f0[idx]               # G symmetric
-                e = e0[idx] - (rowwise.matmul(change, G if G.ndim == 2 else G[idx, None])
-                               if invariant else change @ (G if G.ndim == 2 else G[idx]))
+                e = e0[idx] - mm(cols(f[:, None])[:, 0] - f0[idx],
+                                 G if G.ndim == 2 else G[idx])               # G symmetric
             else:
                 e = e0
             s_i = take(s)
