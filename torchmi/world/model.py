@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -35,6 +37,15 @@ def _speed(v: torch.Tensor) -> torch.Tensor:
     """``|v|`` of velocities ``(3, N)`` -> ``(N,)`` (``vector_norm`` over the first axis is a
     strided reduction, 15x slower on 1,000 balls)."""
     return (v * v).sum(0).sqrt_()
+
+
+def _holding_layers(method: Callable) -> Callable:
+    """A :class:`WorldModel` method run within :meth:`WorldModel._layers_held`."""
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        with self._layers_held():
+            return method(self, *args, **kwargs)
+    return run
 
 
 class WorldModel(nn.Module):
@@ -249,11 +260,32 @@ class WorldModel(nn.Module):
         :meth:`_flights_tangent`: ``(k, w1, b1, w2, b2, s)`` with ``tanh(z) = 2 sigmoid(2 z) - 1``
         folded into the layers (``w1, b1`` doubled; ``w2`` doubled, ``b2 - w2 1``: one sigmoid
         kernel is half the cost of tanh's on this CPU), ``b1 (H, 1)``, ``b2 (3, 1)`` and the
-        Magnus vectors ``s (3, N)`` of the flattened states (None without spin)."""
-        drag, w1, b1, w2, b2 = self._graybox_terms()
+        Magnus vectors ``s (3, N)`` of the flattened states (None without spin). The layers
+        are those held by :meth:`_layers_held` where one is open."""
+        layers = self.__dict__.get("_held_layers") or self._graybox_layers()
         spin = self._magnus_of(state)
         spin = None if spin is None else spin.reshape(-1, 3).T.contiguous()
-        return (float(drag), 2 * w1, 2 * b1[:, None], 2 * w2, (b2 - w2.sum(1))[:, None], spin)
+        return (*layers, spin)
+
+    @torch.no_grad()
+    def _graybox_layers(self) -> tuple:
+        """The state-independent part of :meth:`_graybox_columns`, ``(k, w1, b1, w2, b2)``."""
+        drag, w1, b1, w2, b2 = self._graybox_terms()
+        return float(drag), 2 * w1, 2 * b1[:, None], 2 * w2, (b2 - w2.sum(1))[:, None]
+
+    @contextlib.contextmanager
+    def _layers_held(self) -> Iterator[None]:
+        """Within: the graybox's no-grad flights share one computation of its folded layers
+        (:meth:`_graybox_layers`, ~20 small kernels) instead of one per flight; a perception
+        flies ~10 flights, with the parameters unchanged meanwhile (nested: the outer hold)."""
+        if self.kind != "graybox" or self.__dict__.get("_held_layers") is not None:
+            yield
+            return
+        self.__dict__["_held_layers"] = self._graybox_layers()
+        try:
+            yield
+        finally:
+            self.__dict__["_held_layers"] = None
 
     def _flights_fast(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
         """:meth:`_flights` of the graybox without autograd (the same RK4, equal to rounding):
@@ -980,6 +1012,7 @@ class WorldModel(nn.Module):
             s = self._update_spin_prior(s, H, sse, n_obs)
         return s
 
+    @_holding_layers
     def estimate_state(self, t_obs, p_obs, mask=None, n_iter: int = 4
                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Initial state of each throw from its observed samples (seed §5.1: observe, then fit).
@@ -1063,6 +1096,7 @@ class WorldModel(nn.Module):
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
         return state, t0, tq, n_steps, window
 
+    @_holding_layers
     def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
         """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
 
@@ -1087,6 +1121,7 @@ class WorldModel(nn.Module):
             pm = hermite(mem, self.dt, tq.expand(self.n_members, *tq.shape))
             return pred, pm.std(0).pow(2).mean(-1).sqrt()
 
+    @_holding_layers
     @torch.no_grad()
     def catch_point(self, t_obs, p_obs, t_query, mask=None, *,
                     base: Sequence[float] = (0.0, 0.0, 0.0),
@@ -1125,13 +1160,14 @@ class WorldModel(nn.Module):
         base_t, n, _, _ = _plane(base, normal, r_min, r_max, next(iter(self.buffers())))
         state, t0, tq, n_total, window = self._query(t_obs, p_obs, t_query, mask)
         batch = t0.shape
-        grid = as_tensor(t_query, "t_query").to(state).expand(*batch, tq.shape[-1])
+        times = as_tensor(t_query, "t_query").to(state)
+        grid = times.expand(*batch, tq.shape[-1])
         state, tq = state.reshape(-1, state.shape[-1]), tq.reshape(-1, tq.shape[-1])
         grid = grid.reshape(-1, tq.shape[-1])
         if tq.shape[-1] < 2:  # no segment to cross: as catch_point on fewer than 2 samples
             return catch_point(grid, hermite(self._flights(state, n_total, self.dt), self.dt, tq),
                                base=base, normal=normal, r_min=r_min, r_max=r_max)
-        if bool((grid[:, 1:] <= grid[:, :-1]).any()):
+        if bool((times[..., 1:] <= times[..., :-1]).any()):   # as given, not once per ball
             raise ValueError("t_query: sample times must increase along the last dimension")
         B, Tq, dt = state.shape[0], tq.shape[-1], self.dt
         if window is None:
@@ -1171,13 +1207,16 @@ class WorldModel(nn.Module):
         active = ((c < 0) | (c + W > k - 1)).nonzero()[:, 0]
         last, spin = flights[active, k - 1], state[active, 6:]
         while active.numel() and k < S:
-            # the block is at least 0.1 s and, while every ball still flies towards the plane, as
-            # long as the first of them needs to come near it at its present rate (a guess: a
-            # longer block only flies some balls further than needed, the result is the same)
+            # the block is at least 0.1 s and as long as 90 % of the balls flying towards the
+            # plane need to reach it at their present rates, and W intervals past (a guess: a
+            # longer block only flies some balls further than needed, the result is the same;
+            # a flight's ~12 kernels a stage cost ~100 balls' work, so a block for nearly all
+            # in one flight costs less than short blocks, and the quantile keeps a ball that
+            # barely approaches the plane from setting the block of all)
             d_k = dist[active, k - 1]
             ahead = d_k[:, 0] / -d_k[:, 1]                       # s to the plane, at this rate
-            ahead = float(torch.where(ahead > 0, ahead, math.inf).amin()) / dt - 1
-            steps = min(max(block, int(ahead) if math.isfinite(ahead) else block), S - k)
+            ahead = float(torch.where(ahead > 0, ahead, math.nan).nanquantile(0.9)) / dt + W
+            steps = min(max(block, math.ceil(ahead) if math.isfinite(ahead) else block), S - k)
             new = self._flights(torch.cat([last, spin], -1), steps + 1, dt)[:, 1:]
             flights[active, k:k + steps] = new
             dist[active, k:k + steps] = distance(new)
