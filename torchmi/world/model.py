@@ -553,7 +553,8 @@ class WorldModel(nn.Module):
             reg = BallRegression(degrees=degrees).to(pos).fit(tr[:1].expand(T, T), impulses,
                                                              mask[:1].expand(T, T))
             weights = torch.cat([reg.predict(zero[:T]), reg.velocity(zero[:T])], -1)[:, 0]
-            state = torch.einsum("btc,tc->bc", pos.repeat(1, 1, 2), weights)
+            # (cat: the same (B, T, 6) as repeat, whose copy costs twice the product)
+            state = torch.einsum("btc,tc->bc", torch.cat([pos, pos], -1), weights)
             return self._full_state(state)
         reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
         return self._full_state(torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :])
