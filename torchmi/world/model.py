@@ -931,20 +931,25 @@ class WorldModel(nn.Module):
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
         e0 = mm((pos.transpose(1, 2) - mm(f0, M.transpose(-1, -2))) * w[:, None], M)
         P = tangent[:, 1:, :, :3].reshape(B, D, -1)            # position sensitivities
-        idx = None                                             # the throws iterating (None: all)
+        # the throws iterating; None while all do (the common first steps: no gathers of the
+        # per-throw terms, which cost as much as the step's own products)
+        idx = None
 
         def take(x: torch.Tensor) -> torch.Tensor:
             return x if idx is None else x[idx]
 
         for it in range(n_iter):
             if it > 0:
-                if idx.numel() == 0:
+                if idx is not None and idx.numel() == 0:
                     break
-                flight[idx] = f = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
-                                                self.dt)
-                s_flown[idx] = s[idx]
-                e = e0[idx] - mm(cols(f[:, None])[:, 0] - f0[idx],
-                                 G if G.ndim == 2 else G[idx])               # G symmetric
+                f = self._flights(torch.cat([take(s), take(held)], -1), n_steps, self.dt)
+                if idx is None:
+                    flight.copy_(f)
+                    s_flown.copy_(s)
+                else:
+                    flight[idx], s_flown[idx] = f, s[idx]
+                e = take(e0) - mm(cols(f[:, None])[:, 0] - take(f0),
+                                  G if G.ndim == 2 else take(G))             # G symmetric
             else:
                 e = e0
             s_i = take(s)
@@ -956,7 +961,8 @@ class WorldModel(nn.Module):
             move = (take(P) * (step - s_i)[..., None]).sum(1)            # (b, 3S)
             moving = move.abs().amax(-1) > tol
             if idx is None:
-                s, idx = step, moving.nonzero()[:, 0]
+                s = step
+                idx = None if bool(moving.all()) else moving.nonzero()[:, 0]
             else:
                 s[idx] = step
                 idx = idx[moving]
