@@ -311,11 +311,12 @@ class WorldModel(nn.Module):
         return out.permute(2, 0, 1).reshape(*state.shape[:-1], n_steps, 6)
 
     @torch.no_grad()
-    def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
-                         ) -> torch.Tensor:
+    def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int,
+                         batch_last: bool = False) -> torch.Tensor:
         """Graybox flights of ``state (B, state_dim)`` with their exact sensitivities to the
         first ``n_free`` state columns: ``(B, 1 + n_free, T, 6)``, row 0 the flight (as
-        :meth:`_flights`), row ``1 + j`` its derivative ``d(p, v)(t_k) / d state_j``.
+        :meth:`_flights`), row ``1 + j`` its derivative ``d(p, v)(t_k) / d state_j``
+        (``batch_last``: as integrated, ``(T, 1 + n_free, 6, B)``).
 
         Forward-mode sensitivities: RK4 integrates the variational equations ``X' = X F^T``
         beside ``x' = f(x)`` for the extended state ``x = (p, v, w)`` (``w' = 0``),
@@ -391,7 +392,8 @@ class WorldModel(nn.Module):
         y0 = torch.zeros(1 + D, 6, B, dtype=dtype, device=device)
         y0[0] = state[:, :6].T
         y0[1:] = torch.eye(D, 6, dtype=dtype, device=device)[..., None]
-        return rk4_into(make, y0, n_steps, self.dt).permute(3, 1, 0, 2).contiguous()
+        out = rk4_into(make, y0, n_steps, self.dt)
+        return out if batch_last else out.permute(3, 1, 0, 2).contiguous()
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
@@ -918,9 +920,14 @@ class WorldModel(nn.Module):
         B, D = s.shape
         tol = 64 * torch.finfo(s.dtype).eps
         s = s.clone()
-        tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
+        raw = self._flights_tangent(torch.cat([s, held], -1), D, n_steps, batch_last=True)
+        tangent = raw.permute(3, 1, 0, 2).contiguous()                        # (B, 1+D, S, 6)
         flight, s_flown = tangent[:, 0].clone(), s.clone()
-        Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
+        # Z = cols(tangent[:, 1:]) (B, D, 3, 2S), from the batch-last samples in two copies: the
+        # small axes reordered with the balls innermost, then one 2-D transpose (a single
+        # permuted copy between the tiny inner axes costs twice as much)
+        Z = raw[:, 1:].reshape(n_steps, D, 2, 3, B).permute(1, 3, 2, 0, 4).reshape(-1, B) \
+            .T.contiguous().reshape(B, D, 3, -1)
         mm = rowwise.mm   # batch-invariant in practice episodes (a throw's bits alone)
         H = mm(mm(Z, G if G.ndim == 2 else G[:, None]).reshape(B, D, -1),
                Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
