@@ -371,6 +371,33 @@ def test_world_model_catch_point_is_the_catch_point_of_its_prediction():
         wm.catch_point(obs.times, obs.pos, t_q, normal=(0.0, 0.0, 0.0))
 
 
+def test_perception_holds_the_folded_layers_for_one_call_only():
+    """A call's flights share one folding of the layers (``_layers_held``); a parameter changed
+    between calls (an optimiser step) acts on the next call, also after a call that raised."""
+    wm = _spun_model()
+    obs = tm.BallPhysics(drag=0.05, spin_std=0.2, noise_std=0.002,
+                         dtype=torch.float64).throw(12, generator=gen(6)).head(26)
+    t_q = torch.arange(0.25, 2.0, 0.005, dtype=torch.float64)
+    before = wm.catch_point(obs.times, obs.pos, t_q)
+    with pytest.raises(ValueError, match="t_query"):   # raises after the state estimate
+        wm.catch_point(obs.times, obs.pos, t_q.flip(0))
+    with torch.no_grad():
+        wm.gravity.add_(torch.tensor([0.0, 0.3, -0.5], dtype=torch.float64))
+        wm.residual[0].bias.add_(0.2)
+    fresh = _spun_model()
+    fresh.load_state_dict(wm.state_dict())
+    for call in (lambda m: m.catch_point(obs.times, obs.pos, t_q),
+                 lambda m: m.predict(obs.times, obs.pos, t_q),
+                 lambda m: m.estimate_state(obs.times, obs.pos)[0]):
+        out, ref = call(wm), call(fresh)
+        if isinstance(out, tuple):
+            assert bool(out.crossed.any()) and torch.equal(out.crossed, ref.crossed)
+            out, ref = out.point, ref.point
+        assert torch.equal(out, ref)
+    moved = wm.catch_point(obs.times, obs.pos, t_q).point - before.point
+    assert float(moved.abs().max()) > 1e-3                # the change acts
+
+
 @pytest.mark.parametrize("kind", ["ballistic", "ensemble"])
 def test_catch_point_of_models_without_a_window_is_the_catch_point_of_their_prediction(kind):
     # kinds with no state-estimation window fly on from the estimated state itself (one sample)
