@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -35,6 +37,15 @@ def _speed(v: torch.Tensor) -> torch.Tensor:
     """``|v|`` of velocities ``(3, N)`` -> ``(N,)`` (``vector_norm`` over the first axis is a
     strided reduction, 15x slower on 1,000 balls)."""
     return (v * v).sum(0).sqrt_()
+
+
+def _holding_layers(method: Callable) -> Callable:
+    """A :class:`WorldModel` method run within :meth:`WorldModel._layers_held`."""
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        with self._layers_held():
+            return method(self, *args, **kwargs)
+    return run
 
 
 class WorldModel(nn.Module):
@@ -249,11 +260,32 @@ class WorldModel(nn.Module):
         :meth:`_flights_tangent`: ``(k, w1, b1, w2, b2, s)`` with ``tanh(z) = 2 sigmoid(2 z) - 1``
         folded into the layers (``w1, b1`` doubled; ``w2`` doubled, ``b2 - w2 1``: one sigmoid
         kernel is half the cost of tanh's on this CPU), ``b1 (H, 1)``, ``b2 (3, 1)`` and the
-        Magnus vectors ``s (3, N)`` of the flattened states (None without spin)."""
-        drag, w1, b1, w2, b2 = self._graybox_terms()
+        Magnus vectors ``s (3, N)`` of the flattened states (None without spin). The layers
+        are those held by :meth:`_layers_held` where one is open."""
+        layers = self.__dict__.get("_held_layers") or self._graybox_layers()
         spin = self._magnus_of(state)
         spin = None if spin is None else spin.reshape(-1, 3).T.contiguous()
-        return (float(drag), 2 * w1, 2 * b1[:, None], 2 * w2, (b2 - w2.sum(1))[:, None], spin)
+        return (*layers, spin)
+
+    @torch.no_grad()
+    def _graybox_layers(self) -> tuple:
+        """The state-independent part of :meth:`_graybox_columns`, ``(k, w1, b1, w2, b2)``."""
+        drag, w1, b1, w2, b2 = self._graybox_terms()
+        return float(drag), 2 * w1, 2 * b1[:, None], 2 * w2, (b2 - w2.sum(1))[:, None]
+
+    @contextlib.contextmanager
+    def _layers_held(self) -> Iterator[None]:
+        """Within: the graybox's no-grad flights share one computation of its folded layers
+        (:meth:`_graybox_layers`, ~20 small kernels) instead of one per flight; a perception
+        flies ~10 flights, with the parameters unchanged meanwhile (nested: the outer hold)."""
+        if self.kind != "graybox" or self.__dict__.get("_held_layers") is not None:
+            yield
+            return
+        self.__dict__["_held_layers"] = self._graybox_layers()
+        try:
+            yield
+        finally:
+            self.__dict__["_held_layers"] = None
 
     def _flights_fast(self, state: torch.Tensor, n_steps: int, dt: float) -> torch.Tensor:
         """:meth:`_flights` of the graybox without autograd (the same RK4, equal to rounding):
@@ -279,11 +311,12 @@ class WorldModel(nn.Module):
         return out.permute(2, 0, 1).reshape(*state.shape[:-1], n_steps, 6)
 
     @torch.no_grad()
-    def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int
-                         ) -> torch.Tensor:
+    def _flights_tangent(self, state: torch.Tensor, n_free: int, n_steps: int,
+                         batch_last: bool = False) -> torch.Tensor:
         """Graybox flights of ``state (B, state_dim)`` with their exact sensitivities to the
         first ``n_free`` state columns: ``(B, 1 + n_free, T, 6)``, row 0 the flight (as
-        :meth:`_flights`), row ``1 + j`` its derivative ``d(p, v)(t_k) / d state_j``.
+        :meth:`_flights`), row ``1 + j`` its derivative ``d(p, v)(t_k) / d state_j``
+        (``batch_last``: as integrated, ``(T, 1 + n_free, 6, B)``).
 
         Forward-mode sensitivities: RK4 integrates the variational equations ``X' = X F^T``
         beside ``x' = f(x)`` for the extended state ``x = (p, v, w)`` (``w' = 0``),
@@ -359,7 +392,8 @@ class WorldModel(nn.Module):
         y0 = torch.zeros(1 + D, 6, B, dtype=dtype, device=device)
         y0[0] = state[:, :6].T
         y0[1:] = torch.eye(D, 6, dtype=dtype, device=device)[..., None]
-        return rk4_into(make, y0, n_steps, self.dt).permute(3, 1, 0, 2).contiguous()
+        out = rk4_into(make, y0, n_steps, self.dt)
+        return out if batch_last else out.permute(3, 1, 0, 2).contiguous()
 
     def acceleration(self, p: torch.Tensor, v: torch.Tensor, members: bool = False,
                      w: torch.Tensor | None = None) -> torch.Tensor:
@@ -521,7 +555,8 @@ class WorldModel(nn.Module):
             reg = BallRegression(degrees=degrees).to(pos).fit(tr[:1].expand(T, T), impulses,
                                                              mask[:1].expand(T, T))
             weights = torch.cat([reg.predict(zero[:T]), reg.velocity(zero[:T])], -1)[:, 0]
-            state = torch.einsum("btc,tc->bc", pos.repeat(1, 1, 2), weights)
+            # (cat: the same (B, T, 6) as repeat, whose copy costs twice the product)
+            state = torch.einsum("btc,tc->bc", torch.cat([pos, pos], -1), weights)
             return self._full_state(state)
         reg = BallRegression(degrees=degrees).to(pos).fit(tr, pos, mask)
         return self._full_state(torch.cat([reg.predict(zero), reg.velocity(zero)], -1)[..., 0, :])
@@ -885,9 +920,14 @@ class WorldModel(nn.Module):
         B, D = s.shape
         tol = 64 * torch.finfo(s.dtype).eps
         s = s.clone()
-        tangent = self._flights_tangent(torch.cat([s, held], -1), D, n_steps)  # (B, 1+D, S, 6)
+        raw = self._flights_tangent(torch.cat([s, held], -1), D, n_steps, batch_last=True)
+        tangent = raw.permute(3, 1, 0, 2).contiguous()                        # (B, 1+D, S, 6)
         flight, s_flown = tangent[:, 0].clone(), s.clone()
-        Z = cols(tangent[:, 1:])                                              # (B, D, 3, 2S)
+        # Z = cols(tangent[:, 1:]) (B, D, 3, 2S), from the batch-last samples in two copies: the
+        # small axes reordered with the balls innermost, then one 2-D transpose (a single
+        # permuted copy between the tiny inner axes costs twice as much)
+        Z = raw[:, 1:].reshape(n_steps, D, 2, 3, B).permute(1, 3, 2, 0, 4).reshape(-1, B) \
+            .T.contiguous().reshape(B, D, 3, -1)
         mm = rowwise.mm   # batch-invariant in practice episodes (a throw's bits alone)
         H = mm(mm(Z, G if G.ndim == 2 else G[:, None]).reshape(B, D, -1),
                Z.reshape(B, D, -1).transpose(1, 2)) + torch.diag(prior)
@@ -898,20 +938,25 @@ class WorldModel(nn.Module):
         f0 = cols(flight[:, None])[:, 0]                                      # (B, 3, 2S)
         e0 = mm((pos.transpose(1, 2) - mm(f0, M.transpose(-1, -2))) * w[:, None], M)
         P = tangent[:, 1:, :, :3].reshape(B, D, -1)            # position sensitivities
-        idx = None                                             # the throws iterating (None: all)
+        # the throws iterating; None while all do (the common first steps: no gathers of the
+        # per-throw terms, which cost as much as the step's own products)
+        idx = None
 
         def take(x: torch.Tensor) -> torch.Tensor:
             return x if idx is None else x[idx]
 
         for it in range(n_iter):
             if it > 0:
-                if idx.numel() == 0:
+                if idx is not None and idx.numel() == 0:
                     break
-                flight[idx] = f = self._flights(torch.cat([s[idx], held[idx]], -1), n_steps,
-                                                self.dt)
-                s_flown[idx] = s[idx]
-                e = e0[idx] - mm(cols(f[:, None])[:, 0] - f0[idx],
-                                 G if G.ndim == 2 else G[idx])               # G symmetric
+                f = self._flights(torch.cat([take(s), take(held)], -1), n_steps, self.dt)
+                if idx is None:
+                    flight.copy_(f)
+                    s_flown.copy_(s)
+                else:
+                    flight[idx], s_flown[idx] = f, s[idx]
+                e = take(e0) - mm(cols(f[:, None])[:, 0] - take(f0),
+                                  G if G.ndim == 2 else take(G))             # G symmetric
             else:
                 e = e0
             s_i = take(s)
@@ -923,7 +968,8 @@ class WorldModel(nn.Module):
             move = (take(P) * (step - s_i)[..., None]).sum(1)            # (b, 3S)
             moving = move.abs().amax(-1) > tol
             if idx is None:
-                s, idx = step, moving.nonzero()[:, 0]
+                s = step
+                idx = None if bool(moving.all()) else moving.nonzero()[:, 0]
             else:
                 s[idx] = step
                 idx = idx[moving]
@@ -980,6 +1026,7 @@ class WorldModel(nn.Module):
             s = self._update_spin_prior(s, H, sse, n_obs)
         return s
 
+    @_holding_layers
     def estimate_state(self, t_obs, p_obs, mask=None, n_iter: int = 4
                        ) -> tuple[torch.Tensor, torch.Tensor]:
         """Initial state of each throw from its observed samples (seed §5.1: observe, then fit).
@@ -1063,6 +1110,7 @@ class WorldModel(nn.Module):
         n_steps = self._steps_for(tq.amax(-1) if tq.numel() else tq.new_zeros(1))
         return state, t0, tq, n_steps, window
 
+    @_holding_layers
     def predict(self, t_obs, p_obs, t_query, mask=None, return_std: bool = False):
         """Estimate each throw's state from ``(t_obs, p_obs)``, then fly it to ``t_query``.
 
@@ -1087,6 +1135,7 @@ class WorldModel(nn.Module):
             pm = hermite(mem, self.dt, tq.expand(self.n_members, *tq.shape))
             return pred, pm.std(0).pow(2).mean(-1).sqrt()
 
+    @_holding_layers
     @torch.no_grad()
     def catch_point(self, t_obs, p_obs, t_query, mask=None, *,
                     base: Sequence[float] = (0.0, 0.0, 0.0),
@@ -1125,13 +1174,14 @@ class WorldModel(nn.Module):
         base_t, n, _, _ = _plane(base, normal, r_min, r_max, next(iter(self.buffers())))
         state, t0, tq, n_total, window = self._query(t_obs, p_obs, t_query, mask)
         batch = t0.shape
-        grid = as_tensor(t_query, "t_query").to(state).expand(*batch, tq.shape[-1])
+        times = as_tensor(t_query, "t_query").to(state)
+        grid = times.expand(*batch, tq.shape[-1])
         state, tq = state.reshape(-1, state.shape[-1]), tq.reshape(-1, tq.shape[-1])
         grid = grid.reshape(-1, tq.shape[-1])
         if tq.shape[-1] < 2:  # no segment to cross: as catch_point on fewer than 2 samples
             return catch_point(grid, hermite(self._flights(state, n_total, self.dt), self.dt, tq),
                                base=base, normal=normal, r_min=r_min, r_max=r_max)
-        if bool((grid[:, 1:] <= grid[:, :-1]).any()):
+        if bool((times[..., 1:] <= times[..., :-1]).any()):   # as given, not once per ball
             raise ValueError("t_query: sample times must increase along the last dimension")
         B, Tq, dt = state.shape[0], tq.shape[-1], self.dt
         if window is None:
@@ -1171,13 +1221,16 @@ class WorldModel(nn.Module):
         active = ((c < 0) | (c + W > k - 1)).nonzero()[:, 0]
         last, spin = flights[active, k - 1], state[active, 6:]
         while active.numel() and k < S:
-            # the block is at least 0.1 s and, while every ball still flies towards the plane, as
-            # long as the first of them needs to come near it at its present rate (a guess: a
-            # longer block only flies some balls further than needed, the result is the same)
+            # the block is at least 0.1 s and as long as 90 % of the balls flying towards the
+            # plane need to reach it at their present rates, and W intervals past (a guess: a
+            # longer block only flies some balls further than needed, the result is the same;
+            # a flight's ~12 kernels a stage cost ~100 balls' work, so a block for nearly all
+            # in one flight costs less than short blocks, and the quantile keeps a ball that
+            # barely approaches the plane from setting the block of all)
             d_k = dist[active, k - 1]
             ahead = d_k[:, 0] / -d_k[:, 1]                       # s to the plane, at this rate
-            ahead = float(torch.where(ahead > 0, ahead, math.inf).amin()) / dt - 1
-            steps = min(max(block, int(ahead) if math.isfinite(ahead) else block), S - k)
+            ahead = float(torch.where(ahead > 0, ahead, math.nan).nanquantile(0.9)) / dt + W
+            steps = min(max(block, math.ceil(ahead) if math.isfinite(ahead) else block), S - k)
             new = self._flights(torch.cat([last, spin], -1), steps + 1, dt)[:, 1:]
             flights[active, k:k + steps] = new
             dist[active, k:k + steps] = distance(new)
