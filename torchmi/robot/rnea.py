@@ -259,6 +259,68 @@ def chain_frames(q: Tensor, chain: Chain) -> Frames:
     return Frames(rot, o, z, d, lever, o[:, -1] + step[:, -1])
 
 
+class FrameBuffers:
+    """:func:`chain_frames` for a fixed batch, into preallocated buffers (no autograd).
+
+    For loops that evaluate the kinematics of a ``(n, B)`` batch again and again (an IK's
+    iterations, a simulation's steps): at ``B ~ 1000`` an op of :func:`chain_frames` costs mostly
+    its dispatch, the allocation of its result and the views it slices, so here every buffer and
+    every view is made once and each call is ~30 in-place ops (``out=``, ``addcmul_``) with the
+    same arithmetic (``W_i`` as three column-times-row products, ``o`` one cumulative sum).
+    ``frames`` (a :class:`Frames` of views) holds the kinematics of the last ``q`` given and is
+    overwritten by the next call; nothing here records gradients (callers use
+    :func:`chain_frames` when one is needed).
+
+    Layout: ``y (3, k, n + 1, B)``: the link points of :class:`Chain` rotated by ``W_i`` in
+    ``[:, :, 1:]``, the base ``p_0`` in ``[:, 1, 0]``, so ``y[:, 1]`` is ``(p_0, d_1, ...)`` and its
+    cumulative sum over the links is ``(o_0, ..., o_{n-1}, flange)``.
+    """
+
+    def __init__(self, chain: Chain, batch: int) -> None:
+        n, k = chain.rot0.shape[2], chain.points.shape[1]
+        like = {"dtype": chain.rot0.dtype, "device": chain.rot0.device}
+        self.chain, self.batch = chain, batch
+        self.sin = torch.empty(n, batch, **like)
+        self.cos = torch.empty(n, batch, **like)
+        self.local = torch.empty(3, 3, n, batch, **like)
+        self.rot = torch.empty(3, 3, n, batch, **like)
+        self.y = torch.zeros(3, k, n + 1, batch, **like)
+        self.y[:, 1, 0] = chain.base[:, 0]
+        self.origins = torch.empty(3, n + 1, batch, **like)
+        rot, local, y = self.rot, self.local, self.y
+        # W_i = sum_c W_{i-1}[:, c] (x) local_i[c, :]: (column (3, 1, B), row (1, 3, B)) pairs
+        self._products = [(rot[:, :, i], [(rot[:, c, None, i - 1], local[None, c, :, i])
+                                          for c in range(3)]) for i in range(1, n)]
+        pts = chain.points
+        self._points = (y[:, :, 1:], [(rot[:, c, None], pts[c]) for c in range(3)])
+        o = self.origins
+        self.frames = Frames(rot, o[:, :n], y[:, 0, 1:], y[:, 1, :n],
+                             y[:, 2, 1:] if k > 2 else None, o[:, n])
+
+    def __call__(self, q: Tensor) -> Frames:
+        """Kinematics of ``q (n, B)`` (``B`` the buffers' batch) into :attr:`frames`."""
+        c = self.chain
+        torch.sin(q, out=self.sin)
+        torch.cos(q, out=self.cos)
+        torch.addcmul(c.rot0, self.sin, c.rotk, out=self.local)
+        self.local.addcmul_(self.cos, c.rotk2, value=-1)
+        self.rot[:, :, 0] = self.local[:, :, 0]
+        for out, terms in (*self._products, self._points):
+            _sum_of_products(out, terms)
+        torch.cumsum(self.y[:, 1], 1, out=self.origins)
+        return self.frames
+
+
+def _sum_of_products(out: Tensor, terms: list) -> Tensor:
+    """``out = sum_j a_j * b_j`` in place, in the order given (``terms``: ``(a_j, b_j)`` pairs
+    of views that broadcast to ``out``)."""
+    (a, b), *rest = terms
+    torch.mul(a, b, out=out)
+    for a, b in rest:
+        out.addcmul_(a, b)
+    return out
+
+
 def world_inertia(rot: Tensor, inertia: Tensor) -> Tensor:
     """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames).
 
