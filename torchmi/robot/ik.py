@@ -179,7 +179,8 @@ class _Iterations:
         self._jjt = [(jac[:, None, i], jac[None, :, i]) for i in range(n)]
         self._axes = [(rot[c], self.a[c, None]) for c in range(3)]
         err, axes = self.err, self.axes
-        self._err_views = (err[:3], err[3], err[4], err[3:], axes[0], axes[1], axes[2])
+        self._err_views = (err[:3], *((err[3], err[4]) if m == 5 else (None, None)), err[3:],
+                           axes[0], axes[1], axes[2])
         self._dq = [(jac[r], self.w[r]) for r in range(m)]
         flat = sys_.view(m, m + 1, 2 * batch)
         self._elimination = [(flat[k + 1:, k], flat[k, k], flat[k + 1:, k + 1:],
