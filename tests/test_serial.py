@@ -180,6 +180,56 @@ def test_follow_is_ik_warm_started_sample_after_sample(iiwa):
     torch.testing.assert_close(err, torch.stack(errs, 1), atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_untracked_ik_equals_the_differentiable_iterations(iiwa, dtype):
+    """A solve no gradient tracks runs in preallocated buffers (in-place elimination of both
+    damped systems, the axis error from dot products); it equals the plain differentiable
+    iterations (batched LU) that a tracked solve runs, to rounding, with and without an axis,
+    in ``ik`` and along a ``follow`` path, including the final errors."""
+    q_true = near_home(iiwa, 40, seed=21, radius=0.5)
+    pose = iiwa.pose(q_true)
+    p, axis = pose[..., :3, 3].to(dtype), pose[..., :3, 2].to(dtype)
+    tol = 1e-12 if dtype == F64 else 1e-5
+    for a in (None, axis):
+        # 30 iterations: the posture term is still moving, so neither solve stops early
+        fast, e_fast = iiwa.ik(p, axis=a, n_iter=30, return_error=True)
+        slow, e_slow = iiwa.ik(p.clone().requires_grad_(True), axis=a, n_iter=30,
+                               return_error=True)
+        assert slow.requires_grad and not fast.requires_grad
+        torch.testing.assert_close(fast, slow.detach(), atol=tol, rtol=0)
+        torch.testing.assert_close(e_fast, e_slow, atol=tol, rtol=0)
+    t = torch.linspace(0.0, 1.0, 5, dtype=F64)[:, None]
+    q_path = iiwa.home + (q_true[:8, None] - iiwa.home) * t                # (8, 5, 7)
+    path_pose = iiwa.pose(q_path)
+    path, path_axis = path_pose[..., :3, 3].to(dtype), path_pose[..., :3, 2].to(dtype)
+    fast, e_fast = iiwa.follow(path, axis=path_axis, n_iter=6)
+    slow, e_slow = iiwa.follow(path.clone().requires_grad_(True), axis=path_axis, n_iter=6)
+    torch.testing.assert_close(fast, slow.detach(), atol=tol, rtol=0)
+    torch.testing.assert_close(e_fast, e_slow, atol=tol, rtol=0)
+
+
+def test_frame_buffers_equal_chain_frames_call_after_call(iiwa):
+    """``FrameBuffers`` (the in-place kinematics of the untracked loops) gives
+    ``chain_frames``' frames to rounding, with and without link COMs, and a second call with
+    other angles leaves nothing of the first (the base stays, every other buffer is rewritten)."""
+    from torchmi.robot.rnea import FrameBuffers, chain_constants, chain_frames, chain_inertials
+
+    c = chain_inertials(iiwa.urdf, iiwa.end_link)
+    args = [c[k] for k in ("origin_rot", "origin_pos", "axis", "end_rot", "end_pos")]
+    for com in (None, c["com"]):
+        chain = chain_constants(*args, com)
+        buffers = FrameBuffers(chain, 30)
+        for seed in (22, 23):
+            q = random_q(iiwa, (30,), seed=seed).t().contiguous()
+            want, got = chain_frames(q, chain), buffers(q)
+            for name in want._fields:
+                a, b = getattr(want, name), getattr(got, name)
+                if a is None:
+                    assert b is None
+                else:
+                    torch.testing.assert_close(b, a, atol=1e-14, rtol=0)
+
+
 def test_ik_over_the_workspace_with_restarts(iiwa):
     q_true = random_q(iiwa, (300,), seed=6, spread=0.8)
     p = iiwa.fk(q_true)
