@@ -179,8 +179,9 @@ def link_frame_newton_euler(urdf: dict, q, qd, qdd, gravity: float = 9.81):
 def test_forward_dynamics_and_simulate_equal_independent_references():
     """The fast paths against references computed independently: ``q'' = M^-1 (tau - h)``
     with ``h`` and the columns of ``M`` from a link-frame Newton-Euler, and ``simulate`` (the
-    batch-last servo loop) against :func:`tm.track`, the generic closed loop on the public
-    ``gravity_torque`` / ``forward_dynamics``."""
+    batch-last servo loop, tracked, and untracked in its preallocated buffers) against
+    :func:`tm.track`, the generic closed loop on the public ``gravity_torque`` /
+    ``forward_dynamics``."""
     from torchmi.robot.rnea import chain_inertials
 
     body = tm.SerialDynamics.iiwa(viscous=0.3, coulomb=0.5)     # armature, friction, gravity
@@ -214,6 +215,10 @@ def test_forward_dynamics_and_simulate_equal_independent_references():
     slow = tm.track(body, body.servo, q_ref, dt, q0=q0, qd0=qd0)
     for a, b in zip(fast, slow, strict=True):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+    untracked = body.simulate(q_ref.detach(), dt, q0=q0, qd0=qd0)
+    assert not untracked[0].requires_grad
+    for a, b in zip(untracked, slow, strict=True):
+        torch.testing.assert_close(a, b.detach(), atol=1e-10, rtol=0)
     w = torch.rand(fast[0].shape, generator=gen(14), dtype=F64)
     (g_fast,) = torch.autograd.grad((fast[0] * w).sum(), q_ref)
     (g_slow,) = torch.autograd.grad((slow[0] * w).sum(), q_ref)

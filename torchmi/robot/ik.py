@@ -25,7 +25,7 @@ import torch
 from .._validation import as_tensor, check_int, check_last_dim, check_positive
 from ..errors import ShapeError, UnreachableError
 from ._checks import finite
-from .rnea import FrameBuffers, Frames, _cross, _mm, _sum_of_products, chain_frames
+from .rnea import Elimination, FrameBuffers, Frames, _cross, _mm, _sum_of_products, chain_frames
 
 
 def _axis_error(rot: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
@@ -134,12 +134,12 @@ class _Iterations:
     of its result and the views it slices, and the batched LU of the 2B small systems costs
     ~0.4 us per system in LAPACK's per-matrix calls. Here every buffer and view is made once
     (the kinematics in :class:`~torchmi.robot.rnea.FrameBuffers`) and an iteration is ~90
-    in-place ops; the two damped systems ``(J J^T + c I) x = r`` are solved together by Gaussian
-    elimination over the batch axis (:meth:`_eliminate`), without pivoting, which is stable for
-    these symmetric positive definite matrices (Golub & Van Loan, *Matrix Computations*, 4th
-    ed., sec. 4.2). The same equations as :func:`_solve_tracked`, reordered where that saves
-    ops: ``dq = J^T (x_0 - k x_1) + k (q_rest - q)`` and the axis error from the flange axes'
-    dot products with ``a`` (:meth:`_errors`); the results agree to rounding.
+    in-place ops; the two damped systems ``(J J^T + c I) x = r`` (symmetric positive definite)
+    are solved together by Gaussian elimination over the batch axis
+    (:class:`~torchmi.robot.rnea.Elimination`). The same equations as :func:`_solve_tracked`,
+    reordered where that saves ops: ``dq = J^T (x_0 - k x_1) + k (q_rest - q)`` and the axis
+    error from the flange axes' dot products with ``a`` (:meth:`_errors`); the results agree to
+    rounding.
     """
 
     def __init__(self, arm, m: int, q: torch.Tensor) -> None:
@@ -182,11 +182,7 @@ class _Iterations:
         self._err_views = (err[:3], *((err[3], err[4]) if m == 5 else (None, None)), err[3:],
                            axes[0], axes[1], axes[2])
         self._dq = [(jac[r], self.w[r]) for r in range(m)]
-        flat = sys_.view(m, m + 1, 2 * batch)
-        self._elimination = [(flat[k + 1:, k], flat[k, k], flat[k + 1:, k + 1:],
-                              flat[k + 1:, k, None], flat[k, None, k + 1:]) for k in range(m - 1)]
-        x = flat[:, m]
-        self._back = [(x[k], flat[k, k], x[:k], flat[:k, k]) for k in range(m - 1, -1, -1)]
+        self._elimination = Elimination(sys_.view(m, m + 1, 2 * batch))
 
     def fits(self, m: int, q: torch.Tensor) -> bool:
         return (self.m == m and tuple(q.shape) == self.shape and q.dtype == self.like["dtype"]
@@ -222,17 +218,6 @@ class _Iterations:
         if self.m == 5:
             _sum_of_products(self.jac[3:], self._angular)
 
-    def _eliminate(self) -> None:
-        """Both systems in :attr:`system` solved in place: forward elimination (the
-        multipliers overwrite the sub-diagonal), then back substitution into the last column."""
-        for mult, pivot, block, col, row in self._elimination:
-            mult.div_(pivot)
-            block.addcmul_(col, row, value=-1)
-        for xk, pivot, above, col in self._back:
-            xk.div_(pivot)
-            if above.shape[0]:
-                above.addcmul_(col, xk, value=-1)
-
     def solve(self, target, a, rest, q, low, high, gain, lam, step, n_iter, known):
         """:func:`_solve_tracked` from ``q (n, B)``; ``known``: the buffers hold ``q``'s
         kinematics already. Returns a copy of the final ``q`` and its error ``(B,)``."""
@@ -252,7 +237,7 @@ class _Iterations:
             self.jjt.add_(damp0)                                # J J^T + lambda^2 I
             torch.mul(jac, self.rq, out=self.prod)
             torch.sum(self.prod, 1, out=self.rhs1)
-            self._eliminate()
+            self._elimination.solve()                  # both systems at once
             # dq = J^T x_0 + k (rq - J^T x_1) = J^T (x_0 - k x_1) + k rq
             torch.add(self.x0, self.x1, alpha=-gain, out=self.w)
             dq = torch.mul(self.rq, gain, out=self.dq)

@@ -321,6 +321,38 @@ def _sum_of_products(out: Tensor, terms: list) -> Tensor:
     return out
 
 
+class Elimination:
+    """Gaussian elimination of a batch of ``m x m`` systems held batch-last in one buffer.
+
+    ``system (m, m + 1, N)``: the augmented ``[A | b]`` of ``N`` systems (``A`` symmetric
+    positive definite, where elimination without pivoting is stable: Golub & Van Loan, *Matrix
+    Computations*, 4th ed., sec. 4.2). :meth:`solve` overwrites it, the multipliers in ``A``'s
+    sub-diagonal and ``x = A^-1 b`` in the last column (:attr:`x`). The views of every step are
+    made once: ~4m in-place ops over the whole batch, against LAPACK's one call per system
+    (~0.4 us each, most of a batched ``linalg.solve`` of 5x5 or 7x7 systems at ``N ~ 1000``).
+    No autograd (callers with gradients use ``linalg.solve``).
+    """
+
+    def __init__(self, system: Tensor) -> None:
+        m = system.shape[0]
+        self.system, self.x = system, system[:, m]
+        self._forward = [(system[k + 1:, k], system[k, k], system[k + 1:, k + 1:],
+                          system[k + 1:, k, None], system[k, None, k + 1:]) for k in range(m - 1)]
+        x = self.x
+        self._back = [(x[k], system[k, k], x[:k], system[:k, k]) for k in range(m - 1, -1, -1)]
+
+    def solve(self) -> Tensor:
+        """Forward elimination, then back substitution into :attr:`x` ``(m, N)``."""
+        for mult, pivot, block, col, row in self._forward:
+            mult.div_(pivot)
+            block.addcmul_(col, row, value=-1)
+        for xk, pivot, above, col in self._back:
+            xk.div_(pivot)
+            if above.shape[0]:
+                above.addcmul_(col, xk, value=-1)
+        return self.x
+
+
 def world_inertia(rot: Tensor, inertia: Tensor) -> Tensor:
     """``J_i = W_i I_i W_i^T``: ``rot (3, 3, n, B)``, ``inertia (3, 3, n, 1)`` (link frames).
 

@@ -28,6 +28,8 @@ from .control import (
 )
 from .rnea import (
     Chain,
+    Elimination,
+    FrameBuffers,
     Frames,
     axis_moments,
     chain_constants,
@@ -234,9 +236,10 @@ class SerialDynamics(nn.Module):
                           self.viscous.to(**kw)[:, None], self.coulomb.to(**kw)[:, None])
 
     @staticmethod
-    def _terms(q: Tensor, c: _Constants) -> _State:
-        """Kinematic terms of a batch-last ``q (n, B)``, shared by ``g``, ``c`` and ``M``."""
-        frames = chain_frames(q, c.chain)
+    def _terms(q: Tensor, c: _Constants, kinematics: FrameBuffers | None = None) -> _State:
+        """Kinematic terms of a batch-last ``q (n, B)``, shared by ``g``, ``c`` and ``M``
+        (the frames from ``kinematics``' buffers if given)."""
+        frames = chain_frames(q, c.chain) if kinematics is None else kinematics(q)
         mr, moment = composite(frames, c.mass)
         return _State(frames, world_inertia(frames.rot, c.inertia), mr, moment,
                       gravity_torque(frames, moment, c.gravity), axis_moments(frames))
@@ -246,13 +249,21 @@ class SerialDynamics(nn.Module):
         c = self._constants(q)
         return c, self._terms(q.reshape(-1, self.n_joints).t(), c)
 
-    def _acceleration(self, c: _Constants, st: _State, qd: Tensor, tau: Tensor) -> Tensor:
-        """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, batch-last ``(n, B)``."""
+    def _acceleration(self, c: _Constants, st: _State, qd: Tensor, tau: Tensor,
+                      elimination: Elimination | None = None) -> Tensor:
+        """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, batch-last ``(n, B)``;
+        with ``elimination`` (an ``(n, n + 1, B)`` :class:`~torchmi.robot.rnea.Elimination`)
+        solved in its buffer, and the result is its view, valid until its next solve."""
         bias = rnea_terms(st.frames, st.inertia, c.mass, qd, u=st.u) + st.gravity
         friction = torch.addcmul(c.viscous * qd, c.coulomb,
                                  torch.tanh(qd / self.coulomb_velocity))
-        mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment,
-                                 u=st.u) + c.armature
+        mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment, u=st.u)
+        if elimination is not None:
+            n = self.n_joints
+            torch.add(mass, c.armature, out=elimination.system[:, :n])
+            torch.sub(tau - bias, friction, out=elimination.x)
+            return elimination.solve()
+        mass = mass + c.armature
         rhs = tau - bias - friction
         return torch.linalg.solve(mass.permute(2, 0, 1), rhs.t()).t()
 
@@ -336,6 +347,14 @@ class SerialDynamics(nn.Module):
         q = start(q0, "q0", target[0])
         qd = start(qd0, "qd0", torch.zeros_like(target[0]))
         c = self._constants(q_ref)
+        kinematics = elimination = None
+        if not (torch.is_grad_enabled() and any(
+                t is not None and t.requires_grad
+                for t in (q_ref, dt, q0, qd0, *self.parameters()))):
+            # nothing to differentiate: each step's kinematics and 7x7 solve in buffers made
+            # once (the same equations, ~2x faster at a batch of 1,000; rounding-level equal)
+            kinematics = FrameBuffers(c.chain, B)
+            elimination = Elimination(q_ref.new_empty(n, n + 1, B))
         kp, kd = servo.kp.to(q_ref)[:, None], servo.kd.to(q_ref)[:, None]
         lim = servo.torque_limit.to(q_ref)[:, None]
         slew = servo.velocity_limit.to(q_ref)[:, None] * h            # (n, B) per step
@@ -344,11 +363,11 @@ class SerialDynamics(nn.Module):
         qs, qds = [q], [qd]
         for j in range(S - 1):  # time integration: sequential by nature
             r_new = r + torch.maximum(torch.minimum(target[j] - r, slew), low_slew)
-            st = self._terms(q, c)
+            st = self._terms(q, c, kinematics)
             tau = kp * (r_new - q) + kd * ((r_new - r) / h - qd) + st.gravity
             tau = torch.maximum(torch.minimum(tau, lim), low_lim)
             r = r_new
-            qd = torch.addcmul(qd, h, self._acceleration(c, st, qd, tau))
+            qd = torch.addcmul(qd, h, self._acceleration(c, st, qd, tau, elimination))
             q = torch.addcmul(q, h, qd)
             if (j + 1) % m == 0:
                 qs.append(q)
