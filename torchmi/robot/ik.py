@@ -65,8 +65,8 @@ def _solve(arm, target, a, rest, q, low, high, gain, lam, step, n_iter, tracked,
     :meth:`SerialArm.follow`, starts each sample where the last one ended).
 
     A solve that gradients track runs :func:`_solve_tracked` (plain tensor ops, batched LU); any
-    other runs the same iterations in preallocated buffers (:class:`_Iterations`), ~3x faster at
-    a batch of 1,000 and equal to rounding."""
+    other runs the same iterations in preallocated buffers (:class:`_Iterations`), ~2.5x faster
+    at a batch of 1,000 and equal to rounding."""
     if tracked:
         known = start[1] if start is not None and isinstance(start[1], tuple) and \
             torch.equal(start[0], q) else None

@@ -352,7 +352,8 @@ class SerialDynamics(nn.Module):
                 t is not None and t.requires_grad
                 for t in (q_ref, dt, q0, qd0, *self.parameters()))):
             # nothing to differentiate: each step's kinematics and 7x7 solve in buffers made
-            # once (the same equations, ~2x faster at a batch of 1,000; rounding-level equal)
+            # once (the same equations, rounding-level equal; ~15 % off a step at a batch
+            # of 1,000, the rest of which is Newton-Euler and the mass matrix)
             kinematics = FrameBuffers(c.chain, B)
             elimination = Elimination(q_ref.new_empty(n, n + 1, B))
         kp, kd = servo.kp.to(q_ref)[:, None], servo.kd.to(q_ref)[:, None]
