@@ -230,6 +230,35 @@ def test_frame_buffers_equal_chain_frames_call_after_call(iiwa):
                     torch.testing.assert_close(b, a, atol=1e-14, rtol=0)
 
 
+@pytest.mark.parametrize("m", [5, 7])
+def test_elimination_solves_spd_systems_like_lapack(m):
+    """``Elimination`` (batch-last, in place, no pivoting) against ``linalg.solve`` on random
+    symmetric positive definite systems: equal on well-conditioned ones, and on ill-conditioned
+    ones (``J J^T`` of a nearly rank-deficient ``J`` plus a tiny ridge, as the IK's null-space
+    projector has) backward stable like LAPACK: ``|A x - b| / (|A| |x|)`` at rounding level."""
+    from torchmi.robot.rnea import Elimination
+
+    g = gen(24)
+    jac = torch.randn(60, m, m + 2, generator=g, dtype=F64)
+    jac[30:, -1] = jac[30:, 0] + 1e-6 * jac[30:, -1]               # rows nearly dependent
+    a = jac @ jac.transpose(-1, -2) + 1e-10 * torch.eye(m, dtype=F64)
+    b = torch.randn(60, m, generator=g, dtype=F64)
+
+    def backward_error(x):
+        resid = (a @ x.double()[..., None])[..., 0] - b
+        return resid.norm(dim=-1) / (a.norm(dim=(-2, -1)) * x.double().norm(dim=-1))
+
+    want = torch.linalg.solve(a, b)
+    for dtype in (F64, torch.float32):
+        system = torch.cat((a, b[..., None]), -1).permute(1, 2, 0).to(dtype).contiguous()
+        got = Elimination(system).solve().t()
+        eps = torch.finfo(dtype).eps
+        assert float(backward_error(got).max()) < 10 * eps
+        if dtype == F64:
+            assert float(backward_error(want).max()) < 10 * eps
+            torch.testing.assert_close(got[:30], want[:30], atol=1e-12, rtol=1e-12)
+
+
 def test_ik_over_the_workspace_with_restarts(iiwa):
     q_true = random_q(iiwa, (300,), seed=6, spread=0.8)
     p = iiwa.fk(q_true)

@@ -172,6 +172,8 @@ class _Iterations:
         # angular rows x.z_i, y.z_i: sum_c rot[c, :2] z_i[c]
         self._angular = [(rot[c, :2, None], z[c, None]) for c in range(3)]
         sys_ = self.system
+        # the last column holds the right-hand sides (task error, J (q_rest - q)) and, after
+        # the elimination, the solutions x_0, x_1
         self.err, self.rhs1 = sys_[:, m, 0], sys_[:, m, 1]
         self.x0, self.x1 = sys_[:, m, 0], sys_[:, m, 1]
         self.jjt = sys_[:, :m, 0]
