@@ -287,6 +287,10 @@ def test_ik_unreachable_and_bad_input(iiwa):
         iiwa.ik(far[1], posture_gain=2.0)
     with pytest.raises(ShapeError, match="posture"):
         iiwa.ik(far[1], posture=torch.zeros(3, dtype=F64))
+    # an empty batch of targets solves nothing (as an empty batch of FK)
+    q, err = iiwa.ik(far[:0], return_error=True)
+    assert q.shape == (0, iiwa.n_joints) and err.shape == (0,)
+    assert iiwa.fk(q).shape[0] == 0
 
 
 def test_gradcheck_through_ik(iiwa):

@@ -355,6 +355,8 @@ def _dls_ik(arm, p, axis=None, q0=None, posture=None, posture_gain=0.1, damping=
     lim = arm.joint_limits.to(**like)
     low, high = lim[:, 0], lim[:, 1]
     q = torch.minimum(torch.maximum(q, low), high)
+    if q.shape[0] == 0:                           # no targets: nothing to solve
+        return q.reshape(*batch, n), q.new_zeros(batch), None
     tracked = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in (p, axis, rest, q0))
 
