@@ -1,5 +1,6 @@
 """Arm dynamics and the joint servo against independent truths."""
 
+import contextlib
 import math
 
 import pytest
@@ -109,21 +110,34 @@ def test_fast_reference_lags_and_saturates():
     assert float(qd.abs().max()) <= 12.0 * 1.2  # the set-point speed limit bounds the motion
 
 
-def test_per_trajectory_sample_intervals_match_single_runs():
-    body = tm.ArmDynamics(tm.PlanarArm((1.0, 0.8))).to(D)
-    s = torch.linspace(0, 1, 31, dtype=D)
-    q_ref = torch.stack([s * 0.5, 0.4 + s * 0.6], -1).expand(3, 31, 2)
-    dt = torch.tensor([0.01, 0.02, 0.015], dtype=D)
-    q, _ = body.simulate(q_ref, dt)
-    # one substep count for all: a lone run with the same count agrees
+@pytest.mark.parametrize("path", ["fused", "generic"])
+def test_each_trajectory_of_a_batch_is_its_own_run(path):
+    """Per-trajectory substeps (m = 1, 3, 4, 1, 3, 4, 2 here): every trajectory of a batch with
+    different sample intervals is executed as it is alone (its own discretisation, not the
+    batch's finest), bit for bit within rowwise.batch_invariant() (a distributed practice
+    splits batches), to rounding outside it (BLAS rounds by batch size)."""
+    from torchmi._rowwise import batch_invariant
+
+    body = body64()
+    refs, dt = _references(25)
+    q_ref = torch.cat([refs, refs.flip(-2), refs[:1] * 0.5])                 # (7, 25, 2)
+    dt = torch.cat([dt, dt, torch.tensor([0.008], dtype=D)])
     m = body.servo.substeps(dt)
-    for i in range(3):
-        servo = body.servo
-        old = servo.control_dt
-        servo.control_dt = float(dt[i]) / m * (1 + 1e-12)
-        qi, _ = body.simulate(q_ref[i], float(dt[i]))
-        servo.control_dt = old
-        torch.testing.assert_close(q[i], qi)
+    assert m.tolist() == [math.ceil(t / body.servo.control_dt - 1e-9) for t in dt.tolist()]
+    run = body.simulate if path == "fused" else (lambda r, t: track(body, body.servo, r, t))
+    for invariant in (True, False):
+        with batch_invariant() if invariant else contextlib.nullcontext():
+            q, qd = run(q_ref, dt)
+            alone = [run(q_ref[i], float(dt[i])) for i in range(len(dt))]
+        for i, (qi, qdi) in enumerate(alone):
+            if invariant:
+                assert torch.equal(q[i], qi) and torch.equal(qd[i], qdi), i
+            else:
+                torch.testing.assert_close(q[i], qi, rtol=1e-12, atol=1e-12)
+                torch.testing.assert_close(qd[i], qdi, rtol=1e-12, atol=1e-10)
+    # its own substeps, not the batch's most (4): run on those, the first trajectory differs
+    body.servo.control_dt = float(dt[0]) / 4 * (1 + 1e-12)
+    assert not torch.allclose(run(q_ref[0], float(dt[0]))[0], q[0], rtol=0, atol=1e-6)
 
 
 def test_gradcheck_simulate_wrt_reference_and_parameters():
@@ -364,10 +378,14 @@ def _references(n_samples: int = 40):
     return torch.stack([swing, swing + 0.4, jump]), torch.tensor([0.004, 0.011, 0.017], dtype=D)
 
 
-def test_fused_two_link_loop_equals_the_generic_loop_and_its_autograd():
+@pytest.mark.parametrize("invariant", [False, True])
+def test_fused_two_link_loop_equals_the_generic_loop_and_its_autograd(invariant):
     """ArmDynamics.simulate with fixed parameters runs the two-link loop fused, with a
     hand-written adjoint; it must equal the generic track() loop (autograd through every op)
-    in value and in the gradient w.r.t. the reference, the initial state and the delay."""
+    in value and in the gradient w.r.t. the reference, the initial state and the delay (also
+    with the batch-invariant products, whose adjoint runs after the mode is left)."""
+    from torchmi._rowwise import batch_invariant
+
     body = body64(servo={"delay": 0.013, "learn": ["delay"]})
     q_ref, dt = _references(20)
     q_ref.requires_grad_(True)
@@ -379,7 +397,8 @@ def test_fused_two_link_loop_equals_the_generic_loop_and_its_autograd():
             wq, wv = wq.clone(), torch.zeros_like(wv)
             wq[:, 12:] = 0
         inputs = (q_ref, body.servo.log_delay, *kw.values())
-        fused = body.simulate(q_ref, dt, **kw)
+        with batch_invariant() if invariant else contextlib.nullcontext():
+            fused = body.simulate(q_ref, dt, **kw)
         generic = track(body, body.servo, q_ref, dt, **kw)
         for a, b in zip(fused, generic, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

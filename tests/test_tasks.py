@@ -169,19 +169,21 @@ def fitted_world_model():
                                               n_physics=3)
 
 
+@pytest.mark.parametrize("body", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_an_episode_does_not_depend_on_the_batch_around_it(fitted_world_model, dtype):
+def test_an_episode_does_not_depend_on_the_batch_around_it(fitted_world_model, dtype, body):
     # A distributed practice runs each rank's block of a batch's episodes (ShardedCatchingTask)
     # and must equal the one-process run bit for bit: every block of a batch, of any size and
     # anywhere, gives the batch's rows exactly, through world-model perception, exploration,
-    # the gated plan, IK and reward (CPU BLAS and atan2 kernels round by batch size otherwise)
+    # the gated plan, IK, the arm body's execution (each episode on its own substeps) and
+    # reward (CPU BLAS and atan2 kernels round by batch size otherwise)
     from torchmi._rowwise import batch_invariant
     from torchmi.training.experiments import catching_setting
     from torchmi.training.lightning import _PresetExploration
 
     wm = tm.WorldModel(**fitted_world_model.config()).to(dtype)
     wm.load_state_dict(fitted_world_model.state_dict())
-    task = catching_setting(body=False, physics={"dtype": dtype}, predictor=wm)
+    task = catching_setting(body=body, physics={"dtype": dtype}, predictor=wm)
     momp = tm.catching_momp().to(dtype)
     g = torch.Generator().manual_seed(1)
     n = 9

@@ -69,9 +69,16 @@ def addmm(bias: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
     whatever ``N`` (through :func:`linear`, batch-first; BLAS otherwise)."""
     if not active():
         return torch.addmm(bias, a, b, out=out)
+    return torch.add(bias, mm_columns(a, b), out=out)
+
+
+def mm_columns(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a (R, K) @ b (K, N) -> (R, N)``, the batch along ``N`` (batch-last slabs), each output
+    element summed in an order fixed by ``K`` alone, whatever ``N`` (always; :func:`addmm`'s
+    product within :func:`batch_invariant`)."""
     # the batch as the product's leading dimension, the sum over the innermost: a batch-last
     # sum over K would become an inner (other-order) reduction when N is 1 or small
-    return torch.add(bias, linear(b.T.contiguous(), a).T, out=out)
+    return linear(b.T.contiguous(), a).T
 
 
 @contextlib.contextmanager

@@ -10,7 +10,8 @@ the planar arm; a serial-chain model only needs the two methods of :class:`Rigid
       tau = clip(K_p (r - q) + K_d (r' - q') + g(q), -tau_max, tau_max);
 
 * :func:`track`: the closed loop, integrating ``M(q) q'' = tau - h(q, q')`` with semi-implicit
-  Euler steps (the servo runs at every step, so at least at ``1 / control_dt``).
+  Euler steps (the servo runs at every step, so at least at ``1 / control_dt``; each
+  trajectory of a batch on its own steps, so its result does not depend on the batch).
 """
 
 from __future__ import annotations
@@ -85,7 +86,8 @@ class JointServo(nn.Module):
         torque_limit: largest joint torque (N m), > 0.
         velocity_limit: largest set-point speed (rad/s), > 0.
         control_dt: longest servo/integration step (s); each sample interval of a reference is
-            split into the same number of steps, so the servo runs at least at ``1/control_dt``.
+            split into the same number of steps (per trajectory: :meth:`substeps`), so the
+            servo runs at least at ``1/control_dt``.
         dtype: of the stored quantities (default: torch's default dtype).
         learn: names of the quantities to register as learnable ``nn.Parameter``s
             (``"gains"``, ``"delay"``); the others are buffers.
@@ -128,20 +130,29 @@ class JointServo(nn.Module):
                 "delay": float(self.delay.detach()), "torque_limit": self.torque_limit.tolist(),
                 "velocity_limit": self.velocity_limit.tolist(), "control_dt": self.control_dt}
 
-    def substeps(self, dt: Tensor) -> int:
-        """Integration steps per reference sample: ``ceil(max(dt) / control_dt)``."""
-        return max(1, math.ceil(float(dt.max()) / self.control_dt - 1e-9))
+    def substeps(self, dt: Tensor) -> Tensor:
+        """Integration steps per reference sample, per trajectory: ``m = max(1, ceil(dt /
+        control_dt))`` (a long tensor of ``dt``'s shape), so a trajectory's discretisation is
+        its own, whatever the batch it runs in."""
+        # in float64, as math.ceil(float(dt) / control_dt) (a float32 dt is exact in float64)
+        dt = torch.as_tensor(dt, dtype=torch.float64).detach()
+        return torch.ceil(dt / self.control_dt - 1e-9).clamp_min(1).long()
 
-    def delayed(self, q_ref: Tensor, dt: Tensor, m: int) -> Tensor:
-        """The reference as the drive receives it, on the fine grid of ``m`` steps per sample.
+    def delayed(self, q_ref: Tensor, dt: Tensor, m: Tensor) -> Tensor:
+        """The reference as the drive receives it, on each trajectory's fine grid of ``m`` steps
+        per sample.
 
-        ``q_ref (..., T, n)``, ``dt`` broadcastable to ``q_ref.shape[:-2]`` -> ``(..., S, n)``
-        with ``S = (T - 1) m + 1`` and fine step ``j`` at time ``j dt / m``:
-        ``q_ref((j dt / m - delay) / dt)``, linearly interpolated, clamped to the first/last
-        sample.
+        ``q_ref (..., T, n)``; ``dt`` and ``m`` (:meth:`substeps`) broadcastable to
+        ``q_ref.shape[:-2]`` -> ``(..., S, n)`` with ``S = (T - 1) max(m) + 1`` and a
+        trajectory's fine step ``j`` at time ``j dt / m``: ``q_ref((j dt / m - delay) / dt)``,
+        linearly interpolated, clamped to the first/last sample (so a trajectory with fewer
+        substeps than the batch's most holds its last sample after its own ``(T - 1) m``-th
+        step).
         """
         T = q_ref.shape[-2]
-        steps = torch.arange((T - 1) * m + 1, dtype=q_ref.dtype, device=q_ref.device) / m
+        m = torch.as_tensor(m, device=q_ref.device)
+        S = (T - 1) * int(m.max()) + 1
+        steps = torch.arange(S, dtype=q_ref.dtype, device=q_ref.device) / m[..., None].to(q_ref)
         u = (steps - (self.delay.to(q_ref) / dt)[..., None]).clamp(0, T - 1)      # (..., S)
         lo = u.detach().floor().clamp(max=T - 2).long() if T > 1 else torch.zeros_like(u).long()
         frac = (u - lo.to(u))[..., None]
@@ -192,14 +203,35 @@ def check_reference(q_ref, dt, n_joints: int) -> tuple[Tensor, Tensor, torch.Siz
     return q_ref, dt, batch
 
 
+def sample_steps(m: Tensor, n_samples: int) -> tuple[list[bool], Tensor]:
+    """Where the reference samples lie on a batch's fine grid, trajectory ``i``'s sample ``k``
+    at fine step ``k m_i`` (:meth:`JointServo.delayed`).
+
+    ``m (...)`` per-trajectory substeps -> ``record``, ``S = (T - 1) max(m) + 1`` Python bools
+    (fine step ``j`` is some trajectory's sample: a loop over time records its state there), and
+    ``index (..., T)``: trajectory ``i``'s sample ``k`` is the ``index[i, k]``-th recorded state.
+    With one ``m`` for the whole batch, every ``m``-th step is recorded and ``index`` is
+    ``0, 1, ..., T - 1``.
+    """
+    fine = torch.arange(n_samples, device=m.device) * m[..., None]           # (..., T)
+    steps = fine.unique()                                                    # sorted
+    record = torch.zeros((n_samples - 1) * int(m.max()) + 1, dtype=torch.bool, device=m.device)
+    record[steps] = True
+    return record.tolist(), torch.searchsorted(steps, fine)
+
+
 def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
           q0: Tensor | None = None, qd0: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Execute a joint reference with ``servo`` on ``body`` (closed loop, batched).
 
-    Semi-implicit Euler on the fine grid of :meth:`JointServo.delayed` (step ``h = dt / m``)::
+    Semi-implicit Euler on each trajectory's fine grid of :meth:`JointServo.delayed` (``m``
+    steps per sample of :meth:`JointServo.substeps`, step ``h = dt / m``)::
 
         r_j = slew(r_{j-1}, q_ref(t_j - delay)),  tau_j = servo.torque(q_j, q'_j, r_j, r'_j, g(q_j))
         q'_{j+1} = q'_j + h M(q_j)^{-1} (tau_j - h(q_j, q'_j)),   q_{j+1} = q_j + h q'_{j+1}
+
+    A trajectory's result is its own, whatever the batch: all run for the batch's most fine
+    steps, each sampled at its own every ``m``-th.
 
     Args:
         body: the rigid-body model (:class:`RigidBody`).
@@ -218,6 +250,7 @@ def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
     m = servo.substeps(dt)
     h = dt / m
     target = servo.delayed(q_ref, dt, m)                          # (..., S, n)
+    record, index = sample_steps(m, q_ref.shape[-2])
     n = q_ref.shape[-1]
     q = target[..., 0, :] if q0 is None else as_tensor(q0, "q0").to(q_ref).expand(*batch, n)
     qd = torch.zeros_like(q) if qd0 is None else as_tensor(qd0, "qd0").to(q_ref).expand(*batch, n)
@@ -232,10 +265,11 @@ def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
         r = r_new
         qd = qd + hv * body.forward_dynamics(q, qd, tau)
         q = q + hv * qd
-        if (j + 1) % m == 0:
+        if record[j + 1]:
             qs.append(q)
             qds.append(qd)
-    return torch.stack(qs, -2), torch.stack(qds, -2)
+    index = index[..., None].expand(*batch, index.shape[-1], n)   # each trajectory's samples
+    return torch.stack(qs, -2).gather(-2, index), torch.stack(qds, -2).gather(-2, index)
 
 
 def fit_execution(body: nn.Module, q_ref: Tensor, q: Tensor, dt: float | Tensor,

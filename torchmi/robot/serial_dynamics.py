@@ -25,6 +25,7 @@ from .control import (
     check_reference,
     fit_execution,
     register_positive,
+    sample_steps,
 )
 from .rnea import (
     Chain,
@@ -319,9 +320,10 @@ class SerialDynamics(nn.Module):
         servo, n = self.servo, self.n_joints
         q_ref, dt, batch = check_reference(q_ref, dt, n)
         dt = dt.expand(batch)
-        m = servo.substeps(dt)
+        m = servo.substeps(dt)                                        # per trajectory
         h = (dt / m).reshape(-1)                                      # (B,)
         target = servo.delayed(q_ref, dt, m)                          # (..., S, n)
+        record, index = sample_steps(m.reshape(-1), q_ref.shape[-2])  # (B, T)
         S = target.shape[-2]
         target = target.expand(*batch, S, n).reshape(-1, S, n).permute(1, 2, 0)  # (S, n, B)
         B = h.shape[0]
@@ -350,12 +352,14 @@ class SerialDynamics(nn.Module):
             r = r_new
             qd = torch.addcmul(qd, h, self._acceleration(c, st, qd, tau))
             q = torch.addcmul(q, h, qd)
-            if (j + 1) % m == 0:
+            if record[j + 1]:
                 qs.append(q)
                 qds.append(qd)
+        index = index.t()[:, None, :].expand(-1, n, -1)               # (T, n, B)
 
-        def out(xs):                                  # [(n, B)] * T -> (..., T, n)
-            return torch.stack(xs).permute(2, 0, 1).reshape(*batch, len(xs), n)
+        def out(xs):                        # recorded [(n, B)] -> each one's samples (..., T, n)
+            xs = torch.stack(xs).gather(0, index)
+            return xs.permute(2, 0, 1).reshape(*batch, xs.shape[0], n)
 
         return out(qs), out(qds)
 

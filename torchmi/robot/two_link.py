@@ -32,14 +32,16 @@ autograd through :func:`~torchmi.robot.control.track` (``tests/test_dynamics.py`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from .. import _rowwise as rowwise
 from .._validation import as_tensor, check_finite
-from .control import JointServo, check_reference
+from .control import JointServo, check_reference, sample_steps
 
 
 @dataclass
@@ -79,6 +81,11 @@ class _Constants:
     rot: Tensor         # (2, 2) D_12 [[0, -1], [1, 0]]: the centrifugal terms' pattern
     rot_a: Tensor       # (2, 2) -2 rot^T: its adjoint through psi^2
     ones: Tensor        # (1, 2): a sum over the joints as a product
+    # the products (R, K) @ (K, B): BLAS, or within rowwise.batch_invariant() (chosen once per
+    # rollout, so its adjoint uses the same) sums in a fixed order: BLAS rounds a column of B
+    # by the batch size
+    mm: Callable = torch.mm
+    addmm: Callable = torch.addmm
 
 
 def constants(body, like: Tensor, dt) -> _Constants | None:
@@ -140,53 +147,68 @@ def track_two_link(servo: JointServo, c: _Constants, q_ref: Tensor, dt, q0: Tens
     check_finite(qd, "qd0")
     h = (dt / m).reshape(1, -1)                                           # (1, B)
     c = replace(c, h=h, kdh=c.kdh / h, step=c.step * h, nstep=c.nstep * h)
+    if rowwise.active():
+        c = replace(c, mm=rowwise.mm_columns, addmm=_addmm_invariant)
     # batch-last, time-first: every step reads one contiguous (2, B) slab
     slabs = target.reshape(-1, target.shape[-2], 2).permute(1, 2, 0).contiguous()
     q, qd = q.reshape(-1, 2).mT, qd.reshape(-1, 2).mT
+    record, index = sample_steps(m.reshape(-1), n_samples)                # (B, T)
     if torch.is_grad_enabled() and (slabs.requires_grad or q.requires_grad or qd.requires_grad):
-        qs, qds = _Rollout.apply(slabs, q, qd, c, m)                       # (T, 2, B)
+        qs, qds = _Rollout.apply(slabs, q, qd, c, record)                  # (R, 2, B)
     else:
-        qs, qds = _rollout(slabs, q, qd, c, m, None)
+        qs, qds = _rollout(slabs, q, qd, c, record, None)
+    index = index.mT[:, None, :].expand(-1, 2, -1)                        # (T, 2, B)
     shape = (*batch, n_samples, 2)
-    return qs.permute(2, 0, 1).reshape(shape), qds.permute(2, 0, 1).reshape(shape)
+    return tuple(x.gather(0, index).permute(2, 0, 1).reshape(shape) for x in (qs, qds))
+
+
+def _addmm_invariant(bias: Tensor, a: Tensor, b: Tensor, beta: float = 1) -> Tensor:
+    """``torch.addmm(bias, a, b, beta=beta)`` (``beta`` +-1: exact) with the batch-invariant
+    product :func:`torchmi._rowwise.mm_columns`."""
+    return torch.add(rowwise.mm_columns(a, b), bias, alpha=beta)
 
 
 class _Rollout(torch.autograd.Function):
-    """``(target (S, 2, B), q0 (2, B), qd0 (2, B))`` -> ``q, qd (T, 2, B)`` at every
-    ``m``-th fine step (``S = (T - 1) m + 1``)."""
+    """``(target (S, 2, B), q0 (2, B), qd0 (2, B))`` -> ``q, qd (R, 2, B)`` at the ``R`` fine
+    steps where ``record`` (:func:`~torchmi.robot.control.sample_steps`) is true."""
 
     @staticmethod
-    def forward(ctx, target: Tensor, q: Tensor, qd: Tensor, c: _Constants, m: int):
-        ctx.c, ctx.m, ctx.tape = c, m, []
-        return _rollout(target, q, qd, c, m, ctx.tape)
+    def forward(ctx, target: Tensor, q: Tensor, qd: Tensor, c: _Constants, record: list[bool]):
+        ctx.c, ctx.tape = c, []
+        ctx.steps = [j for j, keep in enumerate(record) if keep]   # the recorded fine steps
+        return _rollout(target, q, qd, c, record, ctx.tape)
 
     @staticmethod
     @once_differentiable  # the adjoint's own ops are not recorded: no second derivatives
     def backward(ctx, grad_q: Tensor, grad_qd: Tensor):
-        c, m, tape = ctx.c, ctx.m, ctx.tape
-        # the adjoint is zero after the last sample with a gradient (e.g. the catch): start there
+        c, steps, tape = ctx.c, ctx.steps, ctx.tape
+        # the adjoint is zero after the last recorded state with a gradient (e.g. the catch):
+        # start there
         live = ((grad_q != 0) | (grad_qd != 0)).flatten(1).any(1).nonzero()
         last = int(live.max()) if live.numel() else 0
         qa, va = grad_q[last].clone(), grad_qd[last].clone()
         ra = torch.zeros_like(qa)
         grad_target = [torch.zeros_like(qa)] * (len(tape) + 1)
-        for j in range(last * m - 1, -1, -1):
+        k = last - 1                                # the next recorded state back in time
+        for j in range(steps[last] - 1, -1, -1):
             qa, va, ra, grad_target[j] = _backward_step(tape[j], qa, va, ra, c)
-            if j % m == 0:
-                qa += grad_q[j // m]
-                va += grad_qd[j // m]
+            if k >= 0 and steps[k] == j:
+                qa += grad_q[k]
+                va += grad_qd[k]
+                k -= 1
         grad_target[0] = grad_target[0] + ra        # r_0 = T_0
         return torch.stack(grad_target), qa, va, None, None
 
 
-def _rollout(target: Tensor, q: Tensor, qd: Tensor, c: _Constants, m: int,
+def _rollout(target: Tensor, q: Tensor, qd: Tensor, c: _Constants, record: list[bool],
              tape: list | None) -> tuple[Tensor, Tensor]:
-    """The fused recursion: ``q, qd (T, 2, B)`` at every ``m``-th step; fills ``tape``."""
+    """The fused recursion: ``q, qd (R, 2, B)`` at the fine steps ``record`` marks; fills
+    ``tape``."""
     r = target[0]
     qs, qds = [q], [qd]
     for j in range(target.shape[0] - 1):  # time integration: sequential by nature
         q, qd, r = _step(target[j], q, qd, r, c, tape)
-        if (j + 1) % m == 0:
+        if record[j + 1]:
             qs.append(q)
             qds.append(qd)
     return torch.stack(qs), torch.stack(qds)
@@ -198,23 +220,23 @@ def _step(target: Tensor, q: Tensor, qd: Tensor, r: Tensor, c: _Constants, tape:
     d = torch.minimum(e, c.step)
     torch.maximum(d, c.nstep, out=d)
     r = r + d
-    a = torch.mm(c.angles, q)
+    a = c.mm(c.angles, q)
     cos_a, sin_a = a.cos(), a.sin()                              # (3, B)
     sin2 = sin_a[2:]
-    tau = torch.addmm(torch.addcmul(c.kdh * d, c.kp, r - q).addcmul_(c.kd, qd, value=-1),
+    tau = c.addmm(torch.addcmul(c.kdh * d, c.kp, r - q).addcmul_(c.kd, qd, value=-1),
                       c.gravity, cos_a)                          # + g(q)
     tau_c = torch.minimum(tau, c.lim)
     torch.maximum(tau_c, c.nlim, out=tau_c)
     th = torch.tanh(qd * c.inv_vc)
     u = torch.addcmul(tau_c, c.b, qd, value=-1).addcmul_(c.fc, th, value=-1)
-    psi = torch.mm(c.s, qd)
-    cent = torch.mm(c.rot, psi * psi)                            # D_12 (-psi_2^2, psi_1^2)
-    beta = torch.addmm(torch.mm(c.absolute, cos_a), c.sit, u, beta=-1).addcmul_(cent, sin2,
+    psi = c.mm(c.s, qd)
+    cent = c.mm(c.rot, psi * psi)                            # D_12 (-psi_2^2, psi_1^2)
+    beta = c.addmm(c.mm(c.absolute, cos_a), c.sit, u, beta=-1).addcmul_(cent, sin2,
                                                                              value=-1)
-    k = torch.mm(c.coupling, cos_a)                              # (1, B)
+    k = c.mm(c.coupling, cos_a)                              # (1, B)
     inv = torch.addcmul(c.d11d22, k, k, value=-1).reciprocal_()
     phidd = torch.addcmul(c.dsw * beta, beta.flip(0), k, value=-1).mul_(inv)
-    qd = torch.addcmul(qd, torch.mm(c.si, phidd), c.h)
+    qd = torch.addcmul(qd, c.mm(c.si, phidd), c.h)
     q_new = torch.addcmul(q, qd, c.h)
     if tape is not None:  # the clips' derivatives as 0/1 floats (a bool mask would be promoted
         #                   at every use)
@@ -229,20 +251,20 @@ def _backward_step(saved, qa: Tensor, va: Tensor, ra: Tensor, c: _Constants):
     ``q, q', r`` to those of its old ones, and of its target sample."""
     slew, free, cos_a, sin_a, sin2, psi, cent, th, k, inv, phidd = saved
     vt = torch.addcmul(va, qa, c.h)                        # q_new = q + h q'_new
-    a = torch.mm(c.sit, vt * c.h)                          # q'_new = q' + h S^-1 phi''
+    a = c.mm(c.sit, vt * c.h)                          # q'_new = q' + h S^-1 phi''
     beta_a = torch.addcmul(c.dsw * a, a.flip(0), k, value=-1).mul_(inv)   # M^-1 (symmetric)
-    k_na = torch.mm(c.ones, beta_a * phidd.flip(0))        # -k^a      (M^a = -B phi''^T)
-    sin2_na = torch.mm(c.ones, beta_a * cent)              # -sin(q_2)^a
-    psi_a = torch.mm(c.rot_a, beta_a * sin2).mul_(psi)     # through psi^2
-    u_a = torch.mm(c.si, beta_a)                           # beta = S^-T u - ...
+    k_na = c.mm(c.ones, beta_a * phidd.flip(0))        # -k^a      (M^a = -B phi''^T)
+    sin2_na = c.mm(c.ones, beta_a * cent)              # -sin(q_2)^a
+    psi_a = c.mm(c.rot_a, beta_a * sin2).mul_(psi)     # through psi^2
+    u_a = c.mm(c.si, beta_a)                           # beta = S^-T u - ...
     tau_a = u_a * free
-    cos_a_a = torch.addmm(torch.addmm(torch.mm(c.gravity_t, tau_a), c.absolute_t, beta_a),
+    cos_a_a = c.addmm(c.addmm(c.mm(c.gravity_t, tau_a), c.absolute_t, beta_a),
                           c.coupling_t, k_na)              # g(q) in tau, -G in beta, k
-    angle_a = (cos_a * torch.mm(c.sin_t, sin2_na)).addcmul_(sin_a, cos_a_a, value=-1)
-    qa = torch.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.angles_t, angle_a)
+    angle_a = (cos_a * c.mm(c.sin_t, sin2_na)).addcmul_(sin_a, cos_a_a, value=-1)
+    qa = c.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.angles_t, angle_a)
     va = torch.addcmul(vt, c.kd, tau_a, value=-1).addcmul_(
         torch.addcmul(c.fric, c.nfric, th * th), u_a, value=-1)       # friction
-    va = torch.addmm(va, c.st, psi_a)
+    va = c.addmm(va, c.st, psi_a)
     r_a = torch.addcmul(ra, c.kp, tau_a)                   # adjoint of r' = r + d
     target_a = torch.addcmul(r_a, c.kdh, tau_a).mul_(slew)
     return qa, va, r_a - target_a, target_a
