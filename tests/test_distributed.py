@@ -89,20 +89,27 @@ def lightning_fit(name: str, devices: int) -> dict:
     return run.model.state_dict()
 
 
-def mental_fit(devices: int) -> tuple[dict, list]:
-    """A tiny MentalTrainingRun (batches of 5 trials split 2 + 3 over two ranks)."""
+def mental_fit(devices: int, body: bool = False) -> tuple[dict, list]:
+    """A tiny MentalTrainingRun (batches of 5 trials split 2 + 3 over two ranks); ``body``:
+    through the two-link arm body and a learned self-model, as ``torchmi catch``, in one cycle
+    (physical practice, capture, imagined practice; seed 3: most batches hold a block whose
+    episodes all take fewer servo substeps than the batch's longest, 2 vs 3)."""
     import lightning as L
 
     from torchmi.training import MentalTrainingRun
 
-    run = MentalTrainingRun(eta=5, chi=10, cycles=2, batch_size=5, n_eval=20, fit_iter=3)
+    cycles, seed = (1, 3) if body else (2, 0)
+    run = MentalTrainingRun(eta=5, chi=10, cycles=cycles, batch_size=5, n_eval=20, fit_iter=3,
+                            seed=seed, body=body, body_model="learned", body_fit_iter=2)
     trainer = L.Trainer(accelerator="cpu", devices=devices,
-                        strategy="ddp" if devices > 1 else "auto", max_epochs=2, logger=False,
-                        enable_checkpointing=False, enable_progress_bar=False,
+                        strategy="ddp" if devices > 1 else "auto", max_epochs=cycles,
+                        logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, limit_val_batches=0, deterministic=True)
     trainer.fit(run)
-    state = {**run.model.state_dict(), **{f"world_model.{k}": v for k, v in
-                                          run.world_model.state_dict().items()}}
+    parts = {"": run.model, "world_model.": run.world_model,
+             "body_model.": getattr(run, "body_model", None)}
+    state = {prefix + k: v for prefix, module in parts.items() if module is not None
+             for k, v in module.state_dict().items()}
     return state, [vars(r) for r in run.records]
 
 
@@ -163,6 +170,7 @@ def _worker(rank: int, port: int, out: str, folder: str) -> None:
         for name in LIGHTNING_CASES:
             results[name] = (lightning_fit(name, 2), [])
         results["mental"] = mental_fit(2)
+        results["mental_body"] = mental_fit(2, body=True)
         results["lightning_bad_shard"] = lightning_bad_shard(folder)
         torch.save(results, f"{out}.{rank}")
     finally:
@@ -212,16 +220,19 @@ def test_two_processes_equal_one(two_process_results, name):
                                    atol=0)
 
 
-def test_mental_training_across_two_processes_is_bit_identical(two_process_results):
+@pytest.mark.parametrize("body", [False, True])
+def test_mental_training_across_two_processes_is_bit_identical(two_process_results, body):
     # bit for bit: each rank's block of a batch's episodes rounds as in the whole batch (the
-    # episode path's products and atan2 are batch-invariant, tests/test_tasks.py), so the
-    # gathered trials, the PoWER updates and the world model fitted on the gathered flights
-    # equal the one-process run's
-    state, records = mental_fit(1)
-    # imagined practice ran in both cycles (validation may halve it after cycle 1)
+    # episode path's products and atan2 are batch-invariant, and with a body every episode
+    # runs on its own servo substeps, tests/test_tasks.py), so the gathered trials, the PoWER
+    # updates, the world model fitted on the gathered flights and the self-model fitted on
+    # the gathered executions equal the one-process run's
+    state, records = mental_fit(1, body)
+    # imagined practice ran in every cycle (validation may halve it after cycle 1)
     assert all(r["imagined_throws"] > 0 for r in records)
+    assert any(k.startswith("body_model.") for k in state) == body
     for rank in range(2):
-        d_state, d_records = two_process_results[rank]["mental"]
+        d_state, d_records = two_process_results[rank]["mental_body" if body else "mental"]
         assert d_state.keys() == state.keys()
         for key, value in state.items():
             assert torch.equal(d_state[key], value), f"{key} differs on rank {rank}"
