@@ -81,9 +81,11 @@ class _Constants:
     rot: Tensor         # (2, 2) D_12 [[0, -1], [1, 0]]: the centrifugal terms' pattern
     rot_a: Tensor       # (2, 2) -2 rot^T: its adjoint through psi^2
     ones: Tensor        # (1, 2): a sum over the joints as a product
-    # the products (R, K) @ (K, B): BLAS, or within rowwise.batch_invariant() (chosen once per
-    # rollout, so its adjoint uses the same) sums in a fixed order: BLAS rounds a column of B
-    # by the batch size
+    # the products (R, K) @ (K, B) whose rows add three terms or a scaled one (c x + y): BLAS
+    # orders (and fuses) those sums by the batch size, so within rowwise.batch_invariant()
+    # (chosen once per rollout, so that its adjoint uses the same) they sum in a fixed order.
+    # The other products stay torch.mm: each row of theirs is one term c x or +-x +- y, one
+    # rounding in any order, with or without a fused multiply-add
     mm: Callable = torch.mm
     addmm: Callable = torch.addmm
 
@@ -220,23 +222,23 @@ def _step(target: Tensor, q: Tensor, qd: Tensor, r: Tensor, c: _Constants, tape:
     d = torch.minimum(e, c.step)
     torch.maximum(d, c.nstep, out=d)
     r = r + d
-    a = c.mm(c.angles, q)
+    a = torch.mm(c.angles, q)
     cos_a, sin_a = a.cos(), a.sin()                              # (3, B)
     sin2 = sin_a[2:]
     tau = c.addmm(torch.addcmul(c.kdh * d, c.kp, r - q).addcmul_(c.kd, qd, value=-1),
-                      c.gravity, cos_a)                          # + g(q)
+                  c.gravity, cos_a)                          # + g(q)
     tau_c = torch.minimum(tau, c.lim)
     torch.maximum(tau_c, c.nlim, out=tau_c)
     th = torch.tanh(qd * c.inv_vc)
     u = torch.addcmul(tau_c, c.b, qd, value=-1).addcmul_(c.fc, th, value=-1)
-    psi = c.mm(c.s, qd)
-    cent = c.mm(c.rot, psi * psi)                            # D_12 (-psi_2^2, psi_1^2)
-    beta = c.addmm(c.mm(c.absolute, cos_a), c.sit, u, beta=-1).addcmul_(cent, sin2,
-                                                                             value=-1)
-    k = c.mm(c.coupling, cos_a)                              # (1, B)
+    psi = torch.mm(c.s, qd)
+    cent = torch.mm(c.rot, psi * psi)                            # D_12 (-psi_2^2, psi_1^2)
+    beta = c.addmm(torch.mm(c.absolute, cos_a), c.sit, u, beta=-1).addcmul_(cent, sin2,
+                                                                         value=-1)
+    k = torch.mm(c.coupling, cos_a)                              # (1, B)
     inv = torch.addcmul(c.d11d22, k, k, value=-1).reciprocal_()
     phidd = torch.addcmul(c.dsw * beta, beta.flip(0), k, value=-1).mul_(inv)
-    qd = torch.addcmul(qd, c.mm(c.si, phidd), c.h)
+    qd = torch.addcmul(qd, torch.mm(c.si, phidd), c.h)
     q_new = torch.addcmul(q, qd, c.h)
     if tape is not None:  # the clips' derivatives as 0/1 floats (a bool mask would be promoted
         #                   at every use)
@@ -251,16 +253,16 @@ def _backward_step(saved, qa: Tensor, va: Tensor, ra: Tensor, c: _Constants):
     ``q, q', r`` to those of its old ones, and of its target sample."""
     slew, free, cos_a, sin_a, sin2, psi, cent, th, k, inv, phidd = saved
     vt = torch.addcmul(va, qa, c.h)                        # q_new = q + h q'_new
-    a = c.mm(c.sit, vt * c.h)                          # q'_new = q' + h S^-1 phi''
+    a = torch.mm(c.sit, vt * c.h)                          # q'_new = q' + h S^-1 phi''
     beta_a = torch.addcmul(c.dsw * a, a.flip(0), k, value=-1).mul_(inv)   # M^-1 (symmetric)
-    k_na = c.mm(c.ones, beta_a * phidd.flip(0))        # -k^a      (M^a = -B phi''^T)
-    sin2_na = c.mm(c.ones, beta_a * cent)              # -sin(q_2)^a
-    psi_a = c.mm(c.rot_a, beta_a * sin2).mul_(psi)     # through psi^2
-    u_a = c.mm(c.si, beta_a)                           # beta = S^-T u - ...
+    k_na = torch.mm(c.ones, beta_a * phidd.flip(0))        # -k^a      (M^a = -B phi''^T)
+    sin2_na = torch.mm(c.ones, beta_a * cent)              # -sin(q_2)^a
+    psi_a = torch.mm(c.rot_a, beta_a * sin2).mul_(psi)     # through psi^2
+    u_a = torch.mm(c.si, beta_a)                           # beta = S^-T u - ...
     tau_a = u_a * free
     cos_a_a = c.addmm(c.addmm(c.mm(c.gravity_t, tau_a), c.absolute_t, beta_a),
-                          c.coupling_t, k_na)              # g(q) in tau, -G in beta, k
-    angle_a = (cos_a * c.mm(c.sin_t, sin2_na)).addcmul_(sin_a, cos_a_a, value=-1)
+                      c.coupling_t, k_na)              # g(q) in tau, -G in beta, k
+    angle_a = (cos_a * torch.mm(c.sin_t, sin2_na)).addcmul_(sin_a, cos_a_a, value=-1)
     qa = c.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.angles_t, angle_a)
     va = torch.addcmul(vt, c.kd, tau_a, value=-1).addcmul_(
         torch.addcmul(c.fric, c.nfric, th * th), u_a, value=-1)       # friction
