@@ -226,7 +226,7 @@ def _step(target: Tensor, q: Tensor, qd: Tensor, r: Tensor, c: _Constants, tape:
     cos_a, sin_a = a.cos(), a.sin()                              # (3, B)
     sin2 = sin_a[2:]
     tau = c.addmm(torch.addcmul(c.kdh * d, c.kp, r - q).addcmul_(c.kd, qd, value=-1),
-                  c.gravity, cos_a)                          # + g(q)
+                  c.gravity, cos_a)                              # + g(q)
     tau_c = torch.minimum(tau, c.lim)
     torch.maximum(tau_c, c.nlim, out=tau_c)
     th = torch.tanh(qd * c.inv_vc)
@@ -261,7 +261,7 @@ def _backward_step(saved, qa: Tensor, va: Tensor, ra: Tensor, c: _Constants):
     u_a = torch.mm(c.si, beta_a)                           # beta = S^-T u - ...
     tau_a = u_a * free
     cos_a_a = c.addmm(c.addmm(c.mm(c.gravity_t, tau_a), c.absolute_t, beta_a),
-                      c.coupling_t, k_na)              # g(q) in tau, -G in beta, k
+                      c.coupling_t, k_na)                  # g(q) in tau, -G in beta, k
     angle_a = (cos_a * torch.mm(c.sin_t, sin2_na)).addcmul_(sin_a, cos_a_a, value=-1)
     qa = c.addmm(torch.addcmul(qa, c.kp, tau_a, value=-1), c.angles_t, angle_a)
     va = torch.addcmul(vt, c.kd, tau_a, value=-1).addcmul_(
