@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import torchmi as tm
+from torchmi.errors import NonFiniteError
 from torchmi.robot import collides, path_length
 
 
@@ -202,3 +203,18 @@ def test_an_episode_does_not_depend_on_the_batch_around_it(fitted_world_model, d
     for rows in (slice(0, 1), slice(4, 5), slice(8, 9), slice(1, 3), slice(6, 8), slice(3, 7)):
         for key, value in episodes(rows).items():
             assert torch.equal(value.nan_to_num(), whole[key][rows].nan_to_num()), (key, rows)
+
+
+def test_a_diverging_body_execution_raises_instead_of_missing():
+    # an explicit servo loop far past its stability limit (stiff gains, 20 ms steps) gives
+    # NaN joints: the episode must say so, not score a silent miss
+    arm = tm.default_arm()
+    stiff = {"kp": (1e6, 1e6), "kd": (1e3, 1e3), "control_dt": 0.02, "torque_limit": 1e9}
+    task = tm.CatchingTask(arm, tm.BallPhysics(dtype=torch.float64),
+                           body=tm.ArmDynamics(arm, servo=stiff))
+    momp = tm.catching_momp().double()
+    with pytest.raises(NonFiniteError, match="body: the execution of 3 of 3 episode"):
+        task.run(momp, 3, generator=torch.Generator().manual_seed(0))
+    stable = tm.CatchingTask(arm, tm.BallPhysics(dtype=torch.float64), body=tm.ArmDynamics(arm))
+    _, info = stable.run(momp, 3, generator=torch.Generator().manual_seed(0))
+    assert bool(torch.isfinite(info.q).all())

@@ -57,7 +57,7 @@ from ..robot import Obstacle, PlanarArm, collides, path_length
 from ..robot.collision import links_collide
 from ..robot.dynamics import check_body
 from ..world import BallRegression, BallTrajectories, WorldModel, catch_point
-from .episode import LEARNERS, catch_reward, practice_gradient
+from .episode import LEARNERS, catch_reward, check_execution, practice_gradient
 
 
 @dataclass
@@ -411,7 +411,7 @@ class CatchingTask:
         planned = movement
         q_ref = q = self.arm.follow(self._into_reach(movement), elbow=self.elbow)
         if self.body is not None:
-            q, _ = self.body.simulate(q_ref, self.phase_step * tau)
+            q = check_execution(self.body.simulate(q_ref, self.phase_step * tau)[0])
             movement = self.arm.fk(q)
         collided = collides(self.arm, q, self.obstacles, link_radius=self.link_radius) \
             if self.obstacles else torch.zeros(n, dtype=torch.bool, device=ref.device)

@@ -48,7 +48,7 @@ from ..momp import MoMP
 from ..robot import Obstacle, SerialArm, collides
 from ..world import BallRegression, BallTrajectories, WorldModel
 from .catching import CatchInfo, CatchingTask
-from .episode import catch_reward
+from .episode import catch_reward, check_execution
 
 
 def first_inside(t: Tensor, pos: Tensor, valid: Tensor, centre: Tensor, r_min: float,
@@ -237,13 +237,14 @@ class SerialCatchingTask(CatchingTask):
         kinematic (``q = q_ref``)."""
         world_body = getattr(self.world, "body", None)
         if world_body is not None:
-            return world_body.simulate(q_ref, dt, q0=q_ref[:, 0])[0]
+            return check_execution(world_body.simulate(q_ref, dt, q0=q_ref[:, 0])[0])
         if self.body is None:
             return q_ref
         if self.body_dtype is None or self.body_dtype == q_ref.dtype:
-            return self.body.simulate(q_ref, dt, q0=q_ref[:, 0])[0]
+            return check_execution(self.body.simulate(q_ref, dt, q0=q_ref[:, 0])[0])
         low = q_ref.to(self.body_dtype)
-        return self.body.simulate(low, dt.to(self.body_dtype), q0=low[:, 0])[0].to(q_ref.dtype)
+        q = self.body.simulate(low, dt.to(self.body_dtype), q0=low[:, 0])[0]
+        return check_execution(q).to(q_ref.dtype)
 
     def _episodes(self, policy: MoMP, balls: BallTrajectories, generator, explore: bool
                   ) -> tuple[Tensor, CatchInfo]:

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
+from ..errors import NonFiniteError
 from ..momp import GradientLearner, MoMP
 from ..robot import collision_penalty
 from ..world import BallTrajectories
@@ -53,6 +54,19 @@ def catch_reward(hand: Tensor, ball: Tensor, valid: Tensor, sigma: float,
     r = torch.exp(-0.5 * (torch.where(valid, d, torch.zeros_like(d)) / sigma).square())
     reward = torch.where(valid, r, torch.zeros_like(r))
     return reward, torch.where(catchable, d, torch.full_like(d, float("inf")))
+
+
+def check_execution(q: Tensor) -> Tensor:
+    """The executed joints ``q (n, T, n_joints)`` of a body's ``simulate``, checked: an
+    explicit integration that diverged (NaN/Inf joints) raises :class:`NonFiniteError` naming
+    the episodes, instead of turning into a silent miss."""
+    bad = ~torch.isfinite(q).flatten(1).all(1)
+    if bool(bad.any()):
+        raise NonFiniteError(
+            f"body: the execution of {int(bad.sum())} of {len(q)} episode(s) diverged (NaN/Inf "
+            f"joints, first episode {int(bad.nonzero()[0, 0])}): the servo loop is unstable for "
+            f"these references; lower the servo's control_dt or give the joints armature")
+    return q
 
 
 def reach_violation(arm, y: Tensor) -> Tensor:
