@@ -98,3 +98,15 @@ def test_catch_runs_the_main_job_and_reports(tmp_path, capsys, monkeypatch):
     table = out[out.index("cycle |"):].splitlines()[1:3]
     assert [int(row.split("|")[1]) for row in table] == [5, 10]       # physical throws
     assert [int(row.split("|")[2]) for row in table] == [10, 20]      # imagined throws
+
+
+@pytest.mark.parametrize("module", ["torchmi", "torchmi.cli"])
+def test_python_dash_m_runs_every_subcommand(module):
+    # `python -m` runs cli.py as __main__: its subcommands (experiment, compare, plot) register
+    # in the imported torchmi.cli, and must be found there
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", module, "experiment", "--help"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "usage: torchmi experiment" in out.stdout

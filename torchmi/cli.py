@@ -271,4 +271,8 @@ def __getattr__(name: str) -> Any:
 from . import commands_analysis, commands_experiment  # noqa: E402, F401
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # as ``python -m torchmi.cli``: the subcommands registered themselves in the imported
+    # ``torchmi.cli``, not in this ``__main__`` copy of it
+    from torchmi.cli import main as _main
+
+    raise SystemExit(_main())
