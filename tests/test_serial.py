@@ -230,6 +230,48 @@ def test_frame_buffers_equal_chain_frames_call_after_call(iiwa):
                     torch.testing.assert_close(b, a, atol=1e-14, rtol=0)
 
 
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_dynamics_buffers_equal_the_plain_terms_call_after_call(iiwa, dtype):
+    """``DynamicsBuffers`` (the untracked simulation's per-step terms, in place) against the
+    plain functions (MuJoCo-checked in test_serial_dynamics.py): ``g(q)``, the shared terms,
+    the Newton-Euler bias and the composite-body mass matrix agree to a few roundings of each
+    quantity's scale, on a second call with other states as on the first (nothing stale), and
+    in float32 as in float64 (float64: well within 1e-12)."""
+    from torchmi.robot import rnea
+
+    c = rnea.chain_inertials(iiwa.urdf, iiwa.end_link)
+    chain = rnea.chain_constants(*(c[k].to(dtype) for k in (
+        "origin_rot", "origin_pos", "axis", "end_rot", "end_pos", "com")))
+    inertia = c["inertia"].to(dtype).permute(1, 2, 0)[..., None]
+    mass = c["mass"].to(dtype)[:, None]
+    gravity = torch.tensor([0.0, 0.0, -9.81], dtype=dtype).reshape(3, 1, 1)
+    batch = 40
+    buffers = rnea.DynamicsBuffers(chain, inertia, mass, gravity, batch)
+    mass_out = torch.empty(7, 7, batch, dtype=dtype)
+    eps = torch.finfo(dtype).eps
+    for seed in (25, 26):
+        q = random_q(iiwa, (batch,), seed=seed).t().to(dtype).contiguous()
+        qd = (3 * (2 * torch.rand(7, batch, generator=gen(seed + 10), dtype=F64) - 1)).to(dtype)
+        frames = rnea.chain_frames(q, chain)
+        mr, moment = rnea.composite(frames, mass)
+        inertia_w = rnea.world_inertia(frames.rot, inertia)
+        u = rnea.axis_moments(frames)
+        got = buffers(q)
+        pairs = [(got.gravity, rnea.gravity_torque(frames, moment, gravity)),
+                 (got.inertia_w, inertia_w), (got.mr, mr), (got.moment, moment), (got.u, u),
+                 (got.bias(qd), rnea.rnea_terms(frames, inertia_w, mass, qd, u=u)),
+                 (got.mass_matrix(mass_out),
+                  rnea.mass_matrix_terms(frames, inertia_w, mass, mr, moment, u=u))]
+        for a, b in pairs:
+            tol = 8 * eps * float(b.abs().max())
+            assert tol < 1e-12 or dtype != F64
+            torch.testing.assert_close(a, b, atol=tol, rtol=0)
+    with pytest.raises(ValueError, match="chain"):
+        rnea.DynamicsBuffers(rnea.chain_constants(*(c[k] for k in (
+            "origin_rot", "origin_pos", "axis", "end_rot", "end_pos"))), inertia, mass,
+            gravity, batch)
+
+
 @pytest.mark.parametrize("m", [5, 7])
 def test_elimination_solves_spd_systems_like_lapack(m):
     """``Elimination`` (batch-last, in place, no pivoting) against ``linalg.solve`` on random

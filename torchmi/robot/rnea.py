@@ -452,3 +452,192 @@ def mass_matrix_terms(frames: Frames, inertia_w: Tensor, mass: Tensor, mr: Tenso
     n = z.shape[1]
     upper = torch.ones(n, n, dtype=torch.bool, device=z.device).triu()[..., None]
     return torch.where(upper, a, a.transpose(0, 1))
+
+
+def _cross_views(out: Tensor, a: Tensor, b: Tensor) -> list:
+    """Views for ``out = a x b`` component by component (``(3, ...)`` fields): the rows
+    ``(out_k, a_{k+1}, b_{k+2}, a_{k+2}, b_{k+1})`` of :func:`_cross`' difference."""
+    return [(out[k], a[(k + 1) % 3], b[(k + 2) % 3], a[(k + 2) % 3], b[(k + 1) % 3])
+            for k in range(3)]
+
+
+def _cross_into(views: list) -> None:
+    """``out_k = a_{k+1} b_{k+2} - a_{k+2} b_{k+1}`` in place (views from :func:`_cross_views`:
+    two ops a component on ``(n, B)`` slabs against :func:`_cross`' four rolls and three ops;
+    the same products and difference)."""
+    for out, a1, b2, a2, b1 in views:
+        torch.mul(a1, b2, out=out)
+        out.addcmul_(a2, b1, value=-1)
+
+
+def _dot_views(out: Tensor, a: Tensor, b: Tensor) -> tuple:
+    """:func:`_sum_of_products` terms of ``out = a . b = sum_c a_c b_c`` (:func:`_dot` without
+    its ``(3, ...)`` product and reduction)."""
+    return out, [(a[c], b[c]) for c in range(3)]
+
+
+def _mv_views(out: Tensor, m: Tensor, v: Tensor) -> tuple:
+    """:func:`_sum_of_products` terms of ``out = m v = sum_c m_:c v_c`` (:func:`_mv`)."""
+    return out, [(m[:, c], v[c]) for c in range(3)]
+
+
+class DynamicsBuffers:
+    """The terms of :func:`rnea_terms` and :func:`mass_matrix_terms` for a fixed batch, in
+    preallocated buffers (no autograd): a simulation's per-step ``g(q)``, bias ``c(q, q')`` and
+    ``M(q)``.
+
+    The same equations in the same order as the plain functions (:func:`world_inertia`,
+    :func:`composite`, :func:`gravity_torque`, :func:`axis_moments`, :func:`rnea_terms` with
+    ``q'' = 0`` and no gravity, :func:`mass_matrix_terms`), so rounding-level equal, but every
+    buffer and view is made once and each op writes in place (``out=``, ``addcmul_``): at
+    ``B ~ 1000`` a plain op's dispatch, result allocation and sliced views cost about as much
+    as its arithmetic. Cross products, dot and matrix-vector products go component by
+    component over ``(n, B)`` slabs (two or three fused ops instead of rolls, a ``(3, 3, n, B)``
+    temporary and a reduction); reverse cumulative sums over the links are ``n - 1`` in-place
+    adds of link slabs, the quantities summed together stacked in one link-major buffer; the
+    composite masses ``sum_{k>=i} m_k`` are constant and summed once.
+
+    ``chain`` with link COMs (:func:`chain_constants` ``com=``); ``inertia (3, 3, n, 1)``
+    about the COMs (link frames), ``mass (n, 1)``, ``gravity (3, 1, 1)``. :meth:`__call__`
+    computes a configuration's shared terms: :attr:`frames` (a :class:`FrameBuffers`' views),
+    :attr:`inertia_w` ``(3, 3, n, B)``, :attr:`mr`, :attr:`moment` (:func:`composite`),
+    :attr:`u` ``(3, n, B)`` and :attr:`gravity` ``(n, B)``; :meth:`bias` and
+    :meth:`mass_matrix` build on them. Every result is a view that the next call overwrites.
+    """
+
+    def __init__(self, chain: Chain, inertia: Tensor, mass: Tensor, gravity: Tensor,
+                 batch: int) -> None:
+        if chain.points.shape[1] < 3:
+            raise ValueError("chain: the dynamics need the links' COMs "
+                             "(chain_constants(..., com=...))")
+        n = chain.rot0.shape[2]
+        like = {"dtype": chain.rot0.dtype, "device": chain.rot0.device}
+
+        def field(*lead):
+            return torch.empty(*lead, n, batch, **like)
+
+        self.kinematics = FrameBuffers(chain, batch)
+        self.frames = f = self.kinematics.frames
+        rot, o, z, d, lever = f.rot, f.o, f.z, f.d, f.lever
+        self._mass, self._composite_mass = mass, _rcumsum(mass, 0)
+        # --- shared terms. J = W I W^T as two sums of column-times-row products
+        a, self.inertia_w = field(3, 3), field(3, 3)
+        self._inertia = [(a, [(rot[:, c, None], inertia[c]) for c in range(3)]),
+                         (self.inertia_w, [(a[:, b, None], rot[None, :, b]) for b in range(3)])]
+        self._r = field(3)                                                  # r_k = o_k + lever
+        # link-major (n, 13, B): m_k r_k, J_k - m_k r_k r_k^T, m_k |r_k|^2 -> sums over k >= i
+        links = torch.empty(n, 13, batch, **like)
+        per = links.permute(1, 0, 2)                                        # (13, n, B)
+        self.mr, self._ibar, self._rr = per[:3], per[3:12].unflatten(0, (3, 3)), per[12]
+        self._link_sums = [(links[i], links[i + 1]) for i in range(n - 2, -1, -1)]
+        self._rr_terms = _dot_views(self._rr, self.mr, self._r)   # before the sums: m_k r_k
+        self._mr_rows, self._r_rows = self.mr[:, None], self._r[None]
+        self.moment, self.u, self.gravity = field(3), field(3), field()
+        # g(q) = z . (moment x -g) = (K^T z) . moment with K = [-g]x^T: K^T z into y
+        v = (-gravity).reshape(3).tolist()
+        k = gravity.new_tensor([[0.0, v[2], -v[1]], [-v[2], 0.0, v[0]], [v[1], -v[0], 0.0]])
+        self._kz = field(3)
+        self._weight = [(self._kz, [(k[c, :, None, None], z[c]) for c in range(3)]),
+                        _dot_views(self.gravity, self._kz, self.moment)]
+        self._u = _cross_views(self.u, o, z)
+        # --- the bias: Newton-Euler's velocity terms, rnea_terms' names
+        self._zqd, self._w, self._w_prev, self._dw_rel, self._dw, self._dw_prev = (
+            field(3) for _ in range(6))
+        self._c3, self._dc, self._acc, self._jw, self._jdw = (field(3) for _ in range(5))
+        self._ww, self._wx = field(), field()
+        forces = torch.empty(n, 6, batch, **like)                # N + r x F and F, link-major
+        per = forces.permute(1, 0, 2)
+        self._total_n, self._force = per[:3], per[3:]
+        self._force_sums = [(forces[i], forces[i + 1]) for i in range(n - 2, -1, -1)]
+        self._bias = field()
+        w, dw, dw_prev, w_prev, c3 = self._w, self._dw, self._dw_prev, self._w_prev, self._c3
+        self._crosses = {"dw_rel": _cross_views(self._dw_rel, w, self._zqd),
+                         "dv": _cross_views(c3, dw_prev, d),
+                         "acc": _cross_views(c3, dw, lever),
+                         "gyro": _cross_views(c3, w, self._jw),
+                         "lever": _cross_views(c3, self._r, self._force),
+                         "h": _cross_views(c3, self.mr, self.u)}
+        self._dots = {"w_prev": (_dot_views(self._ww, w_prev, w_prev),
+                                 _dot_views(self._wx, w_prev, d)),
+                      "w": (_dot_views(self._ww, w, w), _dot_views(self._wx, w, lever))}
+        self._moments = (_mv_views(self._jw, self.inertia_w, w),
+                         _mv_views(self._jdw, self.inertia_w, dw))
+        self._tau = (self._bias, [(z[c], self._total_n[c]) for c in range(3)]
+                     + [(self.u[c], self._force[c]) for c in range(3)])
+        # --- the mass matrix: h = Ibar z + mr x u + z sum m|r|^2, p = z x moment, a_ij
+        self._h, self._p = field(3), field(3)
+        self._ibar_z = _mv_views(self._h, self._ibar, z)
+        self._p_cross = _cross_views(self._p, z, self.moment)
+        self._a = field(n)
+        h, p, u = self._h, self._p, self.u
+        self._rows = (self._a, [(x[:, None], y[None]) for x, y in (
+            (z[0], h[0]), (z[1], h[1]), (z[2], h[2]), (u[0], p[0]), (u[1], p[1]), (u[2], p[2]))])
+        self._upper = torch.ones(n, n, dtype=torch.bool, device=like["device"]).triu()[..., None]
+        self._lower = self._a.transpose(0, 1)
+
+    def __call__(self, q: Tensor) -> DynamicsBuffers:
+        """The shared terms of ``q (n, B)`` (see the class); returns ``self``."""
+        f = self.kinematics(q)
+        for out, terms in self._inertia:
+            _sum_of_products(out, terms)
+        torch.add(f.o, f.lever, out=self._r)
+        torch.mul(self._mass, self._r, out=self.mr)
+        _sum_of_products(*self._rr_terms)
+        torch.addcmul(self.inertia_w, self._mr_rows, self._r_rows, value=-1, out=self._ibar)
+        for acc, nxt in self._link_sums:
+            acc.add_(nxt)
+        torch.addcmul(self.mr, self._composite_mass, f.o, value=-1, out=self.moment)
+        for out, terms in self._weight:
+            _sum_of_products(out, terms)
+        _cross_into(self._u)
+        return self
+
+    def _double_cross(self, w: Tensor, dots: tuple, x: Tensor, out: Tensor) -> Tensor:
+        """:func:`_double_cross` ``w (w . x) - x |w|^2`` into ``out`` (``dots``: the views of
+        ``|w|^2`` and ``w . x``)."""
+        for dot in dots:
+            _sum_of_products(*dot)
+        torch.mul(w, self._wx, out=out)
+        return out.addcmul_(x, self._ww, value=-1)
+
+    def bias(self, qd: Tensor) -> Tensor:
+        """Newton-Euler's velocity terms ``c(q, q') (n, B)`` (:func:`rnea_terms` with
+        ``q'' = 0``, no gravity) at the last :meth:`__call__`'s configuration."""
+        f, x = self.frames, self._crosses
+        zqd, w, dw_rel, dw, c3, dc, acc = (self._zqd, self._w, self._dw_rel, self._dw, self._c3,
+                                           self._dc, self._acc)
+        torch.mul(f.z, qd, out=zqd)
+        torch.cumsum(zqd, 1, out=w)
+        torch.sub(w, zqd, out=self._w_prev)
+        _cross_into(x["dw_rel"])
+        torch.cumsum(dw_rel, 1, out=dw)
+        torch.sub(dw, dw_rel, out=self._dw_prev)
+        # dv = cumsum(dw_prev x d + w_prev x (w_prev x d))
+        _cross_into(x["dv"])
+        self._double_cross(self._w_prev, self._dots["w_prev"], f.d, dc).add_(c3)
+        torch.cumsum(dc, 1, out=acc)
+        # acc = dv + dw x lever + w x (w x lever); F = m acc
+        _cross_into(x["acc"])
+        acc.add_(c3).add_(self._double_cross(w, self._dots["w"], f.lever, dc))
+        torch.mul(self._mass, acc, out=self._force)
+        # N + r x F = J dw + w x J w + r x F
+        for out, terms in self._moments:
+            _sum_of_products(out, terms)
+        _cross_into(x["gyro"])
+        torch.add(self._jdw, c3, out=self._total_n)
+        _cross_into(x["lever"])
+        self._total_n.add_(c3)
+        for acc_i, nxt in self._force_sums:
+            acc_i.add_(nxt)
+        return _sum_of_products(*self._tau)
+
+    def mass_matrix(self, out: Tensor) -> Tensor:
+        """``M(q)`` at the last :meth:`__call__`'s configuration into ``out (n, n, B)``
+        (:func:`mass_matrix_terms`: ``a_ij = z_i . h_j + u_i . p_j``, mirrored below the
+        diagonal); returns ``out``."""
+        _sum_of_products(*self._ibar_z)
+        _cross_into(self._crosses["h"])
+        self._h.add_(self._c3).addcmul_(self.frames.z, self._rr)
+        _cross_into(self._p_cross)
+        _sum_of_products(*self._rows)
+        return torch.where(self._upper, self._a, self._lower, out=out)

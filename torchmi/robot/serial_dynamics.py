@@ -28,8 +28,8 @@ from .control import (
 )
 from .rnea import (
     Chain,
+    DynamicsBuffers,
     Elimination,
-    FrameBuffers,
     Frames,
     axis_moments,
     chain_constants,
@@ -78,6 +78,7 @@ class _State(NamedTuple):
     moment: Tensor
     gravity: Tensor          # (n, B) g(q)
     u: Tensor                # (3, n, B) o_i x z_i (rnea.axis_moments)
+    buffers: DynamicsBuffers | None = None    # the views' owner, when they are buffers
 
 
 # reflected rotor inertia of the iiwa's drives (kg m^2): the links alone give the wrist joints
@@ -236,10 +237,13 @@ class SerialDynamics(nn.Module):
                           self.viscous.to(**kw)[:, None], self.coulomb.to(**kw)[:, None])
 
     @staticmethod
-    def _terms(q: Tensor, c: _Constants, kinematics: FrameBuffers | None = None) -> _State:
+    def _terms(q: Tensor, c: _Constants, kinematics: DynamicsBuffers | None = None) -> _State:
         """Kinematic terms of a batch-last ``q (n, B)``, shared by ``g``, ``c`` and ``M``
-        (the frames from ``kinematics``' buffers if given)."""
-        frames = chain_frames(q, c.chain) if kinematics is None else kinematics(q)
+        (computed in ``kinematics``' buffers if given: views valid until its next call)."""
+        if kinematics is not None:
+            b = kinematics(q)
+            return _State(b.frames, b.inertia_w, b.mr, b.moment, b.gravity, b.u, b)
+        frames = chain_frames(q, c.chain)
         mr, moment = composite(frames, c.mass)
         return _State(frames, world_inertia(frames.rot, c.inertia), mr, moment,
                       gravity_torque(frames, moment, c.gravity), axis_moments(frames))
@@ -253,10 +257,19 @@ class SerialDynamics(nn.Module):
                       elimination: Elimination | None = None) -> Tensor:
         """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, batch-last ``(n, B)``;
         with ``elimination`` (an ``(n, n + 1, B)`` :class:`~torchmi.robot.rnea.Elimination`)
-        solved in its buffer, and the result is its view, valid until its next solve."""
-        bias = rnea_terms(st.frames, st.inertia, c.mass, qd, u=st.u) + st.gravity
+        solved in its buffer, and the result is its view, valid until its next solve. With
+        ``st`` from buffers (:meth:`_terms`), ``c`` and ``M`` come from the same buffers
+        (``M`` written straight into the system)."""
         friction = torch.addcmul(c.viscous * qd, c.coulomb,
                                  torch.tanh(qd / self.coulomb_velocity))
+        if st.buffers is not None and elimination is not None:
+            system, n = elimination.system, self.n_joints
+            st.buffers.mass_matrix(system[:, :n])
+            torch.diagonal(system, 0, 0, 1).add_(c.armature.diagonal(0, 0, 1))
+            torch.sub(tau, st.buffers.bias(qd).add_(st.gravity), out=elimination.x)
+            elimination.x.sub_(friction)
+            return elimination.solve()
+        bias = rnea_terms(st.frames, st.inertia, c.mass, qd, u=st.u) + st.gravity
         mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment, u=st.u)
         if elimination is not None:
             n = self.n_joints
@@ -351,10 +364,9 @@ class SerialDynamics(nn.Module):
         if not (torch.is_grad_enabled() and any(
                 t is not None and t.requires_grad
                 for t in (q_ref, dt, q0, qd0, *self.parameters()))):
-            # nothing to differentiate: each step's kinematics and 7x7 solve in buffers made
-            # once (the same equations, rounding-level equal; ~15 % off a step at a batch
-            # of 1,000, the rest of which is Newton-Euler and the mass matrix)
-            kinematics = FrameBuffers(c.chain, B)
+            # nothing to differentiate: each step's kinematics, g, c, M and 7x7 solve in
+            # buffers made once (the same equations, rounding-level equal)
+            kinematics = DynamicsBuffers(c.chain, c.inertia, c.mass, c.gravity, B)
             elimination = Elimination(q_ref.new_empty(n, n + 1, B))
         kp, kd = servo.kp.to(q_ref)[:, None], servo.kd.to(q_ref)[:, None]
         lim = servo.torque_limit.to(q_ref)[:, None]
