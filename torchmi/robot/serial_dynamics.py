@@ -66,7 +66,7 @@ class _Constants(NamedTuple):
     gravity: Tensor          # (3, 1, 1)
     armature: Tensor         # (n, n, 1) diagonal
     viscous: Tensor          # (n, 1)
-    coulomb: Tensor          # (n, 1)
+    coulomb: Tensor | None   # (n, 1); None where exactly zero (the untracked loop leaves it out)
 
 
 class _State(NamedTuple):
@@ -260,8 +260,9 @@ class SerialDynamics(nn.Module):
         solved in its buffer, and the result is its view, valid until its next solve. With
         ``st`` from buffers (:meth:`_terms`), ``c`` and ``M`` come from the same buffers
         (``M`` written straight into the system)."""
-        friction = torch.addcmul(c.viscous * qd, c.coulomb,
-                                 torch.tanh(qd / self.coulomb_velocity))
+        friction = c.viscous * qd
+        if c.coulomb is not None:
+            friction = torch.addcmul(friction, c.coulomb, torch.tanh(qd / self.coulomb_velocity))
         if st.buffers is not None and elimination is not None:
             system, n = elimination.system, self.n_joints
             st.buffers.mass_matrix(system[:, :n])
@@ -367,6 +368,8 @@ class SerialDynamics(nn.Module):
             # nothing to differentiate: each step's kinematics, g, c, M and 7x7 solve in
             # buffers made once (the same equations, rounding-level equal)
             kinematics = DynamicsBuffers(c.chain, c.inertia, c.mass, c.gravity, B)
+            if not bool(c.coulomb.any()):       # 0 * tanh(q' / v_c) is 0: skip its ops
+                c = c._replace(coulomb=None)
             elimination = Elimination(q_ref.new_empty(n, n + 1, B))
         kp, kd = servo.kp.to(q_ref)[:, None], servo.kd.to(q_ref)[:, None]
         lim = servo.torque_limit.to(q_ref)[:, None]
