@@ -487,8 +487,9 @@ class DynamicsBuffers:
     ``M(q)``.
 
     The same equations in the same order as the plain functions (:func:`world_inertia`,
-    :func:`composite`, :func:`gravity_torque`, :func:`axis_moments`, :func:`rnea_terms` with
-    ``q'' = 0`` and no gravity, :func:`mass_matrix_terms`), so rounding-level equal, but every
+    :func:`composite`, :func:`gravity_torque` as ``(K^T z) . m_i (r_i - o_i)`` with ``K`` the
+    constant ``[-g]x^T``, :func:`axis_moments`, :func:`rnea_terms` with ``q'' = 0`` and no
+    gravity, :func:`mass_matrix_terms`), so rounding-level equal, but every
     buffer and view is made once and each op writes in place (``out=``, ``addcmul_``): at
     ``B ~ 1000`` a plain op's dispatch, result allocation and sliced views cost about as much
     as its arithmetic. Cross products, dot and matrix-vector products go component by
@@ -533,7 +534,8 @@ class DynamicsBuffers:
         self._rr_terms = _dot_views(self._rr, self.mr, self._r)   # before the sums: m_k r_k
         self._mr_rows, self._r_rows = self.mr[:, None], self._r[None]
         self.moment, self.u, self.gravity = field(3), field(3), field()
-        # g(q) = z . (moment x -g) = (K^T z) . moment with K = [-g]x^T: K^T z into y
+        # g(q) = z . (moment x -g) = (K^T z) . moment, K = [-g]x^T (moment x -g = K moment):
+        # three products for K^T z and a dot's three (the cross alone would take six)
         v = (-gravity).reshape(3).tolist()
         k = gravity.new_tensor([[0.0, v[2], -v[1]], [-v[2], 0.0, v[0]], [v[1], -v[0], 0.0]])
         self._kz = field(3)
