@@ -219,6 +219,13 @@ def test_forward_dynamics_and_simulate_equal_independent_references():
     assert not untracked[0].requires_grad
     for a, b in zip(untracked, slow, strict=True):
         torch.testing.assert_close(a, b.detach(), atol=1e-10, rtol=0)
+    # without Coulomb friction the untracked loop leaves its tanh out: the same executions
+    smooth = tm.SerialDynamics.iiwa(viscous=0.3)
+    assert not bool(smooth.coulomb.any())
+    for a, b in zip(smooth.simulate(q_ref.detach(), dt, q0=q0, qd0=qd0),
+                    tm.track(smooth, smooth.servo, q_ref.detach(), dt, q0=q0, qd0=qd0),
+                    strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
     w = torch.rand(fast[0].shape, generator=gen(14), dtype=F64)
     (g_fast,) = torch.autograd.grad((fast[0] * w).sum(), q_ref)
     (g_slow,) = torch.autograd.grad((slow[0] * w).sum(), q_ref)
