@@ -111,13 +111,11 @@ def test_fast_reference_lags_and_saturates():
 
 
 @pytest.mark.parametrize("path", ["fused", "generic"])
-def test_each_trajectory_of_a_batch_is_its_own_run(path):
+def test_each_trajectory_of_a_batch_is_its_own_run(path, assert_each_alone):
     """Per-trajectory substeps (m = 1, 3, 4, 1, 3, 4, 2 here): every trajectory of a batch with
     different sample intervals is executed as it is alone (its own discretisation, not the
     batch's finest), bit for bit within rowwise.batch_invariant() (a distributed practice
     splits batches), to rounding outside it (BLAS rounds by batch size)."""
-    from torchmi._rowwise import batch_invariant
-
     body = body64()
     refs, dt = _references(25)
     q_ref = torch.cat([refs, refs.flip(-2), refs[:1] * 0.5])                 # (7, 25, 2)
@@ -125,16 +123,7 @@ def test_each_trajectory_of_a_batch_is_its_own_run(path):
     m = body.servo.substeps(dt)
     assert m.tolist() == [math.ceil(t / body.servo.control_dt - 1e-9) for t in dt.tolist()]
     run = body.simulate if path == "fused" else (lambda r, t: track(body, body.servo, r, t))
-    for invariant in (True, False):
-        with batch_invariant() if invariant else contextlib.nullcontext():
-            q, qd = run(q_ref, dt)
-            alone = [run(q_ref[i], float(dt[i])) for i in range(len(dt))]
-        for i, (qi, qdi) in enumerate(alone):
-            if invariant:
-                assert torch.equal(q[i], qi) and torch.equal(qd[i], qdi), i
-            else:
-                torch.testing.assert_close(q[i], qi, rtol=1e-12, atol=1e-12)
-                torch.testing.assert_close(qd[i], qdi, rtol=1e-12, atol=1e-10)
+    q = assert_each_alone(run, q_ref, dt)
     # its own substeps, not the batch's most (4): run on those, the first trajectory differs
     body.servo.control_dt = float(dt[0]) / 4 * (1 + 1e-12)
     assert not torch.allclose(run(q_ref[0], float(dt[0]))[0], q[0], rtol=0, atol=1e-6)

@@ -3,8 +3,6 @@ the shipped iiwa and on a URDF with fixed joints; gradcheck; the servo-driven bo
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import pytest
 import torch
@@ -234,28 +232,17 @@ def test_forward_dynamics_and_simulate_equal_independent_references():
     torch.testing.assert_close(g_fast, g_slow, atol=1e-10, rtol=0)
 
 
-def test_each_trajectory_of_a_batch_is_its_own_run():
+def test_each_trajectory_of_a_batch_is_its_own_run(assert_each_alone):
     """Per-trajectory servo substeps (m = 1, 2, 3, 4, 2): each trajectory of a batch with
     different sample intervals executes as it does alone, bit for bit within
     rowwise.batch_invariant() (a distributed practice splits batches), to rounding outside."""
-    from torchmi._rowwise import batch_invariant
-
     body = tm.SerialDynamics.iiwa()
     arm = body.arm
     s = torch.linspace(0.0, 1.0, 10, dtype=F64)[:, None] ** 2
     q_ref = arm.home + (2 * torch.rand(5, 1, 7, generator=gen(21), dtype=F64) - 1) * 0.5 * s
     dt = torch.tensor([0.004, 0.009, 0.013, 0.017, 0.006], dtype=F64)
     assert body.servo.substeps(dt).tolist() == [1, 2, 3, 4, 2]
-    for invariant in (True, False):
-        with torch.no_grad(), batch_invariant() if invariant else contextlib.nullcontext():
-            q, qd = body.simulate(q_ref, dt)
-            alone = [body.simulate(q_ref[i], float(dt[i])) for i in range(len(dt))]
-        for i, (qi, qdi) in enumerate(alone):
-            if invariant:
-                assert torch.equal(q[i], qi) and torch.equal(qd[i], qdi), i
-            else:
-                torch.testing.assert_close(q[i], qi, rtol=1e-12, atol=1e-12)
-                torch.testing.assert_close(qd[i], qdi, rtol=1e-12, atol=1e-10)
+    assert_each_alone(body.simulate, q_ref, dt)
 
 
 def test_servo_body_holds_tracks_and_limits():
