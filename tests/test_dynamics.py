@@ -434,3 +434,15 @@ def test_fused_two_link_loop_only_where_its_adjoint_is_complete():
     torch.testing.assert_close(soft.simulate(q_ref, dt)[0], track(soft, soft.servo, q_ref, dt)[0],
                                rtol=0, atol=0)
     assert not torch.allclose(soft.simulate(q_ref, dt)[0], body64().simulate(q_ref, dt)[0])
+
+
+def test_a_list_start_state_keeps_the_reference_precision():
+    # q0 / qd0 given as plain lists: taken in q_ref's dtype (float64), not via float32
+    body = body64()
+    refs, _ = _references(7)
+    start = [0.1234567890123, -0.9876543210987]
+    for run in (body.simulate, lambda r, t, **kw: track(body, body.servo, r, t, **kw)):
+        q, qd = run(refs[:2], 0.01, q0=start, qd0=[0.3, -0.2])
+        exact = run(refs[:2], 0.01, q0=torch.tensor(start, dtype=D),
+                    qd0=torch.tensor([0.3, -0.2], dtype=D))
+        assert torch.equal(q, exact[0]) and torch.equal(qd, exact[1])

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import torchmi as tm
-from torchmi.errors import ShapeError
+from torchmi.errors import NonFiniteError, ShapeError
 
 F64 = torch.float64
 mujoco = pytest.importorskip("mujoco")
@@ -345,3 +345,15 @@ def test_gradcheck_simulate_wrt_physical_parameters():
     inputs = tuple(p.detach().clone().requires_grad_(True) for p in model.parameters()
                    if p.requires_grad)
     assert torch.autograd.gradcheck(executed, inputs)
+
+
+def test_simulate_takes_a_list_start_and_substeps_reject_bad_intervals():
+    body = tm.SerialDynamics.iiwa()
+    q_ref = body.arm.home.expand(2, 5, 7)
+    start = body.arm.home.tolist()                       # a plain list, grad mode on
+    q, _ = body.simulate(q_ref, 0.02, q0=start)
+    torch.testing.assert_close(q, body.simulate(q_ref, 0.02, q0=body.arm.home)[0], rtol=0, atol=0)
+    with pytest.raises(NonFiniteError, match="dt"):
+        body.servo.substeps(torch.tensor([0.01, float("nan")]))
+    with pytest.raises(ValueError, match="dt: expected sample intervals > 0"):
+        body.servo.substeps(torch.tensor([0.01, 0.0]))

@@ -135,7 +135,7 @@ class JointServo(nn.Module):
         control_dt))`` (a long tensor of ``dt``'s shape), so a trajectory's discretisation is
         its own, whatever the batch it runs in."""
         # in float64, as math.ceil(float(dt) / control_dt) (a float32 dt is exact in float64)
-        dt = torch.as_tensor(dt, dtype=torch.float64).detach()
+        dt = check_intervals(torch.as_tensor(dt).detach(), dtype=torch.float64)
         return torch.ceil(dt / self.control_dt - 1e-9).clamp_min(1).long()
 
     def delayed(self, q_ref: Tensor, dt: Tensor, m: Tensor) -> Tensor:
@@ -178,6 +178,16 @@ class JointServo(nn.Module):
         return torch.maximum(torch.minimum(tau, lim), -lim)
 
 
+def check_intervals(dt, **like) -> Tensor:
+    """``dt`` (a float or a tensor) as a tensor (``like``: its dtype/device) of sample
+    intervals, each finite and > 0."""
+    dt = as_tensor(dt, "dt", **like)
+    check_finite(dt, "dt")
+    if bool((dt <= 0).any()):
+        raise ValueError(f"dt: expected sample intervals > 0, got min {float(dt.min())}")
+    return dt
+
+
 def check_reference(q_ref, dt, n_joints: int) -> tuple[Tensor, Tensor, torch.Size]:
     """Validate a joint reference ``q_ref (..., T, n_joints)`` and its sample interval ``dt``
     (a float or broadcastable to ``q_ref.shape[:-2]``, > 0).
@@ -191,10 +201,7 @@ def check_reference(q_ref, dt, n_joints: int) -> tuple[Tensor, Tensor, torch.Siz
         raise ValueError(f"q_ref: expected at least one trajectory of at least one sample, got "
                          f"shape {tuple(q_ref.shape)}")
     check_finite(q_ref, "q_ref")
-    dt = as_tensor(dt, "dt", dtype=q_ref.dtype, device=q_ref.device)
-    check_finite(dt, "dt")
-    if bool((dt <= 0).any()):
-        raise ValueError(f"dt: expected sample intervals > 0, got min {float(dt.min())}")
+    dt = check_intervals(dt, dtype=q_ref.dtype, device=q_ref.device)
     try:
         batch = torch.broadcast_shapes(q_ref.shape[:-2], dt.shape)
     except RuntimeError as exc:
@@ -218,6 +225,14 @@ def sample_steps(m: Tensor, n_samples: int) -> tuple[list[bool], Tensor]:
     record = torch.zeros((n_samples - 1) * int(m.max()) + 1, dtype=torch.bool, device=m.device)
     record[steps] = True
     return record.tolist(), torch.searchsorted(steps, fine)
+
+
+def initial_state(x, name: str, default: Tensor, like: Tensor) -> Tensor:
+    """The start ``q0`` / ``qd0`` of an execution: ``x`` (None: ``default``, ``(..., n)``) as a
+    finite tensor in ``like``'s dtype and device, broadcast to ``default``'s shape."""
+    if x is not None:
+        x = as_tensor(x, name, dtype=like.dtype, device=like.device).expand(default.shape)
+    return check_finite(default if x is None else x, name)
 
 
 def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
@@ -252,10 +267,8 @@ def track(body: RigidBody, servo: JointServo, q_ref: Tensor, dt: float | Tensor,
     target = servo.delayed(q_ref, dt, m)                          # (..., S, n)
     record, index = sample_steps(m, q_ref.shape[-2])
     n = q_ref.shape[-1]
-    q = target[..., 0, :] if q0 is None else as_tensor(q0, "q0").to(q_ref).expand(*batch, n)
-    qd = torch.zeros_like(q) if qd0 is None else as_tensor(qd0, "qd0").to(q_ref).expand(*batch, n)
-    check_finite(q, "q0")
-    check_finite(qd, "qd0")
+    q = initial_state(q0, "q0", target[..., 0, :], q_ref)
+    qd = initial_state(qd0, "qd0", torch.zeros_like(q), q_ref)
     r = target[..., 0, :]
     qs, qds = [q], [qd]
     hv = h[..., None]

@@ -25,7 +25,17 @@ import torch
 from .._validation import as_tensor, check_int, check_last_dim, check_positive
 from ..errors import ShapeError, UnreachableError
 from ._checks import finite
-from .rnea import Elimination, FrameBuffers, Frames, _cross, _mm, _sum_of_products, chain_frames
+from .rnea import (
+    Elimination,
+    FrameBuffers,
+    Frames,
+    _cross,
+    _cross_into,
+    _cross_views,
+    _mm,
+    _sum_of_products,
+    chain_frames,
+)
 
 
 def _axis_error(rot: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
@@ -166,9 +176,7 @@ class _Iterations:
         wn, end = f.rot[:, :, -1], chain.end_rot
         self._flange_rot = [(wn[:, c, None], end[None, c]) for c in range(3)]
         z, lever, jac, rot = f.z, self.lever, self.jac, self.rot
-        # (z x l)_k = z_{k+1} l_{k+2} - z_{k+2} l_{k+1}
-        self._cross = [(jac[k], z[(k + 1) % 3], lever[(k + 2) % 3], z[(k + 2) % 3],
-                        lever[(k + 1) % 3]) for k in range(3)]
+        self._cross = _cross_views(jac[:3], z, lever)          # J_v = z x (p - o_i)
         # angular rows x.z_i, y.z_i: sum_c rot[c, :2] z_i[c]
         self._angular = [(rot[c, :2, None], z[c, None]) for c in range(3)]
         sys_ = self.system
@@ -215,8 +223,7 @@ class _Iterations:
         torch.mul(xa, angle, out=ey)
 
     def _jacobian(self) -> None:
-        for out, a, b, c, d in self._cross:
-            torch.mul(a, b, out=out).addcmul_(c, d, value=-1)
+        _cross_into(self._cross)
         if self.m == 5:
             _sum_of_products(self.jac[3:], self._angular)
 

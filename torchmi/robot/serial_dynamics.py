@@ -257,14 +257,14 @@ class SerialDynamics(nn.Module):
     def _acceleration(self, c: _Constants, st: _State, qd: Tensor, tau: Tensor,
                       elimination: Elimination | None = None) -> Tensor:
         """``q'' = (M + diag(armature))^-1 (tau - c - g - f(q'))``, batch-last ``(n, B)``;
-        with ``elimination`` (an ``(n, n + 1, B)`` :class:`~torchmi.robot.rnea.Elimination`)
-        solved in its buffer, and the result is its view, valid until its next solve. With
-        ``st`` from buffers (:meth:`_terms`), ``c`` and ``M`` come from the same buffers
-        (``M`` written straight into the system)."""
+        with ``elimination`` (an ``(n, n + 1, B)`` :class:`~torchmi.robot.rnea.Elimination`,
+        given together with an ``st`` from buffers, :meth:`_terms`) ``c`` and ``M`` come from
+        those buffers, ``M`` written straight into the system, solved there; the result is its
+        view, valid until its next solve."""
         friction = c.viscous * qd
         if c.coulomb is not None:
             friction = torch.addcmul(friction, c.coulomb, torch.tanh(qd / self.coulomb_velocity))
-        if st.buffers is not None and elimination is not None:
+        if elimination is not None:          # simulate's untracked steps: st from buffers too
             system, n = elimination.system, self.n_joints
             st.buffers.mass_matrix(system[:, :n])
             torch.diagonal(system, 0, 0, 1).add_(c.armature.diagonal(0, 0, 1))
@@ -272,13 +272,8 @@ class SerialDynamics(nn.Module):
             elimination.x.sub_(friction)
             return elimination.solve()
         bias = rnea_terms(st.frames, st.inertia, c.mass, qd, u=st.u) + st.gravity
-        mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment, u=st.u)
-        if elimination is not None:
-            n = self.n_joints
-            torch.add(mass, c.armature, out=elimination.system[:, :n])
-            torch.sub(tau - bias, friction, out=elimination.x)
-            return elimination.solve()
-        mass = mass + c.armature
+        mass = mass_matrix_terms(st.frames, st.inertia, c.mass, st.mr, st.moment,
+                                 u=st.u) + c.armature
         rhs = tau - bias - friction
         return torch.linalg.solve(mass.permute(2, 0, 1), rhs.t()).t()
 
@@ -356,7 +351,7 @@ class SerialDynamics(nn.Module):
         def start(x, name, default):
             if x is None:
                 return default
-            x = as_tensor(x, name).to(q_ref).expand(*batch, n)
+            x = as_tensor(x, name, dtype=q_ref.dtype, device=q_ref.device).expand(*batch, n)
             check_finite(x, name)
             return x.reshape(B, n).t()
 
@@ -365,8 +360,7 @@ class SerialDynamics(nn.Module):
         c = self._constants(q_ref)
         kinematics = elimination = None
         if not (torch.is_grad_enabled() and any(
-                t is not None and t.requires_grad
-                for t in (q_ref, dt, q0, qd0, *self.parameters()))):
+                t.requires_grad for t in (q_ref, dt, q, qd, *self.parameters()))):
             # nothing to differentiate: each step's kinematics, g, c, M and 7x7 solve in
             # buffers made once (the same equations, rounding-level equal)
             kinematics = DynamicsBuffers(c.chain, c.inertia, c.mass, c.gravity, B)

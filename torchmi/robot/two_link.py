@@ -40,8 +40,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from .. import _rowwise as rowwise
-from .._validation import as_tensor, check_finite
-from .control import JointServo, check_reference, sample_steps
+from .control import JointServo, check_reference, initial_state, sample_steps
 
 
 @dataclass
@@ -143,10 +142,8 @@ def track_two_link(servo: JointServo, c: _Constants, q_ref: Tensor, dt, q0: Tens
     m = servo.substeps(dt)
     target = servo.delayed(q_ref, dt, m)                                   # (..., S, 2)
     n_samples = q_ref.shape[-2]
-    q = target[..., 0, :] if q0 is None else as_tensor(q0, "q0").to(q_ref).expand(*batch, 2)
-    qd = torch.zeros_like(q) if qd0 is None else as_tensor(qd0, "qd0").to(q_ref).expand(*batch, 2)
-    check_finite(q, "q0")
-    check_finite(qd, "qd0")
+    q = initial_state(q0, "q0", target[..., 0, :], q_ref)
+    qd = initial_state(qd0, "qd0", torch.zeros_like(q), q_ref)
     h = (dt / m).reshape(1, -1)                                           # (1, B)
     c = replace(c, h=h, kdh=c.kdh / h, step=c.step * h, nstep=c.nstep * h)
     if rowwise.active():

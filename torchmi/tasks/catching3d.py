@@ -235,15 +235,14 @@ class SerialCatchingTask(CatchingTask):
         """The executed joints ``(n, T, n_joints)`` of the references ``q_ref`` sampled every
         ``dt (n,)``: the world's body, else the task's (in :attr:`body_dtype`), else
         kinematic (``q = q_ref``)."""
-        world_body = getattr(self.world, "body", None)
-        if world_body is not None:
-            return check_execution(world_body.simulate(q_ref, dt, q0=q_ref[:, 0])[0])
-        if self.body is None:
+        body = getattr(self.world, "body", None)
+        dtype = q_ref.dtype
+        if body is None:
+            body, dtype = self.body, self.body_dtype or q_ref.dtype
+        if body is None:
             return q_ref
-        if self.body_dtype is None or self.body_dtype == q_ref.dtype:
-            return check_execution(self.body.simulate(q_ref, dt, q0=q_ref[:, 0])[0])
-        low = q_ref.to(self.body_dtype)
-        q = self.body.simulate(low, dt.to(self.body_dtype), q0=low[:, 0])[0]
+        low = q_ref.to(dtype)                          # (a no-op in the plan's dtype)
+        q = body.simulate(low, dt.to(dtype), q0=low[:, 0])[0]
         return check_execution(q).to(q_ref.dtype)
 
     def _episodes(self, policy: MoMP, balls: BallTrajectories, generator, explore: bool

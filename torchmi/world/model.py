@@ -330,7 +330,6 @@ class WorldModel(nn.Module):
         broadcast multiply-adds, where a batched matmul of tiny matrices is slow on CPU), with
         ``1 - h^2 = 4 q (1 - q)`` of the sigmoid ``q``.
         """
-        lin1, lin2 = self.residual[0], self.residual[2]
         k, w1, b1, w2, b2, spin = self._graybox_columns(state)
         B, D = state.shape[0], n_free
         dtype, device = state.dtype, state.device
@@ -338,13 +337,12 @@ class WorldModel(nn.Module):
         E[0, 2, 1] = E[1, 0, 2] = E[2, 1, 0] = 1.0
         E[0, 1, 2] = E[1, 2, 0] = E[2, 0, 1] = -1.0
         E = E.permute(1, 2, 0)                                # E[i, j, k]: ([u]_x)_jk = E_ijk u_i
-        # da/dx = 4 q(1 - q) C + drag and spin terms: C[:, h] = w2[:, h] w1[h, :] (the residual's
-        # own weights, w1 with the input normalisation folded in), one (3 cols, H) x (H, B)
-        # product per stage
+        # da/dx = 4 q(1 - q) C + drag and spin terms: C[:, h] = w2[:, h] w1[h, :] of the folded
+        # layers (the residual's own weights doubled, w1 with the input normalisation folded in:
+        # exactly 4 w2_h w1_h), one (3 cols, H) x (H, B) product per stage
         cols = 9 if D > 6 else 6
-        w1_raw = lin1.weight / self.in_std
         C = torch.zeros(3, cols, w1.shape[0], dtype=dtype, device=device)
-        C[:, :6] = 4 * self.residual_scale * lin2.weight[:, None, :] * w1_raw.T[None]
+        C[:, :6] = w2[:, None, :] * w1.T[None]
         C = C.reshape(3 * cols, -1)
         addmm = rowwise.addmm if rowwise.active() else torch.addmm   # the mode, once a flight
         base = torch.zeros(3, cols, B, dtype=dtype, device=device)
